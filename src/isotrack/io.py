@@ -1,0 +1,172 @@
+"""Reading and writing the file formats of DESIGN.md.
+
+Every loader checks what it reads and raises :class:`~isotrack.errors.InputError`
+with one line naming the file, the array and what is wrong. Every writer
+writes to a temporary file beside the target and renames it into place, so a
+failed or interrupted run never leaves a partial output file.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .grid import Grid
+
+__all__ = ["load_sequence", "save_sequence", "save_trajectories", "load_trajectories",
+           "load_seeds", "atomic_write"]
+
+
+class atomic_write:
+    """Context manager yielding a temporary path that replaces ``path`` on success."""
+
+    def __init__(self, path, suffix=""):
+        self.path = Path(path)
+        self.suffix = suffix or self.path.suffix
+
+    def __enter__(self) -> Path:
+        parent = self.path.parent if str(self.path.parent) else Path(".")
+        if not parent.is_dir():
+            raise InputError(f"{self.path}: directory {parent} does not exist")
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=self.suffix, dir=parent)
+        os.close(fd)
+        self.tmp = Path(tmp)
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            os.replace(self.tmp, self.path)
+        else:
+            self.tmp.unlink(missing_ok=True)
+        return False
+
+
+def _open_npz(path):
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such file")
+    try:
+        return np.load(path, allow_pickle=False)
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+        raise InputError(f"{path}: not an npz file ({type(e).__name__}: {e})") from None
+
+
+def _get(npz, path, name, *, ndim=None, required=True):
+    if name not in npz.files:
+        if required:
+            have = ", ".join(npz.files) or "none"
+            raise InputError(f"{path}: missing array '{name}' (arrays present: {have})")
+        return None
+    try:
+        arr = npz[name]
+    except ValueError as e:  # e.g. object arrays, which need pickle
+        raise InputError(f"{path}: array '{name}' cannot be read ({e})") from None
+    if arr.dtype.kind not in "fiub":
+        raise InputError(f"{path}: array '{name}' must be numeric, got dtype {arr.dtype}")
+    if ndim is not None and arr.ndim != ndim:
+        raise InputError(f"{path}: array '{name}' must have {ndim} dimension(s), "
+                         f"got shape {arr.shape}")
+    return arr
+
+
+def load_sequence(path):
+    """Read a sequence ``.npz`` (values, times, origin, spacing[, dt, grad]) as SampledLevelSet."""
+    from .levelset import SampledLevelSet
+
+    with _open_npz(path) as npz:
+        values = _get(npz, path, "values")
+        times = _get(npz, path, "times", ndim=1)
+        origin = _get(npz, path, "origin", ndim=1)
+        spacing = _get(npz, path, "spacing")
+        dt = _get(npz, path, "dt", required=False)
+        grad = _get(npz, path, "grad", required=False)
+    d = values.ndim - 1
+    if d not in (2, 3):
+        raise InputError(f"{path}: array 'values' must have shape (T, n1, n2) or "
+                         f"(T, n1, n2, n3), got {values.shape}")
+    if origin.shape != (d,):
+        raise InputError(f"{path}: array 'origin' must have {d} entries for "
+                         f"{d}D values, got shape {origin.shape}")
+    spacing = np.broadcast_to(np.asarray(spacing, float).reshape(-1), (d,)) if np.size(
+        spacing) in (1, d) else None
+    if spacing is None:
+        raise InputError(f"{path}: array 'spacing' must have 1 or {d} entries")
+    if not np.all(np.isfinite(spacing)) or np.any(spacing <= 0):
+        raise InputError(f"{path}: array 'spacing' must be positive, got {spacing.tolist()}")
+    if not np.all(np.isfinite(origin)):
+        raise InputError(f"{path}: array 'origin' contains NaN or Inf")
+    if min(values.shape[1:]) < 2:
+        raise InputError(f"{path}: array 'values' needs at least 2 samples per axis, "
+                         f"got shape {values.shape}")
+    if len(times) != values.shape[0]:
+        raise InputError(f"{path}: array 'times' has {len(times)} entries but 'values' has "
+                         f"{values.shape[0]} frames")
+    grid = Grid.from_spacing(values.shape[1:], origin, spacing)
+    try:
+        return SampledLevelSet(values.astype(float), times.astype(float), grid,
+                               dt=None if dt is None else dt.astype(float),
+                               grad=None if grad is None else grad.astype(float))
+    except InputError as e:
+        raise InputError(f"{path}: {e}") from None
+
+
+def save_sequence(path, ls) -> None:
+    """Write a SampledLevelSet in the sequence ``.npz`` format (atomically)."""
+    arrays = dict(values=np.stack([ls.frame(k) for k in range(ls.n_frames)]), times=ls.times,
+                  origin=ls.grid.lower, spacing=ls.grid.spacing)
+    if ls._dt is not None:
+        arrays["dt"] = np.asarray(ls._dt)
+    if ls._grad is not None:
+        arrays["grad"] = np.asarray(ls._grad)
+    with atomic_write(path, ".npz") as tmp:
+        np.savez_compressed(tmp, **arrays)
+
+
+def save_trajectories(path, result) -> None:
+    """Write positions, alive, times[, faces] (atomically)."""
+    arrays = dict(positions=result.positions, alive=result.alive, times=result.times)
+    if result.faces is not None:
+        arrays["faces"] = np.asarray(result.faces)
+    with atomic_write(path, ".npz") as tmp:
+        np.savez_compressed(tmp, **arrays)
+
+
+def load_trajectories(path):
+    """Read a trajectories ``.npz`` back as a TrackResult."""
+    from .tracker import TrackResult
+
+    with _open_npz(path) as npz:
+        pos = _get(npz, path, "positions", ndim=3)
+        alive = _get(npz, path, "alive", ndim=2).astype(bool)
+        times = _get(npz, path, "times", ndim=1)
+        faces = _get(npz, path, "faces", ndim=2, required=False)
+    return TrackResult(pos, alive, times, faces=faces)
+
+
+def load_seeds(path, dim: int) -> np.ndarray:
+    """Seed points ``(P, dim)`` from a ``.npy`` file (or ``.txt``/``.csv``, one point a line)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such file")
+    try:
+        if path.suffix == ".npy":
+            arr = np.load(path, allow_pickle=False)
+        elif path.suffix in (".txt", ".csv", ".xyz"):
+            arr = np.loadtxt(path, delimiter="," if path.suffix == ".csv" else None, ndmin=2)
+        else:
+            raise InputError(f"{path}: seeds must be a .npy, .txt or .csv file of points")
+    except (ValueError, OSError, EOFError) as e:
+        raise InputError(f"{path}: cannot read seeds ({e})") from None
+    if arr.dtype.kind not in "fiu":
+        raise InputError(f"{path}: seeds must be numeric, got dtype {arr.dtype}")
+    if arr.ndim != 2 or arr.shape[1] != dim or len(arr) == 0:
+        raise InputError(f"{path}: seeds must have shape (P, {dim}) for a {dim}D sequence, "
+                         f"got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{path}: seeds contain NaN or Inf")
+    return arr.astype(float)

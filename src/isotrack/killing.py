@@ -1,0 +1,217 @@
+"""The discrete Killing system of one frame (paper sections 3.6-3.7 and 4.1).
+
+Energy. For a piecewise-linear field V = sum_i v_i xi_i on a simplex T with
+hat-function gradients g_i, DV = sum_i v_i g_i^T is constant and
+
+    int_T ||DV + DV^T||_F^2 = 2 Vol(T) sum_ij [(v_i . v_j)(g_i . g_j) + (g_i . v_j)(g_j . v_i)],
+
+so the d x d block of the stiffness K coupling vertices i and j of T is
+
+    K_ij^T = 2 Vol(T) [(g_i . g_j) I + g_j g_i^T]            (replaces the garbled eq. 11)
+
+and the energy is v^T K v. Affine Killing fields V = Ax + b (A antisymmetric)
+are equal to their interpolants, so they lie in the null space of K.
+
+Constraint (eqs. 8-10). At each band vertex v = Z a + w, with Z holding
+d-1 orthonormal tangents and w = -F_t grad F / |grad F|^2 the normal part
+(eq. 10; eq. 4 of the text lost the square). The tangential coefficients
+solve the reduced system Z^T K Z a = -Z^T K w (eq. 12).
+
+Assembly. Every Freudenthal simplex of one type has the same shape, so its
+local blocks are constants. For band vertex i and stencil offset o (one of
+15 in 3D, 7 in 2D), the block K[i, i+o] is a sum over the simplex slots
+(type p, local vertex a) that i can occupy, of constant tables W[(p, a), o]
+masked by whether that simplex is in the band: one dense product of the
+band's (nv, S(d+1)) incidence matrix with the constant table
+(:func:`stencil_blocks`). :func:`assemble_reference` is the plain COO
+assembly kept beside it; tests assert they agree.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import scipy.sparse as sp
+
+from .band import Band
+from .grid import Grid
+
+__all__ = [
+    "local_stiffness",
+    "assemble_reference",
+    "stencil_blocks",
+    "blocks_to_csr",
+    "tangent_basis",
+    "normal_component",
+    "reduced_system",
+    "killing_fields",
+]
+
+
+def local_stiffness(grid: Grid) -> np.ndarray:
+    """Local stiffness blocks of each simplex type, ``(S, d+1, d+1, d, d)``.
+
+    ``[p, a, b]`` is the d x d block coupling local vertices a and b.
+    """
+    g = grid.simplex_gradients  # (S, d+1, d)
+    gg = np.einsum("pad,pbd->pab", g, g)
+    eye = np.eye(grid.dim)
+    outer = np.einsum("pbk,pal->pabkl", g, g)  # g_b g_a^T
+    return 2.0 * grid.simplex_volume * (gg[..., None, None] * eye + outer)
+
+
+@lru_cache(maxsize=16)
+def _stencil(grid: Grid):
+    """Offsets (n_off, d), their flat displacement, tables W and counts per slot."""
+    O = grid.simplex_offsets  # (S, d+1, d)
+    S, n1, d = O.shape
+    diffs = (O[:, None, :, :] - O[:, :, None, :]).reshape(-1, d)  # [p, a, b] -> O_b - O_a
+    offsets = np.unique(diffs, axis=0)
+    flat = offsets @ grid.strides
+    order = np.argsort(flat)
+    offsets, flat = offsets[order], flat[order]
+    Kloc = local_stiffness(grid)
+    W = np.zeros((S * n1, len(offsets), d, d))
+    C = np.zeros((S * n1, len(offsets)))
+    for p in range(S):  # constant tables: (d!) (d+1)^2 entries, once per grid
+        for a in range(n1):
+            for b in range(n1):
+                o = int(np.flatnonzero((offsets == O[p, b] - O[p, a]).all(axis=1))[0])
+                W[p * n1 + a, o] += Kloc[p, a, b]
+                C[p * n1 + a, o] += 1.0
+    return offsets, flat, W, C
+
+
+def _incidence(band: Band) -> np.ndarray:
+    """``M[i, p(d+1)+a]``: is vertex i local vertex a of a band simplex of type p? (nv, S(d+1))."""
+    grid = band.grid
+    O = grid.simplex_offsets
+    S, n1, d = O.shape
+    multi = np.stack(np.unravel_index(band.vertices, grid.shape), axis=1)  # (nv, d)
+    cshape = np.asarray(grid.cell_shape)
+    M = np.zeros((band.n_vertices, S * n1), dtype=bool)
+    for p in range(S):
+        for a in range(n1):
+            c = multi - O[p, a]
+            ok = np.all((c >= 0) & (c < cshape), axis=1)
+            cell = np.ravel_multi_index(tuple(np.clip(c, 0, cshape - 1).T), grid.cell_shape)
+            M[:, p * n1 + a] = ok & band.simplex_mask[cell, p]
+    return M
+
+
+def stencil_blocks(band: Band):
+    """Stiffness blocks of the band by stencil (see module docstring).
+
+    Returns
+    -------
+    blocks : (nv, n_off, d, d) float
+        ``blocks[i, o]`` is the d x d block K[i, nbr[i, o]].
+    nbr : (nv, n_off) int
+        Band-local index of vertex i + offset o, or -1.
+    present : (nv, n_off) bool
+        Whether some band simplex contains both vertices.
+    """
+    grid = band.grid
+    offsets, flat, W, C = _stencil(grid)
+    d = grid.dim
+    M = _incidence(band).astype(float)
+    blocks = (M @ W.reshape(W.shape[0], -1)).reshape(band.n_vertices, len(offsets), d, d)
+    present = (M @ C) > 0.5
+    multi = np.stack(np.unravel_index(band.vertices, grid.shape), axis=1)
+    tgt = multi[:, None, :] + offsets[None, :, :]
+    inside = np.all((tgt >= 0) & (tgt < np.asarray(grid.shape)), axis=2)
+    nbr = np.where(inside, band.local[np.where(inside, band.vertices[:, None] + flat, 0)], -1)
+    present &= nbr >= 0
+    return blocks, nbr, present
+
+
+def blocks_to_csr(blocks: np.ndarray, nbr: np.ndarray, present: np.ndarray) -> sp.csr_matrix:
+    """CSR matrix from per-vertex stencil blocks ``(nv, n_off, q, q)``; unknown ``i*q + s``.
+
+    Offsets are sorted by flat displacement, so column indices come out sorted.
+    """
+    nv, n_off, q, _ = blocks.shape
+    data = np.broadcast_to(present[:, None, :, None], (nv, q, n_off, q))
+    vals = blocks.transpose(0, 2, 1, 3)[data]  # (i, s, o, t) order
+    cols = (nbr[:, None, :, None] * q + np.arange(q)[None, None, None, :])
+    cols = np.broadcast_to(cols, (nv, q, n_off, q))[data]
+    per_row = np.repeat(present.sum(axis=1) * q, q)
+    indptr = np.concatenate([[0], np.cumsum(per_row)])
+    A = sp.csr_matrix((vals, cols.astype(np.int32), indptr), shape=(nv * q, nv * q))
+    A.has_sorted_indices = True
+    return A
+
+
+def assemble_reference(band: Band) -> sp.csr_matrix:
+    """Plain COO assembly of the full stiffness K, ``(nv d, nv d)``; unknown ``i*d + s``."""
+    grid = band.grid
+    d = grid.dim
+    cells, types, verts = band.simplices()
+    Kloc = local_stiffness(grid)[types]  # (m, d+1, d+1, d, d)
+    rows = verts[:, :, None, None, None] * d + np.arange(d)[None, None, None, :, None]
+    cols = verts[:, None, :, None, None] * d + np.arange(d)[None, None, None, None, :]
+    shape = Kloc.shape
+    rows = np.broadcast_to(rows, shape).ravel()
+    cols = np.broadcast_to(cols, shape).ravel()
+    n = band.n_vertices * d
+    return sp.coo_matrix((Kloc.ravel(), (rows, cols)), shape=(n, n)).tocsr()
+
+
+def tangent_basis(normals: np.ndarray) -> np.ndarray:
+    """d-1 orthonormal tangents per unit normal, ``(n, d) -> (n, d, d-1)``."""
+    n = np.asarray(normals, dtype=float)
+    if n.shape[1] == 2:
+        return np.stack([-n[:, 1], n[:, 0]], axis=1)[:, :, None]
+    # Cross with the axis least aligned with n: never degenerate.
+    axis = np.argmin(np.abs(n), axis=1)
+    e = np.zeros_like(n)
+    e[np.arange(len(n)), axis] = 1.0
+    t1 = np.cross(n, e)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(n, t1)
+    return np.stack([t1, t2], axis=2)
+
+
+def normal_component(grad: np.ndarray, dt: np.ndarray) -> np.ndarray:
+    """Normal velocity w = -F_t grad F / |grad F|^2 (eq. 10), ``(n, d)``."""
+    return -(dt / np.einsum("nd,nd->n", grad, grad))[:, None] * grad
+
+
+def reduced_system(blocks, nbr, present, Z, w):
+    """Reduced matrix Z^T K Z and right-hand side -Z^T K w (eq. 12).
+
+    Unknown ``i*(d-1) + s``: tangential coefficient s at band vertex i.
+    """
+    Zn = Z[np.maximum(nbr, 0)]  # (nv, n_off, d, d-1)
+    KZ = np.einsum("nokl,nolb->nokb", blocks, Zn)
+    R = np.einsum("nka,nokb->noab", Z, KZ)
+    Kw = np.einsum("nokl,nol->nok", blocks, w[np.maximum(nbr, 0)])
+    Kw = np.where(present[:, :, None], Kw, 0.0).sum(axis=1)  # (nv, d): (K w)_i
+    rhs = -np.einsum("nka,nk->na", Z, Kw).ravel()
+    return blocks_to_csr(R, nbr, present), rhs
+
+
+def killing_fields(points: np.ndarray, center=None) -> np.ndarray:
+    """Basis of the affine Killing fields at ``points``, ``(n, d) -> (n, d, r)``.
+
+    r = 3 in 2D (two translations, one rotation), 6 in 3D; rotations are
+    taken about ``center`` (default: the centroid of the points).
+    """
+    x = np.asarray(points, dtype=float)
+    n, d = x.shape
+    c = x.mean(axis=0) if center is None else np.asarray(center, float)
+    y = x - c
+    if d == 2:
+        out = np.zeros((n, 2, 3))
+        out[:, 0, 0] = 1.0
+        out[:, 1, 1] = 1.0
+        out[:, 0, 2], out[:, 1, 2] = -y[:, 1], y[:, 0]
+        return out
+    out = np.zeros((n, 3, 6))
+    out[:, :, :3] = np.eye(3)
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = 1.0
+        out[:, :, 3 + k] = np.cross(e, y)
+    return out

@@ -1,0 +1,358 @@
+"""Level-set sequences F_t: analytic functions or samples on a grid.
+
+Both kinds answer the same questions, which is all the rest of the pipeline
+asks (paper section 3.1, inside negative: Omega_t = {F_t <= 0}):
+
+- :meth:`grid_values` - F_t at every grid vertex (for fast marching);
+- :meth:`vertex_data` - F_t, grad F_t and dF_t/dt at chosen grid vertices
+  (the per-frame data of the Killing system, section 4.1);
+- :meth:`values`, :meth:`gradient`, :meth:`time_derivative` - the same at
+  arbitrary points (for the integrator and its projection, section 4.3).
+
+Missing derivatives come from centered finite differences in space and in
+time, one-sided at the ends of the grid and of the sequence.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import numpy as np
+
+from .errors import InputError
+from .grid import Grid
+
+__all__ = ["AnalyticLevelSet", "SampledLevelSet", "LevelSet"]
+
+
+class LevelSet:
+    """Common interface of level-set sequences (see module docstring)."""
+
+    dim: int
+    times: np.ndarray | None = None
+
+    def grid_values(self, grid: Grid, t: float) -> np.ndarray:
+        raise NotImplementedError
+
+    def vertex_data(self, grid: Grid, t: float, index: np.ndarray):
+        """``(F, grad F, dF/dt)`` at flat vertex ``index`` of ``grid``: (n,), (n, d), (n,)."""
+        x = grid.points(index)
+        return self.values(x, t), self.gradient(x, t), self.time_derivative(x, t)
+
+    def values(self, x, t: float) -> np.ndarray:
+        raise NotImplementedError
+
+    def gradient(self, x, t: float) -> np.ndarray:
+        raise NotImplementedError
+
+    def time_derivative(self, x, t: float) -> np.ndarray:
+        raise NotImplementedError
+
+
+# --------------------------------------------------------------------- analytic
+class AnalyticLevelSet(LevelSet):
+    """A level-set function given in closed form.
+
+    Parameters
+    ----------
+    F : callable ``F(x, t) -> (n,)`` for points ``x`` of shape ``(n, d)``
+    dim : int, 2 or 3
+    grad : callable ``grad(x, t) -> (n, d)``, optional
+        Exact spatial gradient; centered differences with step ``fd_step`` if omitted.
+    dt : callable ``dt(x, t) -> (n,)``, optional
+        Exact time derivative; centered differences with step ``fd_step`` if omitted.
+    times : (T,) float array, optional
+        Default frame times for :meth:`Tracker.track`.
+    fd_step : float
+        Step of the finite differences, in domain (and time) units.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> circle = AnalyticLevelSet(lambda x, t: np.linalg.norm(x, axis=1) - 1.0, dim=2)
+    >>> circle.gradient(np.array([[2.0, 0.0]]), 0.0).round(6)
+    array([[1., 0.]])
+    """
+
+    def __init__(self, F, dim, grad=None, dt=None, *, times=None, fd_step=1e-6):
+        if dim not in (2, 3):
+            raise ValueError(f"dim must be 2 or 3, got {dim}")
+        if not callable(F):
+            raise TypeError("F must be callable as F(x, t) with x of shape (n, d)")
+        self._F, self._grad, self._dt = F, grad, dt
+        self.dim = int(dim)
+        self.fd_step = float(fd_step)
+        self.times = None if times is None else _check_times(np.asarray(times, float), "times")
+
+    def grid_values(self, grid, t):
+        if grid.dim != self.dim:
+            raise ValueError(f"grid is {grid.dim}D but the level set is {self.dim}D")
+        return self.values(grid.points(), t).reshape(grid.shape)
+
+    def values(self, x, t):
+        x = np.asarray(x, dtype=float)
+        out = np.asarray(self._F(x, t), dtype=float)
+        if out.shape != (len(x),):
+            raise ValueError(f"F(x, t) must return shape ({len(x)},) for x of shape {x.shape}, "
+                             f"got {out.shape}")
+        return out
+
+    def gradient(self, x, t):
+        x = np.asarray(x, dtype=float)
+        if self._grad is not None:
+            out = np.asarray(self._grad(x, t), dtype=float)
+            if out.shape != x.shape:
+                raise ValueError(f"grad(x, t) must return shape {x.shape}, got {out.shape}")
+            return out
+        h = self.fd_step
+        out = np.empty_like(x)
+        for k in range(self.dim):  # d evaluations, each vectorised over all points
+            e = np.zeros(self.dim)
+            e[k] = h
+            out[:, k] = (self.values(x + e, t) - self.values(x - e, t)) / (2 * h)
+        return out
+
+    def time_derivative(self, x, t):
+        x = np.asarray(x, dtype=float)
+        if self._dt is not None:
+            out = np.asarray(self._dt(x, t), dtype=float)
+            if out.shape != (len(x),):
+                raise ValueError(f"dt(x, t) must return shape ({len(x)},), got {out.shape}")
+            return out
+        h = self.fd_step
+        return (self.values(x, t + h) - self.values(x, t - h)) / (2 * h)
+
+    def sample(self, grid: Grid, times, *, exact_derivatives=False) -> SampledLevelSet:
+        """Sample on ``grid`` at ``times``; with ``exact_derivatives`` keep grad and dt too."""
+        times = _check_times(np.asarray(times, float), "times")
+        pts = grid.points()
+        values = np.stack([self.values(pts, t).reshape(grid.shape) for t in times])
+        grad = dt = None
+        if exact_derivatives:
+            grad = np.stack([self.gradient(pts, t).reshape(grid.shape + (self.dim,))
+                             for t in times])
+            dt = np.stack([self.time_derivative(pts, t).reshape(grid.shape) for t in times])
+        return SampledLevelSet(values, times, grid, dt=dt, grad=grad)
+
+
+# ---------------------------------------------------------------------- sampled
+class SampledLevelSet(LevelSet):
+    """A level-set sequence sampled on a regular grid.
+
+    Parameters
+    ----------
+    values : (T, n1, n2[, n3]) float array
+        ``values[k, i, j, l] = F(times[k], grid.lower + (i, j, l) * grid.spacing)``.
+        Any array-like that supports ``values[k]`` works (e.g. a Zarr array):
+        frames are read one at a time.
+    times : (T,) float array, strictly increasing
+    grid : Grid
+    dt : (T, n1, n2[, n3]) float array, optional
+        Exact time derivatives; centered differences in time if omitted.
+    grad : (T, n1, n2[, n3], d) float array, optional
+        Exact gradients; centered differences in space if omitted.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> g = Grid((21, 21), (-1, -1), (1, 1))
+    >>> X, Y = g.meshgrid()
+    >>> v = np.stack([np.hypot(X - 0.1 * t, Y) - 0.5 for t in range(3)])
+    >>> ls = SampledLevelSet(v, np.arange(3.0), g)
+    >>> float(ls.values(np.array([[0.6, 0.0]]), 1.0)[0])
+    0.0
+    """
+
+    def __init__(self, values, times, grid: Grid, dt=None, grad=None, *, name="values"):
+        self.grid = grid
+        self.dim = grid.dim
+        self.times = _check_times(np.asarray(times, dtype=float), "times")
+        T = len(self.times)
+        if values.ndim != grid.dim + 1:
+            raise InputError(f"array 'values' must have {grid.dim + 1} dimensions "
+                             f"(frames, {'n1, n2, n3' if grid.dim == 3 else 'n1, n2'}), "
+                             f"got shape {values.shape}")
+        if tuple(values.shape) != (T,) + grid.shape:
+            raise InputError(f"array 'values' has shape {tuple(values.shape)}, expected "
+                             f"{(T,) + grid.shape} from {T} times and the grid")
+        if dt is not None and tuple(dt.shape) != tuple(values.shape):
+            raise InputError(f"array 'dt' has shape {tuple(dt.shape)}, expected "
+                             f"{tuple(values.shape)} like 'values'")
+        if grad is not None and tuple(grad.shape) != tuple(values.shape) + (grid.dim,):
+            raise InputError(f"array 'grad' has shape {tuple(grad.shape)}, expected "
+                             f"{tuple(values.shape) + (grid.dim,)}")
+        self._values, self._dt, self._grad = values, dt, grad
+        self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        if isinstance(values, np.ndarray):
+            _check_finite(values, "values")
+            if dt is not None:
+                _check_finite(dt, "dt")
+            if grad is not None:
+                _check_finite(grad, "grad")
+
+    # ------------------------------------------------------------------- io
+    @classmethod
+    def load(cls, path) -> SampledLevelSet:
+        """Read the sequence ``.npz`` format of DESIGN.md (values, times, origin, spacing)."""
+        from .io import load_sequence
+
+        return load_sequence(path)
+
+    def save(self, path) -> None:
+        """Write the sequence ``.npz`` format of DESIGN.md (atomically)."""
+        from .io import save_sequence
+
+        save_sequence(path, self)
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.times)
+
+    # --------------------------------------------------------------- frames
+    def frame(self, k: int) -> np.ndarray:
+        """Values of frame ``k`` as a float array of the grid's shape (cached)."""
+        k = int(k)
+        if k in self._cache:
+            self._cache.move_to_end(k)
+            return self._cache[k]
+        arr = np.asarray(self._values[k], dtype=float)
+        if not isinstance(self._values, np.ndarray):
+            _check_finite(arr, f"values[{k}]")
+        self._cache[k] = arr
+        if len(self._cache) > 4:
+            self._cache.popitem(last=False)
+        return arr
+
+    def _bracket(self, t: float):
+        """Frames and weights for linear interpolation in time: [(k, w), ...]."""
+        times = self.times
+        if t <= times[0]:
+            return [(0, 1.0)]
+        if t >= times[-1]:
+            return [(len(times) - 1, 1.0)]
+        k = int(np.searchsorted(times, t, side="right") - 1)
+        span = times[k + 1] - times[k]
+        w = (t - times[k]) / span
+        if w < 1e-12:
+            return [(k, 1.0)]
+        if w > 1 - 1e-12:
+            return [(k + 1, 1.0)]
+        return [(k, 1.0 - w), (k + 1, w)]
+
+    def grid_values(self, grid, t):
+        self._check_grid(grid)
+        return sum(w * self.frame(k) for k, w in self._bracket(t))
+
+    def _check_grid(self, grid):
+        if grid != self.grid:
+            raise ValueError(f"the sequence is sampled on {self.grid}, not on {grid}")
+
+    def _frame_gradient_at(self, k: int, index: np.ndarray) -> np.ndarray:
+        if self._grad is not None:
+            g = np.asarray(self._grad[k], dtype=float).reshape(-1, self.dim)
+            return g[index]
+        return fd_gradient_at(self.frame(k), index, self.grid)
+
+    def _frame_dt_at(self, k: int, index: np.ndarray) -> np.ndarray:
+        if self._dt is not None:
+            return np.asarray(self._dt[k], dtype=float).reshape(-1)[index]
+        t, T = self.times, len(self.times)
+        if T == 1:
+            return np.zeros(len(index))
+        if k == 0 or k == T - 1:  # one-sided at the ends of the sequence
+            a, b = (0, 1) if k == 0 else (T - 2, T - 1)
+            return (self.frame(b).reshape(-1)[index] - self.frame(a).reshape(-1)[index]) / (
+                t[b] - t[a])
+        h1, h2 = t[k] - t[k - 1], t[k + 1] - t[k]  # second-order, non-uniform steps
+        fm = self.frame(k - 1).reshape(-1)[index]
+        f0 = self.frame(k).reshape(-1)[index]
+        fp = self.frame(k + 1).reshape(-1)[index]
+        return (h1**2 * fp - h2**2 * fm + (h2**2 - h1**2) * f0) / (h1 * h2 * (h1 + h2))
+
+    def vertex_data(self, grid, t, index):
+        self._check_grid(grid)
+        index = np.asarray(index)
+        F = np.zeros(len(index))
+        G = np.zeros((len(index), self.dim))
+        D = np.zeros(len(index))
+        for k, w in self._bracket(t):
+            F += w * self.frame(k).reshape(-1)[index]
+            G += w * self._frame_gradient_at(k, index)
+            D += w * self._frame_dt_at(k, index)
+        return F, G, D
+
+    # ------------------------------------------------------- arbitrary points
+    def values(self, x, t):
+        idx, wts = _multilinear_stencil(self.grid, x)
+        return sum(w * (self.frame(k).reshape(-1)[idx] * wts).sum(axis=1)
+                   for k, w in self._bracket(t))
+
+    def gradient(self, x, t):
+        idx, wts = _multilinear_stencil(self.grid, x)
+        out = np.zeros((len(idx), self.dim))
+        for k, w in self._bracket(t):
+            g = self._frame_gradient_at(k, idx.reshape(-1)).reshape(idx.shape + (self.dim,))
+            out += w * np.einsum("nc,ncd->nd", wts, g)
+        return out
+
+    def time_derivative(self, x, t):
+        idx, wts = _multilinear_stencil(self.grid, x)
+        out = np.zeros(len(idx))
+        for k, w in self._bracket(t):
+            out += w * (self._frame_dt_at(k, idx.reshape(-1)).reshape(idx.shape) * wts).sum(1)
+        return out
+
+
+# ------------------------------------------------------------------- helpers
+def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid) -> np.ndarray:
+    """Centered-difference gradient of grid ``values`` at flat vertex ``index``, ``(n, d)``.
+
+    One-sided (first order) on the grid's faces.
+    """
+    flat = values.reshape(-1)
+    multi = np.unravel_index(np.asarray(index), grid.shape)
+    out = np.empty((len(index), grid.dim))
+    for k in range(grid.dim):  # d slices, each vectorised over all vertices
+        i = multi[k]
+        ip = np.minimum(i + 1, grid.shape[k] - 1)
+        im = np.maximum(i - 1, 0)
+        s = grid.strides[k]
+        out[:, k] = (flat[index + (ip - i) * s] - flat[index + (im - i) * s]) / (
+            (ip - im) * grid.spacing[k])
+    return out
+
+
+def _multilinear_stencil(grid: Grid, x):
+    """Corner vertices and weights of multilinear interpolation: (n, 2^d) int, (n, 2^d)."""
+    x = np.asarray(x, dtype=float)
+    u = (x - grid.lower) / grid.spacing
+    cshape = np.asarray(grid.cell_shape)
+    cell = np.clip(np.floor(u), 0, cshape - 1).astype(np.int64)
+    f = np.clip(u - cell, 0.0, 1.0)
+    base = cell @ grid.strides
+    d = grid.dim
+    bits = (np.arange(2**d)[:, None] >> np.arange(d)[::-1][None, :]) & 1  # (2^d, d)
+    idx = base[:, None] + bits @ grid.strides
+    wts = np.prod(np.where(bits[None, :, :] == 1, f[:, None, :], 1.0 - f[:, None, :]), axis=2)
+    return idx, wts
+
+
+def _check_times(times: np.ndarray, name: str) -> np.ndarray:
+    if times.ndim != 1 or len(times) == 0:
+        raise InputError(f"array '{name}' must be one-dimensional and non-empty, "
+                         f"got shape {times.shape}")
+    if not np.all(np.isfinite(times)):
+        raise InputError(f"array '{name}' contains NaN or Inf")
+    if np.any(np.diff(times) <= 0):
+        k = int(np.argmax(np.diff(times) <= 0))
+        raise InputError(f"array '{name}' is not strictly increasing "
+                         f"({name}[{k}] = {times[k]:g}, {name}[{k + 1}] = {times[k + 1]:g})")
+    return times
+
+
+def _check_finite(arr: np.ndarray, name: str) -> None:
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        where = np.unravel_index(int(np.argmax(bad)), arr.shape)
+        raise InputError(f"array '{name}' contains {int(bad.sum())} NaN or Inf values "
+                         f"(first at index {tuple(int(i) for i in where)})")

@@ -1,0 +1,298 @@
+"""Built-in moving shapes with known ground truth (paper sections 5.1-5.2).
+
+Every scene lives in the unit box, runs over t in [0, 1], and gives an
+analytic level set with exact derivatives, a default grid and frame times,
+seeds on the initial surface and, where one exists, the exact motion of
+points (``truth``).
+
+Affine scenes move a reference ellipse (radii 0.3, 0.2) or ellipsoid (radii
+0.3, 0.2, 0.15) centred at the origin by ``x = M(t) X + c(t)``, so
+``F_t(x) = F_0(M(t)^-1 (x - c(t)))`` with F_0 the scaled radial function
+``rbar (|X / r| - 1)``; the Eulerian velocity is
+``V(x, t) = M' M^-1 (x - c) + c'`` and ``dF/dt = -grad F . V`` exactly.
+
+- rigid (Fig. 5, 6): ``*-rotate``, ``*-translate``, ``*-rotate-translate``
+  (rotation about the moving centre: the field varies in space and time),
+  and in 3D ``ellipsoid-screw`` (rotation with coaxial translation);
+- linear non-rigid (Fig. 7): ``*-shear``, ``*-dilate`` with M = exp(A t),
+  A not antisymmetric; ``truth`` is the linear motion, which the AKVF is
+  not expected to reproduce;
+- ``blob`` (Fig. 10): three Gaussians rising, turning by 120 degrees and
+  bulging out and in; at t = 1 it is the t = 0 shape turned by 120 degrees
+  about the vertical axis and raised by 0.3, so ``truth`` is known at t = 0 and 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import expm
+
+from .grid import Grid
+from .levelset import AnalyticLevelSet
+
+__all__ = ["Scene", "get", "names", "describe"]
+
+
+@dataclass
+class Scene:
+    """A built-in moving shape.
+
+    Attributes
+    ----------
+    name, description : str
+    levelset : AnalyticLevelSet
+    grid : Grid
+    times : (T,) float
+    size : float
+        Diameter of the shape at t = 0, in domain units (the scale of errors).
+    rigid : bool
+        Whether the motion is rigid (the AKVF then equals ``velocity``).
+    """
+
+    name: str
+    description: str
+    levelset: AnalyticLevelSet
+    grid: Grid
+    times: np.ndarray
+    size: float
+    rigid: bool = False
+    _truth: object = field(default=None, repr=False)
+    _velocity: object = field(default=None, repr=False)
+    _seeds: object = field(default=None, repr=False)
+
+    @property
+    def dim(self) -> int:
+        return self.grid.dim
+
+    def truth(self, x0, t):
+        """Exact positions at time ``t`` of points ``x0`` (n, d) on the t = 0 surface, or None."""
+        return None if self._truth is None else self._truth(np.asarray(x0, float), float(t))
+
+    def velocity(self, x, t):
+        """Exact Eulerian velocity (n, d) at points x (n, d), or None where unknown."""
+        return None if self._velocity is None else self._velocity(np.asarray(x, float), float(t))
+
+    def seeds(self, n: int, *, seed: int = 0) -> np.ndarray:
+        """``n`` points spread over the t = 0 surface, ``(n, d)``."""
+        if self._seeds is not None:
+            return self._seeds(int(n))
+        from .seeding import surface_points
+
+        return surface_points(self.levelset, self.grid, self.times[0], n, seed=seed)
+
+
+# ------------------------------------------------------------------ geometry
+def _rotation(theta: float, axis=None) -> np.ndarray:
+    if axis is None:
+        c, s = np.cos(theta), np.sin(theta)
+        return np.array([[c, -s], [s, c]])
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * (K @ K)
+
+
+def _generator(axis=None) -> np.ndarray:
+    """Antisymmetric generator of unit-speed rotation (2D: about e_z; 3D: about ``axis``)."""
+    if axis is None:
+        return np.array([[0.0, -1.0], [1.0, 0.0]])
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    return np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+
+
+def _fibonacci_sphere(n: int, d: int) -> np.ndarray:
+    if d == 2:
+        phi = 2 * np.pi * (np.arange(n) + 0.5) / n
+        return np.stack([np.cos(phi), np.sin(phi)], axis=1)
+    k = np.arange(n) + 0.5
+    z = 1 - 2 * k / n
+    r = np.sqrt(1 - z**2)
+    phi = np.pi * (1 + 5**0.5) * k
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def _affine_scene(name, description, radii, M, Mdot, c, cdot, *, rigid, grid, frames):
+    """Scene of the ellipse/ellipsoid with ``radii`` moved by x = M(t) X + c(t)."""
+    r = np.asarray(radii, float)
+    d = len(r)
+    rbar = float(np.prod(r) ** (1 / d))
+
+    def F0(X):
+        return rbar * (np.linalg.norm(X / r, axis=1) - 1.0)
+
+    def gradF0(X):
+        q = np.linalg.norm(X / r, axis=1)
+        return rbar * (X / r**2) / np.maximum(q, 1e-300)[:, None]
+
+    def ref(x, t):
+        return (x - c(t)) @ np.linalg.inv(M(t)).T
+
+    def velocity(x, t):
+        L = Mdot(t) @ np.linalg.inv(M(t))
+        return (x - c(t)) @ L.T + cdot(t)
+
+    def F(x, t):
+        return F0(ref(x, t))
+
+    def grad(x, t):
+        return gradF0(ref(x, t)) @ np.linalg.inv(M(t))  # M^-T grad F0, row-wise
+
+    def dt(x, t):
+        return -np.einsum("nd,nd->n", grad(x, t), velocity(x, t))
+
+    def truth(x0, t):
+        X = ref(x0, 0.0)
+        return X @ M(t).T + c(t)
+
+    def seeds(n):
+        X = _fibonacci_sphere(n, d) * r
+        return X @ M(0.0).T + c(0.0)
+
+    g = Grid((grid,) * d, (0.0,) * d, (1.0,) * d)
+    times = np.linspace(0.0, 1.0, frames)
+    ls = AnalyticLevelSet(F, d, grad=grad, dt=dt, times=times)
+    return Scene(name, description, ls, g, times, size=2 * float(r.max()), rigid=rigid,
+                 _truth=truth, _velocity=velocity, _seeds=seeds)
+
+
+RADII = {2: (0.3, 0.2), 3: (0.3, 0.2, 0.15)}
+AXIS = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)  # oblique: no grid-aligned symmetry
+CENTER = {2: np.full(2, 0.5), 3: np.full(3, 0.5)}
+
+
+def _rigid(d, kind):
+    omega = np.pi  # half a turn over the sequence
+    axis = None if d == 2 else AXIS
+    G = _generator(axis)
+    c0 = CENTER[d]
+    v = {2: np.array([0.12, 0.08]), 3: np.array([0.10, 0.08, 0.05])}[d]
+    if kind == "translate":
+        rot = 0.0
+    else:
+        rot = omega
+    if kind == "screw":
+        v = 0.15 * AXIS
+    if kind == "rotate":
+        v = np.zeros(d)
+
+    def M(t):
+        return _rotation(rot * t, axis)
+
+    def Mdot(t):
+        return rot * G @ _rotation(rot * t, axis)
+
+    return M, Mdot, (lambda t: c0 + v * t), (lambda t: v)
+
+
+def _linear(d, kind):
+    A = np.zeros((d, d))
+    if kind == "shear":
+        A[0, 1] = 0.6
+    else:
+        A[np.diag_indices(d)] = 0.25
+    c0 = CENTER[d]
+    return (lambda t: expm(A * t)), (lambda t: A @ expm(A * t)), (lambda t: c0), (
+        lambda t: np.zeros(d))
+
+
+def _make_affine(d, kind, grid, frames):
+    shape = "ellipse" if d == 2 else "ellipsoid"
+    texts = {
+        "rotate": "rigid rotation by half a turn",
+        "translate": "rigid translation",
+        "rotate-translate": "rotation about the moving centre with translation (non-coaxial)",
+        "screw": "rotation with translation along the axis (coaxial)",
+        "shear": "linear shear exp(At) (non-rigid)",
+        "dilate": "uniform dilation exp(At), 28% larger (non-rigid)",
+    }
+    rigid = kind not in ("shear", "dilate")
+    parts = _rigid(d, kind) if rigid else _linear(d, kind)
+    return _affine_scene(f"{shape}-{kind}", f"{d}D {shape}: {texts[kind]}", RADII[d], *parts,
+                         rigid=rigid, grid=grid, frames=frames)
+
+
+def _blob(grid, frames):
+    sigma, level = 0.08, 0.3
+    up = 0.3
+
+    def centers(t):
+        phi = 2 * np.pi * np.arange(3) / 3 + (2 * np.pi / 3) * t
+        rho = 0.12 + 0.05 * np.sin(np.pi * t)
+        z = 0.35 + up * t
+        return np.stack([0.5 + rho * np.cos(phi), 0.5 + rho * np.sin(phi), np.full(3, z)], 1)
+
+    def centers_dot(t):
+        phi = 2 * np.pi * np.arange(3) / 3 + (2 * np.pi / 3) * t
+        rho = 0.12 + 0.05 * np.sin(np.pi * t)
+        rdot = 0.05 * np.pi * np.cos(np.pi * t)
+        w = 2 * np.pi / 3
+        return np.stack([rdot * np.cos(phi) - rho * w * np.sin(phi),
+                         rdot * np.sin(phi) + rho * w * np.cos(phi), np.full(3, up)], 1)
+
+    def gauss(x, t):
+        diff = x[:, None, :] - centers(t)[None]  # (n, 3, 3)
+        return diff, np.exp(-np.einsum("nkd,nkd->nk", diff, diff) / (2 * sigma**2))
+
+    def F(x, t):
+        return level - gauss(x, t)[1].sum(axis=1)
+
+    def grad(x, t):
+        diff, e = gauss(x, t)
+        return np.einsum("nk,nkd->nd", e, diff) / sigma**2
+
+    def dt(x, t):
+        diff, e = gauss(x, t)
+        return -np.einsum("nk,nkd,kd->n", e, diff, centers_dot(t)) / sigma**2
+
+    R = _rotation(2 * np.pi / 3, [0.0, 0.0, 1.0])
+    axis_pt = np.array([0.5, 0.5, 0.0])
+
+    def truth(x0, t):
+        if t == 0.0:
+            return x0.copy()
+        if abs(t - 1.0) < 1e-12:
+            return (x0 - axis_pt) @ R.T + axis_pt + np.array([0.0, 0.0, up])
+        return None
+
+    g = Grid((grid,) * 3, (0.0,) * 3, (1.0,) * 3)
+    times = np.linspace(0.0, 1.0, frames)
+    ls = AnalyticLevelSet(F, 3, grad=grad, dt=dt, times=times)
+    return Scene("blob", "3D three-Gaussian blob rising, turning 120 degrees, bulging (Fig. 10)",
+                 ls, g, times, size=0.5, rigid=False, _truth=truth)
+
+
+_KINDS = {2: ("rotate", "translate", "rotate-translate", "shear", "dilate"),
+          3: ("rotate", "translate", "rotate-translate", "screw", "shear", "dilate")}
+_DEFAULT_GRID = {2: 200, 3: 75}
+
+
+def names() -> list[str]:
+    """Names of the built-in scenes."""
+    out = [f"{'ellipse' if d == 2 else 'ellipsoid'}-{k}" for d in (2, 3) for k in _KINDS[d]]
+    return out + ["blob"]
+
+
+def get(name: str, *, grid: int | None = None, frames: int = 51) -> Scene:
+    """The built-in scene ``name`` on a ``grid``^d grid with ``frames`` frames over [0, 1].
+
+    Examples
+    --------
+    >>> sc = get("ellipsoid-rotate", grid=30, frames=6)
+    >>> sc.grid.shape, len(sc.times)
+    ((30, 30, 30), 6)
+    """
+    if name not in names():
+        raise ValueError(f"unknown scene {name!r}; choose one of: {', '.join(names())}")
+    if frames < 2:
+        raise ValueError(f"a scene needs at least 2 frames, got {frames}")
+    if name == "blob":
+        return _blob(grid or 75, frames)
+    shape, kind = name.split("-", 1)
+    d = 2 if shape == "ellipse" else 3
+    return _make_affine(d, kind, grid or _DEFAULT_GRID[d], frames)
+
+
+def describe() -> list[tuple[str, str]]:
+    """``(name, one-line description)`` of every built-in scene."""
+    return [(n, get(n, grid=3, frames=2).description) for n in names()]

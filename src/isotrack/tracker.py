@@ -1,0 +1,289 @@
+"""The tracking pipeline: band -> Killing system -> solve -> integrate (DESIGN.md "Data flow").
+
+Per frame (independent of every other frame):
+
+1. F_t on the grid, distance by fast marching, the narrow band (``band.py``);
+2. tangent frames Z, normal part w, stencil stiffness, reduced system (``killing.py``);
+3. a deflated conjugate-gradient solve (``solvers.py``) -> :class:`VelocityField`.
+
+Then, sequentially and cheaply, the exponential integrator with V-dot by a
+forward difference between frames and the projection onto F = 0
+(``integrate.py``).
+"""
+
+from __future__ import annotations
+
+import time as _time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .band import narrow_band
+from .errors import InputError
+from .field import VelocityField
+from .integrate import antisymmetric_part, exponential_step, project_to_surface
+from .killing import (
+    killing_fields,
+    normal_component,
+    reduced_system,
+    stencil_blocks,
+    tangent_basis,
+)
+from .solvers import SOLVERS, solve
+
+__all__ = ["Tracker", "TrackResult"]
+
+METHODS = ("akvf",)
+ON_LOST = ("keep",)
+
+
+@dataclass
+class TrackResult:
+    """Trajectories of tracked particles.
+
+    Attributes
+    ----------
+    positions : (T, P, d) float
+    alive : (T, P) bool
+        False from the frame on which a particle could no longer be followed
+        (it left the band, or sits where grad F vanishes); it keeps its last position.
+    times : (T,) float
+    faces : (F, 3) int or None
+        Triangles of the seed mesh, where the seeds came from one.
+    stats : dict
+        Per-frame band sizes, timings (s), solver iterations and residuals.
+    """
+
+    positions: np.ndarray
+    alive: np.ndarray
+    times: np.ndarray
+    faces: np.ndarray | None = None
+    stats: dict = field(default_factory=dict)
+
+    def save(self, path) -> None:
+        """Write the trajectories ``.npz`` format of DESIGN.md (atomically)."""
+        from .io import save_trajectories
+
+        save_trajectories(path, self)
+
+    def summary(self) -> str:
+        """A few lines for people: frames, band size, time per frame, particles lost."""
+        s = self.stats
+        T, P = self.alive.shape
+        lines = [f"frames: {T}   particles: {P}   alive at the end: {int(self.alive[-1].sum())}"]
+        if s.get("band_vertices"):
+            bv = np.asarray(s["band_vertices"])
+            lines.append(f"band: {int(bv.mean())} vertices on average ({int(bv.min())}-"
+                         f"{int(bv.max())})")
+        if s.get("timings"):
+            t = {k: np.mean(v) for k, v in s["timings"].items()}
+            total = sum(t.values())
+            lines.append("time per frame: {:.3f} s (band {:.3f}, assembly {:.3f}, solve {:.3f})"
+                         .format(total, t.get("band", 0), t.get("assembly", 0),
+                                 t.get("solve", 0)))
+        if s.get("iterations"):
+            it = np.asarray(s["iterations"])
+            lines.append(f"solver iterations per frame: {it.mean():.0f} (max {it.max()})")
+        bad = s.get("not_converged", 0)
+        if bad:
+            lines.append(f"WARNING: the solver did not converge on {bad} frame(s)")
+        return "\n".join(lines)
+
+
+class Tracker:
+    """Track points on the zero level set of a level-set sequence.
+
+    Parameters
+    ----------
+    ls : AnalyticLevelSet or SampledLevelSet
+    grid : Grid, optional
+        The background grid; default ``ls.grid`` for sampled sequences.
+    eps : float
+        Narrow-band half-width, in domain units (paper default 3/64 of the unit box).
+    eps_bar : float, optional
+        Radius cut out around critical points of F, in domain units; default ``eps / 4``.
+    crit_rtol : float
+        A vertex is critical where ``|grad F| <= crit_rtol * median |grad F|``.
+    solver : {"auto", "pcg", "cg"}
+        Linear solver (see :mod:`isotrack.solvers`); "cg" is the paper's plain CG.
+    rtol : float
+        Relative residual at which the solve stops.
+    method : {"akvf"}
+        Velocity model.
+    on_lost : {"keep"}
+        What happens to particles that can no longer be followed.
+
+    Examples
+    --------
+    >>> from isotrack import scenes
+    >>> sc = scenes.get("ellipse-rotate", grid=60, frames=11)
+    >>> tr = Tracker(sc.levelset, sc.grid)
+    >>> res = tr.track(sc.seeds(8), sc.times)
+    >>> bool(np.abs(res.positions[-1] - sc.truth(res.positions[0], sc.times[-1])).max() < 1e-6)
+    True
+    """
+
+    def __init__(self, ls, grid=None, *, eps=3 / 64, eps_bar=None, crit_rtol=1e-2,
+                 solver="auto", rtol=1e-10, method="akvf", backend="numpy", on_lost="keep"):
+        if grid is None:
+            grid = getattr(ls, "grid", None)
+            if grid is None:
+                raise ValueError("an analytic level set needs a grid: Tracker(ls, grid)")
+        if grid.dim != ls.dim:
+            raise ValueError(f"the grid is {grid.dim}D but the level set is {ls.dim}D")
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        if on_lost not in ON_LOST:
+            raise ValueError(f"on_lost must be one of {ON_LOST}, got {on_lost!r}")
+        if backend != "numpy":
+            raise ValueError(f"backend must be 'numpy', got {backend!r}")
+        self.ls, self.grid = ls, grid
+        self.eps, self.eps_bar, self.crit_rtol = float(eps), eps_bar, float(crit_rtol)
+        self.solver, self.rtol = solver, float(rtol)
+        self.method, self.on_lost, self.backend = method, on_lost, backend
+
+    # ------------------------------------------------------------- one frame
+    def band(self, t: float):
+        """The narrow band at time ``t`` (with F, grad F, dF/dt at its vertices)."""
+        values = self.ls.grid_values(self.grid, t)
+        return narrow_band(self.grid, values, lambda idx: self.ls.vertex_data(self.grid, t, idx),
+                           eps=self.eps, eps_bar=self.eps_bar, crit_rtol=self.crit_rtol)
+
+    def field(self, t: float) -> VelocityField:
+        """The AKVF at time ``t`` (sections 3.6-4.1): one sparse solve on the band."""
+        t0 = _time.perf_counter()
+        band = self.band(t)
+        t1 = _time.perf_counter()
+        d = self.grid.dim
+        g = band.grad
+        normals = g / np.linalg.norm(g, axis=1, keepdims=True)
+        Z = tangent_basis(normals)
+        w = normal_component(g, band.dt)
+        blocks, nbr, present = stencil_blocks(band)
+        A, rhs = reduced_system(blocks, nbr, present, Z, w)
+        D, null = _slow_modes(band.points, normals, Z, nbr, present)
+        t2 = _time.perf_counter()
+        a, info = solve(A, rhs, solver=self.solver, rtol=self.rtol, block=d - 1,
+                        deflation=D, null_space=null)
+        V = np.einsum("nda,na->nd", Z, a.reshape(-1, d - 1)) + w
+        t3 = _time.perf_counter()
+        return VelocityField(band, V, time=t, info=info,
+                             timings={"band": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2})
+
+    # --------------------------------------------------------------- tracking
+    def track(self, seeds, times=None, *, scheduler=None, progress=None) -> TrackResult:
+        """Track ``seeds`` (P, d) through ``times`` (default: the sequence's frames).
+
+        Seeds off the surface are first projected onto F = 0 at the first time.
+        ``progress``, if given, is called as ``progress(k, n_frames, alive_count)``.
+        """
+        if scheduler is not None:
+            raise ValueError(f"scheduler {scheduler!r} is not supported yet; use None")
+        seeds = np.asarray(seeds, dtype=float)
+        d = self.grid.dim
+        if seeds.ndim != 2 or seeds.shape[1] != d or len(seeds) == 0:
+            raise InputError(f"seeds must have shape (P, {d}) with P >= 1, got {seeds.shape}")
+        if not np.all(np.isfinite(seeds)):
+            raise InputError("seeds contain NaN or Inf")
+        if not self.grid.contains(seeds).all():
+            k = int(np.argmin(self.grid.contains(seeds)))
+            raise InputError(f"seed {k} at {seeds[k].tolist()} lies outside the grid "
+                             f"[{self.grid.lower.tolist()}, {self.grid.upper.tolist()}]")
+        if times is None:
+            times = self.ls.times
+            if times is None:
+                times = np.linspace(0.0, 1.0, 51)
+        times = np.asarray(times, dtype=float)
+        if times.ndim != 1 or len(times) < 1 or np.any(np.diff(times) <= 0):
+            raise InputError("times must be a strictly increasing 1D array")
+        T, P = len(times), len(seeds)
+        pos = np.empty((T, P, d))
+        alive = np.zeros((T, P), dtype=bool)
+        x, gnorm = project_to_surface(self.ls, seeds, times[0], iterations=3)
+        ok = np.isfinite(x).all(axis=1) & self.grid.contains(x) & (gnorm > 0)
+        x = np.where(ok[:, None], x, seeds)
+        stats = {"band_vertices": [], "iterations": [], "residuals": [], "not_converged": 0,
+                 "timings": {"band": [], "assembly": [], "solve": []}}
+
+        def record(f):
+            stats["band_vertices"].append(f.band.n_vertices)
+            stats["iterations"].append(f.info.iterations)
+            stats["residuals"].append(f.info.residual)
+            stats["not_converged"] += int(not f.info.converged)
+            for k, v in f.timings.items():
+                stats["timings"][k].append(v)
+
+        cur = self.field(times[0])
+        record(cur)
+        for m in range(T):
+            ok &= cur.contains(x)
+            pos[m], alive[m] = x, ok
+            if progress is not None:
+                progress(m, T, int(ok.sum()))
+            if m == T - 1:
+                break
+            dt = times[m + 1] - times[m]
+            nxt = self.field(times[m + 1])
+            record(nxt)
+            p = x[ok]
+            V = cur(p)
+            A = antisymmetric_part(cur.jacobian(p))
+            Vdot = (nxt(p, extend=True) - V) / dt  # forward difference (exact for affine-in-t V)
+            xn, gn = project_to_surface(self.ls, exponential_step(p, V, Vdot, A, dt), times[m + 1])
+            good = np.isfinite(xn).all(axis=1) & self.grid.contains(xn) & (gn > 0)
+            idx = np.flatnonzero(ok)
+            x = x.copy()
+            x[idx[good]] = xn[good]
+            ok[idx[~good]] = False
+            cur = nxt
+        return TrackResult(pos, alive, times, stats=stats)
+
+
+def _slow_modes(points, normals, Z, nbr, present):
+    """Deflation space and exact null space of the reduced system.
+
+    Per connected component of the band, the Killing fields projected onto the
+    tangent frames, ``Z^T R``, are the slowest modes of ``Z^T K Z``; those
+    Killing fields that are tangent to the level sets at every vertex
+    (``n . R c = 0``, a rotational symmetry: Theorem 3) are its null space.
+
+    Returns ``(D, null)``: ``(n, k)`` deflation vectors and ``(n, j)``
+    orthonormal null-space vectors in reduced coordinates.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    nv, d = points.shape
+    rows = np.repeat(np.arange(nv), nbr.shape[1])[present.ravel()]
+    graph = coo_matrix((np.ones(len(rows)), (rows, nbr[present])), shape=(nv, nv))
+    n_comp, label = connected_components(graph, directed=False)
+    R = killing_fields(points)  # (nv, d, r)
+    ZR = np.einsum("nda,ndr->nar", Z, R)  # tangential part, reduced coordinates
+    NR = np.einsum("nd,ndr->nr", normals, R)  # normal part
+    r = R.shape[2]
+    cols, nulls = [], []
+    for c in range(n_comp):  # components are few; each step is vectorised
+        sel = label == c
+        block = np.zeros((nv, d - 1, r))
+        block[sel] = ZR[sel]
+        cols.append(block.reshape(-1, r))
+        # Killing fields with vanishing normal part on this component
+        Ncomp = NR[sel] / np.sqrt(sel.sum())
+        scale = np.linalg.norm(ZR[sel].reshape(-1, r), axis=0) / np.sqrt(sel.sum())
+        Ncomp = Ncomp / np.maximum(scale, 1e-300)
+        _, s, vt = np.linalg.svd(Ncomp, full_matrices=False)
+        s_full = np.zeros(r)
+        s_full[: len(s)] = s
+        null_c = vt[s_full < 1e-9 * max(1.0, s_full.max())]
+        for cvec in null_c:
+            u = np.zeros((nv, d - 1))
+            u[sel] = ZR[sel] @ (cvec / np.maximum(scale, 1e-300))
+            nulls.append(u.ravel())
+    D = np.concatenate(cols, axis=1)
+    if nulls:
+        null, _ = np.linalg.qr(np.stack(nulls, axis=1))
+    else:
+        null = np.zeros((nv * (d - 1), 0))
+    return D, null
