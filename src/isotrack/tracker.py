@@ -33,8 +33,8 @@ from .solvers import SOLVERS, solve
 
 __all__ = ["Tracker", "TrackResult"]
 
-METHODS = ("akvf",)
-ON_LOST = ("keep",)
+METHODS = ("akvf", "stam-schmidt", "normal")
+ON_LOST = ("keep", "delete", "spring")
 
 
 @dataclass
@@ -108,10 +108,16 @@ class Tracker:
         Linear solver (see :mod:`isotrack.solvers`); "cg" is the paper's plain CG.
     rtol : float
         Relative residual at which the solve stops.
-    method : {"akvf"}
-        Velocity model.
-    on_lost : {"keep"}
-        What happens to particles that can no longer be followed.
+    method : {"akvf", "stam-schmidt", "normal"}
+        Velocity model: the AKVF (the paper), or a baseline for comparison
+        (:mod:`isotrack.baselines`) evaluated at the same band vertices and
+        integrated by the same integrator.
+    on_lost : {"keep", "delete", "spring"}
+        Particles that can no longer be followed (they left the band, or sit
+        where grad F vanishes, section 5.6): "keep" freezes them at their last
+        position, "delete" removes them (positions NaN from then on), "spring"
+        pulls them back to the surface with a mass-spring system on the seeds
+        (:mod:`isotrack.topology`).
 
     Examples
     --------
@@ -156,6 +162,14 @@ class Tracker:
         t0 = _time.perf_counter()
         band = self.band(t)
         t1 = _time.perf_counter()
+        if self.method != "akvf":
+            from .baselines import baseline_velocity
+            from .solvers import SolveInfo
+
+            V = baseline_velocity(self.method, self.ls, self.grid, t, band)
+            t2 = _time.perf_counter()
+            return VelocityField(band, V, time=t, info=SolveInfo(self.method, 0, 0.0, True),
+                                 timings={"band": t1 - t0, "assembly": t2 - t1, "solve": 0.0})
         d = self.grid.dim
         g = band.grad
         normals = g / np.linalg.norm(g, axis=1, keepdims=True)
@@ -173,14 +187,29 @@ class Tracker:
                              timings={"band": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2})
 
     # --------------------------------------------------------------- tracking
-    def track(self, seeds, times=None, *, scheduler=None, progress=None) -> TrackResult:
+    def fields(self, times, *, scheduler=None):
+        """The fields at ``times``, in order (an iterator).
+
+        ``scheduler`` says where the independent per-frame solves run: None
+        (in this process), or see :func:`isotrack.parallel.field_stream`.
+        """
+        if scheduler is None:
+            for t in times:
+                yield self.field(t)
+        else:
+            from .parallel import field_stream
+
+            yield from field_stream(self, times, scheduler)
+
+    def track(self, seeds, times=None, *, faces=None, scheduler=None,
+              progress=None) -> TrackResult:
         """Track ``seeds`` (P, d) through ``times`` (default: the sequence's frames).
 
         Seeds off the surface are first projected onto F = 0 at the first time.
-        ``progress``, if given, is called as ``progress(k, n_frames, alive_count)``.
+        ``faces`` (F, 3), the triangles of a seed mesh, are kept in the result
+        (and used by ``on_lost="spring"``). ``progress``, if given, is called
+        as ``progress(k, n_frames, alive_count)``.
         """
-        if scheduler is not None:
-            raise ValueError(f"scheduler {scheduler!r} is not supported yet; use None")
         seeds = np.asarray(seeds, dtype=float)
         d = self.grid.dim
         if seeds.ndim != 2 or seeds.shape[1] != d or len(seeds) == 0:
@@ -215,17 +244,25 @@ class Tracker:
             for k, v in f.timings.items():
                 stats["timings"][k].append(v)
 
-        cur = self.field(times[0])
+        spring = None
+        if self.on_lost == "spring":
+            from .topology import SpringStrategy
+
+            spring = SpringStrategy(x, faces=faces)
+        stream = self.fields(times, scheduler=scheduler)
+        cur = next(stream)
         record(cur)
         for m in range(T):
             ok &= cur.contains(x)
             pos[m], alive[m] = x, ok
+            if self.on_lost == "delete":
+                pos[m, ~ok] = np.nan
             if progress is not None:
                 progress(m, T, int(ok.sum()))
             if m == T - 1:
                 break
             dt = times[m + 1] - times[m]
-            nxt = self.field(times[m + 1])
+            nxt = next(stream)
             record(nxt)
             p = x[ok]
             V = cur(p)
@@ -237,8 +274,10 @@ class Tracker:
             x = x.copy()
             x[idx[good]] = xn[good]
             ok[idx[~good]] = False
+            if spring is not None:
+                x, ok = spring.apply(x, ok, self.ls, times[m + 1], nxt)
             cur = nxt
-        return TrackResult(pos, alive, times, stats=stats)
+        return TrackResult(pos, alive, times, faces=faces, stats=stats)
 
 
 def _slow_modes(points, normals, Z, nbr, present):
