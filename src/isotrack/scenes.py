@@ -267,10 +267,17 @@ _KINDS = {2: ("rotate", "translate", "rotate-translate", "shear", "dilate"),
 _DEFAULT_GRID = {2: 200, 3: 75}
 
 
+def _paper_scenes() -> dict:
+    """The section-5 experiment scenes: name -> (description, factory(grid, frames) -> Scene)."""
+    from .paper_scenes import SCENES
+
+    return SCENES
+
+
 def names() -> list[str]:
     """Names of the built-in scenes."""
     out = [f"{'ellipse' if d == 2 else 'ellipsoid'}-{k}" for d in (2, 3) for k in _KINDS[d]]
-    return out + ["blob"]
+    return out + ["blob"] + list(_paper_scenes())
 
 
 def get(name: str, *, grid: int | None = None, frames: int = 51) -> Scene:
@@ -288,6 +295,8 @@ def get(name: str, *, grid: int | None = None, frames: int = 51) -> Scene:
         raise ValueError(f"a scene needs at least 2 frames, got {frames}")
     if name == "blob":
         return _blob(grid or 75, frames)
+    if name in _paper_scenes():
+        return _paper_scenes()[name][1](grid, frames)
     shape, kind = name.split("-", 1)
     d = 2 if shape == "ellipse" else 3
     return _make_affine(d, kind, grid or _DEFAULT_GRID[d], frames)
@@ -295,4 +304,6 @@ def get(name: str, *, grid: int | None = None, frames: int = 51) -> Scene:
 
 def describe() -> list[tuple[str, str]]:
     """``(name, one-line description)`` of every built-in scene."""
-    return [(n, get(n, grid=3, frames=2).description) for n in names()]
+    extra = _paper_scenes()
+    return [(n, extra[n][0] if n in extra else get(n, grid=3, frames=2).description)
+            for n in names()]

@@ -201,14 +201,21 @@ class Tracker:
 
             yield from field_stream(self, times, scheduler)
 
-    def track(self, seeds, times=None, *, faces=None, scheduler=None,
-              progress=None) -> TrackResult:
+    def track(self, seeds, times=None, *, faces=None, scheduler=None, progress=None,
+              on_frame=None, resume=None) -> TrackResult:
         """Track ``seeds`` (P, d) through ``times`` (default: the sequence's frames).
 
         Seeds off the surface are first projected onto F = 0 at the first time.
         ``faces`` (F, 3), the triangles of a seed mesh, are kept in the result
         (and used by ``on_lost="spring"``). ``progress``, if given, is called
         as ``progress(k, n_frames, alive_count)``.
+
+        ``on_frame(k, positions[:k+1], alive[:k+1])`` is called once each frame
+        is done (to write partial results as the run goes). ``resume``, a
+        partial :class:`TrackResult` of the same seeds and times (its first
+        frames), continues that run from its last frame; the result equals
+        the uninterrupted run's exactly, since every frame is recomputed from
+        the same data in the same order.
         """
         seeds = np.asarray(seeds, dtype=float)
         d = self.grid.dim
@@ -244,21 +251,31 @@ class Tracker:
             for k, v in f.timings.items():
                 stats["timings"][k].append(v)
 
+        start = 0
+        if resume is not None:
+            start = self._check_resume(resume, times, P)
+            pos[: start + 1] = resume.positions[: start + 1]
+            alive[: start + 1] = resume.alive[: start + 1]
+            # deleted particles (NaN) stay deleted; they are never stepped again
+            x = np.where(np.isfinite(pos[start]), pos[start], resume.positions[0])
+            ok = alive[start].copy()
         spring = None
         if self.on_lost == "spring":
             from .topology import SpringStrategy
 
-            spring = SpringStrategy(x, faces=faces)
-        stream = self.fields(times, scheduler=scheduler)
+            spring = SpringStrategy(pos[0] if start else x, faces=faces)
+        stream = self.fields(times[start:], scheduler=scheduler)
         cur = next(stream)
         record(cur)
-        for m in range(T):
+        for m in range(start, T):
             ok &= cur.contains(x)
             pos[m], alive[m] = x, ok
             if self.on_lost == "delete":
                 pos[m, ~ok] = np.nan
             if progress is not None:
                 progress(m, T, int(ok.sum()))
+            if on_frame is not None:
+                on_frame(m, pos[: m + 1], alive[: m + 1])
             if m == T - 1:
                 break
             dt = times[m + 1] - times[m]
@@ -278,6 +295,18 @@ class Tracker:
                 x, ok = spring.apply(x, ok, self.ls, times[m + 1], nxt)
             cur = nxt
         return TrackResult(pos, alive, times, faces=faces, stats=stats)
+
+    @staticmethod
+    def _check_resume(resume, times, P) -> int:
+        """Index of the frame a partial run continues from (its last frame)."""
+        n = len(resume.times)
+        if resume.positions.shape[1] != P:
+            raise InputError(f"the run to resume tracks {resume.positions.shape[1]} particles, "
+                             f"not {P}")
+        if n == 0 or n > len(times) or not np.allclose(resume.times, times[:n], rtol=0,
+                                                          atol=1e-12):
+            raise InputError("the run to resume has other frame times than this sequence")
+        return n - 1
 
 
 def _slow_modes(points, normals, Z, nbr, present):
