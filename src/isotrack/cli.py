@@ -88,13 +88,17 @@ def _cmd_make_scene(args) -> int:
     return 0
 
 
-def _seeds_arg(value, ls, grid):
+def _seeds_arg(value, ls, seq_path):
+    """Seeds from a file, or a number of seeds spread over the first surface of ``ls``."""
     from .io import load_seeds
     from .seeding import surface_points
 
     if value.isdigit():
-        return surface_points(ls, grid, ls.times[0], int(value))
-    return load_seeds(value, grid.dim)
+        try:
+            return surface_points(ls, ls.grid, ls.times[0], int(value))
+        except InputError as e:
+            raise InputError(f"{seq_path}: {e}") from None
+    return load_seeds(value, ls.dim)
 
 
 def _progress(quiet):
@@ -117,7 +121,7 @@ def _cmd_track(args) -> int:
     from .tracker import Tracker
 
     ls = load_sequence(args.sequence)
-    seeds = _seeds_arg(args.seeds, ls, ls.grid)
+    seeds = _seeds_arg(args.seeds, ls, args.sequence)
     try:
         tr = Tracker(ls, eps=args.eps, solver=args.solver, rtol=args.rtol)
         res = tr.track(seeds, progress=_progress(args.quiet))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .errors import EmptyBandError, InputError
 from .integrate import project_to_surface
 
 __all__ = ["surface_points"]
@@ -16,7 +17,7 @@ def surface_points(ls, grid, t: float, n: int, *, seed: int = 0) -> np.ndarray:
     ``n`` of them are then chosen by farthest-point sampling from a random start (``seed``).
     """
     if n < 1:
-        raise ValueError(f"the number of seeds must be positive, got {n}")
+        raise InputError(f"the number of seeds must be positive, got {n}")
     values = ls.grid_values(grid, t)
     # vertices with a sign change to an axis neighbour lie within a cell of the surface
     near = np.zeros(values.shape, dtype=bool)
@@ -28,10 +29,10 @@ def surface_points(ls, grid, t: float, n: int, *, seed: int = 0) -> np.ndarray:
         near[tuple(lo)] |= change
         near[tuple(hi)] |= change
     x = grid.points(np.flatnonzero(near))
-    x, _ = project_to_surface(ls, x, t, iterations=3)
+    x, _ = project_to_surface(ls, x, t, iterations=10)
     x = x[np.isfinite(x).all(axis=1) & grid.contains(x)]
     if len(x) == 0:
-        raise ValueError("the surface F = 0 does not cross the grid: no seeds")
+        raise EmptyBandError("the surface F = 0 does not cross the grid: no seeds")
     rng = np.random.default_rng(seed)
     chosen = [int(rng.integers(len(x)))]
     dist = np.linalg.norm(x - x[chosen[0]], axis=1)

@@ -237,7 +237,7 @@ class Tracker:
         T, P = len(times), len(seeds)
         pos = np.empty((T, P, d))
         alive = np.zeros((T, P), dtype=bool)
-        x, gnorm = project_to_surface(self.ls, seeds, times[0], iterations=3)
+        x, gnorm = project_to_surface(self.ls, seeds, times[0], iterations=10)
         ok = np.isfinite(x).all(axis=1) & self.grid.contains(x) & (gnorm > 0)
         x = np.where(ok[:, None], x, seeds)
         stats = {"band_vertices": [], "iterations": [], "residuals": [], "not_converged": 0,

@@ -1,0 +1,123 @@
+"""The command line: round trip and one-line errors (DESIGN.md "Command line")."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from isotrack import scenes
+from isotrack.cli import main
+from isotrack.io import load_trajectories
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory):
+    path = tmp_path_factory.mktemp("seq") / "seq.npz"
+    assert main(["make-scene", "ellipse-rotate", "--grid", "80", "--frames", "6",
+                 "--out", str(path), "--exact-derivatives"]) == 0
+    return path
+
+
+def test_make_scene_track_roundtrip(seq, tmp_path, capsys):
+    seeds = scenes.get("ellipse-rotate", grid=80, frames=6).seeds(12)
+    np.save(tmp_path / "seeds.npy", seeds)
+    out = tmp_path / "out.npz"
+    assert main(["track", str(seq), "--seeds", str(tmp_path / "seeds.npy"),
+                 "--out", str(out)]) == 0
+    res = load_trajectories(out)
+    assert res.positions.shape == (6, 12, 2) and res.alive.all()
+    sc = scenes.get("ellipse-rotate", grid=80, frames=6)
+    # sampled values are interpolated multilinearly in the projection: small, not round-off
+    err = np.abs(res.positions[-1] - sc.truth(res.positions[0], 1.0)).max() / sc.size
+    assert err < 1e-3
+    assert "frames: 6" in capsys.readouterr().out
+
+
+def test_track_with_a_number_of_seeds(seq, tmp_path):
+    out = tmp_path / "out.npz"
+    assert main(["track", str(seq), "--seeds", "25", "--out", str(out), "--quiet"]) == 0
+    assert load_trajectories(out).positions.shape == (6, 25, 2)
+
+
+def _write(path, **arrays):
+    np.savez(path, **arrays)
+    return path
+
+
+def _good(n=40, T=3):
+    sc = scenes.get("ellipse-rotate", grid=n, frames=T)
+    s = sc.levelset.sample(sc.grid, sc.times)
+    return dict(values=np.stack([s.frame(k) for k in range(T)]), times=sc.times,
+                origin=sc.grid.lower, spacing=sc.grid.spacing)
+
+
+def _bad_inputs(tmp_path):
+    g = _good()
+    cases = {}
+    p = tmp_path / "text.npz"
+    p.write_text("hello")
+    cases["not an npz file"] = p
+    cases["missing array 'times'"] = _write(tmp_path / "m.npz", **{k: v for k, v in g.items()
+                                                                    if k != "times"})
+    cases["'times' has 2 entries"] = _write(tmp_path / "s.npz", **{**g, "times": g["times"][:2]})
+    cases["array 'values' must have shape"] = _write(tmp_path / "s1.npz",
+                                                     **{**g, "values": np.zeros((3, 5))})
+    v = g["values"].copy()
+    v[1, 3, 4] = np.inf
+    cases["NaN or Inf"] = _write(tmp_path / "n.npz", **{**g, "values": v})
+    cases["not strictly increasing"] = _write(tmp_path / "t.npz",
+                                              **{**g, "times": np.array([0.0, 0.5, 0.5])})
+    cases["'spacing' must be positive"] = _write(tmp_path / "sp.npz",
+                                                 **{**g, "spacing": np.array([0.1, 0.0])})
+    cases["does not cross the grid"] = _write(tmp_path / "e.npz",
+                                              **{**g, "values": np.abs(g["values"]) + 1})
+    return cases
+
+
+def test_bad_input_gives_one_line_and_no_output(tmp_path, capsys):
+    for expected, path in _bad_inputs(tmp_path).items():
+        out = tmp_path / "never.npz"
+        code = main(["track", str(path), "--seeds", "5", "--out", str(out)])
+        err = capsys.readouterr().err.strip()
+        assert code == 2, expected
+        assert len(err.splitlines()) == 1, err
+        assert expected in err and path.name in err, err
+        assert "Traceback" not in err
+        assert not out.exists()
+        assert not list(tmp_path.glob(".never.npz*"))  # no temporary left behind
+
+
+def test_seeds_of_the_wrong_dimension(seq, tmp_path, capsys):
+    np.save(tmp_path / "s3.npy", np.zeros((4, 3)))
+    out = tmp_path / "o.npz"
+    assert main(["track", str(seq), "--seeds", str(tmp_path / "s3.npy"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "s3.npy" in err and "shape (P, 2)" in err and not out.exists()
+
+
+def test_console_script_reports_errors_without_traceback(tmp_path):
+    p = tmp_path / "x.npz"
+    p.write_text("nope")
+    r = subprocess.run([sys.executable, "-m", "isotrack", "track", str(p), "--seeds", "3",
+                        "--out", str(tmp_path / "o.npz")], capture_output=True, text=True)
+    assert r.returncode == 2
+    assert r.stderr.count("\n") == 1 and "x.npz: not an npz file" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_scenes_lists_every_scene(capsys):
+    assert main(["scenes"]) == 0
+    out = capsys.readouterr().out
+    for name in scenes.names():
+        assert name in out
+
+
+def test_demo_runs_and_reports_the_error(tmp_path, capsys):
+    assert main(["demo", "ellipse-rotate", "--grid", "80", "--frames", "11", "--particles",
+                 "20", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert (tmp_path / "tracks.png").stat().st_size > 1000
+    assert load_trajectories(tmp_path / "tracks.npz").positions.shape == (11, 20, 2)
+    line = [s for s in out.splitlines() if s.startswith("tracking error")][0]
+    assert float(line.split("mean ")[1].split(",")[0]) < 1e-6

@@ -1,0 +1,85 @@
+import numpy as np
+import pytest
+
+from isotrack import AnalyticLevelSet, Grid, InputError, SampledLevelSet
+from isotrack.levelset import fd_gradient_at
+
+
+def _quadratic(x, t):
+    return (x**2).sum(axis=1) * (1 + t) + x[:, 0] * t**2 - 0.3
+
+
+def test_analytic_finite_differences_match_exact(rng):
+    ls = AnalyticLevelSet(_quadratic, 3)
+    x = rng.uniform(-1, 1, size=(50, 3))
+    exact_g = 2 * x * 1.5
+    exact_g[:, 0] += 0.25
+    np.testing.assert_allclose(ls.gradient(x, 0.5), exact_g, atol=1e-8)
+    np.testing.assert_allclose(ls.time_derivative(x, 0.5), (x**2).sum(1) + x[:, 0], atol=1e-8)
+
+
+def test_analytic_output_shape_is_checked():
+    ls = AnalyticLevelSet(lambda x, t: x, 2)
+    with pytest.raises(ValueError, match=r"must return shape \(4,\)"):
+        ls.values(np.zeros((4, 2)), 0.0)
+
+
+def test_sampled_fd_gradient_is_second_order_inside():
+    errs = []
+    for n in (21, 41, 81):
+        g = Grid((n, n), (0, 0), (1, 1))
+        X, Y = g.meshgrid()
+        v = np.sin(3 * X) * np.cos(2 * Y)
+        idx = np.flatnonzero(((X > 0.2) & (X < 0.8) & (Y > 0.2) & (Y < 0.8)).ravel())
+        G = fd_gradient_at(v, idx, g)
+        x = g.points(idx)
+        ex = np.stack([3 * np.cos(3 * x[:, 0]) * np.cos(2 * x[:, 1]),
+                       -2 * np.sin(3 * x[:, 0]) * np.sin(2 * x[:, 1])], 1)
+        errs.append(np.abs(G - ex).max())
+    order = np.log2(errs[0] / errs[1]), np.log2(errs[1] / errs[2])
+    assert min(order) > 1.8, order  # first-order differences would give ~1
+
+
+def test_sampled_time_derivative_is_exact_for_quadratics_with_uneven_steps():
+    g = Grid((5, 5), (0, 0), (1, 1))
+    times = np.array([0.0, 0.1, 0.35, 0.5])
+    X, Y = g.meshgrid()
+    v = np.stack([X + 2 * t * Y + t**2 for t in times])
+    ls = SampledLevelSet(v, times, g)
+    idx = np.arange(25)
+    _, _, D = ls.vertex_data(g, 0.35, idx)
+    np.testing.assert_allclose(D, 2 * Y.ravel() + 2 * 0.35, atol=1e-12)
+    _, G, _ = ls.vertex_data(g, 0.1, idx)
+    np.testing.assert_allclose(G[:, 0], 1.0, atol=1e-12)
+
+
+def test_sampled_interpolation_is_exact_for_linear_functions(rng):
+    g = Grid((6, 7, 5), (0, -1, 0), (1, 1, 2))
+    times = np.array([0.0, 1.0])
+    pts = g.points()
+    a = np.array([0.3, -1.2, 0.7])
+    v = np.stack([(pts @ a + t).reshape(g.shape) for t in times])
+    ls = SampledLevelSet(v, times, g)
+    x = rng.uniform(g.lower, g.upper, size=(40, 3))
+    np.testing.assert_allclose(ls.values(x, 0.25), x @ a + 0.25, atol=1e-12)
+    np.testing.assert_allclose(ls.gradient(x, 0.25), np.broadcast_to(a, x.shape), atol=1e-12)
+    np.testing.assert_allclose(ls.time_derivative(x, 0.7), 1.0, atol=1e-12)
+
+
+def test_sampled_validation():
+    g = Grid((4, 4), (0, 0), (1, 1))
+    v = np.zeros((2, 4, 4))
+    with pytest.raises(InputError, match="has shape"):
+        SampledLevelSet(np.zeros((2, 4, 5)), [0.0, 1.0], g)
+    with pytest.raises(InputError, match="3 dimensions"):
+        SampledLevelSet(np.zeros((2, 16)), [0.0, 1.0], g)
+    with pytest.raises(InputError, match="strictly increasing"):
+        SampledLevelSet(v, [1.0, 1.0], g)
+    bad = v.copy()
+    bad[1, 2, 3] = np.nan
+    with pytest.raises(InputError, match=r"NaN or Inf values \(first at index \(1, 2, 3\)\)"):
+        SampledLevelSet(bad, [0.0, 1.0], g)
+    with pytest.raises(InputError, match="'dt' has shape"):
+        SampledLevelSet(v, [0.0, 1.0], g, dt=np.zeros((2, 4)))
+    with pytest.raises(InputError, match="'grad' has shape"):
+        SampledLevelSet(v, [0.0, 1.0], g, grad=np.zeros((2, 4, 4)))

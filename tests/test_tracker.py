@@ -1,0 +1,195 @@
+"""End to end: rigid motions are recovered exactly with analytic derivatives (5.1, Thm. 4-5)."""
+
+import numpy as np
+import pytest
+
+from isotrack import AnalyticLevelSet, Grid, SampledLevelSet, Tracker, TrackResult, scenes
+
+RIGID_2D = ["ellipse-rotate", "ellipse-translate", "ellipse-rotate-translate"]
+RIGID_3D = ["ellipsoid-rotate", "ellipsoid-translate", "ellipsoid-rotate-translate",
+            "ellipsoid-screw"]
+GRID = {2: 200, 3: 40}
+
+
+def _scene(name, frames=51):
+    d = 2 if name.startswith("ellipse-") else 3
+    return scenes.get(name, grid=GRID[d], frames=frames)
+
+
+@pytest.mark.parametrize("name", RIGID_2D + RIGID_3D)
+def test_rigid_field_equals_eulerian_velocity(name):
+    sc = _scene(name)
+    f = Tracker(sc.levelset, sc.grid).field(0.37)
+    V = sc.velocity(f.points, 0.37)
+    err = np.linalg.norm(f.vertex_values - V) / np.linalg.norm(V)
+    assert err < 1e-6, err
+    assert f.info.converged
+
+
+@pytest.mark.parametrize("name", RIGID_2D + RIGID_3D)
+def test_rigid_tracking_over_50_frames_is_exact(name):
+    sc = _scene(name)
+    res = Tracker(sc.levelset, sc.grid).track(sc.seeds(40))
+    assert res.positions.shape == (51, 40, sc.dim)
+    assert res.alive.all()
+    truth = np.stack([sc.truth(res.positions[0], t) for t in sc.times])
+    err = np.abs(res.positions - truth).max() / sc.size
+    assert err < 1e-5, err
+
+
+@pytest.mark.parametrize("name", ["ellipse-rotate-translate", "ellipsoid-screw",
+                                  "ellipsoid-rotate-translate"])
+def test_rigid_tracking_with_6_frames_is_exact(name):
+    """Large steps (a 36 degree turn per frame): V-dot needs the extended next field."""
+    sc = _scene(name, frames=6)
+    res = Tracker(sc.levelset, sc.grid).track(sc.seeds(40))
+    truth = sc.truth(res.positions[0], sc.times[-1])
+    err = np.abs(res.positions[-1] - truth).max() / sc.size
+    assert res.alive.all()
+    assert err < 1e-6, err
+
+
+def test_nonrigid_scene_tracks_reasonably():
+    """Shear is not rigid: the AKVF departs from the linear motion, but boundedly (Fig. 7)."""
+    sc = scenes.get("ellipse-shear", grid=120, frames=26)
+    res = Tracker(sc.levelset, sc.grid).track(sc.seeds(30))
+    assert res.alive.all()
+    x = res.positions[-1]
+    F = sc.levelset.values(x, sc.times[-1])
+    assert np.abs(F).max() < 1e-6  # on the surface
+    dev = np.linalg.norm(x - sc.truth(res.positions[0], 1.0), axis=1).max() / sc.size
+    assert 1e-3 < dev < 0.5
+
+
+def test_symmetric_shape_gives_least_norm_field():
+    """A translating circle: rotations are a null space (Theorem 3): no exception, and the
+    least-norm field is the translation (no spurious spin)."""
+    v = np.array([0.2, 0.1])
+
+    def F(x, t):
+        return np.linalg.norm(x - 0.4 - v * t, axis=1) - 0.25
+
+    def grad(x, t):
+        y = x - 0.4 - v * t
+        return y / np.linalg.norm(y, axis=1, keepdims=True)
+
+    def dt(x, t):
+        return -grad(x, t) @ v
+
+    ls = AnalyticLevelSet(F, 2, grad=grad, dt=dt)
+    grid = Grid((150, 150), (0, 0), (1, 1))
+    f = Tracker(ls, grid).field(0.3)
+    assert f.info.converged
+    err = np.abs(f.vertex_values - v).max() / np.linalg.norm(v)
+    assert err < 1e-2, err  # rotation about the band centroid vs the circle's centre
+
+
+def test_sampled_field_error_converges_under_refinement():
+    """Finite differences only (space and time) on the rotating ellipsoid: the field error
+    falls with the grid like h^p and the observed order is asserted."""
+    t, delta = 0.3, 1e-3
+    hs, errs = [], []
+    for n in (50, 70, 90):
+        sc = scenes.get("ellipsoid-rotate", grid=n, frames=3)
+        times = np.array([t - delta, t, t + delta])
+        seq = sc.levelset.sample(sc.grid, times)  # values only: FD in space and time
+        f = Tracker(seq, sc.grid).field(t)
+        V = sc.velocity(f.points, t)
+        errs.append(np.linalg.norm(f.vertex_values - V) / np.linalg.norm(V))
+        hs.append(sc.grid.spacing[0])
+    order = np.polyfit(np.log(hs), np.log(errs), 1)[0]
+    assert errs[0] > errs[1] > errs[2], errs
+    assert order > 1.5, f"observed order {order:.2f}, errors {errs}"
+
+
+def test_sampled_matches_analytic_with_exact_derivatives():
+    sc = scenes.get("ellipse-rotate", grid=120, frames=11)
+    seq = sc.levelset.sample(sc.grid, sc.times, exact_derivatives=True)
+    s = sc.seeds(20)
+    a = Tracker(sc.levelset, sc.grid).track(s, sc.times)
+    b = Tracker(seq).track(s)
+    # sampled values are interpolated multilinearly between vertices for the projection
+    assert np.abs(a.positions - b.positions).max() < 1e-3 * sc.size
+    np.testing.assert_allclose(Tracker(seq).field(sc.times[3]).vertex_values,
+                               Tracker(sc.levelset, sc.grid).field(sc.times[3]).vertex_values,
+                               atol=1e-9)
+
+
+def test_solvers_agree():
+    sc = scenes.get("ellipse-dilate", grid=100, frames=3)
+    fields = {s: Tracker(sc.levelset, sc.grid, solver=s).field(0.5) for s in ("auto", "pcg", "cg")}
+    ref = fields["cg"].vertex_values
+    for s, f in fields.items():
+        assert f.info.converged, s
+        np.testing.assert_allclose(f.vertex_values, ref, atol=1e-7 * np.abs(ref).max())
+    assert fields["auto"].info.iterations < fields["cg"].info.iterations
+
+
+def test_lost_particles_are_marked_and_kept():
+    """A particle whose surface region leaves the grid is marked not alive and frozen."""
+    sc = scenes.get("ellipse-translate", grid=100, frames=21)
+    ls = AnalyticLevelSet(lambda x, t: sc.levelset.values(x - [0.25 * t, 0], t), 2)
+    res = Tracker(ls, sc.grid).track(sc.seeds(30), sc.times)
+    lost = ~res.alive[-1]
+    assert lost.any() and not lost.all()
+    k = np.argmax(~res.alive, axis=0)[lost]
+    for p, m in zip(np.flatnonzero(lost), k):
+        assert (res.positions[m:, p] == res.positions[m, p]).all()
+        assert not res.alive[m:, p].any()
+
+
+def test_result_save_roundtrip(tmp_path):
+    from isotrack.io import load_trajectories
+
+    sc = scenes.get("ellipse-rotate", grid=80, frames=5)
+    res = Tracker(sc.levelset, sc.grid).track(sc.seeds(7))
+    res.save(tmp_path / "out.npz")
+    back = load_trajectories(tmp_path / "out.npz")
+    np.testing.assert_array_equal(back.positions, res.positions)
+    np.testing.assert_array_equal(back.alive, res.alive)
+    np.testing.assert_array_equal(back.times, res.times)
+
+
+def test_resume_equals_uninterrupted_run():
+    sc = scenes.get("ellipse-rotate-translate", grid=80, frames=11)
+    tr = Tracker(sc.levelset, sc.grid)
+    s = sc.seeds(10)
+    full = tr.track(s)
+    for k in (1, 5, 11):
+        part = TrackResult(full.positions[:k], full.alive[:k], full.times[:k])
+        np.testing.assert_array_equal(tr.track(s, resume=part).positions, full.positions)
+
+
+def test_track_validates_seeds():
+    from isotrack import InputError
+
+    sc = scenes.get("ellipse-rotate", grid=60, frames=3)
+    tr = Tracker(sc.levelset, sc.grid)
+    with pytest.raises(InputError, match=r"shape \(P, 2\)"):
+        tr.track(np.zeros((3, 3)))
+    with pytest.raises(InputError, match="outside the grid"):
+        tr.track(np.array([[2.0, 0.5]]))
+    with pytest.raises(InputError, match="NaN"):
+        tr.track(np.array([[np.nan, 0.5]]))
+
+
+def test_tracker_option_validation():
+    sc = scenes.get("ellipse-rotate", grid=60, frames=3)
+    for kw, msg in (({"solver": "lu"}, "solver must be"), ({"method": "x"}, "method must be"),
+                    ({"on_lost": "x"}, "on_lost must be"), ({"backend": "x"}, "backend must be")):
+        with pytest.raises(ValueError, match=msg):
+            Tracker(sc.levelset, sc.grid, **kw)
+    with pytest.raises(ValueError, match="needs a grid"):
+        Tracker(sc.levelset)
+
+
+def test_empty_band_and_thin_eps_are_reported():
+    from isotrack import EmptyBandError, InputError
+
+    grid = Grid((50, 50), (0, 0), (1, 1))
+    ls = SampledLevelSet(np.ones((2, 50, 50)), np.array([0.0, 1.0]), grid)
+    with pytest.raises(EmptyBandError, match="does not cross the grid"):
+        Tracker(ls).field(0.0)
+    sc = scenes.get("ellipse-rotate", grid=50, frames=3)
+    with pytest.raises(InputError, match="smaller than one grid cell"):
+        Tracker(sc.levelset, sc.grid, eps=0.01).field(0.0)
