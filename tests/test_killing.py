@@ -133,3 +133,18 @@ def test_normal_component_has_the_square():
     w = normal_component(g, Ft)
     assert g[0] @ w[0] == pytest.approx(-Ft[0])
     np.testing.assert_allclose(normal_component(2 * g, 2 * Ft), w)
+
+
+def test_compiled_reduced_system_equals_numpy_reference(band):
+    from isotrack._kernels import HAVE_NUMBA
+
+    if not HAVE_NUMBA:
+        pytest.skip("numba is not installed")
+    normals = band.grad / np.linalg.norm(band.grad, axis=1, keepdims=True)
+    Z = tangent_basis(normals)
+    w = normal_component(band.grad, band.dt)
+    blocks, nbr, present = stencil_blocks(band)
+    A1, b1 = reduced_system(blocks, nbr, present, Z, w, compiled=True)
+    A2, b2 = reduced_system(blocks, nbr, present, Z, w, compiled=False)
+    assert abs(A1 - A2).max() <= 1e-14 * abs(A2).max()
+    np.testing.assert_allclose(b1, b2, rtol=0, atol=1e-14 * np.abs(b2).max())

@@ -117,7 +117,8 @@ def test_sampled_matches_analytic_with_exact_derivatives():
 
 def test_solvers_agree():
     sc = scenes.get("ellipse-dilate", grid=100, frames=3)
-    fields = {s: Tracker(sc.levelset, sc.grid, solver=s).field(0.5) for s in ("auto", "pcg", "cg")}
+    fields = {s: Tracker(sc.levelset, sc.grid, solver=s).field(0.5)
+              for s in ("auto", "deflated", "pcg", "cg")}
     ref = fields["cg"].vertex_values
     for s, f in fields.items():
         assert f.info.converged, s

@@ -46,6 +46,7 @@ __all__ = [
     "normal_component",
     "reduced_system",
     "killing_fields",
+    "aggregate_killing_basis",
 ]
 
 
@@ -178,11 +179,23 @@ def normal_component(grad: np.ndarray, dt: np.ndarray) -> np.ndarray:
     return -(dt / np.einsum("nd,nd->n", grad, grad))[:, None] * grad
 
 
-def reduced_system(blocks, nbr, present, Z, w):
+def reduced_system(blocks, nbr, present, Z, w, *, compiled=None):
     """Reduced matrix Z^T K Z and right-hand side -Z^T K w (eq. 12).
 
     Unknown ``i*(d-1) + s``: tangential coefficient s at band vertex i.
+    ``compiled`` chooses the numba kernel (default: when numba is installed)
+    or the numpy reference path; both give the same matrix.
     """
+    from ._kernels import HAVE_NUMBA, reduced_csr
+
+    if compiled is None:
+        compiled = HAVE_NUMBA
+    if compiled:
+        data, indices, indptr, rhs = reduced_csr(blocks, nbr, present, Z, w)
+        n = len(indptr) - 1
+        A = sp.csr_matrix((data, indices, indptr), shape=(n, n))
+        A.has_sorted_indices = True
+        return A, rhs
     Zn = Z[np.maximum(nbr, 0)]  # (nv, n_off, d, d-1)
     KZ = np.einsum("nokl,nolb->nokb", blocks, Zn)
     R = np.einsum("nka,nokb->noab", Z, KZ)
@@ -215,3 +228,52 @@ def killing_fields(points: np.ndarray, center=None) -> np.ndarray:
         e[k] = 1.0
         out[:, :, 3 + k] = np.cross(e, y)
     return out
+
+
+def aggregate_killing_basis(band: Band, Z: np.ndarray, *, size: int = 4):
+    """Coarse space of the two-level solver: Killing fields on aggregates.
+
+    The band vertices are grouped into aggregates by the cells of a grid
+    ``size`` times coarser; on each aggregate the affine Killing fields
+    (``killing_fields`` about the aggregate's centroid) projected onto the
+    tangent frames ``Z`` span the coarse functions. They are orthonormalised
+    per aggregate (batched eigen-decomposition of the r x r Gram matrices),
+    dropping dependent ones (small aggregates at the band's edge).
+
+    Returns
+    -------
+    P : (nv (d-1), m) sparse CSR matrix, orthonormal columns
+        The prolongation; its range contains every projected global Killing
+        field, so rigid motions are solved by the coarse correction alone.
+    """
+    grid = band.grid
+    d = grid.dim
+    q = d - 1
+    nv = band.n_vertices
+    multi = np.stack(np.unravel_index(band.vertices, grid.shape), axis=1) // size
+    coarse_shape = np.asarray(grid.shape) // size + 1
+    key = np.ravel_multi_index(tuple(multi.T), tuple(coarse_shape))
+    _, agg = np.unique(key, return_inverse=True)
+    na = int(agg.max()) + 1
+    x = band.points
+    count = np.bincount(agg, minlength=na)
+    cent = np.zeros((na, d))
+    np.add.at(cent, agg, x)
+    cent /= count[:, None]
+    R = killing_fields((x - cent[agg]) / (size * grid.spacing.max()), center=np.zeros(d))
+    ZR = np.einsum("nda,ndr->nar", Z, R)  # (nv, q, r)
+    r = ZR.shape[2]
+    G = np.zeros((na, r, r))
+    np.add.at(G, agg, np.einsum("nar,nas->nrs", ZR, ZR))
+    lam, U = np.linalg.eigh(G)  # ascending
+    keep = lam > 1e-8 * lam[:, -1:]
+    scale = np.where(keep, 1.0 / np.sqrt(np.where(keep, lam, 1.0)), 0.0)
+    C = U * scale[:, None, :]  # (na, r, r): columns orthonormalise the aggregate's fields
+    vals = np.einsum("nar,nrk->nak", ZR, C[agg])  # (nv, q, r)
+    col_id = np.cumsum(keep.ravel()) - 1  # kept (aggregate, k) -> column
+    cols = np.where(keep[agg], col_id.reshape(na, r)[agg], -1)  # (nv, r)
+    m = int(keep.sum())
+    mask = np.broadcast_to(cols[:, None, :] >= 0, (nv, q, r))
+    rows = np.broadcast_to(np.arange(nv * q).reshape(nv, q, 1), (nv, q, r))
+    colsb = np.broadcast_to(cols[:, None, :], (nv, q, r))
+    return sp.csr_matrix((vals[mask], (rows[mask], colsb[mask])), shape=(nv * q, m))

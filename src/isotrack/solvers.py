@@ -3,17 +3,23 @@
 The system is symmetric positive semi-definite. Its null space is non-trivial
 only for shapes with a rotational symmetry represented by a symmetric F
 (Theorem 3); the right-hand side is always in the range, so conjugate
-gradients started from zero converge, and the least-norm solution is
-obtained by projecting out the known null space afterwards.
+gradients converge, and the least-norm solution is obtained by projecting
+out the known null space afterwards.
 
 Named solvers (``solver=`` of :class:`~isotrack.Tracker`):
 
 - ``"cg"``: the paper's plain conjugate gradients, no preconditioner.
 - ``"pcg"``: conjugate gradients with a block-Jacobi preconditioner.
-- ``"auto"`` (default): block-Jacobi conjugate gradients deflated by the
-  Killing fields projected onto the tangent frames, the slowest modes of the
-  reduced system (Saad, Yeung, Erhel & Guyomarc'h 2000, "A deflated version
-  of the conjugate gradient algorithm").
+- ``"deflated"``: block-Jacobi CG deflated by the global Killing fields
+  projected onto the tangent frames, the slowest modes of the reduced system
+  (Saad, Yeung, Erhel & Guyomarc'h 2000).
+- ``"auto"`` (default): CG preconditioned by a two-level method: damped
+  block-Jacobi smoothing around a Galerkin coarse correction on aggregated
+  Killing fields (:func:`isotrack.killing.aggregate_killing_basis`),
+  started from the coarse solution. The coarse space contains every rigid
+  motion, so a rigid frame is solved by the first coarse correction; the
+  iteration count stays nearly flat under refinement where plain CG grows
+  like 1/h.
 
 Non-convergence is not silent: :class:`SolveInfo` says so and the tracker
 counts it in its summary.
@@ -25,9 +31,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SolveInfo", "solve", "SOLVERS"]
+__all__ = ["SolveInfo", "solve", "SOLVERS", "TwoLevel"]
 
-SOLVERS = ("auto", "pcg", "cg")
+SOLVERS = ("auto", "deflated", "pcg", "cg")
 
 
 @dataclass
@@ -40,30 +46,84 @@ class SolveInfo:
     converged: bool
 
 
-def _block_jacobi(A, q: int):
-    """Inverse of the q x q diagonal blocks of A, as a function r -> M r."""
+def _dot(u, v) -> float:
+    """Inner product without BLAS threads (which only contend at these sizes)."""
+    return float(np.einsum("i,i->", u, v))
+
+
+def block_jacobi(A, q: int):
+    """Inverse of the q x q diagonal blocks of A (q in 1, 2), as a function r -> M r."""
     n = A.shape[0] // q
     if q == 1:
         inv = 1.0 / A.diagonal()
         return lambda r: inv * r
-    rows = np.arange(n * q).reshape(n, q)
-    blocks = np.empty((n, q, q))
-    for s in range(q):
-        for t in range(q):  # q^2 <= 4 vectorised extractions
-            blocks[:, s, t] = np.asarray(A[rows[:, s], rows[:, t]]).ravel()
-    inv = np.linalg.inv(blocks)
-    return lambda r: np.einsum("nst,nt->ns", inv, r.reshape(n, q)).ravel()
+    if q != 2:
+        raise ValueError(f"block size must be 1 or 2, got {q}")
+    diag = A.diagonal()
+    a, c = diag[0::2], diag[1::2]
+    b = np.asarray(A[np.arange(0, 2 * n, 2), np.arange(1, 2 * n, 2)]).ravel()
+    det = a * c - b * b
+    ia, ib, ic = c / det, -b / det, a / det  # closed-form 2 x 2 inverse, vectorised
+
+    def apply(r):
+        r0, r1 = r[0::2], r[1::2]
+        out = np.empty_like(r)
+        out[0::2] = ia * r0 + ib * r1
+        out[1::2] = ib * r0 + ic * r1
+        return out
+
+    return apply
+
+
+class TwoLevel:
+    """Symmetric two-level preconditioner (one V(1,1) cycle) for PSD ``A``.
+
+    Smoother: damped block-Jacobi with weight ``omega``; coarse correction:
+    the Galerkin matrix ``P^T A P`` factorised once (sparse LU, regularised
+    by ``1e-10`` of its largest diagonal entry so that coarse null modes of a
+    symmetric shape stay harmless).
+
+    Parameters
+    ----------
+    A : (n, n) sparse matrix
+    P : (n, m) sparse matrix
+    block : int
+        Size of the smoother's diagonal blocks.
+    omega : float
+        Smoother damping.
+    """
+
+    def __init__(self, A, P, *, block=1, omega=0.7):
+        import scipy.sparse as sp
+        from scipy.sparse.linalg import splu
+
+        self.A, self.P, self.omega = A, P, float(omega)
+        self.smooth = block_jacobi(A, block)
+        Ac = (P.T @ (A @ P)).tocsc()
+        reg = 1e-10 * max(float(abs(Ac.diagonal()).max()), 1e-300)
+        self.lu = splu((Ac + reg * sp.identity(Ac.shape[0], format="csc")).tocsc(),
+                       permc_spec="MMD_AT_PLUS_A")
+
+    def coarse(self, r):
+        """The Galerkin coarse correction ``P (P^T A P)^-1 P^T r``."""
+        return self.P @ self.lu.solve(self.P.T @ r)
+
+    def __call__(self, r):
+        A, w = self.A, self.omega
+        x = w * self.smooth(r)
+        x += self.coarse(r - A @ x)
+        return x + w * self.smooth(r - A @ x)
 
 
 def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=None,
-          null_space=None, x0=None):
+          coarse=None, null_space=None, x0=None):
     """Solve the symmetric positive semi-definite system ``A x = b``.
 
     Parameters
     ----------
     A : (n, n) sparse matrix
     b : (n,) float array
-    solver : {"auto", "pcg", "cg"}
+    solver : {"auto", "deflated", "pcg", "cg"}
     rtol : float
         Stop when ``||b - A x|| <= rtol ||b||``.
     maxiter : int, optional
@@ -71,7 +131,10 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
     block : int
         Size of the diagonal blocks of the block-Jacobi preconditioner.
     deflation : (n, k) float array, optional
-        Slow modes to deflate (``"auto"`` only).
+        Slow modes to deflate (``"deflated"``).
+    coarse : (n, m) sparse matrix, optional
+        Prolongation of the two-level preconditioner (``"auto"``); without it
+        ``"auto"`` falls back to ``"deflated"``.
     null_space : (n, k) float array with orthonormal columns, optional
         Known null space: projected out of the result (least-norm solution).
     x0 : (n,) float array, optional
@@ -90,46 +153,54 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
     x = np.zeros(n) if x0 is None else np.array(x0, dtype=float)
     if bnorm == 0.0:
         return np.zeros(n), SolveInfo(solver, 0, 0.0, True)
-    precond = (lambda r: r) if solver == "cg" else _block_jacobi(A, block)
+    if solver == "auto" and coarse is None:
+        solver = "deflated"
 
-    D = deflation if (solver == "auto" and deflation is not None and deflation.shape[1]) else None
+    def project(v):
+        return v
+
+    if solver == "cg":
+        precond = project
+    elif solver == "auto":
+        precond = TwoLevel(A, coarse, block=block)
+        if x0 is None:
+            x = precond.coarse(b)
+    else:
+        precond = block_jacobi(A, block)
+    D = deflation if (solver == "deflated" and deflation is not None
+                      and deflation.shape[1]) else None
     if D is not None:
         AD = A @ D
-        E = D.T @ AD
-        # pseudo-inverse: columns of D that are null modes of A drop out
-        w_, U_ = np.linalg.eigh(E)
-        keep = w_ > 1e-12 * max(w_.max(), 1e-300)
+        w_, U_ = np.linalg.eigh(D.T @ AD)
+        keep = w_ > 1e-12 * max(w_.max(), 1e-300)  # columns of D in null(A) drop out
         Einv = (U_[:, keep] / w_[keep]) @ U_[:, keep].T
 
         def project(v):  # v - D E^+ (AD)^T v : A-orthogonal to span(D)
             return v - D @ (Einv @ (AD.T @ v))
 
-        r = b - A @ x
-        x = x + D @ (Einv @ (D.T @ r))
-    else:
-        def project(v):
-            return v
+        x = x + D @ (Einv @ (D.T @ (b - A @ x)))
 
     r = b - A @ x
-    z = precond(r)
-    p = project(z)
-    rz = float(r @ z)
     it = 0
     res = float(np.linalg.norm(r)) / bnorm
+    if res > rtol:
+        z = precond(r)
+        p = project(z)
+        rz = _dot(r, z)
     while res > rtol and it < maxiter:
         Ap = A @ p
-        pAp = float(p @ Ap)
+        pAp = _dot(p, Ap)
         if pAp <= 0:
             break
         alpha = rz / pAp
         x += alpha * p
         r -= alpha * Ap
         it += 1
-        res = float(np.linalg.norm(r)) / bnorm
+        res = np.sqrt(_dot(r, r)) / bnorm
         if res <= rtol:
             break
         z = precond(r)
-        rz_new = float(r @ z)
+        rz_new = _dot(r, z)
         p = project(z) + (rz_new / rz) * p
         rz = rz_new
     if null_space is not None and null_space.shape[1]:

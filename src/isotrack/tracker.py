@@ -23,6 +23,7 @@ from .errors import InputError
 from .field import VelocityField
 from .integrate import antisymmetric_part, exponential_step, project_to_surface
 from .killing import (
+    aggregate_killing_basis,
     killing_fields,
     normal_component,
     reduced_system,
@@ -35,6 +36,7 @@ __all__ = ["Tracker", "TrackResult"]
 
 METHODS = ("akvf", "stam-schmidt", "normal")
 ON_LOST = ("keep", "delete", "spring")
+AGGREGATE = {2: 6, 3: 4}  # aggregate size (grid cells per side) of the two-level solver
 
 
 @dataclass
@@ -104,7 +106,7 @@ class Tracker:
         Radius cut out around critical points of F, in domain units; default ``eps / 4``.
     crit_rtol : float
         A vertex is critical where ``|grad F| <= crit_rtol * median |grad F|``.
-    solver : {"auto", "pcg", "cg"}
+    solver : {"auto", "deflated", "pcg", "cg"}
         Linear solver (see :mod:`isotrack.solvers`); "cg" is the paper's plain CG.
     rtol : float
         Relative residual at which the solve stops.
@@ -178,9 +180,10 @@ class Tracker:
         blocks, nbr, present = stencil_blocks(band)
         A, rhs = reduced_system(blocks, nbr, present, Z, w)
         D, null = _slow_modes(band.points, normals, Z, nbr, present)
+        P = aggregate_killing_basis(band, Z, size=AGGREGATE[d]) if self.solver == "auto" else None
         t2 = _time.perf_counter()
         a, info = solve(A, rhs, solver=self.solver, rtol=self.rtol, block=d - 1,
-                        deflation=D, null_space=null)
+                        deflation=D, coarse=P, null_space=null)
         V = np.einsum("nda,na->nd", Z, a.reshape(-1, d - 1)) + w
         t3 = _time.perf_counter()
         return VelocityField(band, V, time=t, info=info,
