@@ -36,7 +36,17 @@ __all__ = ["Tracker", "TrackResult"]
 
 METHODS = ("akvf", "stam-schmidt", "normal")
 ON_LOST = ("keep", "delete", "spring")
-AGGREGATE = {2: 6, 3: 4}  # aggregate size (grid cells per side) of the two-level solver
+# Two-level solver: aggregates of AGGREGATE[d] cells per side while the band has at most
+# AGGREGATE_UP_TO[d] vertices; beyond that they grow so that the coarse system (and its
+# sparse LU) stays the same size, trading a few more iterations for linear growth.
+AGGREGATE = {2: 6, 3: 4}
+AGGREGATE_UP_TO = {2: 60_000, 3: 25_000}
+
+
+def aggregate_size(n_vertices: int, dim: int) -> int:
+    """Aggregate size (grid cells per side) of the two-level solver for a band."""
+    grow = (max(n_vertices, 1) / AGGREGATE_UP_TO[dim]) ** (1.0 / dim)
+    return max(AGGREGATE[dim], int(round(AGGREGATE[dim] * grow)))
 
 
 @dataclass
@@ -180,7 +190,8 @@ class Tracker:
         blocks, nbr, present = stencil_blocks(band)
         A, rhs = reduced_system(blocks, nbr, present, Z, w)
         D, null = _slow_modes(band.points, normals, Z, nbr, present)
-        P = aggregate_killing_basis(band, Z, size=AGGREGATE[d]) if self.solver == "auto" else None
+        P = (aggregate_killing_basis(band, Z, size=aggregate_size(band.n_vertices, d))
+             if self.solver == "auto" else None)
         t2 = _time.perf_counter()
         a, info = solve(A, rhs, solver=self.solver, rtol=self.rtol, block=d - 1,
                         deflation=D, coarse=P, null_space=null)
