@@ -19,7 +19,9 @@ Affine scenes move a reference ellipse (radii 0.3, 0.2) or ellipsoid (radii
   not expected to reproduce;
 - ``blob`` (Fig. 10): three Gaussians rising, turning by 120 degrees and
   bulging out and in; at t = 1 it is the t = 0 shape turned by 120 degrees
-  about the vertical axis and raised by 0.3, so ``truth`` is known at t = 0 and 1.
+  about the vertical axis and raised by 0.3, so ``truth`` is known at t = 0 and 1;
+- ``blobs-merge`` (section 5.6, Fig. 18): two 2D blobs that approach, merge
+  and separate again, a temporary change of topology (no ground truth).
 """
 
 from __future__ import annotations
@@ -262,6 +264,76 @@ def _blob(grid, frames):
                  ls, g, times, size=0.5, rigid=False, _truth=truth)
 
 
+def _blobs_merge(grid, frames):
+    """Two 2D Gaussian blobs that approach, merge and separate again (paper 5.6, Fig. 18).
+
+    ``F_t(x) = level - sum_k exp(-sum_i (x_i - c_ki(t))^2 / (2 sigma_i^2))`` with centres
+    ``(m -+ s(t), m)``, ``s(t) = 0.22 - 0.131 sin(pi t)`` and anisotropic widths
+    ``sigma = (0.06, 0.10)`` (so the blobs are not near-circles, whose rotation
+    the AKVF could not pin down): each blob starts as a near-ellipse with radii
+    ~(0.093, 0.155), they merge at t ~ 0.289 (when ``2 exp(-s^2 / (2 sigma_x^2))
+    = level``), are joined by a neck until t ~ 0.711 and end where they started.
+    The saddle of F_t stays at ``(m, m)``, the grid vertex nearest the centre of
+    the box, so the discrete critical point is a grid vertex and the band's
+    critical-point exclusion (sections 3.2, 4.3) fires while the neck forms and
+    breaks. ``seeds(n)`` puts n/2 points evenly by angle on each blob, starting
+    at the facing poles: with the default grid (200) and 51 frames those two are
+    stranded in the excluded hole at the merge, as in Fig. 18 (left); whether a
+    particle lands in the hole depends on where the frames fall relative to the
+    merge. There is no ground truth across the topology change.
+    """
+    sigma, level = np.array([0.06, 0.10]), 0.3
+    n = grid
+    m = ((n - 1) // 2) / (n - 1)
+
+    def half(t):
+        return 0.22 - 0.131 * np.sin(np.pi * t)
+
+    def centers(t):
+        s = half(t)
+        return np.array([[m - s, m], [m + s, m]])
+
+    def centers_dot(t):
+        sd = -0.131 * np.pi * np.cos(np.pi * t)
+        return np.array([[-sd, 0.0], [sd, 0.0]])
+
+    def gauss(x, t):
+        diff = x[:, None, :] - centers(t)[None]  # (n, 2, 2)
+        return diff, np.exp(-0.5 * np.einsum("nkd,nkd->nk", diff / sigma, diff / sigma))
+
+    def F(x, t):
+        return level - gauss(x, t)[1].sum(axis=1)
+
+    def grad(x, t):
+        diff, e = gauss(x, t)
+        return np.einsum("nk,nkd->nd", e, diff / sigma**2)
+
+    def dt(x, t):
+        diff, e = gauss(x, t)
+        return -np.einsum("nk,nkd,kd->n", e, diff / sigma**2, centers_dot(t))
+
+    r0 = sigma * np.sqrt(2 * np.log(1 / level))  # radii of one isolated blob
+
+    def seeds(k):
+        # evenly by angle on each blob, starting at the facing poles: those on the
+        # line between the centres are the ones stranded at the merge
+        from .integrate import project_to_surface
+
+        nl, nr = k - k // 2, k // 2
+        phi = np.concatenate([2 * np.pi * np.arange(nl) / nl,
+                              np.pi + 2 * np.pi * np.arange(nr) / max(nr, 1)])
+        c = centers(0.0)[np.repeat([0, 1], [nl, nr])]
+        x = c + r0 * np.stack([np.cos(phi), np.sin(phi)], axis=1)
+        return project_to_surface(ls, x, 0.0, iterations=3)[0]
+
+    g = Grid((grid,) * 2, (0.0,) * 2, (1.0,) * 2)
+    times = np.linspace(0.0, 1.0, frames)
+    ls = AnalyticLevelSet(F, 2, grad=grad, dt=dt, times=times)
+    return Scene("blobs-merge", "2D two Gaussian blobs approaching, merging and separating "
+                 "(Fig. 18)", ls, g, times, size=float(2 * (half(0.0) + r0[0])), rigid=False,
+                 _seeds=seeds)
+
+
 _KINDS = {2: ("rotate", "translate", "rotate-translate", "shear", "dilate"),
           3: ("rotate", "translate", "rotate-translate", "screw", "shear", "dilate")}
 _DEFAULT_GRID = {2: 200, 3: 75}
@@ -277,7 +349,7 @@ def _paper_scenes() -> dict:
 def names() -> list[str]:
     """Names of the built-in scenes."""
     out = [f"{'ellipse' if d == 2 else 'ellipsoid'}-{k}" for d in (2, 3) for k in _KINDS[d]]
-    return out + ["blob"] + list(_paper_scenes())
+    return out + ["blob", "blobs-merge"] + list(_paper_scenes())
 
 
 def get(name: str, *, grid: int | None = None, frames: int = 51) -> Scene:
@@ -295,6 +367,8 @@ def get(name: str, *, grid: int | None = None, frames: int = 51) -> Scene:
         raise ValueError(f"a scene needs at least 2 frames, got {frames}")
     if name == "blob":
         return _blob(grid or 75, frames)
+    if name == "blobs-merge":
+        return _blobs_merge(grid or 200, frames)
     if name in _paper_scenes():
         return _paper_scenes()[name][1](grid, frames)
     shape, kind = name.split("-", 1)

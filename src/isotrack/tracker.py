@@ -277,7 +277,7 @@ class Tracker:
         if self.on_lost == "spring":
             from .topology import SpringStrategy
 
-            spring = SpringStrategy(pos[0] if start else x, faces=faces)
+            spring = SpringStrategy(pos[0] if start else x, faces=faces, crit_rtol=self.crit_rtol)
         stream = self.fields(times[start:], scheduler=scheduler)
         cur = next(stream)
         record(cur)
