@@ -194,3 +194,13 @@ def test_empty_band_and_thin_eps_are_reported():
     sc = scenes.get("ellipse-rotate", grid=50, frames=3)
     with pytest.raises(InputError, match="smaller than one grid cell"):
         Tracker(sc.levelset, sc.grid, eps=0.01).field(0.0)
+
+
+def test_coarse_grid_loses_no_particle():
+    """eps = 3/64 is under a cell diagonal at 32^3: without the simplices the surface
+    crosses, 35 of 200 particles fell out of the band; with them none does."""
+    sc = scenes.get("ellipsoid-rotate", grid=32, frames=21)
+    res = Tracker(sc.levelset, sc.grid).track(sc.seeds(200))
+    assert res.alive.all()
+    err = np.abs(res.positions[-1] - sc.truth(res.positions[0], 1.0)).max() / sc.size
+    assert err < 1e-6

@@ -1,9 +1,10 @@
 """The narrow band of one frame (paper sections 3.10 and 4.1).
 
 The band U_eps is the union of Freudenthal simplices whose vertices all lie
-within ``eps`` of the zero level set (distance by fast marching, scikit-fmm),
-minus the simplices with a vertex within ``eps_bar`` of a discrete critical
-point of F, where grad F vanishes and the constraint (eq. 8) degenerates.
+within ``eps`` of the zero level set (distance by fast marching, scikit-fmm)
+and of the simplices the zero level set passes through, minus the simplices
+with a vertex within ``eps_bar`` of a discrete critical point of F, where
+grad F vanishes and the constraint (eq. 8) degenerates.
 
 A vertex is a discrete critical point when its gradient is not finite or
 ``|grad F| <= crit_rtol * median |grad F|`` over the candidate band
@@ -69,14 +70,32 @@ class Band:
         return cells, types, self.local[self.grid.simplex_vertices(cells, types)]
 
 
+def _corner_views(grid: Grid, arr: np.ndarray, offs):
+    """Views of a vertex array at each vertex of one simplex type, all of the cell shape."""
+    return [arr[tuple(slice(int(k), n - 1 + int(k)) for k, n in zip(o, grid.shape))]
+            for o in offs]
+
+
 def _simplex_mask(grid: Grid, vertex_ok: np.ndarray) -> np.ndarray:
     """Simplices (cells x types) all of whose vertices satisfy ``vertex_ok`` (grid shape)."""
     masks = []
     for offs in grid.simplex_offsets:
         m = np.ones(grid.cell_shape, dtype=bool)
-        for o in offs:
-            m &= vertex_ok[tuple(slice(int(k), n - 1 + int(k)) for k, n in zip(o, grid.shape))]
+        for view in _corner_views(grid, vertex_ok, offs):
+            m &= view
         masks.append(m.reshape(-1))
+    return np.stack(masks, axis=1)
+
+
+def _crossing_mask(grid: Grid, values: np.ndarray) -> np.ndarray:
+    """Simplices (cells x types) on which F changes sign: the surface passes through them."""
+    inside = values <= 0
+    masks = []
+    for offs in grid.simplex_offsets:
+        views = _corner_views(grid, inside, offs)
+        some_in = np.logical_or.reduce(views)
+        all_in = np.logical_and.reduce(views)
+        masks.append((some_in & ~all_in).reshape(-1))
     return np.stack(masks, axis=1)
 
 
@@ -118,7 +137,10 @@ def narrow_band(grid: Grid, values: np.ndarray, vertex_data, *, eps: float,
                              f"[{values.min():.3g}, {values.max():.3g}]): the band is empty")
     dist = skfmm.distance(values, dx=grid.spacing, narrow=eps + 2 * grid.spacing.max())
     dist = np.abs(np.ma.filled(dist, np.inf))
-    mask = _simplex_mask(grid, dist <= eps)
+    # the paper's band, plus every simplex the surface passes through: with eps close to
+    # the cell size a surface point could otherwise fall in a simplex with a vertex
+    # farther than eps (a cell diagonal is sqrt(d) cells) and be lost
+    mask = _simplex_mask(grid, dist <= eps) | _crossing_mask(grid, values)
     cells, types = np.nonzero(mask)
     cand = np.unique(grid.simplex_vertices(cells, types))
     if len(cand) == 0:
