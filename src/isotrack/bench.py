@@ -1,0 +1,414 @@
+"""``isotrack bench``: speed and accuracy of the paper's configuration and isotrack's default.
+
+Both run side by side in one process, frame by frame on the same frames:
+
+- ``paper-cg``, the paper-faithful configuration (section 4.1 and 5.4): the
+  band, a plain COO assembly of the full stiffness K
+  (:func:`isotrack.killing.assemble_reference`), the reduced system as the
+  explicit sparse products Z^T K Z and -Z^T K w (eq. 12), and plain
+  conjugate gradients without preconditioner from a cold (zero) start;
+- ``default``: ``Tracker(ls, grid, eps=eps)`` with its defaults, one
+  :meth:`Tracker.field` per frame, and the whole sequence through
+  :meth:`Tracker.track` (wall time per frame, as a user would run it);
+- the baselines ``stam-schmidt`` and ``normal`` (:mod:`isotrack.baselines`),
+  where that module exists;
+- peers: other tools registered in :data:`PEERS`.
+
+On the rotating ellipsoid (radii 0.3, 0.2, 0.15; ``ellipsoid-rotate``) and the
+rotating ellipse (``ellipse-rotate``), eps = 3/64. Per configuration: time per
+frame for band, assembly and solve (``VelocityField.timings``) after one
+untimed warm-up frame (its time is ``warmup_s``), solver iterations, peak
+memory of one frame (tracemalloc, in a separate untimed pass after the timed
+ones, so tracing costs no time in them), the field error against the
+exact velocity at the band vertices (the motions are rigid, so the AKVF is
+exact up to the solver's tolerance), and the speed ratio paper / default. Over
+the 3D grids, the fitted growth exponent of time per frame against band
+vertices. A benchmark, never a timed test.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import os
+import platform
+import time
+import tracemalloc
+
+import numpy as np
+
+__all__ = ["run", "format_report", "paper_field", "QUICK", "FULL", "PEERS", "TARGETS"]
+
+#: ``--quick``: small grids, under 2 minutes on 2 cores.
+QUICK = dict(grids3d=(32, 40, 50), grids2d=(100,), frames=3)
+#: full mode: the grids of the targets of issue 4.
+FULL = dict(grids3d=(50, 75, 100, 150, 200), grids2d=(200,), frames=10, paper_frames=2)
+
+SCENES = {3: "ellipsoid-rotate", 2: "ellipse-rotate"}
+
+#: Targets (issue 4): (name, what is measured, limit).
+TARGETS = (
+    ("3D 75^3 default time per frame (s)", "time3d75", 0.125),
+    ("2D 200^2 default time per frame (s)", "time2d200", 0.010),
+    ("3D 150^3 default time per frame (s)", "time3d150", 1.5),
+    ("growth exponent of default time vs band vertices (3D)", "growth", 1.1),
+    ("peak memory of default per band vertex (bytes)", "bytes_per_vertex", 2048.0),
+)
+
+
+# ---------------------------------------------------------------- peers hook
+#: PEERS HOOK. Other tracking tools timed beside isotrack (e.g. pycpd).
+#: ``name -> callable(case) -> dict``; ``case`` is a dict with ``scene``
+#: (:class:`isotrack.scenes.Scene`), ``times`` (frames) and ``eps``. The dict
+#: returned should hold ``per_frame_s`` and may hold ``error`` (relative) and
+#: anything else; raising ImportError marks the peer as skipped (package missing).
+#: :func:`run` times these and :data:`isotrack.peers.BENCH_PEERS` (coherent point drift).
+PEERS: dict = {}
+
+
+def _registered_peers() -> dict:
+    out = {}
+    if importlib.util.find_spec("isotrack.peers") is not None:
+        from .peers import BENCH_PEERS
+
+        out.update(BENCH_PEERS)
+    out.update(PEERS)
+    return out
+
+
+def _run_peers(case, peers) -> dict:
+    out = {}
+    for name, fn in peers.items():
+        try:
+            out[name] = fn(case)
+        except ImportError as e:
+            out[name] = {"skipped": f"{type(e).__name__}: {e}"}
+    return out
+
+
+# ------------------------------------------------------- the paper's config
+def paper_field(tracker, t: float):
+    """The field at ``t`` as the paper computes it (COO assembly, Z^T K Z, plain CG, cold start).
+
+    Parameters
+    ----------
+    tracker : Tracker
+        Gives the band (the same code as the default) and ``rtol``.
+    t : float
+
+    Returns
+    -------
+    VelocityField
+        With ``timings`` ``band``, ``assembly`` and ``solve`` (s) and the CG ``info``.
+    """
+    import scipy.sparse as sp
+
+    from .field import VelocityField
+    from .killing import assemble_reference, normal_component, tangent_basis
+    from .solvers import solve
+
+    t0 = time.perf_counter()
+    band = tracker.band(t)
+    t1 = time.perf_counter()
+    d = band.grid.dim
+    nv = band.n_vertices
+    g = band.grad
+    Z = tangent_basis(g / np.linalg.norm(g, axis=1, keepdims=True))  # (nv, d, d-1)
+    w = normal_component(g, band.dt)  # (nv, d)
+    K = assemble_reference(band)  # (nv d, nv d)
+    i = np.arange(nv)[:, None, None]
+    rows = np.broadcast_to(i * d + np.arange(d)[None, :, None], Z.shape)
+    cols = np.broadcast_to(i * (d - 1) + np.arange(d - 1)[None, None, :], Z.shape)
+    Zs = sp.csr_matrix((Z.ravel(), (rows.ravel(), cols.ravel())), shape=(nv * d, nv * (d - 1)))
+    A = (Zs.T @ K @ Zs).tocsr()  # eq. 12
+    rhs = -(Zs.T @ (K @ w.ravel()))
+    t2 = time.perf_counter()
+    a, info = solve(A, rhs, solver="cg", rtol=tracker.rtol)
+    V = (Zs @ a).reshape(nv, d) + w
+    t3 = time.perf_counter()
+    return VelocityField(band, V, time=t, info=info,
+                         timings={"band": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2})
+
+
+# ------------------------------------------------------------------ running
+def _configs(scene, eps, baselines):
+    from .tracker import Tracker
+
+    default = Tracker(scene.levelset, scene.grid, eps=eps)
+    out = {"paper-cg": lambda t: paper_field(default, t), "default": default.field}
+    if baselines and importlib.util.find_spec("isotrack.baselines") is not None:
+        for m in ("stam-schmidt", "normal"):
+            out[m] = Tracker(scene.levelset, scene.grid, eps=eps, method=m).field
+    return default, out
+
+
+def _peak_bytes(fn, t) -> int:
+    """Peak traced memory (bytes) of one call ``fn(t)``."""
+    was = tracemalloc.is_tracing()
+    if not was:
+        tracemalloc.start()
+    tracemalloc.reset_peak()
+    base = tracemalloc.get_traced_memory()[0]
+    try:
+        fn(t)
+        return int(tracemalloc.get_traced_memory()[1] - base)
+    finally:
+        if not was:
+            tracemalloc.stop()
+
+
+def _field_error(scene, f) -> float | None:
+    """max |V - V_exact| / max |V_exact| over the band vertices (None: no exact velocity)."""
+    exact = scene.velocity(f.points, f.time)
+    if exact is None:
+        return None
+    scale = float(np.linalg.norm(exact, axis=1).max()) or 1.0
+    return float(np.linalg.norm(f.vertex_values - exact, axis=1).max()) / scale
+
+
+def _case(scene, dim, n, frames, *, eps, paper_frames, baselines, peers, seeds, progress):
+    from . import scenes
+
+    sc = scenes.get(scene, grid=n, frames=max(frames, 2))
+    if sc.dim != dim:
+        raise ValueError(f"scene {scene!r} is {sc.dim}D, not {dim}D")
+    times = sc.times[:frames] if frames > 1 else sc.times[:1]
+    tracker, configs = _configs(sc, eps, baselines)
+    runs = {}
+    for name, fn in configs.items():  # warm-up (one-time set-up: caches, compiled kernels)
+        try:
+            t0 = time.perf_counter()
+            fn(times[0])
+            runs[name] = {"warmup_s": time.perf_counter() - t0, "frames": []}
+        except ImportError as e:
+            runs[name] = {"skipped": f"{type(e).__name__}: {e}"}
+    diff = 0.0
+    for k, t in enumerate(times):  # interleaved, so load changes hit all alike
+        cur = {}
+        for name, fn in configs.items():
+            r = runs[name]
+            if "skipped" in r or (name == "paper-cg" and paper_frames and k >= paper_frames):
+                continue
+            f = fn(t)
+            r["frames"].append(dict(timings={key: float(v) for key, v in f.timings.items()},
+                                    iterations=int(getattr(f.info, "iterations", 0)),
+                                    converged=bool(getattr(f.info, "converged", True)),
+                                    error=_field_error(sc, f), band_vertices=f.band.n_vertices))
+            cur[name] = f
+        if "paper-cg" in cur:  # the default's field against the paper's, same frame
+            fp, fq = cur["paper-cg"].vertex_values, cur["default"].vertex_values
+            diff = max(diff, float(np.linalg.norm(fq - fp) / np.linalg.norm(fp)))
+        if progress is not None:
+            progress(f"{sc.name} {n}^{dim}: frame {k + 1}/{len(times)}")
+    for name, r in runs.items():
+        if "skipped" not in r:  # peak memory of one frame, warm, in an untimed pass
+            r["peak_bytes"] = _peak_bytes(configs[name], times[-1])
+            _summarise(r)
+    out = {"scene": sc.name, "dim": dim, "grid": n, "frames": len(times),
+           "band_vertices": runs["default"]["band_vertices"], "runs": runs}
+    p, q = runs["paper-cg"], runs["default"]
+    out["ratio"] = p["time_per_frame"] / q["time_per_frame"]
+    out["default_vs_paper"] = diff
+    if seeds:
+        t0 = time.perf_counter()
+        res = tracker.track(sc.seeds(seeds), times)
+        q["track_s_per_frame"] = (time.perf_counter() - t0) / len(times)
+        truth = sc.truth(res.positions[0], times[-1])
+        alive = res.alive[-1]
+        q["track_alive"] = float(alive.mean())
+        if truth is not None and alive.any():  # max over the particles still followed
+            q["track_error"] = float(np.linalg.norm(res.positions[-1][alive] - truth[alive],
+                                                    axis=1).max() / sc.size)
+    if peers:
+        out["peers"] = _run_peers({"scene": sc, "times": times, "eps": eps}, peers)
+    return out
+
+
+def _summarise(r):
+    fr = r["frames"]
+    r["mean"] = {k: float(np.mean([f["timings"][k] for f in fr])) for k in fr[0]["timings"]}
+    r["time_per_frame"] = float(sum(r["mean"].values()))
+    r["iterations"] = float(np.mean([f["iterations"] for f in fr]))
+    r["converged"] = all(f["converged"] for f in fr)
+    errs = [f["error"] for f in fr if f["error"] is not None]
+    r["error"] = float(max(errs)) if errs else None
+    r["band_vertices"] = float(np.mean([f["band_vertices"] for f in fr]))
+    r["bytes_per_vertex"] = r["peak_bytes"] / r["band_vertices"]
+
+
+def _growth(cases, name) -> float | None:
+    pts = [(c["runs"][name]["band_vertices"], c["runs"][name]["time_per_frame"])
+           for c in cases if c["dim"] == 3 and "time_per_frame" in c["runs"].get(name, {})]
+    if len(pts) < 2 or len({p[0] for p in pts}) < 2:
+        return None
+    x, y = np.log(np.array(pts)).T
+    return float(np.polyfit(x, y, 1)[0])
+
+
+def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["frames"],
+        paper_frames=None, eps=3 / 64, scene3d=SCENES[3], scene2d=SCENES[2], baselines=True,
+        peers=True, seeds=100, progress=None, mode="custom") -> dict:
+    """Run the benchmark; returns the report as a JSON-ready dict.
+
+    Parameters
+    ----------
+    grids3d, grids2d : sequence of int
+        Vertices per axis of the 3D and 2D cases (each needs ``1/(n-1) <= eps``).
+    frames : int
+        Frames per case (times ``linspace(0, 1, frames)``).
+    paper_frames : int, optional
+        Run the (slow) paper configuration on only the first ``paper_frames`` frames.
+    eps : float
+        Band half-width, in domain units.
+    scene3d, scene2d : str
+        Built-in scenes of the cases (default the rotating ellipsoid and ellipse; the
+        errors are against ``scene.velocity``, exact for the AKVF on rigid scenes only).
+    baselines : bool
+        Also time the baselines (where :mod:`isotrack.baselines` exists).
+    peers : bool or dict
+        Also time the peers: True, those of :data:`PEERS` and
+        :data:`isotrack.peers.BENCH_PEERS`; or a dict in the form of :data:`PEERS`.
+    seeds : int
+        Particles of the whole-sequence ``Tracker.track`` run of the default (0: none).
+    progress : callable ``progress(str)``, optional
+
+    Returns
+    -------
+    dict
+        ``cases`` (one per grid: ``runs`` per configuration with ``mean``
+        timings (s), ``time_per_frame``, ``iterations``, ``peak_bytes``,
+        ``bytes_per_vertex``, ``error``; ``ratio`` paper / default;
+        ``default_vs_paper``, the largest ``|V_default - V_paper| / |V_paper|``
+        over the frames both ran), ``growth``
+        exponents, ``targets``, ``peers``, ``machine``.
+
+    Examples
+    --------
+    >>> rep = run(grids3d=(), grids2d=(40,), frames=2, seeds=0)   # doctest: +SKIP
+    >>> rep["cases"][0]["ratio"] > 0                              # doctest: +SKIP
+    True
+    """
+    from .errors import InputError
+
+    if frames < 1:
+        raise InputError(f"bench needs at least 1 frame, got {frames}")
+    for n in list(grids3d) + list(grids2d):
+        if n < 2 or 1.0 / (n - 1) > eps:
+            raise InputError(f"bench grid {n} is too coarse for eps = {eps:g}: one cell "
+                             f"(1/{n - 1}) must not exceed eps; use at least "
+                             f"{math.ceil(1 / eps) + 1}")
+    if peers is True:
+        peers = _registered_peers()
+    t0 = time.perf_counter()
+    cases = []
+    for dim, grids, scene in ((2, grids2d, scene2d), (3, grids3d, scene3d)):
+        for n in grids:
+            cases.append(_case(scene, dim, int(n), int(frames), eps=eps, paper_frames=paper_frames,
+                               baselines=baselines, peers=peers, seeds=seeds,
+                               progress=progress))
+    growth = {name: _growth(cases, name) for name in ("default", "paper-cg")}
+    return {
+        "mode": mode,
+        "eps": eps,
+        "frames": int(frames),
+        "rtol": _default_rtol(),
+        "machine": {"cpus": _cpus(), "python": platform.python_version(),
+                    "numpy": np.__version__, "platform": platform.platform()},
+        "cases": cases,
+        "growth": growth,
+        "targets": _targets(cases, growth),
+        "peers": {f"{c['scene']} {c['grid']}": c["peers"] for c in cases if c.get("peers")},
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def _default_rtol() -> float:
+    import inspect
+
+    from .tracker import Tracker
+
+    return float(inspect.signature(Tracker).parameters["rtol"].default)
+
+
+def _cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+def _targets(cases, growth) -> list:
+    found = {}
+    for c in cases:
+        r = c["runs"]["default"]
+        found[f"time{c['dim']}d{c['grid']}"] = r["time_per_frame"]
+        found["bytes_per_vertex"] = max(found.get("bytes_per_vertex", 0.0), r["bytes_per_vertex"])
+    if growth.get("default") is not None and sum(c["dim"] == 3 for c in cases) >= 3:
+        found["growth"] = growth["default"]
+    return [{"target": text, "value": found[key], "limit": limit, "met": found[key] <= limit}
+            for text, key, limit in TARGETS if key in found]
+
+
+# ------------------------------------------------------------------ report
+def _num(v, fmt) -> str:
+    return format(v, fmt) if v is not None else format("-", ">" + fmt.split(".")[0])
+
+
+def format_report(rep: dict) -> str:
+    """The report as a table for people."""
+    m = rep["machine"]
+    lines = [f"isotrack bench ({rep['mode']}): eps = {rep['eps']:.6g}, {rep['frames']} frames "
+             f"per case, rtol {rep['rtol']:g}; {m['cpus']} CPUs, numpy {m['numpy']}",
+             "times are seconds per frame; error = max |V - V_exact| / max |V_exact| "
+             "at the band vertices",
+             "",
+             f"{'case':22s} {'config':13s} {'band':>7s} {'assem':>7s} {'solve':>7s} "
+             f"{'total':>8s} {'iters':>6s} {'MiB':>7s} {'B/vert':>7s} {'error':>8s}"]
+    for c in rep["cases"]:
+        label = f"{c['scene']} {c['grid']}^{c['dim']}"
+        lines.append(f"{label:22s} band vertices: {c['band_vertices']:,.0f}")
+        for name, r in c["runs"].items():
+            if "skipped" in r:
+                lines.append(f"{'':22s} {name:13s} skipped ({r['skipped']})")
+                continue
+            mm = r["mean"]
+            flag = "" if r["converged"] else "  NOT CONVERGED"
+            lines.append(f"{'':22s} {name:13s} {mm.get('band', 0):7.4f} "
+                         f"{mm.get('assembly', 0):7.4f} {mm.get('solve', 0):7.4f} "
+                         f"{r['time_per_frame']:8.4f} {r['iterations']:6.0f} "
+                         f"{r['peak_bytes'] / 2**20:7.1f} {r['bytes_per_vertex']:7.0f} "
+                         f"{_num(r['error'], '8.1e')}{flag}")
+        d = c["runs"]["default"]
+        extra = ""
+        if "track_s_per_frame" in d:
+            extra = (f"; whole sequence (track) {d['track_s_per_frame']:.4f} s per frame, "
+                     f"{100 * d['track_alive']:.0f}% of particles followed to the end")
+            if "track_error" in d:
+                extra += f" (error {d['track_error']:.1e} of the size)"
+        lines.append(f"{'':22s} speed ratio paper/default {c['ratio']:.1f}x; default vs paper "
+                     f"field {c['default_vs_paper']:.1e} relative{extra}")
+    g = rep["growth"]
+    if any(v is not None for v in g.values()):
+        lines.append("")
+        lines.append("growth exponent of time per frame vs band vertices (3D): " + ", ".join(
+            f"{k} {v:.2f}" for k, v in g.items() if v is not None))
+    if rep["targets"]:
+        lines.append("")
+        lines.append("targets (issue 4):")
+        for tg in rep["targets"]:
+            lines.append(f"  {'met    ' if tg['met'] else 'NOT MET'} {tg['target']}: "
+                         f"{tg['value']:.4g} (limit {tg['limit']:g})")
+    if rep["peers"]:
+        lines.append("")
+        lines.append("peers:")
+        for case, res in rep["peers"].items():
+            for name, r in res.items():
+                if "per_frame_s" in r:
+                    err = f", error {r['error']:.1e} of the size" if "error" in r else ""
+                    lines.append(f"  {case:22s} {name:16s} {r['per_frame_s']:.4f} s per frame"
+                                 f"{err}")
+                else:
+                    lines.append(f"  {case:22s} {name:16s} {r}")
+    lines.append("")
+    lines.append(f"bench wall time {rep['wall_s']:.1f} s")
+    return "\n".join(lines)

@@ -1,0 +1,369 @@
+"""Frames in parallel: the per-frame field solves on other processes or machines.
+
+The field solves of different frames are independent (DESIGN.md "Data
+flow"); only the integrator is sequential. :func:`field_stream` computes
+``tracker.field(t)`` for each ``t`` somewhere else and yields the fields in
+time order, with a bounded number of frames in flight so that memory stays
+bounded however long the sequence is. :meth:`Tracker.fields` (and so
+:meth:`Tracker.track`) calls it when given a ``scheduler``:
+
+- ``"processes"`` or an int ``N``: a local pool of ``N`` processes
+  (``"processes"``: one per available core), :mod:`concurrent.futures`;
+- ``"tcp://HOST:PORT"`` (or a ``distributed.Client``): an existing
+  dask.distributed cluster; every frame is one task (needs the ``dask`` extra,
+  ``pip install 'isotrack[dask]'``, and isotrack installed on the workers).
+
+What is shipped. The tracker goes to every worker once, as a small recipe:
+its options and grid, and its level set, except that a sequence read from a
+file (``ls.source = (format, path)``, set by :func:`isotrack.io.load_sequence`)
+travels as that reference and the worker re-opens the file itself (see
+:data:`OPENERS`). Analytic level sets (closures) travel with cloudpickle.
+What comes back per frame is only what the integrator needs: the band
+vertices, the band simplices as flat indices, the vertex data and values,
+the solve info and timings; the grid-sized arrays of the :class:`Band` are
+rebuilt here. The worker runs the same code on the same data, so the fields
+are the same floats as in the serial run; a worker whose isotrack code differs
+from this process's (version and a hash of the pipeline's source) refuses the job.
+
+Local pools start their processes with "forkserver" (or "spawn"), never
+"fork", so a script that uses one must guard its entry point with
+``if __name__ == "__main__":``, as always with multiprocessing.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import threading
+import uuid
+from collections import OrderedDict, deque
+
+import numpy as np
+
+from . import __version__
+from .errors import InputError
+
+__all__ = ["field_stream", "parse_scheduler", "OPENERS", "pack_field", "unpack_field"]
+
+
+def _open_npz(path):
+    from .io import load_sequence
+
+    return load_sequence(path)
+
+
+#: Readers by format for sequences that workers re-open: ``format -> callable(path) -> ls``.
+#: A loader that sets ``ls.source = (format, path)`` adds its reader to this literal
+#: (workers import this module, not necessarily the loader's), e.g. ``"zarr": _open_zarr``
+#: with a lazy import inside; formats not listed are read by :func:`isotrack.io.load_sequence`.
+OPENERS = {"npz": _open_npz}
+
+#: How long to try to reach a dask scheduler before giving up.
+CONNECT_TIMEOUT = "20s"
+
+
+# ------------------------------------------------------------ scheduler spec
+def parse_scheduler(scheduler):
+    """Normalise a scheduler spec: ``("processes", n)`` or ``("dask", address_or_client)``.
+
+    Parameters
+    ----------
+    scheduler : "processes", int >= 1, "tcp://HOST:PORT" or a ``distributed.Client``
+
+    Examples
+    --------
+    >>> parse_scheduler(2)
+    ('processes', 2)
+    >>> parse_scheduler("tcp://127.0.0.1:8786")
+    ('dask', 'tcp://127.0.0.1:8786')
+    """
+    if isinstance(scheduler, bool):
+        raise ValueError(f"scheduler must be 'processes', a number of processes or "
+                         f"'tcp://HOST:PORT', got {scheduler!r}")
+    if isinstance(scheduler, (int, np.integer)):
+        if scheduler < 1:
+            raise ValueError(f"the number of worker processes must be at least 1, "
+                             f"got {scheduler}")
+        return "processes", int(scheduler)
+    if isinstance(scheduler, str):
+        if scheduler == "processes":
+            return "processes", _cpu_count()
+        if scheduler.startswith(("tcp://", "tls://")) and len(scheduler.split("://", 1)[1]):
+            return "dask", scheduler
+        raise ValueError(f"scheduler must be 'processes', a number of processes or "
+                         f"'tcp://HOST:PORT', got {scheduler!r}")
+    if hasattr(scheduler, "submit") and hasattr(scheduler, "scatter"):
+        return "dask", scheduler
+    raise ValueError(f"scheduler must be 'processes', a number of processes or "
+                     f"'tcp://HOST:PORT', got {scheduler!r}")
+
+
+def _cpu_count() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+# ------------------------------------------------------------ what is shipped
+class _SourceRef:
+    """A sequence file that a worker re-opens instead of receiving its frames."""
+
+    def __init__(self, fmt, path, times, grid):
+        self.fmt, self.path = str(fmt), str(path)
+        self.times, self.grid = np.asarray(times, float), grid
+
+    def open(self):
+        opener = OPENERS.get(self.fmt)
+        if opener is None:
+            from .io import load_sequence as opener
+        ls = opener(self.path)
+        if ls.grid != self.grid or not np.array_equal(ls.times, self.times):
+            raise InputError(f"{self.path}: the file the worker read is not the sequence being "
+                             "tracked (other grid or times)")
+        return ls
+
+
+#: Modules that never run in a worker's frame (command line, reports, scene makers, the
+#: integrator's helpers): left out of the code fingerprint.
+_NOT_IN_WORKERS = {"__init__", "__main__", "cli", "bench", "plot", "scenes", "paper_scenes",
+                   "meshsdf", "seeding", "topology"}
+
+
+def _code_fingerprint() -> str:
+    """Hash of isotrack's version and the source of the per-frame pipeline.
+
+    Workers must run the same code to give the same floats. Analytic level
+    sets travel by value (cloudpickle), so the scene modules are not included.
+    """
+    import hashlib
+    from pathlib import Path
+
+    h = hashlib.sha256(__version__.encode())
+    for p in sorted(Path(__file__).parent.glob("*.py")):
+        if p.stem not in _NOT_IN_WORKERS:
+            h.update(p.name.encode() + b"\0" + p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+_FINGERPRINT = _code_fingerprint()  # at import, as close as can be to the code in memory
+
+
+def _dumps(obj) -> bytes:
+    try:
+        return pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    except (pickle.PicklingError, AttributeError, TypeError) as e:
+        try:
+            import cloudpickle
+        except ImportError:
+            raise ValueError(f"this level set cannot be sent to worker processes ({e}); "
+                             "install cloudpickle (pip install 'isotrack[dask]') or track a "
+                             "sampled sequence") from None
+        return cloudpickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def _recipe(tracker) -> bytes:
+    """The tracker as bytes that rebuild it on a worker (the file, not its frames)."""
+    state = dict(tracker.__dict__)
+    ls = state["ls"]
+    src = getattr(ls, "source", None)
+    if src is not None:
+        fmt, path = src
+        state["ls"] = _SourceRef(fmt, path, ls.times, ls.grid)
+    elif hasattr(ls, "_cache"):  # a sampled sequence in memory: no cached frames
+        ls = object.__new__(type(ls))
+        ls.__dict__.update(state["ls"].__dict__, _cache=OrderedDict())
+        state["ls"] = ls
+    return _dumps((_FINGERPRINT, type(tracker), state))
+
+
+_TRACKERS: OrderedDict[str, object] = OrderedDict()
+_LOCK = threading.Lock()
+
+
+def _worker_tracker(token: str, recipe: bytes):
+    """The tracker of ``token`` in this worker process (built once, kept for a few jobs)."""
+    with _LOCK:
+        tr = _TRACKERS.get(token)
+        if tr is None:
+            code, cls, state = pickle.loads(recipe)
+            if code != _FINGERPRINT:
+                raise InputError(f"the worker runs other isotrack code (version {__version__}, "
+                                 f"code {_FINGERPRINT}) than the tracking process (code {code}): "
+                                 "install the same isotrack on the workers (or, if its files "
+                                 "were edited during the run, start the run again)")
+            if isinstance(state["ls"], _SourceRef):
+                state["ls"] = state["ls"].open()
+            tr = cls.__new__(cls)
+            tr.__dict__.update(state)
+            _TRACKERS[token] = tr
+            while len(_TRACKERS) > 2:
+                _TRACKERS.popitem(last=False)
+        return tr
+
+
+def pack_field(field) -> dict:
+    """What the integrator needs of a :class:`VelocityField`, without grid-sized arrays.
+
+    Returns a dict of small arrays (band vertices, band simplices as flat
+    indices into ``band.simplex_mask``, vertex data, vertex values) and the
+    solve info and timings; :func:`unpack_field` rebuilds the same field.
+    """
+    b = field.band
+    n = b.grid.n_cells * b.grid.n_simplex_types
+    flat = np.flatnonzero(b.simplex_mask)
+    return dict(time=field.time, info=field.info, timings=dict(field.timings),
+                vertex_values=field.vertex_values, vertices=b.vertices,
+                simplices=flat.astype(np.int32 if n < 2**31 else np.int64),
+                F=b.F, grad=b.grad, dt=b.dt, critical=b.critical)
+
+
+def unpack_field(payload: dict, grid):
+    """The :class:`VelocityField` that :func:`pack_field` packed, on ``grid``."""
+    from .band import Band
+    from .field import VelocityField
+
+    mask = np.zeros(grid.n_cells * grid.n_simplex_types, dtype=bool)
+    mask[payload["simplices"]] = True
+    local = np.full(grid.n_vertices, -1, dtype=np.int32)
+    verts = payload["vertices"]
+    local[verts] = np.arange(len(verts), dtype=np.int32)
+    band = Band(grid, mask.reshape(grid.n_cells, grid.n_simplex_types), verts, local,
+                payload["F"], payload["grad"], payload["dt"], payload["critical"])
+    return VelocityField(band, payload["vertex_values"], time=payload["time"],
+                         info=payload["info"], timings=payload["timings"])
+
+
+def _frame_task(token: str, recipe: bytes, t: float) -> dict:
+    """One frame on a worker: the field at ``t``, packed."""
+    return pack_field(_worker_tracker(token, recipe).field(t))
+
+
+# ------------------------------------------------------------------ streams
+def field_stream(tracker, times, scheduler, *, window=None):
+    """The fields ``tracker.field(t)`` for ``t`` in ``times``, computed by ``scheduler``, in order.
+
+    Parameters
+    ----------
+    tracker : Tracker
+    times : (T,) float array
+    scheduler : "processes", int >= 1, "tcp://HOST:PORT" or a ``distributed.Client``
+        See the module docstring.
+    window : int, optional
+        Most frames in flight (submitted, not yet yielded); default twice
+        the number of workers. Memory holds at most ``window`` fields.
+
+    Yields
+    ------
+    VelocityField
+        The same floats as ``tracker.field(t)`` in this process.
+
+    Examples
+    --------
+    >>> from isotrack import Tracker, scenes
+    >>> sc = scenes.get("ellipse-rotate", grid=40, frames=3)
+    >>> tr = Tracker(sc.levelset, sc.grid)
+    >>> fields = list(field_stream(tr, sc.times, 2))     # doctest: +SKIP
+    """
+    kind, target = parse_scheduler(scheduler)
+    times = [float(t) for t in np.asarray(times, dtype=float).reshape(-1)]
+    if kind == "processes":
+        yield from _pool_stream(tracker, times, target, window)
+    else:
+        yield from _dask_stream(tracker, times, target, window)
+
+
+def _pool_init(token, recipe, blas_threads):
+    global _POOL_JOB
+    _POOL_JOB = (token, recipe)  # the tracker is built by the first task (errors reach it)
+    try:  # the cores shared out: N processes x (cores / N) BLAS threads, not N x cores
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return
+    threadpool_limits(limits=blas_threads)
+
+
+_POOL_JOB = None
+
+
+def _pool_task(t):
+    return _frame_task(*_POOL_JOB, t)
+
+
+def _in_order(submit, times, window, fetch, grid, cancel):
+    """Submit ``times`` with at most ``window`` in flight; yield unpacked fields in order."""
+    pending = deque()
+    it = iter(times)
+    try:
+        for t in it:
+            pending.append(submit(t))
+            if len(pending) >= window:
+                break
+        while pending:
+            fut = pending.popleft()
+            for t in it:  # keep the window full
+                pending.append(submit(t))
+                break
+            yield unpack_field(fetch(fut), grid)
+    finally:
+        for fut in pending:
+            cancel(fut)
+
+
+def _pool_stream(tracker, times, n, window):
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    recipe = _recipe(tracker)
+    token = uuid.uuid4().hex
+    # never fork: forking a process that runs threads (BLAS, an event loop) can deadlock
+    method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+    ex = ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context(method),
+                             initializer=_pool_init,
+                             initargs=(token, recipe, max(1, _cpu_count() // n)))
+    try:
+        yield from _in_order(lambda t: ex.submit(_pool_task, t), times, window or 2 * n,
+                             lambda f: f.result(), tracker.grid, lambda f: f.cancel())
+    finally:
+        ex.shutdown(wait=True, cancel_futures=True)
+
+
+def _dask_stream(tracker, times, target, window):
+    try:
+        import distributed
+    except ImportError:
+        raise InputError("a dask scheduler needs dask.distributed: "
+                         "pip install 'isotrack[dask]'") from None
+    own = isinstance(target, str)
+    if own:
+        try:
+            client = distributed.Client(target, timeout=CONNECT_TIMEOUT, set_as_default=False)
+        except (OSError, TimeoutError) as e:
+            raise InputError(f"cannot reach the dask scheduler at {target}: {e}") from None
+    else:
+        client = target
+    try:
+        try:
+            client.wait_for_workers(1, timeout=60)
+        except TimeoutError:
+            raise InputError(f"the dask scheduler at {client.scheduler.address} has no "
+                             "workers (waited 60 s)") from None
+        n = max(1, sum(client.nthreads().values()))
+        token = uuid.uuid4().hex
+        recipe = client.scatter(_recipe(tracker), broadcast=True, hash=False)
+        count = iter(range(len(times)))
+
+        def submit(t):
+            return client.submit(_frame_task, token, recipe, t, pure=False,
+                                 key=f"isotrack-frame-{next(count)}-{token}")
+
+        def fetch(fut):
+            out = fut.result()
+            fut.release()
+            return out
+
+        yield from _in_order(submit, times, window or 2 * n, fetch, tracker.grid,
+                             lambda f: f.cancel())
+    finally:
+        if own:
+            client.close()

@@ -1,0 +1,133 @@
+"""``isotrack bench``: the report's fields and known answers (no timed assertions)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from isotrack import InputError, Tracker, bench, scenes
+from isotrack.cli import main
+
+
+@pytest.fixture(scope="module")
+def report():
+    return bench.run(grids3d=(24, 26), grids2d=(40,), frames=2, seeds=20, peers=False)
+
+
+def test_report_fields(report):
+    assert report["frames"] == 2 and report["eps"] == 3 / 64
+    assert [(c["dim"], c["grid"]) for c in report["cases"]] == [(2, 40), (3, 24), (3, 26)]
+    for c in report["cases"]:
+        assert c["scene"] == bench.SCENES[c["dim"]]
+        assert c["ratio"] > 0
+        assert c["band_vertices"] > 0
+        for name in ("paper-cg", "default"):
+            r = c["runs"][name]
+            assert set(r["mean"]) >= {"band", "assembly", "solve"}
+            assert r["time_per_frame"] == pytest.approx(sum(r["mean"].values()))
+            assert len(r["frames"]) == 2
+            assert r["peak_bytes"] > 0 and r["bytes_per_vertex"] > 0 and r["warmup_s"] > 0
+            assert r["converged"]
+        assert c["runs"]["paper-cg"]["iterations"] > 0  # plain CG from zero iterates
+    assert set(report["growth"]) == {"default", "paper-cg"}
+    assert report["growth"]["default"] is not None  # two 3D grids
+    assert report["peers"] == {}  # peers=False
+    assert any("bytes" in t["target"] for t in report["targets"])
+    json.dumps(report, allow_nan=False)  # machine-readable as it is
+
+
+def test_rigid_field_errors_small(report):
+    """Rigid motions: both configurations give the exact velocity (up to the solver)."""
+    for c in report["cases"]:
+        for name in ("paper-cg", "default"):
+            assert c["runs"][name]["error"] < 1e-6, (c["grid"], name)
+        assert c["default_vs_paper"] < 1e-6
+        assert c["runs"]["default"]["track_error"] < 1e-6  # over the particles followed
+        assert c["runs"]["default"]["track_alive"] > 0.5
+
+
+def test_paper_field_matches_tracker():
+    """The paper's COO assembly and plain CG give the default's field (eq. 12 both ways)."""
+    sc = scenes.get("ellipse-shear", grid=40, frames=2)
+    tr = Tracker(sc.levelset, sc.grid)
+    f, g = bench.paper_field(tr, 0.5), tr.field(0.5)
+    assert f.info.method == "cg" and f.info.converged
+    np.testing.assert_array_equal(f.band.vertices, g.band.vertices)
+    err = np.linalg.norm(f.vertex_values - g.vertex_values) / np.linalg.norm(g.vertex_values)
+    assert err < 1e-7
+    assert set(f.timings) == {"band", "assembly", "solve"}
+
+
+def test_peers_hook(monkeypatch):
+    seen = []
+
+    def fake(case):
+        seen.append(case["scene"].name)
+        return {"per_frame_s": 1.0}
+
+    def missing(case):
+        raise ImportError("no module named pycpd")
+
+    monkeypatch.setitem(bench.PEERS, "fake", fake)
+    monkeypatch.setitem(bench.PEERS, "pycpd", missing)
+    assert {"fake", "pycpd"} <= set(bench._registered_peers())
+    rep = bench.run(grids3d=(), grids2d=(30,), frames=1, seeds=0, baselines=False,
+                    peers={"fake": fake, "pycpd": missing})
+    assert seen == ["ellipse-rotate"]
+    res = rep["peers"]["ellipse-rotate 30"]
+    assert res["fake"] == {"per_frame_s": 1.0}
+    assert "pycpd" in res["pycpd"]["skipped"]
+    assert "peers:" in bench.format_report(rep)
+
+
+def test_paper_frames_subset():
+    rep = bench.run(grids3d=(), grids2d=(30,), frames=3, paper_frames=1, seeds=0,
+                    baselines=False)
+    runs = rep["cases"][0]["runs"]
+    assert len(runs["paper-cg"]["frames"]) == 1 and len(runs["default"]["frames"]) == 3
+    assert rep["cases"][0]["default_vs_paper"] < 1e-6
+
+
+def test_growth_exponent_known_answer():
+    """The fit recovers time = c * n^1.5 exactly."""
+    cases = [{"dim": 3, "runs": {"default": {"band_vertices": n, "time_per_frame": 2e-6 * n**1.5}}}
+             for n in (1e3, 4e3, 2e4)]
+    assert bench._growth(cases, "default") == pytest.approx(1.5)
+    assert bench._growth(cases[:1], "default") is None
+
+
+def test_coarse_grid_rejected():
+    with pytest.raises(InputError, match="bench grid 10 is too coarse"):
+        bench.run(grids3d=(10,), grids2d=(), frames=1)
+    with pytest.raises(InputError, match="at least 1 frame"):
+        bench.run(grids3d=(), grids2d=(40,), frames=0)
+
+
+def test_cli_json(capsys):
+    assert main(["bench", "--json", "--grid", "0", "--grid-2d", "30", "--frames", "2",
+                 "--no-peers"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["mode"] == "full" and rep["cases"][0]["grid"] == 30
+    assert rep["cases"][0]["ratio"] > 0
+
+
+def test_cli_table_and_out(capsys, tmp_path):
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--grid", "0", "--grid-2d", "30", "--frames", "1", "--out",
+                 str(out), "--no-peers", "--no-baselines"]) == 0
+    text = capsys.readouterr().out
+    assert "speed ratio paper/default" in text and "paper-cg" in text
+    assert "stam-schmidt" not in text
+    assert json.loads(out.read_text())["cases"][0]["scene"] == "ellipse-rotate"
+
+
+def test_cli_errors(capsys):
+    assert main(["bench", "--grid", "12", "--grid-2d", "0"]) == 2
+    assert "bench grid 12 is too coarse" in capsys.readouterr().err
+    assert main(["bench", "--grid", "0", "--grid-2d", "30", "--scene-2d", "nope"]) == 2
+    assert "unknown scene 'nope'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["bench", "--grid", "a,b"])
+    assert "must be grid sizes" in capsys.readouterr().err
