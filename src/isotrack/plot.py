@@ -1,10 +1,31 @@
-"""Figures with matplotlib (imported lazily; the core never imports this module)."""
+"""Pictures and animations of tracked particles (imported lazily; the core never imports this).
+
+- 2D (matplotlib): the zero level sets of the first, chosen and last frames,
+  the arrows of the frame's AKVF, the paths so far and the particles
+  coloured by their initial x coordinate (lost particles as grey crosses).
+- 3D (pyvista offscreen, :mod:`isotrack.render3d`): the zero level set
+  surface of the first and of the chosen frame with the particles on it,
+  coloured by their initial x, as the paper's Fig. 7 (right) and Fig. 12.
+  Where pyvista is missing or VTK cannot render offscreen, matplotlib 3D
+  draws the same two panels, and the title says so.
+
+:func:`plot_result` writes one picture (PNG), :func:`animate` a GIF (Pillow)
+or MP4 (ffmpeg) of all frames; both write atomically and check their inputs
+first (:func:`check_inputs`), raising :class:`~isotrack.errors.InputError`.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["plot_tracks"]
+from .errors import InputError
+
+__all__ = ["plot_tracks", "plot_result", "animate", "check_inputs", "check_output",
+           "ffmpeg_available", "CMAP"]
+
+#: Colour map of "initial x".
+CMAP = "turbo"
+BACKENDS = ("auto", "pyvista", "matplotlib")
 
 
 def plot_tracks(result, path, *, levelset=None, grid=None, field=None, truth=None,
@@ -56,3 +77,406 @@ def plot_tracks(result, path, *, levelset=None, grid=None, field=None, truth=Non
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+# ------------------------------------------------------------------ checks
+def check_inputs(result, levelset, *, frame=None, grid=None, names=("trajectories", "sequence")):
+    """Check that ``result`` and ``levelset`` belong together; return the frame index.
+
+    Parameters
+    ----------
+    result : TrackResult
+        Positions ``(T, P, d)``.
+    levelset : LevelSet
+    frame : int, optional
+        Frame to draw: 0 to T - 1, or negative from the end; None for the last.
+    grid : Grid, optional
+        Where the level set is drawn (default ``levelset.grid``).
+    names : (str, str)
+        How errors name the trajectories and the sequence (e.g. their files).
+
+    Returns
+    -------
+    k : int
+        The frame, in 0 to T - 1.
+
+    Raises
+    ------
+    InputError
+        Different dimensions, a frame out of range, trajectory times outside
+        the sequence's times, no grid to draw on.
+    """
+    traj, seq = names
+    T, P, d = result.positions.shape
+    if d != levelset.dim:
+        raise InputError(f"{traj}: the trajectories are {d}D but the sequence {seq} is "
+                         f"{levelset.dim}D")
+    if T == 0 or P == 0:
+        raise InputError(f"{traj}: the trajectories hold no particles or no frames "
+                         f"(positions of shape {result.positions.shape})")
+    if len(result.times) != T or result.alive.shape != (T, P):
+        raise InputError(f"{traj}: 'times' {np.shape(result.times)} and 'alive' "
+                         f"{result.alive.shape} do not match 'positions' {(T, P, d)}")
+    if grid is None and getattr(levelset, "grid", None) is None:
+        raise InputError(f"{seq}: an analytic level set needs a grid to be drawn on")
+    ts = getattr(levelset, "times", None)
+    if ts is not None and len(ts):
+        tol = 1e-9 * max(1.0, float(np.ptp(ts)))
+        lo, hi = float(np.min(result.times)), float(np.max(result.times))
+        if lo < ts[0] - tol or hi > ts[-1] + tol:
+            raise InputError(f"{traj}: the trajectories' times [{lo:g}, {hi:g}] lie outside "
+                             f"the times of the sequence {seq} [{ts[0]:g}, {ts[-1]:g}]")
+    k = T - 1 if frame is None else int(frame)
+    if not -T <= k < T:
+        raise InputError(f"{traj}: frame {k} is out of range: the trajectories have {T} "
+                         f"frame(s), 0 to {T - 1} (or -1 for the last)")
+    return k % T
+
+
+def ffmpeg_available() -> bool:
+    """Whether matplotlib finds ffmpeg (``rcParams['animation.ffmpeg_path']``, on PATH)."""
+    import matplotlib.animation as manimation
+
+    return manimation.writers.is_available("ffmpeg")
+
+
+def check_output(path, kind: str = "picture"):
+    """Check an output path before any work: suffix, directory, (MP4) ffmpeg.
+
+    ``kind`` is ``"picture"`` (.png) or ``"animation"`` (.gif or .mp4).
+    """
+    from pathlib import Path
+
+    path = Path(path)
+    suffixes = (".png",) if kind == "picture" else (".gif", ".mp4")
+    if path.suffix.lower() not in suffixes:
+        raise InputError(f"{path}: the {kind} must be a {' or '.join(suffixes)} file")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputError(f"{path}: directory {parent} does not exist")
+    if path.suffix.lower() == ".mp4" and not ffmpeg_available():
+        raise InputError(f"{path}: writing MP4 needs ffmpeg, which was not found on PATH; "
+                         "install ffmpeg or write a .gif")
+    return path
+
+
+# ----------------------------------------------------------------- drawing
+def _figure(w, h):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(w, h))
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _norm(result):
+    from matplotlib.colors import Normalize
+
+    x0 = result.positions[0, :, 0]
+    return Normalize(float(x0.min()), float(x0.max()) + 1e-12)
+
+
+def _paths(P, max_paths):
+    return np.linspace(0, P - 1, min(P, max_paths)).astype(int) if max_paths else np.zeros(0, int)
+
+
+def _contour(ax, grid, values, **kw):
+    """Zero contour of ``values`` on ``grid``, or nothing where F has no sign change."""
+    if values.min() < 0 < values.max():
+        X, Y = grid.meshgrid()
+        ax.contour(X, Y, values, [0.0], **kw)
+
+
+def _draw_2d(ax, result, ls, grid, k, *, field, max_paths, norm, other_sets=True):
+    """The picture of 2D frame ``k`` in ``ax``."""
+    pos, alive, times = result.positions, result.alive, result.times
+    T = len(times)
+    if other_sets and k != 0:
+        _contour(ax, grid, ls.grid_values(grid, times[0]), colors="tab:blue", linewidths=0.8,
+                 alpha=0.6)
+    if other_sets and T > 1 and k != T - 1:
+        _contour(ax, grid, ls.grid_values(grid, times[-1]), colors="tab:purple",
+                 linewidths=0.8, linestyles="dashed", alpha=0.6)
+    _contour(ax, grid, ls.grid_values(grid, times[k]), colors="black", linewidths=1.5)
+    if field is not None and len(field.points):
+        pts = field.points[:: max(1, len(field.points) // 400)]
+        v = field(pts)
+        ax.quiver(pts[:, 0], pts[:, 1], v[:, 0], v[:, 1], color="0.55", width=0.0025)
+    x0 = pos[0, :, 0]
+    cmap = _cmap()
+    if k > 0:
+        from matplotlib.collections import LineCollection
+
+        sel = _paths(pos.shape[1], max_paths)
+        segs = np.swapaxes(pos[: k + 1, sel], 0, 1)  # (n, k+1, 2)
+        ax.add_collection(LineCollection(segs, colors=cmap(norm(x0[sel])), linewidths=0.8,
+                                         alpha=0.8))
+    a = alive[k]
+    ax.scatter(pos[k, a, 0], pos[k, a, 1], c=x0[a], cmap=cmap, norm=norm, s=12,
+               edgecolors="black", linewidths=0.3, zorder=3)
+    if (~a).any():
+        ax.scatter(pos[k, ~a, 0], pos[k, ~a, 1], c="0.5", marker="x", s=14, zorder=3,
+                   label=f"lost ({int((~a).sum())})")
+        ax.legend(loc="upper right", fontsize=8)
+    ax.set_xlim(grid.lower[0], grid.upper[0])
+    ax.set_ylim(grid.lower[1], grid.upper[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+
+
+def _cmap():
+    import matplotlib
+
+    return matplotlib.colormaps[CMAP]
+
+
+def _surface_mpl(ax, ls, grid, t):
+    """Grey surface in a matplotlib 3D axes: VTK's contour where pyvista is installed."""
+    try:
+        from .render3d import surface_triangles
+
+        verts, faces = surface_triangles(ls, grid, t)
+    except ImportError:
+        verts, faces = None, None
+    if faces is not None and len(faces):
+        from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+        ax.add_collection3d(Poly3DCollection(verts[faces], facecolor=(0.6, 0.6, 0.6, 0.3),
+                                             edgecolor="none"))
+    elif faces is None:  # no VTK: the grid vertices next to the surface, as faint points
+        from .seeding import surface_points
+
+        try:
+            pts = surface_points(ls, grid, t, 1500)
+        except InputError:
+            return
+        ax.scatter(*pts.T, c="0.75", s=1, alpha=0.4)
+
+
+def _draw_3d_mpl(fig, result, ls, grid, k, *, max_paths, norm):
+    """The two panels of 3D frame ``k`` (first frame, frame k) as matplotlib 3D axes."""
+    pos, alive, times = result.positions, result.alive, result.times
+    x0 = pos[0, :, 0]
+    cmap = _cmap()
+    lo, hi = pos.reshape(-1, 3).min(axis=0), pos.reshape(-1, 3).max(axis=0)
+    for col, j in enumerate((0, k)):
+        ax = fig.add_subplot(1, 2, col + 1, projection="3d")
+        _surface_mpl(ax, ls, grid, times[j])
+        a = alive[j]
+        ax.scatter(*pos[j, a].T, c=x0[a], cmap=cmap, norm=norm, s=10, depthshade=False)
+        if (~a).any():
+            ax.scatter(*pos[j, ~a].T, c="0.4", s=8, marker="x")
+        if col == 1 and j > 0:
+            for i in _paths(pos.shape[1], min(max_paths, 30)):
+                ax.plot(*pos[: j + 1, i].T, color="tab:red", lw=0.8)
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_zlim(lo[2], hi[2])
+        ax.set_box_aspect(hi - lo + 1e-9)
+        lost = int((~a).sum())
+        ax.set_title(f"t = {times[j]:.3g} (frame {j})" + (f", {lost} lost" if lost else ""),
+                     fontsize=9)
+    return ax
+
+
+def _choose_backend(backend, dim):
+    """('pyvista' | 'matplotlib', note for the title)."""
+    if backend not in BACKENDS:
+        raise InputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if dim == 2 or backend == "matplotlib":
+        return "matplotlib", ""
+    from . import render3d
+
+    if render3d.can_render():
+        return "pyvista", ""
+    if backend == "pyvista":
+        raise ImportError(render3d.why_not())
+    return "matplotlib", f"matplotlib 3D: {render3d.why_not()}"
+
+
+def _default_title(result, k):
+    T, P, _ = result.positions.shape
+    return f"{P} particles, frame {k} of 0-{T - 1}"
+
+
+def plot_result(result, levelset, path, *, grid=None, frame=None, field=None, backend="auto",
+                max_paths=200, title=None, names=("trajectories", "sequence")) -> str:
+    """Write the picture of one frame of ``result`` on ``levelset`` to ``path`` (PNG).
+
+    Parameters
+    ----------
+    result : TrackResult
+        Trajectories ``(T, P, d)``.
+    levelset : LevelSet
+        The sequence they were tracked on (2D or 3D, as ``result``).
+    path : str or Path
+        A ``.png`` file, written atomically.
+    grid : Grid, optional
+        Where the level set is drawn (default ``levelset.grid``).
+    frame : int, optional
+        The frame drawn (negative from the end); the last if None.
+    field : VelocityField, optional
+        2D: drawn as arrows (e.g. ``Tracker(ls).field(result.times[frame])``).
+    backend : {"auto", "pyvista", "matplotlib"}
+        3D only: "auto" uses pyvista where it renders offscreen, else
+        matplotlib 3D (saying so in the title); "pyvista" raises ImportError
+        where it cannot render.
+    max_paths : int
+        At most this many paths are drawn (30 in 3D).
+    title : str, optional
+    names : (str, str)
+        How errors name the trajectories and the sequence.
+
+    Returns
+    -------
+    str
+        The backend used: "matplotlib", "pyvista" or "matplotlib 3D: <why not pyvista>".
+
+    Examples
+    --------
+    >>> from isotrack import scenes, Tracker
+    >>> sc = scenes.get("ellipse-rotate", grid=40, frames=3)
+    >>> res = Tracker(sc.levelset, sc.grid).track(sc.seeds(20), sc.times)
+    >>> plot_result(res, sc.levelset, "frame.png", grid=sc.grid)  # doctest: +SKIP
+    'matplotlib'
+    """
+    from .io import atomic_write
+
+    k = check_inputs(result, levelset, frame=frame, grid=grid, names=names)
+    path = check_output(path, "picture")
+    grid = grid if grid is not None else levelset.grid
+    used, note = _choose_backend(backend, result.positions.shape[2])
+    title = title or _default_title(result, k)
+    if note:
+        title = f"{title}\n({note})"
+    norm = _norm(result)
+    if used == "pyvista":
+        from .render3d import Renderer
+
+        with Renderer(result, levelset, grid, max_paths=min(max_paths, 30)) as r:
+            fig, _ = _image_figure(r.image(k), title)
+    elif result.positions.shape[2] == 2:
+        fig = _figure(6.6, 6)
+        ax = fig.add_subplot(1, 1, 1)
+        _draw_2d(ax, result, levelset, grid, k, field=field, max_paths=max_paths, norm=norm)
+        ax.set_title(title, fontsize=10)
+        _colourbar(fig, [ax], norm)
+    else:
+        fig = _figure(11, 5.5)
+        ax = _draw_3d_mpl(fig, result, levelset, grid, k, max_paths=max_paths, norm=norm)
+        fig.suptitle(title, fontsize=10)
+        _colourbar(fig, fig.axes, norm)
+    with atomic_write(path, ".png") as tmp:
+        fig.savefig(tmp, format="png", dpi=100 if used == "pyvista" else 110)
+    return note or used
+
+
+def _image_figure(img, title):
+    """A figure showing the rendered ``img`` (H, W, 3) at 100 dpi under ``title``."""
+    h, w = img.shape[:2]
+    top = 0.25 * (title.count("\n") + 1)  # inches of title
+    fig = _figure(w / 100, h / 100 + top)
+    ax = fig.add_axes((0, 0, 1, (h / 100) / (h / 100 + top)))
+    ax.set_axis_off()
+    im = ax.imshow(img)
+    fig.suptitle(title, fontsize=10, y=1 - 0.05 * top / (h / 100 + top))
+    return fig, im
+
+
+def _colourbar(fig, axes, norm):
+    from matplotlib.cm import ScalarMappable
+
+    fig.colorbar(ScalarMappable(norm=norm, cmap=_cmap()), ax=axes, shrink=0.7,
+                 label="initial x")
+
+
+def animate(result, levelset, path, *, grid=None, backend="auto", fps: float = 10,
+            max_paths=100, title=None, names=("trajectories", "sequence"),
+            progress=None) -> str:
+    """Write an animation of all frames of ``result`` to ``path`` (GIF or MP4).
+
+    Each frame is drawn as by :func:`plot_result` (without field arrows,
+    which would cost a solve per frame). A GIF is written by matplotlib's
+    Pillow writer, an MP4 by its ffmpeg writer (InputError, before any
+    work, where ffmpeg is missing); the file appears only when complete.
+
+    Parameters
+    ----------
+    result, levelset, grid, backend, max_paths, title, names
+        As :func:`plot_result`.
+    path : str or Path
+        ``.gif`` or ``.mp4``.
+    fps : float
+        Frames per second.
+    progress : callable, optional
+        ``progress(k, T)`` after frame k is drawn.
+
+    Returns
+    -------
+    str
+        The backend used, as :func:`plot_result`.
+    """
+    import matplotlib.animation as manimation
+
+    from .io import atomic_write
+
+    check_inputs(result, levelset, frame=0, grid=grid, names=names)
+    path = check_output(path, "animation")
+    if not np.isfinite(fps) or fps <= 0:
+        raise InputError(f"fps must be positive, got {fps}")
+    grid = grid if grid is not None else levelset.grid
+    T, P, d = result.positions.shape
+    used, note = _choose_backend(backend, d)
+    base = title or f"{P} particles"
+    norm = _norm(result)
+    renderer = None
+    if used == "pyvista":
+        from .render3d import Renderer
+
+        renderer = Renderer(result, levelset, grid, max_paths=min(max_paths, 30))
+        first = renderer.image(0)
+        fig, im = _image_figure(first, base)
+
+        def draw(k):
+            im.set_data(first if k == 0 else renderer.image(k))
+            if progress is not None:
+                progress(k, T)
+            return (im,)
+    elif d == 2:
+        fig = _figure(6.6, 6)
+        ax = fig.add_subplot(1, 1, 1)
+        _colourbar(fig, [ax], norm)
+
+        def draw(k):
+            ax.clear()
+            _draw_2d(ax, result, levelset, grid, k, field=None, max_paths=max_paths, norm=norm,
+                     other_sets=False)
+            ax.set_title(f"{base}: t = {result.times[k]:.3g} (frame {k})", fontsize=10)
+            if progress is not None:
+                progress(k, T)
+            return ()
+    else:
+        fig = _figure(11, 5.5)
+        head = f"{base}\n({note})" if note else base
+
+        def draw(k):
+            fig.clear()
+            _draw_3d_mpl(fig, result, levelset, grid, k, max_paths=max_paths, norm=norm)
+            fig.suptitle(head, fontsize=10)
+            _colourbar(fig, fig.axes, norm)
+            if progress is not None:
+                progress(k, T)
+            return ()
+    writer = (manimation.FFMpegWriter(fps=fps) if path.suffix.lower() == ".mp4"
+              else manimation.PillowWriter(fps=fps))
+    anim = manimation.FuncAnimation(fig, draw, frames=T, blit=False, repeat=False,
+                                    cache_frame_data=False)
+    try:
+        with atomic_write(path, path.suffix.lower()) as tmp:
+            anim.save(str(tmp), writer=writer, dpi=100)
+    finally:
+        if renderer is not None:
+            renderer.close()
+    return note or used
