@@ -47,26 +47,122 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("scenes", help="list the built-in scenes")
 
-    m = sub.add_parser("make-scene", help="sample a built-in scene on a grid as a sequence file")
-    m.add_argument("scene")
-    m.add_argument("--grid", type=_positive_int, default=None, help="vertices per axis")
-    m.add_argument("--frames", type=_positive_int, default=51)
-    m.add_argument("--out", required=True, help="sequence .npz to write")
+    m = sub.add_parser("make-scene", help="sample a built-in scene, a mesh under a motion or a "
+                       "cell of a label time-lapse on a grid as a sequence file")
+    m.add_argument("scene", nargs="?", default=None,
+                   help="a built-in scene (see `isotrack scenes`); or give --mesh or --labels")
+    m.add_argument("--mesh", default=None, metavar="FILE",
+                   help="a closed triangle mesh (.obj/.ply/.off/.stl) to move by --motion")
+    m.add_argument("--motion", default="rotate",
+                   choices=("rotate", "translate", "shear", "dilate", "squash", "bend"),
+                   help="the motion of --mesh over t in [0, 1] (default rotate, 1 radian)")
+    m.add_argument("--labels", default=None, metavar="FILE",
+                   help="a label time-lapse (T, H, W) .npz ('labels') or .npy: one cell's "
+                        "signed distance")
+    m.add_argument("--cell", type=_positive_int, default=None, metavar="ID",
+                   help="the cell's label id in --frame (with --labels)")
+    m.add_argument("--frame", type=int, default=0, help="the frame --cell refers to (default 0)")
+    m.add_argument("--grid", type=_positive_int, default=None,
+                   help="vertices per axis (default: the scene's; 64 for --mesh)")
+    m.add_argument("--frames", type=_positive_int, default=51,
+                   help="frames (default 51; --labels: the file's)")
+    m.add_argument("--out", required=True, help="sequence .npz or .zarr store to write")
     m.add_argument("--exact-derivatives", action="store_true",
                    help="also store the exact gradients and time derivatives")
 
     t = sub.add_parser("track", help="track seeds through a sequence file")
-    t.add_argument("sequence", help="sequence .npz (values, times, origin, spacing)")
+    t.add_argument("sequence", help="sequence .npz (values, times, origin, spacing) or .zarr store")
     t.add_argument("--seeds", required=True,
-                   help="points .npy/.txt/.csv of shape (P, d), or a number of seeds to "
-                        "spread over the first surface")
+                   help="points .npy/.txt/.csv of shape (P, d), a mesh .obj/.ply/.off/.stl "
+                        "(its vertices), or a number of seeds to spread over the first surface")
     t.add_argument("--out", required=True, help="trajectories .npz to write")
-    t.add_argument("--eps", type=_positive_float, default=3 / 64,
-                   help="band half-width in domain units (default 3/64)")
-    t.add_argument("--solver", default="auto", choices=("auto", "pcg", "cg"))
+    t.add_argument("--eps", type=_positive_float, default=None,
+                   help="band half-width in domain units (default 3/64 of the box's longest "
+                        "side: 3/64 in the unit box)")
+    t.add_argument("--mesh-out", default=None, metavar="DIR",
+                   help="with mesh seeds: write the moving mesh to DIR, one file per frame "
+                        "with the mesh's own faces and UVs plus an XDMF time series")
+    t.add_argument("--mesh-format", default="ply", choices=("ply", "obj"),
+                   help="file format of --mesh-out frames (default ply)")
+    t.add_argument("--resume", action="store_true",
+                   help="continue the interrupted run whose frames are in OUT's .partial.npz")
+    t.add_argument("--solver", default="auto", choices=("auto", "deflated", "pcg", "cg"))
     t.add_argument("--rtol", type=_positive_float, default=1e-10)
     t.add_argument("--quiet", action="store_true", help="print nothing on success")
+    where = t.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=_positive_int, default=None, metavar="N",
+                       help="solve the frames' fields in a local pool of N processes")
+    where.add_argument("--scheduler", type=_scheduler_address, default=None,
+                       metavar="tcp://HOST:PORT",
+                       help="solve the frames' fields on an existing dask.distributed cluster "
+                            "(needs isotrack[dask]; the workers read the sequence file)")
+
+    c = sub.add_parser("convert", help="convert a sequence between .npz and a .zarr store")
+    c.add_argument("input", help="sequence .npz or .zarr store")
+    c.add_argument("output", help=".zarr store or .npz file to write (the other kind)")
+
+    b = sub.add_parser("bench", help="speed and accuracy: the paper's configuration beside "
+                       "isotrack's default")
+    b.add_argument("--quick", action="store_true", help="small grids, under 2 minutes")
+    b.add_argument("--json", action="store_true", help="print the report as JSON")
+    b.add_argument("--grid", type=_grid_list, default=None, metavar="N[,N...]",
+                   help="3D grid sizes (default 32,40,50 quick, 50,75,100,150,200 full; "
+                        "0 for none)")
+    b.add_argument("--grid-2d", type=_grid_list, default=None, metavar="N[,N...]",
+                   help="2D grid sizes (default 100 quick, 200 full; 0 for none)")
+    b.add_argument("--frames", type=_positive_int, default=None,
+                   help="frames per case (default 3 quick, 10 full)")
+    b.add_argument("--paper-frames", type=_positive_int, default=None, metavar="K",
+                   help="run the slow paper configuration on the first K frames only "
+                        "(default all quick, 2 full)")
+    b.add_argument("--scene-3d", default="ellipsoid-rotate", help="default ellipsoid-rotate")
+    b.add_argument("--scene-2d", default="ellipse-rotate", help="default ellipse-rotate")
+    b.add_argument("--out", default=None, help="also write the JSON report to this file")
+    b.add_argument("--no-baselines", action="store_true", help="skip the baseline methods")
+    b.add_argument("--no-peers", action="store_true", help="skip the peers (other tools)")
+
+    pl = sub.add_parser("plot", help="draw trajectories on their sequence: a PNG of one frame "
+                        "and/or a GIF or MP4 of all frames")
+    pl.add_argument("trajectories", help="trajectories .npz written by `isotrack track`")
+    pl.add_argument("--sequence", required=True, help="the sequence they were tracked on")
+    pl.add_argument("--out", default=None, metavar="PNG",
+                    help="picture to write (default: TRAJECTORIES with .png, unless --animate)")
+    pl.add_argument("--frame", type=int, default=None, metavar="K",
+                    help="the frame drawn (default the last; negative counts from the end)")
+    pl.add_argument("--animate", default=None, metavar="OUT.gif|OUT.mp4",
+                    help="also write an animation of all frames (MP4 needs ffmpeg)")
+    pl.add_argument("--fps", type=_positive_float, default=10.0,
+                    help="animation frames per second (default 10)")
+    pl.add_argument("--no-field", action="store_true",
+                    help="2D: skip the field arrows (they cost one solve)")
+    pl.add_argument("--quiet", action="store_true", help="print nothing on success")
+
+    r = sub.add_parser("reproduce", help="the paper's section-5 experiments: report.md, one "
+                       "PNG per figure and metrics.json")
+    r.add_argument("--out", required=True, help="output directory (created if missing)")
+    r.add_argument("--quick", action="store_true",
+                   help="coarse grids and fewer frames: minutes instead of an hour")
+    r.add_argument("--only", default=None, metavar="KEY[,KEY...]",
+                   help="run only these experiments (keys: rigid, linear, spot, blob, bar, eps, "
+                        "levelset-function, square, table1-space, table1-time, barycenter, mcf, "
+                        "topology)")
     return p
+
+
+def _scheduler_address(s):
+    if not s.startswith(("tcp://", "tls://")) or not s.split("://", 1)[1]:
+        raise argparse.ArgumentTypeError(f"must look like tcp://HOST:PORT, got {s!r}")
+    return s
+
+
+def _grid_list(s):
+    try:
+        vals = [int(v) for v in s.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be grid sizes like 50,75, got {s!r}") from None
+    if not vals or any(v < 0 for v in vals):
+        raise argparse.ArgumentTypeError(f"must be grid sizes like 50,75, got {s!r}")
+    return tuple(v for v in vals if v > 0)
 
 
 # ------------------------------------------------------------------ commands
@@ -81,8 +177,23 @@ def _cmd_scenes(args) -> int:
 def _cmd_make_scene(args) -> int:
     from . import scenes
 
+    given = [x for x in (args.scene, args.mesh, args.labels) if x is not None]
+    if len(given) != 1:
+        raise InputError("make-scene: give exactly one of a SCENE name, --mesh FILE or "
+                         f"--labels FILE (got {len(given)})")
+    _check_sequence_out(args.out)
+    if args.exact_derivatives and args.scene is None:
+        raise InputError("make-scene: --exact-derivatives applies to built-in scenes only "
+                         "(a mesh's or a cell's sequence takes finite differences)")
+    if args.mesh is not None:
+        return _make_scene_mesh(args)
+    if args.labels is not None:
+        return _make_scene_labels(args)
     sc = scenes.get(args.scene, grid=args.grid, frames=max(args.frames, 2))
-    seq = sc.levelset.sample(sc.grid, sc.times, exact_derivatives=args.exact_derivatives)
+    if hasattr(sc.levelset, "sample"):
+        seq = sc.levelset.sample(sc.grid, sc.times, exact_derivatives=args.exact_derivatives)
+    else:  # scenes that are sampled already (e.g. square-rotate, barycenter, mcf)
+        seq = sc.levelset
     seq.save(args.out)
     print(f"wrote {args.out}: {sc.name}, {len(sc.times)} frames on a {sc.grid.shape} grid")
     return 0
@@ -121,16 +232,185 @@ def _cmd_track(args) -> int:
     from .tracker import Tracker
 
     ls = load_sequence(args.sequence)
-    seeds = _seeds_arg(args.seeds, ls, args.sequence)
+    mesh, seeds, faces = _track_seeds(args, ls)
+    eps = args.eps if args.eps is not None else 3 / 64 * float(np.max(ls.grid.upper -
+                                                                       ls.grid.lower))
+    run = _Checkpoint(args.out, seeds, ls.times,
+                      dict(eps=eps, solver=args.solver, rtol=args.rtol), resume=args.resume)
     try:
-        tr = Tracker(ls, eps=args.eps, solver=args.solver, rtol=args.rtol)
-        res = tr.track(seeds, progress=_progress(args.quiet))
+        tr = Tracker(ls, eps=eps, solver=args.solver, rtol=args.rtol)
+        scheduler = args.scheduler or args.workers
+        res = tr.track(seeds, faces=faces, progress=_progress(args.quiet), scheduler=scheduler,
+                       on_frame=run.write, resume=run.partial)
     except InputError as e:
+        run.discard()  # a user error would recur on resuming: keep nothing
         raise InputError(f"{args.sequence}: {e}") from None
     res.save(args.out)
+    if mesh is not None and args.mesh_out:
+        from .mesh import write_frames
+
+        write_frames(args.mesh_out, mesh, res.positions, res.times, alive=res.alive,
+                     fmt=args.mesh_format)
+    run.discard()
     if not args.quiet:
         print(res.summary())
-        print(f"wrote {args.out}")
+        print(f"wrote {args.out}" + (f" and {len(res.times)} {args.mesh_format.upper()} "
+                                     f"frames + frame.xdmf in {args.mesh_out}"
+                                     if mesh is not None and args.mesh_out else ""))
+    return 0
+
+
+def _track_seeds(args, ls):
+    """``(mesh or None, seeds (P, d), faces or None)`` from ``--seeds``; checks --mesh-out."""
+    from .mesh import MESH_SUFFIXES, load_mesh
+
+    if Path(args.seeds).suffix.lower() not in MESH_SUFFIXES:
+        if args.mesh_out:
+            raise InputError(f"--mesh-out {args.mesh_out}: needs --seeds to be a mesh file "
+                             f"({', '.join(MESH_SUFFIXES)}), got {args.seeds}")
+        return None, _seeds_arg(args.seeds, ls, args.sequence), None
+    mesh = load_mesh(args.seeds)
+    if ls.dim != 3:
+        raise InputError(f"{args.seeds}: mesh seeds need a 3D sequence, but {args.sequence} "
+                         f"is {ls.dim}D")
+    seeds = mesh.welded_vertices
+    inside = ls.grid.contains(seeds)
+    if not inside.all():
+        k = int(np.argmin(inside))
+        raise InputError(f"{args.seeds}: {int((~inside).sum())} vertices lie outside the grid "
+                         f"of {args.sequence} (first: vertex {k} at "
+                         f"{np.round(seeds[k], 6).tolist()}; the grid spans "
+                         f"{ls.grid.lower.tolist()} to {ls.grid.upper.tolist()})")
+    if args.mesh_out:
+        d = Path(args.mesh_out)
+        parent = d.parent if str(d.parent) else Path(".")
+        if not parent.is_dir() or (d.exists() and not d.is_dir()):
+            raise InputError(f"--mesh-out {d}: " + ("is not a directory" if d.exists() else
+                                                    f"directory {parent} does not exist"))
+    return mesh, seeds, mesh.welded_faces
+
+
+class _Checkpoint:
+    """The frames of a run as it goes: ``OUT.partial.npz``, rewritten atomically each frame.
+
+    ``write`` is the tracker's ``on_frame``; with ``resume`` an existing
+    checkpoint of the same seeds and settings becomes ``partial`` (the run
+    goes on from its last frame and ends exactly as an uninterrupted run).
+    """
+
+    def __init__(self, out, seeds, times, settings, *, resume):
+        import json
+
+        out = Path(out)
+        if out.suffix != ".npz":
+            raise InputError(f"{out}: trajectories are written as an .npz file")
+        parent = out.parent if str(out.parent) else Path(".")
+        if not parent.is_dir():
+            raise InputError(f"{out}: directory {parent} does not exist")
+        self.path = out.with_name(out.stem + ".partial.npz")
+        self.seeds = np.asarray(seeds, dtype=float)
+        self.times = np.asarray(times, dtype=float)
+        self.settings = json.dumps(settings, sort_keys=True)
+        self.partial = self._load() if resume else None
+
+    def _load(self):
+        from .io import _get, _open_npz
+        from .tracker import TrackResult
+
+        if not self.path.is_file():
+            raise InputError(f"{self.path}: no interrupted run to resume (run without --resume)")
+        with _open_npz(self.path) as npz:
+            pos = _get(npz, self.path, "positions", ndim=3)
+            alive = _get(npz, self.path, "alive", ndim=2)
+            times = _get(npz, self.path, "times", ndim=1)
+            seeds = _get(npz, self.path, "seeds", ndim=2)
+            settings = str(npz["settings"]) if "settings" in npz.files else ""
+        if seeds.shape != self.seeds.shape or not np.array_equal(seeds, self.seeds):
+            raise InputError(f"{self.path}: the interrupted run tracked other seeds; run "
+                             "without --resume to start again")
+        if settings != self.settings:
+            raise InputError(f"{self.path}: the interrupted run used other settings "
+                             f"({settings}, now {self.settings}); run without --resume")
+        if len(times) != len(pos) or alive.shape != pos.shape[:2]:
+            raise InputError(f"{self.path}: arrays 'positions', 'alive' and 'times' disagree "
+                             "in shape")
+        return TrackResult(pos.astype(float), alive.astype(bool), times.astype(float))
+
+    def write(self, k, positions, alive):
+        import os
+
+        from .io import atomic_write
+
+        with atomic_write(self.path, ".npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, positions=positions, alive=alive, times=self.times[: k + 1],
+                         seeds=self.seeds, settings=np.array(self.settings))
+                fh.flush()
+                os.fsync(fh.fileno())  # durable before the rename makes it current
+        try:
+            fd = os.open(self.path.parent if str(self.path.parent) else ".", os.O_RDONLY)
+            try:
+                os.fsync(fd)  # and the rename itself
+            finally:
+                os.close(fd)
+        except OSError:  # directories cannot be opened or synced on some systems
+            pass
+
+    def discard(self):
+        self.path.unlink(missing_ok=True)
+
+
+def _check_sequence_out(out):
+    if Path(out).suffix != ".npz" and not str(out).rstrip("/").endswith(".zarr"):
+        raise InputError(f"{out}: a sequence is written as an .npz file or a .zarr store")
+
+
+def _make_scene_mesh(args) -> int:
+    from .mesh import load_mesh
+    from .motions import mesh_scene
+
+    mesh = load_mesh(args.mesh)
+    grid = args.grid or 64
+    show = None
+    if sys.stderr.isatty():
+        def show(k, n):
+            print(f"\rsigned distance: frame {k + 1}/{n}", end="\n" if k + 1 == n else "",
+                  file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    sc = mesh_scene(mesh, args.motion, grid=grid, frames=max(args.frames, 2), progress=show)
+    wall = time.perf_counter() - t0
+    sc.levelset.save(args.out)
+    g = sc.grid
+    print(f"wrote {args.out}: {args.mesh} ({len(mesh.welded_vertices)} vertices, "
+          f"{len(mesh.faces)} triangles) under '{args.motion}', {len(sc.times)} frames on a "
+          f"{g.shape} grid from {np.round(g.lower, 6).tolist()} to "
+          f"{np.round(g.upper, 6).tolist()} ({wall / len(sc.times):.2f} s per frame)")
+    print(f"track its vertices: isotrack track {args.out} --seeds {args.mesh} "
+          "--out tracks.npz --mesh-out frames")
+    return 0
+
+
+def _make_scene_labels(args) -> int:
+    from .labels import label_scene, load_labels
+
+    if args.cell is None:
+        raise InputError(f"{args.labels}: --labels needs --cell ID (a label id in frame "
+                         f"{args.frame})")
+    labels = load_labels(args.labels)
+    sc = label_scene(labels, args.cell, frame=args.frame, name=args.labels)
+    sc.levelset.save(args.out)
+    print(f"wrote {args.out}: {sc.description}; {len(sc.times)} frames on a "
+          f"{sc.grid.shape} grid (pixel units)")
+    print(f"track points on its outline: isotrack track {args.out} --seeds 100 "
+          "--out tracks.npz")
+    return 0
+
+
+def _cmd_convert(args) -> int:
+    from .zarrstore import convert
+
+    convert(args.input, args.output)
+    print(f"wrote {args.output}")
     return 0
 
 
@@ -169,8 +449,100 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_bench(args) -> int:
+    import json
+
+    from . import bench
+
+    cfg = dict(bench.QUICK if args.quick else bench.FULL)
+    for key, val in (("grids3d", args.grid), ("grids2d", args.grid_2d), ("frames", args.frames),
+                     ("paper_frames", args.paper_frames)):
+        if val is not None:
+            cfg[key] = val
+    quiet = args.json or not sys.stderr.isatty()
+    rep = bench.run(**cfg, scene3d=args.scene_3d, scene2d=args.scene_2d,
+                    baselines=not args.no_baselines, peers=not args.no_peers,
+                    mode="quick" if args.quick else "full",
+                    progress=None if quiet else lambda s: print(f"\r{s:60s}", end="",
+                                                                file=sys.stderr, flush=True))
+    if not quiet:
+        print(file=sys.stderr)
+    text = json.dumps(rep, indent=1, allow_nan=False)
+    if args.out:
+        from .io import atomic_write
+
+        with atomic_write(args.out, ".json") as tmp:
+            tmp.write_text(text + "\n")
+    print(text if args.json else bench.format_report(rep))
+    return 0
+
+
+def _cmd_plot(args) -> int:
+    from . import plot
+    from .io import load_sequence, load_trajectories
+
+    res = load_trajectories(args.trajectories)
+    ls = load_sequence(args.sequence)
+    names = (args.trajectories, args.sequence)
+    k = plot.check_inputs(res, ls, frame=args.frame, names=names)
+    out = args.out
+    if out is None and args.animate is None:
+        out = str(Path(args.trajectories).with_suffix(".png"))
+    for path, kind in ((out, "picture"), (args.animate, "animation")):
+        if path is not None:  # every check before any work or write
+            plot.check_output(path, kind)
+    done = []
+    if out is not None:
+        field = None
+        if ls.dim == 2 and not args.no_field:
+            from .tracker import Tracker
+
+            eps = 3 / 64 * float(np.max(ls.grid.upper - ls.grid.lower))
+            try:
+                field = Tracker(ls, eps=eps).field(float(res.times[k]))
+            except InputError as e:
+                raise InputError(f"{args.sequence}: {e}") from None
+        done.append((out, plot.plot_result(res, ls, out, frame=k, field=field, names=names)))
+    if args.animate is not None:
+        show = None
+        if not args.quiet and sys.stderr.isatty():
+            def show(j, n):
+                print(f"\rdrawing frame {j + 1}/{n}", end="\n" if j + 1 == n else "",
+                      file=sys.stderr, flush=True)
+        done.append((args.animate, plot.animate(res, ls, args.animate, fps=args.fps,
+                                                names=names, progress=show)))
+    if not args.quiet:
+        for path, used in done:
+            print(f"wrote {path} ({used})")
+    return 0
+
+
+def _cmd_reproduce(args) -> int:
+    from . import reproduce
+
+    only = None
+    if args.only is not None:
+        only = [k.strip() for k in args.only.split(",") if k.strip()]
+        bad = [k for k in only if k not in reproduce.EXPERIMENTS]
+        if bad or not only:
+            raise InputError(f"--only: unknown experiment(s) {', '.join(bad) or '(none given)'}; "
+                             f"choose from {', '.join(reproduce.EXPERIMENTS)}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a directory")
+    m = reproduce.run(out, quick=args.quick, only=only, progress=print)
+    failed = [r for r in m["rows"] if r["status"].startswith("failed")]
+    print(f"wrote {out / 'report.md'}, {out / 'metrics.json'} and {len(m['figures'])} "
+          f"figure(s) in {m['seconds']:.0f} s")
+    for r in failed:
+        print(f"isotrack: experiment {r['experiment']} {r['status']}", file=sys.stderr)
+    return 1 if failed else 0
+
+
 COMMANDS = {"demo": _cmd_demo, "scenes": _cmd_scenes, "make-scene": _cmd_make_scene,
-            "track": _cmd_track}
+            "convert": _cmd_convert,
+            "bench": _cmd_bench, "track": _cmd_track, "plot": _cmd_plot,
+            "reproduce": _cmd_reproduce}
 
 
 def main(argv=None) -> int:

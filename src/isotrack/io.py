@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import tempfile
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +39,10 @@ class atomic_write:
 
     def __exit__(self, exc_type, exc, tb):
         if exc_type is None:
+            umask = os.umask(0)
+            os.umask(umask)
+            if self.tmp.is_file():  # mkstemp makes 0600 files; give the usual permissions
+                os.chmod(self.tmp, 0o666 & ~umask)
             os.replace(self.tmp, self.path)
         else:
             self.tmp.unlink(missing_ok=True)
@@ -51,9 +54,24 @@ def _open_npz(path):
     if not path.is_file():
         raise InputError(f"{path}: no such file")
     try:
-        return np.load(path, allow_pickle=False)
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
-        raise InputError(f"{path}: not an npz file ({type(e).__name__}: {e})") from None
+        fh = open(path, "rb")
+    except OSError as e:
+        raise InputError(f"{path}: cannot open ({e.strerror})") from None
+    try:  # numpy leaks the file it opened when the zip is bad: give it ours
+        npz = np.load(fh, allow_pickle=False)
+    except Exception as e:  # zipfile and numpy's format reader raise many kinds
+        fh.close()
+        raise InputError(f"{path}: not an npz file ({_short(e)})") from None
+    if not isinstance(npz, np.lib.npyio.NpzFile):
+        fh.close()
+        raise InputError(f"{path}: not an npz file (it holds a single array)")
+    npz.fid = fh  # closed with the NpzFile
+    return npz
+
+
+def _short(e: Exception) -> str:
+    """``Type: message`` on one line, at most 200 characters."""
+    return f"{type(e).__name__}: {' '.join(str(e).split())[:200]}"
 
 
 def _get(npz, path, name, *, ndim=None, required=True):
@@ -64,8 +82,10 @@ def _get(npz, path, name, *, ndim=None, required=True):
         return None
     try:
         arr = npz[name]
-    except ValueError as e:  # e.g. object arrays, which need pickle
-        raise InputError(f"{path}: array '{name}' cannot be read ({e})") from None
+    except Exception as e:  # object arrays (pickle), bad CRC, truncated or bad headers, ...
+        raise InputError(f"{path}: array '{name}' cannot be read ({_short(e)})") from None
+    if not isinstance(arr, np.ndarray):  # a zip member that is not in .npy format
+        raise InputError(f"{path}: array '{name}' cannot be read (not in .npy format)")
     if arr.dtype.kind not in "fiub":
         raise InputError(f"{path}: array '{name}' must be numeric, got dtype {arr.dtype}")
     if ndim is not None and arr.ndim != ndim:
@@ -75,8 +95,16 @@ def _get(npz, path, name, *, ndim=None, required=True):
 
 
 def load_sequence(path):
-    """Read a sequence ``.npz`` (values, times, origin, spacing[, dt, grad]) as SampledLevelSet."""
+    """Read a sequence ``.npz`` (values, times, origin, spacing[, dt, grad]) as SampledLevelSet.
+
+    A path ending in ``.zarr`` is opened lazily as a Zarr store (:mod:`isotrack.zarrstore`).
+    """
     from .levelset import SampledLevelSet
+
+    if str(path).rstrip("/\\").lower().endswith(".zarr"):
+        from .zarrstore import load_zarr
+
+        return load_zarr(path)
 
     with _open_npz(path) as npz:
         values = _get(npz, path, "values")
@@ -106,17 +134,29 @@ def load_sequence(path):
     if len(times) != values.shape[0]:
         raise InputError(f"{path}: array 'times' has {len(times)} entries but 'values' has "
                          f"{values.shape[0]} frames")
+    with np.errstate(over="ignore", invalid="ignore"):
+        upper = origin + spacing * (np.asarray(values.shape[1:]) - 1)
+    if not np.all(np.isfinite(upper)) or np.any(upper <= origin):
+        raise InputError(f"{path}: arrays 'origin' and 'spacing' give a grid whose far corner "
+                         f"{upper.tolist()} is not finite or not beyond the origin")
     grid = Grid.from_spacing(values.shape[1:], origin, spacing)
     try:
-        return SampledLevelSet(values.astype(float), times.astype(float), grid,
-                               dt=None if dt is None else dt.astype(float),
-                               grad=None if grad is None else grad.astype(float))
+        ls = SampledLevelSet(values.astype(float), times.astype(float), grid,
+                             dt=None if dt is None else dt.astype(float),
+                             grad=None if grad is None else grad.astype(float))
     except InputError as e:
         raise InputError(f"{path}: {e}") from None
+    # (format, absolute path): lets other processes re-open the file (isotrack.parallel)
+    ls.source = ("npz", str(Path(path).resolve()))
+    return ls
 
 
 def save_sequence(path, ls) -> None:
-    """Write a SampledLevelSet in the sequence ``.npz`` format (atomically)."""
+    """Write a SampledLevelSet as a sequence ``.npz`` (or ``.zarr`` store), atomically."""
+    if str(path).rstrip("/\\").lower().endswith(".zarr"):
+        from .zarrstore import save_zarr
+
+        return save_zarr(path, ls)
     arrays = dict(values=np.stack([ls.frame(k) for k in range(ls.n_frames)]), times=ls.times,
                   origin=ls.grid.lower, spacing=ls.grid.spacing)
     if ls._dt is not None:
