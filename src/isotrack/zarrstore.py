@@ -1,0 +1,232 @@
+"""Level-set sequences in Zarr stores: larger than memory, read frame by frame.
+
+A store (a directory ``SEQ.zarr``) holds the arrays of the sequence ``.npz``
+format of DESIGN.md: ``values`` (T, n1, n2[, n3]) chunked one frame per
+chunk, ``times``, ``origin``, ``spacing`` and optional ``dt`` and ``grad``
+(chunked by frame too). :func:`load_zarr` returns a
+:class:`~isotrack.levelset.SampledLevelSet` over the Zarr arrays themselves:
+a frame is read when the tracker asks for it, and only a few are cached, so
+memory does not grow with the number of frames.
+
+Works with zarr 2.x and 3.x (the ``zarr`` extra).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .grid import Grid
+
+__all__ = ["load_zarr", "save_zarr", "convert", "is_zarr_path"]
+
+FORMAT = "isotrack-sequence"
+
+
+def is_zarr_path(path) -> bool:
+    """Whether ``path`` names a Zarr store (by its ``.zarr`` suffix)."""
+    return str(path).rstrip("/\\").lower().endswith(".zarr")
+
+
+def _zarr(path):
+    try:
+        import zarr
+    except ImportError:
+        raise InputError(f"{path}: Zarr stores need the zarr package "
+                         "(pip install 'isotrack[zarr]')") from None
+    return zarr
+
+
+def load_zarr(path):
+    """Open a sequence store lazily as a :class:`~isotrack.levelset.SampledLevelSet`.
+
+    Frames of ``values`` (and ``dt``, ``grad``) are read on demand. Raises
+    :class:`InputError` naming the store and the array for anything missing
+    or malformed; NaN or Inf in a frame is reported when that frame is read.
+    """
+    from .levelset import SampledLevelSet
+
+    path = Path(path)
+    if not path.is_dir():
+        raise InputError(f"{path}: no such Zarr store (a directory)")
+    zarr = _zarr(path)
+    try:
+        group = zarr.open_group(str(path), mode="r")
+        names = set(group.array_keys())
+    except Exception as e:  # zarr raises many kinds for a malformed store
+        raise InputError(f"{path}: not a Zarr store ({_short(e)})") from None
+
+    def get(name, *, required=True, small=False):
+        if name not in names:
+            if required:
+                raise InputError(f"{path}: missing array '{name}' (arrays present: "
+                                 f"{', '.join(sorted(names)) or 'none'})")
+            return None
+        try:
+            arr = group[name]
+            kind = np.dtype(arr.dtype).kind
+        except Exception as e:
+            raise InputError(f"{path}: array '{name}' cannot be opened ({_short(e)})") from None
+        if kind not in "fiub":
+            raise InputError(f"{path}: array '{name}' must be numeric, got dtype {arr.dtype}")
+        if small:
+            try:
+                return np.asarray(arr[...], dtype=float)
+            except Exception as e:
+                raise InputError(f"{path}: array '{name}' cannot be read ({_short(e)})") from None
+        return _FloatFrames(arr, path, name)
+
+    values = get("values")
+    times = get("times", small=True)
+    origin = get("origin", small=True)
+    spacing = get("spacing", small=True)
+    dt = get("dt", required=False)
+    grad = get("grad", required=False)
+    d = values.ndim - 1
+    if d not in (2, 3):
+        raise InputError(f"{path}: array 'values' must have shape (T, n1, n2) or "
+                         f"(T, n1, n2, n3), got {values.shape}")
+    if times.ndim != 1:
+        raise InputError(f"{path}: array 'times' must have 1 dimension(s), got shape "
+                         f"{times.shape}")
+    if origin.shape != (d,):
+        raise InputError(f"{path}: array 'origin' must have {d} entries for {d}D values, "
+                         f"got shape {origin.shape}")
+    if spacing.size not in (1, d):
+        raise InputError(f"{path}: array 'spacing' must have 1 or {d} entries")
+    spacing = np.broadcast_to(spacing.reshape(-1), (d,))
+    if not np.all(np.isfinite(spacing)) or np.any(spacing <= 0):
+        raise InputError(f"{path}: array 'spacing' must be positive, got {spacing.tolist()}")
+    if not np.all(np.isfinite(origin)):
+        raise InputError(f"{path}: array 'origin' contains NaN or Inf")
+    if min(values.shape[1:]) < 2:
+        raise InputError(f"{path}: array 'values' needs at least 2 samples per axis, "
+                         f"got shape {values.shape}")
+    if len(times) != values.shape[0]:
+        raise InputError(f"{path}: array 'times' has {len(times)} entries but 'values' has "
+                         f"{values.shape[0]} frames")
+    with np.errstate(over="ignore", invalid="ignore"):
+        upper = origin + spacing * (np.asarray(values.shape[1:]) - 1)
+    if not np.all(np.isfinite(upper)) or np.any(upper <= origin):
+        raise InputError(f"{path}: arrays 'origin' and 'spacing' give a grid that is not finite")
+    grid = Grid.from_spacing(values.shape[1:], origin, spacing)
+    try:
+        ls = SampledLevelSet(values, times, grid, dt=dt, grad=grad)
+    except InputError as e:
+        raise InputError(f"{path}: {e}") from None
+    # (format, absolute path): other processes re-open the store (isotrack.parallel)
+    ls.source = ("zarr", str(path.resolve()))
+    return ls
+
+
+class _FloatFrames:
+    """A Zarr array seen as float frames: ``a[k]`` reads one frame as float64.
+
+    Read errors (a missing or corrupt chunk) become :class:`InputError` naming the store.
+    """
+
+    def __init__(self, arr, path, name):
+        self._arr, self._path, self._name = arr, path, name
+        self.shape = tuple(arr.shape)
+        self.ndim = len(self.shape)
+        self.dtype = np.dtype(float)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, key):
+        try:
+            return np.asarray(self._arr[key], dtype=float)
+        except Exception as e:  # zarr and its codecs raise many kinds for bad chunks
+            raise InputError(f"{self._path}: array '{self._name}'[{key}] cannot be read "
+                             f"({_short(e)})") from None
+
+    def __array__(self, dtype=None, copy=None):
+        return np.asarray(self[...], dtype=dtype)
+
+
+def save_zarr(path, ls, *, compressor="default") -> None:
+    """Write a sampled sequence as a Zarr store chunked by frame, atomically.
+
+    The store is written beside ``path`` under a temporary name and renamed
+    into place when complete (an existing store at ``path`` is replaced).
+    Frames are copied one at a time, so ``ls`` may itself be lazy.
+    """
+    path = Path(path)
+    zarr = _zarr(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputError(f"{path}: directory {parent} does not exist")
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{path}: exists and is not a directory")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".zarr", dir=parent))
+    try:
+        group = zarr.open_group(str(tmp), mode="w")
+        group.attrs["format"] = FORMAT
+        T, shape, d = ls.n_frames, ls.grid.shape, ls.grid.dim
+        _put(group, "times", np.asarray(ls.times, float))
+        _put(group, "origin", np.asarray(ls.grid.lower, float))
+        _put(group, "spacing", np.asarray(ls.grid.spacing, float))
+        values = _create(group, "values", (T,) + shape, (1,) + shape)
+        for k in range(T):  # one frame in memory at a time
+            values[k] = ls.frame(k)
+        for name, extra in (("dt", ()), ("grad", (d,))):
+            src = getattr(ls, f"_{name}")
+            if src is not None:
+                arr = _create(group, name, (T,) + shape + extra, (1,) + shape + extra)
+                for k in range(T):
+                    arr[k] = np.asarray(src[k], dtype=float)
+        old = None
+        if path.exists():  # replace: move the old store aside first
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old.", dir=parent))
+            os.replace(path, old / "store")
+        os.replace(tmp, path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _create(group, name, shape, chunks):
+    if hasattr(group, "create_array"):  # zarr 3
+        return group.create_array(name, shape=shape, chunks=chunks, dtype="f8")
+    return group.create_dataset(name, shape=shape, chunks=chunks, dtype="f8")  # zarr 2
+
+
+def _put(group, name, data):
+    arr = _create(group, name, data.shape, data.shape or None)
+    arr[...] = data
+
+
+def convert(src, dst) -> None:
+    """Convert a sequence between ``.npz`` and a ``.zarr`` store (by suffix), atomically.
+
+    Examples
+    --------
+    ``convert("seq.npz", "seq.zarr")`` and back.
+    """
+    from .io import load_sequence, save_sequence
+
+    src_z, dst_z = is_zarr_path(src), is_zarr_path(dst)
+    kinds = {True: "a .zarr store", False: "an .npz file"}
+    if src_z == dst_z:
+        raise InputError(f"{src} -> {dst}: convert turns an .npz file into a .zarr store or "
+                         f"back; both are {kinds[src_z]}")
+    if not src_z and Path(src).suffix != ".npz":
+        raise InputError(f"{src}: expected an .npz sequence or a .zarr store")
+    if not dst_z and Path(dst).suffix != ".npz":
+        raise InputError(f"{dst}: expected an .npz file or a .zarr store to write")
+    ls = load_zarr(src) if src_z else load_sequence(src)
+    if dst_z:
+        save_zarr(dst, ls)
+    else:
+        save_sequence(dst, ls)
+
+
+def _short(e: Exception) -> str:
+    return f"{type(e).__name__}: {' '.join(str(e).split())[:200]}"
