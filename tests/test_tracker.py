@@ -204,3 +204,52 @@ def test_coarse_grid_loses_no_particle():
     assert res.alive.all()
     err = np.abs(res.positions[-1] - sc.truth(res.positions[0], 1.0)).max() / sc.size
     assert err < 1e-6
+
+
+def _redistanced_ellipse_sequence(n=120, frames=21):
+    """A rotating, translating ellipse given as fast-marching distances of each frame:
+    the finite-difference F_t of independently re-distanced frames is noisy."""
+    import skfmm
+
+    grid = Grid((n, n), (0, 0), (1, 1))
+    X, Y = grid.meshgrid()
+    times = np.linspace(0, 1, frames)
+    c0, v, om = np.array([0.4, 0.45]), np.array([0.15, 0.1]), np.pi / 3
+
+    def frame(t):
+        c, th = c0 + v * t, om * t
+        x, y = X - c[0], Y - c[1]
+        xr, yr = np.cos(th) * x + np.sin(th) * y, -np.sin(th) * x + np.cos(th) * y
+        return skfmm.distance(np.hypot(xr / 0.25, yr / 0.15) - 1, dx=grid.spacing)
+
+    ls = SampledLevelSet(np.stack([frame(t) for t in times]), times, grid)
+    th = np.linspace(0, 2 * np.pi, 30, endpoint=False)
+    seeds = c0 + np.stack([0.25 * np.cos(th), 0.15 * np.sin(th)], 1)
+
+    def truth(x0, t):
+        R = np.array([[np.cos(om * t), -np.sin(om * t)], [np.sin(om * t), np.cos(om * t)]])
+        return (x0 - c0) @ R.T + c0 + v * t
+
+    return ls, seeds, truth
+
+
+def test_normal_smoothing_rescues_redistanced_sequences():
+    ls, seeds, truth = _redistanced_ellipse_sequence()
+    errs = {}
+    for ns in (None, 0.4):
+        r = Tracker(ls, normal_smoothing=ns).track(seeds)
+        assert r.alive.all()
+        errs[ns] = np.linalg.norm(r.positions[-1] - truth(r.positions[0], 1.0), axis=1).mean()
+    assert errs[None] > 0.05 * 0.5, errs  # the exact constraint follows the noise
+    assert errs[0.4] < 0.02 * 0.5, errs  # smoothed: under 2% of the diameter
+
+
+@pytest.mark.parametrize("name", ["ellipse-rotate-translate", "ellipsoid-screw"])
+def test_normal_smoothing_keeps_rigid_motion_exact(name):
+    sc = _scene(name, frames=11)
+    tr = Tracker(sc.levelset, sc.grid, normal_smoothing=0.1)
+    f = tr.field(0.37)
+    V = sc.velocity(f.points, 0.37)
+    assert np.linalg.norm(f.vertex_values - V) / np.linalg.norm(V) < 1e-8
+    res = tr.track(sc.seeds(20))
+    assert np.abs(res.positions[-1] - sc.truth(res.positions[0], 1.0)).max() < 1e-6 * sc.size

@@ -88,6 +88,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continue the interrupted run whose frames are in OUT's .partial.npz")
     t.add_argument("--solver", default="auto", choices=("auto", "deflated", "pcg", "cg"))
     t.add_argument("--rtol", type=_positive_float, default=1e-10)
+    t.add_argument("--normal-smoothing", type=_positive_float, default=None, metavar="L",
+                   help="treat the normal speed as a least-squares fit smoothed over length L "
+                        "(domain units) instead of exact: for re-distanced or segmented "
+                        "sequences whose time derivative is noisy")
     t.add_argument("--quiet", action="store_true", help="print nothing on success")
     where = t.add_mutually_exclusive_group()
     where.add_argument("--workers", type=_positive_int, default=None, metavar="N",
@@ -236,9 +240,11 @@ def _cmd_track(args) -> int:
     eps = args.eps if args.eps is not None else 3 / 64 * float(np.max(ls.grid.upper -
                                                                        ls.grid.lower))
     run = _Checkpoint(args.out, seeds, ls.times,
-                      dict(eps=eps, solver=args.solver, rtol=args.rtol), resume=args.resume)
+                      dict(eps=eps, solver=args.solver, rtol=args.rtol,
+                           normal_smoothing=args.normal_smoothing), resume=args.resume)
     try:
-        tr = Tracker(ls, eps=eps, solver=args.solver, rtol=args.rtol)
+        tr = Tracker(ls, eps=eps, solver=args.solver, rtol=args.rtol,
+                     normal_smoothing=args.normal_smoothing)
         scheduler = args.scheduler or args.workers
         res = tr.track(seeds, faces=faces, progress=_progress(args.quiet), scheduler=scheduler,
                        on_frame=run.write, resume=run.partial)

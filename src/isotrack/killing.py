@@ -47,6 +47,8 @@ __all__ = [
     "reduced_system",
     "killing_fields",
     "aggregate_killing_basis",
+    "lumped_mass",
+    "soft_constraint_system",
 ]
 
 
@@ -248,7 +250,7 @@ def aggregate_killing_basis(band: Band, Z: np.ndarray, *, size: int = 4):
     """
     grid = band.grid
     d = grid.dim
-    q = d - 1
+    q = Z.shape[2]  # d - 1 tangent frames, or d for full fields (Z = identity)
     nv = band.n_vertices
     multi = np.stack(np.unravel_index(band.vertices, grid.shape), axis=1) // size
     coarse_shape = np.asarray(grid.shape) // size + 1
@@ -277,3 +279,33 @@ def aggregate_killing_basis(band: Band, Z: np.ndarray, *, size: int = 4):
     rows = np.broadcast_to(np.arange(nv * q).reshape(nv, q, 1), (nv, q, r))
     colsb = np.broadcast_to(cols[:, None, :], (nv, q, r))
     return sp.csr_matrix((vals[mask], (rows[mask], colsb[mask])), shape=(nv * q, m))
+
+
+def lumped_mass(band: Band) -> np.ndarray:
+    """Lumped mass of each band vertex: its share Vol(T) / (d+1) of every band simplex, (nv,)."""
+    return _incidence(band).sum(axis=1) * (band.grid.simplex_volume / (band.grid.dim + 1))
+
+
+def soft_constraint_system(blocks, nbr, present, normals, speed, mass, mu):
+    """The Killing system with the normal constraint as a penalty (robust to noisy F_t).
+
+    Minimises ``v^T K v + mu sum_i m_i (n_i . v_i - s_i)^2`` over all ``d``
+    components at every band vertex, with ``s = -F_t / |grad F|`` the normal
+    speed from the data and ``m_i`` the lumped mass: the constraint of eq. 8
+    holds in the least-squares sense, weighed against the Killing energy. An
+    exact rigid motion satisfies both terms exactly, so it is still recovered
+    exactly; normal speeds that are noisy (finite differences in time of
+    independently re-distanced frames) are smoothed over a length of about
+    ``2 / sqrt(mu)``. ``mu -> inf`` gives the hard constraint of the paper.
+
+    Returns the ``(nv d, nv d)`` matrix (unknown ``i*d + s``) and right-hand side.
+    """
+    d = normals.shape[1]
+    K = blocks_to_csr(blocks, nbr, present)
+    nv = len(normals)
+    pen = (mu * mass)[:, None, None] * np.einsum("nk,nl->nkl", normals, normals)
+    rows = np.repeat(np.arange(nv * d), d)
+    cols = (np.arange(nv)[:, None, None] * d + np.arange(d)[None, None, :]).repeat(d, 1).ravel()
+    A = (K + sp.csr_matrix((pen.ravel(), (rows, cols)), shape=K.shape)).tocsr()
+    rhs = ((mu * mass * speed)[:, None] * normals).ravel()
+    return A, rhs

@@ -52,13 +52,17 @@ def _dot(u, v) -> float:
 
 
 def block_jacobi(A, q: int):
-    """Inverse of the q x q diagonal blocks of A (q in 1, 2), as a function r -> M r."""
+    """Inverse of the q x q diagonal blocks of A, as a function r -> M r."""
     n = A.shape[0] // q
     if q == 1:
         inv = 1.0 / A.diagonal()
         return lambda r: inv * r
-    if q != 2:
-        raise ValueError(f"block size must be 1 or 2, got {q}")
+    if q != 2:  # general blocks: batched inverses
+        idx = np.arange(n * q).reshape(n, q)
+        blocks = np.stack([np.stack([np.asarray(A[idx[:, s], idx[:, t]]).ravel()
+                                     for t in range(q)], axis=1) for s in range(q)], axis=1)
+        inv = np.linalg.inv(blocks)
+        return lambda r: np.einsum("nst,nt->ns", inv, r.reshape(n, q)).ravel()
     diag = A.diagonal()
     a, c = diag[0::2], diag[1::2]
     b = np.asarray(A[np.arange(0, 2 * n, 2), np.arange(1, 2 * n, 2)]).ravel()

@@ -25,8 +25,10 @@ from .integrate import antisymmetric_part, exponential_step, project_to_surface
 from .killing import (
     aggregate_killing_basis,
     killing_fields,
+    lumped_mass,
     normal_component,
     reduced_system,
+    soft_constraint_system,
     stencil_blocks,
     tangent_basis,
 )
@@ -124,6 +126,15 @@ class Tracker:
         Velocity model: the AKVF (the paper), or a baseline for comparison
         (:mod:`isotrack.baselines`) evaluated at the same band vertices and
         integrated by the same integrator.
+    normal_smoothing : float, optional
+        None (default): the normal part of the field is the data's,
+        ``-F_t grad F / |grad F|^2`` at every band vertex, as in the paper
+        (eq. 10). A length (domain units): the normal constraint becomes a
+        least-squares penalty weighed against the Killing energy, which
+        smooths noise in the normal speeds over about that length
+        (:func:`isotrack.killing.soft_constraint_system`). Use it for
+        sequences of re-distanced frames (fast marching, segmentations),
+        whose finite-difference F_t is noisy; rigid motions stay exact.
     on_lost : {"keep", "delete", "spring"}
         Particles that can no longer be followed (they left the band, or sit
         where grad F vanishes, section 5.6): "keep" freezes them at their last
@@ -142,7 +153,8 @@ class Tracker:
     """
 
     def __init__(self, ls, grid=None, *, eps=3 / 64, eps_bar=None, crit_rtol=1e-2,
-                 solver="auto", rtol=1e-10, method="akvf", backend="numpy", on_lost="keep"):
+                 solver="auto", rtol=1e-10, method="akvf", backend="numpy", on_lost="keep",
+                 normal_smoothing=None):
         if grid is None:
             grid = getattr(ls, "grid", None)
             if grid is None:
@@ -161,6 +173,10 @@ class Tracker:
         self.eps, self.eps_bar, self.crit_rtol = float(eps), eps_bar, float(crit_rtol)
         self.solver, self.rtol = solver, float(rtol)
         self.method, self.on_lost, self.backend = method, on_lost, backend
+        if normal_smoothing is not None and not (np.isfinite(normal_smoothing)
+                                                 and normal_smoothing > 0):
+            raise ValueError(f"normal_smoothing must be a positive length, got {normal_smoothing}")
+        self.normal_smoothing = None if normal_smoothing is None else float(normal_smoothing)
 
     # ------------------------------------------------------------- one frame
     def band(self, t: float):
@@ -188,14 +204,25 @@ class Tracker:
         Z = tangent_basis(normals)
         w = normal_component(g, band.dt)
         blocks, nbr, present = stencil_blocks(band)
-        A, rhs = reduced_system(blocks, nbr, present, Z, w)
-        D, null = _slow_modes(band.points, normals, Z, nbr, present)
-        P = (aggregate_killing_basis(band, Z, size=aggregate_size(band.n_vertices, d))
+        if self.normal_smoothing is None:  # the paper: exact normal part, tangential unknowns
+            A, rhs = reduced_system(blocks, nbr, present, Z, w)
+            frames = Z
+        else:  # normal part as a penalty: all d components unknown
+            mu = 4.0 / self.normal_smoothing**2
+            speed = -band.dt / np.linalg.norm(g, axis=1)
+            A, rhs = soft_constraint_system(blocks, nbr, present, normals, speed,
+                                            lumped_mass(band), mu)
+            frames = np.broadcast_to(np.eye(d), (band.n_vertices, d, d))
+        q = frames.shape[2]
+        D, null = _slow_modes(band.points, normals, frames, nbr, present)
+        P = (aggregate_killing_basis(band, frames, size=aggregate_size(band.n_vertices, d))
              if self.solver == "auto" else None)
         t2 = _time.perf_counter()
-        a, info = solve(A, rhs, solver=self.solver, rtol=self.rtol, block=d - 1,
+        a, info = solve(A, rhs, solver=self.solver, rtol=self.rtol, block=q,
                         deflation=D, coarse=P, null_space=null)
-        V = np.einsum("nda,na->nd", Z, a.reshape(-1, d - 1)) + w
+        V = np.einsum("nda,na->nd", frames, a.reshape(-1, q))
+        if self.normal_smoothing is None:
+            V += w
         t3 = _time.perf_counter()
         return VelocityField(band, V, time=t, info=info,
                              timings={"band": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2})
@@ -338,6 +365,7 @@ def _slow_modes(points, normals, Z, nbr, present):
     from scipy.sparse.csgraph import connected_components
 
     nv, d = points.shape
+    q = Z.shape[2]  # d - 1 tangent frames (or d: identity frames, full fields)
     rows = np.repeat(np.arange(nv), nbr.shape[1])[present.ravel()]
     graph = coo_matrix((np.ones(len(rows)), (rows, nbr[present])), shape=(nv, nv))
     n_comp, label = connected_components(graph, directed=False)
@@ -348,7 +376,7 @@ def _slow_modes(points, normals, Z, nbr, present):
     cols, nulls = [], []
     for c in range(n_comp):  # components are few; each step is vectorised
         sel = label == c
-        block = np.zeros((nv, d - 1, r))
+        block = np.zeros((nv, q, r))
         block[sel] = ZR[sel]
         cols.append(block.reshape(-1, r))
         # Killing fields with vanishing normal part on this component
@@ -360,12 +388,12 @@ def _slow_modes(points, normals, Z, nbr, present):
         s_full[: len(s)] = s
         null_c = vt[s_full < 1e-9 * max(1.0, s_full.max())]
         for cvec in null_c:
-            u = np.zeros((nv, d - 1))
+            u = np.zeros((nv, q))
             u[sel] = ZR[sel] @ (cvec / np.maximum(scale, 1e-300))
             nulls.append(u.ravel())
     D = np.concatenate(cols, axis=1)
     if nulls:
         null, _ = np.linalg.qr(np.stack(nulls, axis=1))
     else:
-        null = np.zeros((nv * (d - 1), 0))
+        null = np.zeros((nv * q, 0))
     return D, null
