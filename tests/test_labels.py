@@ -76,17 +76,20 @@ def test_outline_points_stay_on_the_moving_outline():
         assert np.abs(sc.levelset.values(res.positions[k], t)).max() < 0.1
 
 
-@pytest.mark.xfail(strict=True, reason="core tracker: on sampled signed distance functions of "
-                   "small 2D shapes the AKVF is far from the translation (found with issue 5; "
-                   "a circle's field even keeps a spurious rotation)")
 def test_outline_points_of_a_translating_cell_move_with_it():
+    """Fast-marching distances of each frame make F_t noisy: the paper's exact normal
+    constraint follows the noise (6.6 px off), the smoothed normal speed does not."""
     lab = disc_labels(T=6, other=False, r=10.0, aspect=10 / 6)
     sc = label_scene(lab, 3, smooth=1.0, name="cell")
-    res = Tracker(sc.levelset, eps=2.0).track(sc.seeds(24))
+    seeds = sc.seeds(24)
+    exact = Tracker(sc.levelset, eps=2.0).track(seeds)
+    shift = exact.positions[-1] - exact.positions[0]
+    assert np.linalg.norm(shift - [7.5, 10.0], axis=1).max() > 3.0
+    res = Tracker(sc.levelset, eps=2.0, normal_smoothing=5.0).track(seeds)
     shift = res.positions[-1] - res.positions[0]
-    # a rigid translation by (7.5, 10) pixels: the AKVF should reproduce it
+    # a rigid translation by (7.5, 10) pixels: the AKVF reproduces it
     np.testing.assert_allclose(shift.mean(axis=0), [7.5, 10.0], atol=0.5)
-    assert np.linalg.norm(shift - [7.5, 10.0], axis=1).max() < 1.5
+    assert np.linalg.norm(shift - [7.5, 10.0], axis=1).max() < 1.0
 
 
 def test_cells_file_tracks_end_to_end_through_the_cli(tmp_path, capsys):
