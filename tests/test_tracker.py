@@ -253,3 +253,24 @@ def test_normal_smoothing_keeps_rigid_motion_exact(name):
     assert np.linalg.norm(f.vertex_values - V) / np.linalg.norm(V) < 1e-8
     res = tr.track(sc.seeds(20))
     assert np.abs(res.positions[-1] - sc.truth(res.positions[0], 1.0)).max() < 1e-6 * sc.size
+
+
+def test_round_noisy_shape_gets_no_spurious_spin():
+    """A translating circle as fast-marching distances: its rotations are a symmetry the
+    sampled normals break by ~2%, so the data cannot fix the spin. With symmetry_rtol
+    above that, the field is the translation (least norm); below it, a spin remains."""
+    import skfmm
+
+    grid = Grid((100, 100), (0, 0), (1, 1))
+    X, Y = grid.meshgrid()
+    times = np.arange(11.0)
+    v = np.array([0.01, 0.005])
+    vals = np.stack([skfmm.distance(np.hypot(X - 0.4 - v[0] * t, Y - 0.45 - v[1] * t) - 0.2,
+                                    dx=grid.spacing) for t in times])
+    ls = SampledLevelSet(vals, times, grid)
+    errs = {}
+    for rt in (1e-3, 0.05):
+        f = Tracker(ls, normal_smoothing=0.3, symmetry_rtol=rt).field(5.0)
+        errs[rt] = np.sqrt(np.mean(np.sum((f.vertex_values - v) ** 2, axis=1))) / np.linalg.norm(v)
+    assert errs[1e-3] > 0.05, errs
+    assert errs[0.05] < 0.01, errs

@@ -92,6 +92,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="treat the normal speed as a least-squares fit smoothed over length L "
                         "(domain units) instead of exact: for re-distanced or segmented "
                         "sequences whose time derivative is noisy")
+    t.add_argument("--symmetry-rtol", type=_positive_float, default=1e-3, metavar="R",
+                   help="treat Killing fields whose normal part is below R of their tangential "
+                        "part as symmetries (no spin along them); e.g. 0.05 for near-round "
+                        "re-distanced shapes (default 1e-3)")
     t.add_argument("--quiet", action="store_true", help="print nothing on success")
     where = t.add_mutually_exclusive_group()
     where.add_argument("--workers", type=_positive_int, default=None, metavar="N",
@@ -241,10 +245,11 @@ def _cmd_track(args) -> int:
                                                                        ls.grid.lower))
     run = _Checkpoint(args.out, seeds, ls.times,
                       dict(eps=eps, solver=args.solver, rtol=args.rtol,
-                           normal_smoothing=args.normal_smoothing), resume=args.resume)
+                           normal_smoothing=args.normal_smoothing,
+                           symmetry_rtol=args.symmetry_rtol), resume=args.resume)
     try:
         tr = Tracker(ls, eps=eps, solver=args.solver, rtol=args.rtol,
-                     normal_smoothing=args.normal_smoothing)
+                     normal_smoothing=args.normal_smoothing, symmetry_rtol=args.symmetry_rtol)
         scheduler = args.scheduler or args.workers
         res = tr.track(seeds, faces=faces, progress=_progress(args.quiet), scheduler=scheduler,
                        on_frame=run.write, resume=run.partial)

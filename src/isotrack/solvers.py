@@ -140,7 +140,8 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
         Prolongation of the two-level preconditioner (``"auto"``); without it
         ``"auto"`` falls back to ``"deflated"``.
     null_space : (n, k) float array with orthonormal columns, optional
-        Known null space: projected out of the result (least-norm solution).
+        Known (near-)null space: the system is solved on its orthogonal
+        complement, which for an exact null space is the least-norm solution.
     x0 : (n,) float array, optional
         Initial guess.
 
@@ -153,8 +154,17 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
         raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
     n = A.shape[0]
     maxiter = max(1000, 2 * n) if maxiter is None else int(maxiter)
+    U = null_space if (null_space is not None and null_space.shape[1]) else None
+
+    def perp(v):  # the orthogonal complement of the (near-)null space
+        return v if U is None else v - U @ (U.T @ v)
+
+    def matvec(v):  # perp A perp, symmetric on the complement
+        return perp(A @ v)
+
+    b = perp(np.asarray(b, dtype=float))
     bnorm = float(np.linalg.norm(b))
-    x = np.zeros(n) if x0 is None else np.array(x0, dtype=float)
+    x = np.zeros(n) if x0 is None else perp(np.array(x0, dtype=float))
     if bnorm == 0.0:
         return np.zeros(n), SolveInfo(solver, 0, 0.0, True)
     if solver == "auto" and coarse is None:
@@ -166,15 +176,24 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
     if solver == "cg":
         precond = project
     elif solver == "auto":
-        precond = TwoLevel(A, coarse, block=block)
+        two_level = TwoLevel(A, coarse, block=block)
+
+        def precond(r):
+            return perp(two_level(r))
+
         if x0 is None:
-            x = precond.coarse(b)
+            x = perp(two_level.coarse(b))
     else:
-        precond = block_jacobi(A, block)
+        jacobi = block_jacobi(A, block)
+
+        def precond(r):
+            return perp(jacobi(r))
+
     D = deflation if (solver == "deflated" and deflation is not None
                       and deflation.shape[1]) else None
     if D is not None:
-        AD = A @ D
+        D = D if U is None else D - U @ (U.T @ D)
+        AD = A @ D if U is None else np.column_stack([matvec(c) for c in D.T])
         w_, U_ = np.linalg.eigh(D.T @ AD)
         keep = w_ > 1e-12 * max(w_.max(), 1e-300)  # columns of D in null(A) drop out
         Einv = (U_[:, keep] / w_[keep]) @ U_[:, keep].T
@@ -182,9 +201,9 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
         def project(v):  # v - D E^+ (AD)^T v : A-orthogonal to span(D)
             return v - D @ (Einv @ (AD.T @ v))
 
-        x = x + D @ (Einv @ (D.T @ (b - A @ x)))
+        x = x + D @ (Einv @ (D.T @ (b - matvec(x))))
 
-    r = b - A @ x
+    r = b - matvec(x)
     it = 0
     res = float(np.linalg.norm(r)) / bnorm
     if res > rtol:
@@ -192,7 +211,7 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
         p = project(z)
         rz = _dot(r, z)
     while res > rtol and it < maxiter:
-        Ap = A @ p
+        Ap = matvec(p)
         pAp = _dot(p, Ap)
         if pAp <= 0:
             break
@@ -207,8 +226,7 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
         rz_new = _dot(r, z)
         p = project(z) + (rz_new / rz) * p
         rz = rz_new
-    if null_space is not None and null_space.shape[1]:
-        x -= null_space @ (null_space.T @ x)
+    x = perp(x)
     # the true residual, not the recursively updated one
-    res = float(np.linalg.norm(b - A @ x)) / bnorm
+    res = float(np.linalg.norm(b - matvec(x))) / bnorm
     return x, SolveInfo(solver, it, res, res <= 10 * rtol)

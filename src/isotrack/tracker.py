@@ -135,6 +135,12 @@ class Tracker:
         (:func:`isotrack.killing.soft_constraint_system`). Use it for
         sequences of re-distanced frames (fast marching, segmentations),
         whose finite-difference F_t is noisy; rigid motions stay exact.
+    symmetry_rtol : float
+        A Killing field whose normal part on a band component is below this
+        fraction of its tangential part is treated as a symmetry of the shape
+        (Theorem 3): the field gets no component along it (least norm). The
+        default 1e-3 also catches shapes that are symmetric up to sampling
+        error (a re-distanced circle), whose spin the data cannot determine.
     on_lost : {"keep", "delete", "spring"}
         Particles that can no longer be followed (they left the band, or sit
         where grad F vanishes, section 5.6): "keep" freezes them at their last
@@ -154,7 +160,7 @@ class Tracker:
 
     def __init__(self, ls, grid=None, *, eps=3 / 64, eps_bar=None, crit_rtol=1e-2,
                  solver="auto", rtol=1e-10, method="akvf", backend="numpy", on_lost="keep",
-                 normal_smoothing=None):
+                 normal_smoothing=None, symmetry_rtol=1e-3):
         if grid is None:
             grid = getattr(ls, "grid", None)
             if grid is None:
@@ -177,6 +183,7 @@ class Tracker:
                                                  and normal_smoothing > 0):
             raise ValueError(f"normal_smoothing must be a positive length, got {normal_smoothing}")
         self.normal_smoothing = None if normal_smoothing is None else float(normal_smoothing)
+        self.symmetry_rtol = float(symmetry_rtol)
 
     # ------------------------------------------------------------- one frame
     def band(self, t: float):
@@ -214,7 +221,7 @@ class Tracker:
                                             lumped_mass(band), mu)
             frames = np.broadcast_to(np.eye(d), (band.n_vertices, d, d))
         q = frames.shape[2]
-        D, null = _slow_modes(band.points, normals, frames, nbr, present)
+        D, null = _slow_modes(band.points, normals, frames, nbr, present, self.symmetry_rtol)
         P = (aggregate_killing_basis(band, frames, size=aggregate_size(band.n_vertices, d))
              if self.solver == "auto" else None)
         t2 = _time.perf_counter()
@@ -350,7 +357,7 @@ class Tracker:
         return n - 1
 
 
-def _slow_modes(points, normals, Z, nbr, present):
+def _slow_modes(points, normals, Z, nbr, present, symmetry_rtol=1e-9):
     """Deflation space and exact null space of the reduced system.
 
     Per connected component of the band, the Killing fields projected onto the
@@ -386,7 +393,7 @@ def _slow_modes(points, normals, Z, nbr, present):
         _, s, vt = np.linalg.svd(Ncomp, full_matrices=False)
         s_full = np.zeros(r)
         s_full[: len(s)] = s
-        null_c = vt[s_full < 1e-9 * max(1.0, s_full.max())]
+        null_c = vt[s_full < symmetry_rtol * max(1.0, s_full.max())]
         for cvec in null_c:
             u = np.zeros((nv, q))
             u[sel] = ZR[sel] @ (cvec / np.maximum(scale, 1e-300))
