@@ -113,33 +113,7 @@ def load_sequence(path):
         spacing = _get(npz, path, "spacing")
         dt = _get(npz, path, "dt", required=False)
         grad = _get(npz, path, "grad", required=False)
-    d = values.ndim - 1
-    if d not in (2, 3):
-        raise InputError(f"{path}: array 'values' must have shape (T, n1, n2) or "
-                         f"(T, n1, n2, n3), got {values.shape}")
-    if origin.shape != (d,):
-        raise InputError(f"{path}: array 'origin' must have {d} entries for "
-                         f"{d}D values, got shape {origin.shape}")
-    spacing = np.broadcast_to(np.asarray(spacing, float).reshape(-1), (d,)) if np.size(
-        spacing) in (1, d) else None
-    if spacing is None:
-        raise InputError(f"{path}: array 'spacing' must have 1 or {d} entries")
-    if not np.all(np.isfinite(spacing)) or np.any(spacing <= 0):
-        raise InputError(f"{path}: array 'spacing' must be positive, got {spacing.tolist()}")
-    if not np.all(np.isfinite(origin)):
-        raise InputError(f"{path}: array 'origin' contains NaN or Inf")
-    if min(values.shape[1:]) < 2:
-        raise InputError(f"{path}: array 'values' needs at least 2 samples per axis, "
-                         f"got shape {values.shape}")
-    if len(times) != values.shape[0]:
-        raise InputError(f"{path}: array 'times' has {len(times)} entries but 'values' has "
-                         f"{values.shape[0]} frames")
-    with np.errstate(over="ignore", invalid="ignore"):
-        upper = origin + spacing * (np.asarray(values.shape[1:]) - 1)
-    if not np.all(np.isfinite(upper)) or np.any(upper <= origin):
-        raise InputError(f"{path}: arrays 'origin' and 'spacing' give a grid whose far corner "
-                         f"{upper.tolist()} is not finite or not beyond the origin")
-    grid = Grid.from_spacing(values.shape[1:], origin, spacing)
+    grid = sequence_grid(path, values.shape, times, origin, spacing)
     try:
         ls = SampledLevelSet(values.astype(float), times.astype(float), grid,
                              dt=None if dt is None else dt.astype(float),
@@ -149,6 +123,46 @@ def load_sequence(path):
     # (format, absolute path): lets other processes re-open the file (isotrack.parallel)
     ls.source = ("npz", str(Path(path).resolve()))
     return ls
+
+
+def sequence_grid(path, values_shape, times, origin, spacing) -> Grid:
+    """Check the small arrays of a sequence (npz or Zarr) and return its grid.
+
+    Raises InputError naming ``path``, the array and what is wrong.
+    """
+    shape = tuple(int(n) for n in values_shape)
+    d = len(shape) - 1
+    if d not in (2, 3):
+        raise InputError(f"{path}: array 'values' must have shape (T, n1, n2) or "
+                         f"(T, n1, n2, n3), got {shape}")
+    times = np.asarray(times)
+    if times.ndim != 1:
+        raise InputError(f"{path}: array 'times' must have 1 dimension(s), got shape "
+                         f"{times.shape}")
+    origin = np.asarray(origin, dtype=float)
+    if origin.shape != (d,):
+        raise InputError(f"{path}: array 'origin' must have {d} entries for "
+                         f"{d}D values, got shape {origin.shape}")
+    spacing = np.asarray(spacing, dtype=float)
+    if spacing.size not in (1, d):
+        raise InputError(f"{path}: array 'spacing' must have 1 or {d} entries")
+    spacing = np.broadcast_to(spacing.reshape(-1), (d,))
+    if not np.all(np.isfinite(spacing)) or np.any(spacing <= 0):
+        raise InputError(f"{path}: array 'spacing' must be positive, got {spacing.tolist()}")
+    if not np.all(np.isfinite(origin)):
+        raise InputError(f"{path}: array 'origin' contains NaN or Inf")
+    if min(shape[1:]) < 2:
+        raise InputError(f"{path}: array 'values' needs at least 2 samples per axis, "
+                         f"got shape {shape}")
+    if len(times) != shape[0]:
+        raise InputError(f"{path}: array 'times' has {len(times)} entries but 'values' has "
+                         f"{shape[0]} frames")
+    with np.errstate(over="ignore", invalid="ignore"):
+        upper = origin + spacing * (np.asarray(shape[1:]) - 1)
+    if not np.all(np.isfinite(upper)) or np.any(upper <= origin):
+        raise InputError(f"{path}: arrays 'origin' and 'spacing' give a grid whose far corner "
+                         f"{upper.tolist()} is not finite or not beyond the origin")
+    return Grid.from_spacing(shape[1:], origin, spacing)
 
 
 def save_sequence(path, ls) -> None:

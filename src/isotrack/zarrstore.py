@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .grid import Grid
+from .io import sequence_grid
 
 __all__ = ["load_zarr", "save_zarr", "convert", "is_zarr_path"]
 
@@ -87,34 +87,7 @@ def load_zarr(path):
     spacing = get("spacing", small=True)
     dt = get("dt", required=False)
     grad = get("grad", required=False)
-    d = values.ndim - 1
-    if d not in (2, 3):
-        raise InputError(f"{path}: array 'values' must have shape (T, n1, n2) or "
-                         f"(T, n1, n2, n3), got {values.shape}")
-    if times.ndim != 1:
-        raise InputError(f"{path}: array 'times' must have 1 dimension(s), got shape "
-                         f"{times.shape}")
-    if origin.shape != (d,):
-        raise InputError(f"{path}: array 'origin' must have {d} entries for {d}D values, "
-                         f"got shape {origin.shape}")
-    if spacing.size not in (1, d):
-        raise InputError(f"{path}: array 'spacing' must have 1 or {d} entries")
-    spacing = np.broadcast_to(spacing.reshape(-1), (d,))
-    if not np.all(np.isfinite(spacing)) or np.any(spacing <= 0):
-        raise InputError(f"{path}: array 'spacing' must be positive, got {spacing.tolist()}")
-    if not np.all(np.isfinite(origin)):
-        raise InputError(f"{path}: array 'origin' contains NaN or Inf")
-    if min(values.shape[1:]) < 2:
-        raise InputError(f"{path}: array 'values' needs at least 2 samples per axis, "
-                         f"got shape {values.shape}")
-    if len(times) != values.shape[0]:
-        raise InputError(f"{path}: array 'times' has {len(times)} entries but 'values' has "
-                         f"{values.shape[0]} frames")
-    with np.errstate(over="ignore", invalid="ignore"):
-        upper = origin + spacing * (np.asarray(values.shape[1:]) - 1)
-    if not np.all(np.isfinite(upper)) or np.any(upper <= origin):
-        raise InputError(f"{path}: arrays 'origin' and 'spacing' give a grid that is not finite")
-    grid = Grid.from_spacing(values.shape[1:], origin, spacing)
+    grid = sequence_grid(path, values.shape, times, origin, spacing)
     try:
         ls = SampledLevelSet(values, times, grid, dt=dt, grad=grad)
     except InputError as e:
