@@ -221,7 +221,8 @@ class Tracker:
                                             lumped_mass(band), mu)
             frames = np.broadcast_to(np.eye(d), (band.n_vertices, d, d))
         q = frames.shape[2]
-        D, null = _slow_modes(band.points, normals, frames, nbr, present, self.symmetry_rtol)
+        D, null = _slow_modes(band.points, normals, frames, nbr, present, self.symmetry_rtol,
+                              deflation=self.solver == "deflated")
         P = (aggregate_killing_basis(band, frames, size=aggregate_size(band.n_vertices, d))
              if self.solver == "auto" else None)
         t2 = _time.perf_counter()
@@ -357,7 +358,7 @@ class Tracker:
         return n - 1
 
 
-def _slow_modes(points, normals, Z, nbr, present, symmetry_rtol=1e-9):
+def _slow_modes(points, normals, Z, nbr, present, symmetry_rtol=1e-9, *, deflation=True):
     """Deflation space and exact null space of the reduced system.
 
     Per connected component of the band, the Killing fields projected onto the
@@ -365,8 +366,9 @@ def _slow_modes(points, normals, Z, nbr, present, symmetry_rtol=1e-9):
     Killing fields that are tangent to the level sets at every vertex
     (``n . R c = 0``, a rotational symmetry: Theorem 3) are its null space.
 
-    Returns ``(D, null)``: ``(n, k)`` deflation vectors and ``(n, j)``
-    orthonormal null-space vectors in reduced coordinates.
+    Returns ``(D, null)``: ``(n, k)`` deflation vectors (None unless
+    ``deflation``) and ``(n, j)`` orthonormal null-space vectors in reduced
+    coordinates.
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -383,9 +385,10 @@ def _slow_modes(points, normals, Z, nbr, present, symmetry_rtol=1e-9):
     cols, nulls = [], []
     for c in range(n_comp):  # components are few; each step is vectorised
         sel = label == c
-        block = np.zeros((nv, q, r))
-        block[sel] = ZR[sel]
-        cols.append(block.reshape(-1, r))
+        if deflation:
+            block = np.zeros((nv, q, r))
+            block[sel] = ZR[sel]
+            cols.append(block.reshape(-1, r))
         # Killing fields with vanishing normal part on this component
         Ncomp = NR[sel] / np.sqrt(sel.sum())
         scale = np.linalg.norm(ZR[sel].reshape(-1, r), axis=0) / np.sqrt(sel.sum())
@@ -398,7 +401,7 @@ def _slow_modes(points, normals, Z, nbr, present, symmetry_rtol=1e-9):
             u = np.zeros((nv, q))
             u[sel] = ZR[sel] @ (cvec / np.maximum(scale, 1e-300))
             nulls.append(u.ravel())
-    D = np.concatenate(cols, axis=1)
+    D = np.concatenate(cols, axis=1) if deflation else None
     if nulls:
         null, _ = np.linalg.qr(np.stack(nulls, axis=1))
     else:
