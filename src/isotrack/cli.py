@@ -427,12 +427,16 @@ def _cmd_convert(args) -> int:
 
 def _cmd_demo(args) -> int:
     from . import scenes
-    from .plot import plot_tracks
+    from .plot import plot_result, plot_tracks
     from .tracker import Tracker
 
-    dim = 2 if args.scene.startswith("ellipse-") else 3
-    grid = args.grid or (200 if dim == 2 else 50)
-    sc = scenes.get(args.scene, grid=grid, frames=max(args.frames, 2))
+    if args.scene in scenes._paper_scenes():  # the experiment's own default resolution
+        sc = scenes.get(args.scene, grid=args.grid, frames=max(args.frames, 2))
+    else:
+        dim = 2 if args.scene.startswith("ellipse-") or args.scene == "blobs-merge" else 3
+        sc = scenes.get(args.scene, grid=args.grid or (200 if dim == 2 else 50),
+                        frames=max(args.frames, 2))
+    dim = sc.dim
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"scene {sc.name}: {sc.description}")
@@ -453,10 +457,14 @@ def _cmd_demo(args) -> int:
         print(f"tracking error at the last frame vs {kind}: mean {err.mean():.2e}, "
               f"max {err.max():.2e} of the shape's diameter")
     res.save(out / "tracks.npz")
-    plot_tracks(res, out / "tracks.png", levelset=sc.levelset, grid=sc.grid,
-                field=tr.field(sc.times[0]) if dim == 2 else None, truth=truth,
-                title=f"{sc.name}: {res.positions.shape[1]} particles")
-    print(f"wrote {out / 'tracks.npz'} and {out / 'tracks.png'}")
+    title = f"{sc.name}: {res.positions.shape[1]} particles"
+    how = "matplotlib"
+    if dim == 2:
+        plot_tracks(res, out / "tracks.png", levelset=sc.levelset, grid=sc.grid,
+                    field=tr.field(sc.times[0]), truth=truth, title=title)
+    else:  # the surface and particles coloured by their initial x (pyvista where it renders)
+        how = plot_result(res, sc.levelset, out / "tracks.png", grid=sc.grid, title=title)
+    print(f"wrote {out / 'tracks.npz'} and {out / 'tracks.png'} ({how})")
     return 0
 
 
