@@ -37,7 +37,7 @@ from __future__ import annotations
 import numpy as np
 
 from .killing import normal_component, tangent_basis
-from .levelset import SampledLevelSet
+from .levelset import SampledLevelSet, central_differences
 
 __all__ = [
     "BASELINES",
@@ -196,12 +196,7 @@ def vertex_hessian(ls, grid, t: float, index, *, step: float | None = None) -> n
     x = grid.points(index)
     h = step if step is not None else _default_step(ls, grid, getattr(ls, "_grad", None)
                                                     is not None)
-    out = np.empty(x.shape + (ls.dim,))
-    for k in range(ls.dim):  # d pairs of evaluations, each vectorised over all vertices
-        e = np.zeros(ls.dim)
-        e[k] = h
-        out[:, :, k] = (ls.gradient(x + e, t) - ls.gradient(x - e, t)) / (2 * h)
-    return out
+    return central_differences(ls.gradient, x, t, h)
 
 
 def vertex_grad_dt(ls, grid, t: float, index, *, step: float | None = None) -> np.ndarray:
@@ -220,12 +215,7 @@ def vertex_grad_dt(ls, grid, t: float, index, *, step: float | None = None) -> n
     x = grid.points(index)
     h = step if step is not None else _default_step(ls, grid, getattr(ls, "_dt", None)
                                                     is not None)
-    out = np.empty(x.shape)
-    for k in range(ls.dim):
-        e = np.zeros(ls.dim)
-        e[k] = h
-        out[:, k] = (ls.time_derivative(x + e, t) - ls.time_derivative(x - e, t)) / (2 * h)
-    return out
+    return central_differences(ls.time_derivative, x, t, h)
 
 
 # -------------------------------------------------------------- the model

@@ -430,7 +430,7 @@ def _cmd_demo(args) -> int:
     from .plot import plot_result, plot_tracks
     from .tracker import Tracker
 
-    if args.scene in scenes._paper_scenes():  # the experiment's own default resolution
+    if scenes.is_experiment(args.scene):  # the experiment's own default resolution
         sc = scenes.get(args.scene, grid=args.grid, frames=max(args.frames, 2))
     else:
         dim = 2 if args.scene.startswith("ellipse-") or args.scene == "blobs-merge" else 3

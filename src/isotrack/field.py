@@ -75,24 +75,33 @@ class VelocityField:
 
     def __call__(self, x, *, extend: bool = False) -> np.ndarray:
         """Velocities at points ``x`` ``(n, d) -> (n, d)``; NaN off the band unless ``extend``."""
-        x, types, bary, in_band, verts = self._locate(x)
-        out = np.full(x.shape, np.nan)
-        vb = self.vertex_values[verts[in_band]]  # (k, d+1, d)
-        out[in_band] = np.einsum("ka,kad->kd", bary[in_band], vb)
-        if extend and not in_band.all():
-            out[~in_band] = self._extend(x[~in_band])
-        return out
+        return self.evaluate(x, extend=extend, jacobian=False)[0]
 
     def jacobian(self, x, *, extend: bool = False) -> np.ndarray:
         """DV at points ``x`` ``(n, d) -> (n, d, d)``, ``[n, k, l] = dV_k / dx_l``."""
-        x, types, _, in_band, verts = self._locate(x)
-        out = np.full(x.shape + (self.dim,), np.nan)
-        g = self.grid.simplex_gradients[types[in_band]]  # (k, d+1, d)
-        out[in_band] = np.einsum("kai,kal->kil", self.vertex_values[verts[in_band]], g)
-        if extend and not in_band.all():
-            _, idx = self._tree.query(x[~in_band])
-            out[~in_band] = self.vertex_jacobians[idx]
-        return out
+        return self.evaluate(x, extend=extend, values=False)[1]
+
+    def evaluate(self, x, *, extend: bool = False, values: bool = True, jacobian: bool = True):
+        """``(V, DV)`` at points ``x`` with one point location (either may be None if not asked)."""
+        x, types, bary, in_band, verts = self._locate(x)
+        vb = self.vertex_values[verts[in_band]]  # (k, d+1, d)
+        off = None if (not extend or in_band.all()) else ~in_band
+        idx = None if off is None else self._tree.query(x[off])[1]
+        V = J = None
+        if values:
+            V = np.full(x.shape, np.nan)
+            V[in_band] = np.einsum("ka,kad->kd", bary[in_band], vb)
+            if off is not None:  # first order from the nearest band vertex
+                y = self.band.points[idx]
+                V[off] = self.vertex_values[idx] + np.einsum(
+                    "nkl,nl->nk", self.vertex_jacobians[idx], x[off] - y)
+        if jacobian:
+            J = np.full(x.shape + (self.dim,), np.nan)
+            g = self.grid.simplex_gradients[types[in_band]]  # (k, d+1, d)
+            J[in_band] = np.einsum("kai,kal->kil", vb, g)
+            if off is not None:
+                J[off] = self.vertex_jacobians[idx]
+        return V, J
 
     # ----------------------------------------------------------- extension
     @cached_property
@@ -119,12 +128,6 @@ class VelocityField:
             np.add.at(acc, verts[:, a], J)
             np.add.at(cnt, verts[:, a], 1.0)
         return acc / cnt[:, None, None]
-
-    def _extend(self, x):
-        _, idx = self._tree.query(x)
-        y = self.band.points[idx]
-        return self.vertex_values[idx] + np.einsum("nkl,nl->nk", self.vertex_jacobians[idx],
-                                                   x - y)
 
     # --------------------------------------------------------- diagnostics
     def energy(self) -> float:

@@ -18,7 +18,21 @@ from .errors import InputError
 from .grid import Grid
 
 __all__ = ["load_sequence", "save_sequence", "save_trajectories", "load_trajectories",
-           "load_seeds", "atomic_write"]
+           "load_seeds", "atomic_write", "output_parent"]
+
+
+def output_parent(path, *, directory=False) -> Path:
+    """The existing folder an output ``path`` will be written in; InputError if there is none.
+
+    With ``directory``, ``path`` itself must be a folder if it exists.
+    """
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputError(f"{path}: directory {parent} does not exist")
+    if directory and path.exists() and not path.is_dir():
+        raise InputError(f"{path}: exists and is not a directory")
+    return parent
 
 
 class atomic_write:
@@ -29,9 +43,7 @@ class atomic_write:
         self.suffix = suffix or self.path.suffix
 
     def __enter__(self) -> Path:
-        parent = self.path.parent if str(self.path.parent) else Path(".")
-        if not parent.is_dir():
-            raise InputError(f"{self.path}: directory {parent} does not exist")
+        parent = output_parent(self.path)
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=self.suffix, dir=parent)
         os.close(fd)
         self.tmp = Path(tmp)

@@ -104,13 +104,7 @@ class AnalyticLevelSet(LevelSet):
             if out.shape != x.shape:
                 raise ValueError(f"grad(x, t) must return shape {x.shape}, got {out.shape}")
             return out
-        h = self.fd_step
-        out = np.empty_like(x)
-        for k in range(self.dim):  # d evaluations, each vectorised over all points
-            e = np.zeros(self.dim)
-            e[k] = h
-            out[:, k] = (self.values(x + e, t) - self.values(x - e, t)) / (2 * h)
-        return out
+        return central_differences(self.values, x, t, self.fd_step)
 
     def time_derivative(self, x, t):
         x = np.asarray(x, dtype=float)
@@ -304,6 +298,22 @@ class SampledLevelSet(LevelSet):
 
 
 # ------------------------------------------------------------------- helpers
+def central_differences(f, x, t: float, h: float) -> np.ndarray:
+    """Spatial derivatives of ``f(x, t)`` by centered differences with step ``h``.
+
+    ``f`` maps ``(n, d)`` points to ``(n, ...)``; the result has one more
+    trailing axis of length d: ``[..., k] = d f / d x_k``. d evaluation pairs,
+    each vectorised over all points.
+    """
+    x = np.asarray(x, dtype=float)
+    cols = []
+    for k in range(x.shape[1]):
+        e = np.zeros(x.shape[1])
+        e[k] = h
+        cols.append((f(x + e, t) - f(x - e, t)) / (2 * h))
+    return np.stack(cols, axis=-1)
+
+
 def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid) -> np.ndarray:
     """Centered-difference gradient of grid ``values`` at flat vertex ``index``, ``(n, d)``.
 

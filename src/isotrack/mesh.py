@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .io import output_parent
 
 __all__ = ["Mesh", "load_mesh", "weld", "save_ply", "save_obj", "write_frames",
            "MESH_SUFFIXES"]
@@ -406,11 +407,7 @@ def write_frames(directory, mesh: Mesh, positions, times, *, alive=None, fmt="pl
     if fmt not in ("ply", "obj"):
         raise ValueError(f"fmt must be 'ply' or 'obj', got {fmt!r}")
     directory = Path(directory)
-    parent = directory.parent if str(directory.parent) else Path(".")
-    if not parent.is_dir():
-        raise InputError(f"{directory}: directory {parent} does not exist")
-    if directory.exists() and not directory.is_dir():
-        raise InputError(f"{directory}: exists and is not a directory")
+    parent = output_parent(directory, directory=True)
     src, uv_split, faces_split = mesh.split
     digits = max(4, len(str(len(times) - 1)))
     names = []

@@ -346,6 +346,11 @@ def _paper_scenes() -> dict:
     return SCENES
 
 
+def is_experiment(name: str) -> bool:
+    """Whether ``name`` is one of the section-5 experiment scenes (with its own resolution)."""
+    return name in _paper_scenes()
+
+
 def names() -> list[str]:
     """Names of the built-in scenes."""
     out = [f"{'ellipse' if d == 2 else 'ellipsoid'}-{k}" for d in (2, 3) for k in _KINDS[d]]

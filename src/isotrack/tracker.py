@@ -32,6 +32,7 @@ from .killing import (
     stencil_blocks,
     tangent_basis,
 )
+from .levelset import _check_times
 from .solvers import SOLVERS, solve
 
 __all__ = ["Tracker", "TrackResult"]
@@ -207,7 +208,8 @@ class Tracker:
                                  timings={"band": t1 - t0, "assembly": t2 - t1, "solve": 0.0})
         d = self.grid.dim
         g = band.grad
-        normals = g / np.linalg.norm(g, axis=1, keepdims=True)
+        gnorm = np.linalg.norm(g, axis=1)
+        normals = g / gnorm[:, None]
         Z = tangent_basis(normals)
         w = normal_component(g, band.dt)
         blocks, nbr, present = stencil_blocks(band)
@@ -216,7 +218,7 @@ class Tracker:
             frames = Z
         else:  # normal part as a penalty: all d components unknown
             mu = 4.0 / self.normal_smoothing**2
-            speed = -band.dt / np.linalg.norm(g, axis=1)
+            speed = -band.dt / gnorm
             A, rhs = soft_constraint_system(blocks, nbr, present, normals, speed,
                                             lumped_mass(band), mu)
             frames = np.broadcast_to(np.eye(d), (band.n_vertices, d, d))
@@ -272,17 +274,16 @@ class Tracker:
             raise InputError(f"seeds must have shape (P, {d}) with P >= 1, got {seeds.shape}")
         if not np.all(np.isfinite(seeds)):
             raise InputError("seeds contain NaN or Inf")
-        if not self.grid.contains(seeds).all():
-            k = int(np.argmin(self.grid.contains(seeds)))
+        inside = self.grid.contains(seeds)
+        if not inside.all():
+            k = int(np.argmin(inside))
             raise InputError(f"seed {k} at {seeds[k].tolist()} lies outside the grid "
                              f"[{self.grid.lower.tolist()}, {self.grid.upper.tolist()}]")
         if times is None:
             times = self.ls.times
             if times is None:
                 times = np.linspace(0.0, 1.0, 51)
-        times = np.asarray(times, dtype=float)
-        if times.ndim != 1 or len(times) < 1 or np.any(np.diff(times) <= 0):
-            raise InputError("times must be a strictly increasing 1D array")
+        times = _check_times(np.asarray(times, dtype=float), "times")
         T, P = len(times), len(seeds)
         pos = np.empty((T, P, d))
         alive = np.zeros((T, P), dtype=bool)
@@ -331,8 +332,8 @@ class Tracker:
             nxt = next(stream)
             record(nxt)
             p = x[ok]
-            V = cur(p)
-            A = antisymmetric_part(cur.jacobian(p))
+            V, J = cur.evaluate(p)
+            A = antisymmetric_part(J)
             Vdot = (nxt(p, extend=True) - V) / dt  # forward difference (exact for affine-in-t V)
             xn, gn = project_to_surface(self.ls, exponential_step(p, V, Vdot, A, dt), times[m + 1])
             good = np.isfinite(xn).all(axis=1) & self.grid.contains(xn) & (gn > 0)
@@ -358,7 +359,7 @@ class Tracker:
         return n - 1
 
 
-def _slow_modes(points, normals, Z, nbr, present, symmetry_rtol=1e-9, *, deflation=True):
+def _slow_modes(points, normals, Z, nbr, present, symmetry_rtol, *, deflation=True):
     """Deflation space and exact null space of the reduced system.
 
     Per connected component of the band, the Killing fields projected onto the

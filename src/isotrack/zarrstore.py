@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .io import sequence_grid
+from .io import output_parent, sequence_grid
 
 __all__ = ["load_zarr", "save_zarr", "convert", "is_zarr_path"]
 
@@ -132,11 +132,7 @@ def save_zarr(path, ls, *, compressor="default") -> None:
     """
     path = Path(path)
     zarr = _zarr(path)
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise InputError(f"{path}: directory {parent} does not exist")
-    if path.exists() and not path.is_dir():
-        raise InputError(f"{path}: exists and is not a directory")
+    parent = output_parent(path, directory=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".zarr", dir=parent))
     try:
         group = zarr.open_group(str(tmp), mode="w")
