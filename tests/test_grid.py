@@ -63,3 +63,10 @@ def test_grid_validation():
         Grid((3, 3), (0, 0), (1, 0))
     with pytest.raises(ValueError, match="spacing must be positive"):
         Grid.from_spacing((3, 3), (0, 0), (0.1, -0.1))
+
+
+@pytest.mark.parametrize("shape", [(7, 5), (7, 5, 4)])
+def test_all_points_equal_indexed_points(shape):
+    d = len(shape)
+    g = Grid(shape, np.linspace(0.1, -1, d), np.linspace(1.3, 2, d))
+    np.testing.assert_array_equal(g.points(), g.points(np.arange(g.n_vertices)))

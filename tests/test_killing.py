@@ -6,6 +6,7 @@ import pytest
 from isotrack import Tracker, scenes
 from isotrack.killing import (
     assemble_reference,
+    band_system,
     blocks_to_csr,
     killing_fields,
     normal_component,
@@ -146,5 +147,25 @@ def test_compiled_reduced_system_equals_numpy_reference(band):
     blocks, nbr, present = stencil_blocks(band)
     A1, b1 = reduced_system(blocks, nbr, present, Z, w, compiled=True)
     A2, b2 = reduced_system(blocks, nbr, present, Z, w, compiled=False)
+    assert abs(A1 - A2).max() <= 1e-14 * abs(A2).max()
+    np.testing.assert_allclose(b1, b2, rtol=0, atol=1e-14 * np.abs(b2).max())
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_band_system_equals_stored_block_path(band, compiled):
+    """The fused kernel (blocks formed per vertex, never stored) gives the same system."""
+    from isotrack._kernels import HAVE_NUMBA
+
+    if compiled and not HAVE_NUMBA:
+        pytest.skip("numba is not installed")
+    normals = band.grad / np.linalg.norm(band.grad, axis=1, keepdims=True)
+    Z = tangent_basis(normals)
+    w = normal_component(band.grad, band.dt)
+    blocks, nbr, present = stencil_blocks(band)
+    A2, b2 = reduced_system(blocks, nbr, present, Z, w, compiled=False)
+    A1, b1, nbr1, present1 = band_system(band, Z, w, compiled=compiled)
+    np.testing.assert_array_equal(nbr1, nbr)
+    np.testing.assert_array_equal(present1, present)
+    assert A1.nnz == A2.nnz
     assert abs(A1 - A2).max() <= 1e-14 * abs(A2).max()
     np.testing.assert_allclose(b1, b2, rtol=0, atol=1e-14 * np.abs(b2).max())

@@ -56,7 +56,9 @@ def test_two_level_iterations_stay_flat_under_refinement():
 def test_rigid_frame_is_solved_by_the_coarse_correction():
     sc = scenes.get("ellipsoid-rotate-translate", grid=40, frames=3)
     f = Tracker(sc.levelset, sc.grid).field(0.4)
-    assert f.info.iterations <= 15
+    # the coarse space holds every rigid motion and its factorisation is not shifted
+    # (no symmetry): the starting guess is already the solution
+    assert f.info.iterations == 0
     V = sc.velocity(f.points, 0.4)
     assert np.linalg.norm(f.vertex_values - V) / np.linalg.norm(V) < 1e-9
 

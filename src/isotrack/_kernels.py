@@ -15,7 +15,7 @@ try:  # numba is an optional accelerator
 except ImportError:  # pragma: no cover - exercised where numba is absent
     HAVE_NUMBA = False
 
-__all__ = ["HAVE_NUMBA", "reduced_csr"]
+__all__ = ["HAVE_NUMBA", "reduced_csr", "band_stencil", "band_reduced_csr"]
 
 
 def _reduced_csr_py(blocks, nbr, present, Z, w, indptr, data, indices, rhs):
@@ -77,4 +77,142 @@ def reduced_csr(blocks, nbr, present, Z, w):
     _reduced_csr_jit(np.ascontiguousarray(blocks), np.ascontiguousarray(nbr),
                      np.ascontiguousarray(present), np.ascontiguousarray(Z),
                      np.ascontiguousarray(w), indptr, data, indices, rhs)
+    return data, indices, indptr, rhs
+
+
+def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, present):
+    """Slot incidence, stencil neighbours and their presence per band vertex (killing.py).
+
+    ``inc[i, p(d+1)+a]``: vertex i is local vertex a of band simplex type p;
+    ``nbr[i, o]``: band-local index of vertex i + offset o, or -1;
+    ``present[i, o]``: some band simplex holds both (``sum_s inc C > 0``).
+    """
+    nv = verts.shape[0]
+    S, n1, d = O.shape
+    no = offsets.shape[0]
+    multi = np.empty(d, dtype=np.int64)
+    cnt = np.empty(no)
+    for i in range(nv):
+        rem = verts[i]
+        for k in range(d - 1, -1, -1):  # unravel the flat index ('ij' order)
+            multi[k] = rem % shape[k]
+            rem //= shape[k]
+        for o in range(no):
+            cnt[o] = 0.0
+        for p in range(S):
+            for a in range(n1):
+                ok = True
+                cell = 0
+                for k in range(d):
+                    c = multi[k] - O[p, a, k]
+                    if c < 0 or c >= shape[k] - 1:
+                        ok = False
+                        break
+                    cell = cell * (shape[k] - 1) + c
+                s = p * n1 + a
+                inc[i, s] = ok and mask[cell, p]
+                if inc[i, s]:
+                    for o in range(no):
+                        cnt[o] += C[s, o]
+        for o in range(no):
+            ok = True
+            for k in range(d):
+                c = multi[k] + offsets[o, k]
+                if c < 0 or c >= shape[k]:
+                    ok = False
+                    break
+            j = local[verts[i] + flat[o]] if ok else -1
+            nbr[i, o] = j
+            present[i, o] = cnt[o] > 0.5 and j >= 0
+
+
+def _band_reduced_csr_py(inc, Wo, Wb, nbr, present, Z, w, indptr, data, indices, rhs):
+    """Z^T K Z and -Z^T K w with the stiffness blocks formed on the fly from the slots.
+
+    Slot s (simplex type p, local vertex a) adds the local block ``Wb[s, b]`` to
+    stencil offset ``Wo[s, b]`` for each local vertex b: the sums of
+    :func:`_reduced_csr_py` without storing the (nv, n_off, d, d) blocks.
+    """
+    nv, no = nbr.shape
+    ns, n1 = Wo.shape
+    d = Z.shape[1]
+    q = Z.shape[2]
+    blk = np.empty((no, d, d))
+    kw = np.zeros(d)
+    for i in range(nv):
+        cnt = 0
+        for o in range(no):
+            if present[i, o]:
+                cnt += 1
+            for k in range(d):
+                for m in range(d):
+                    blk[o, k, m] = 0.0
+        for s in range(ns):
+            if inc[i, s]:
+                for b in range(n1):
+                    o = Wo[s, b]
+                    for k in range(d):
+                        for m in range(d):
+                            blk[o, k, m] += Wb[s, b, k, m]
+        base = indptr[i * q]
+        kw[:] = 0.0
+        col = 0
+        for o in range(no):
+            if not present[i, o]:
+                continue
+            j = nbr[i, o]
+            for t in range(q):
+                for k in range(d):
+                    tmp = 0.0
+                    for m in range(d):
+                        tmp += blk[o, k, m] * Z[j, m, t]
+                    for s in range(q):
+                        pos = base + s * cnt * q + col * q + t
+                        if k == 0:
+                            data[pos] = 0.0
+                            indices[pos] = j * q + t
+                        data[pos] += Z[i, k, s] * tmp
+            for k in range(d):
+                for m in range(d):
+                    kw[k] += blk[o, k, m] * w[j, m]
+            col += 1
+        for s in range(q):
+            acc = 0.0
+            for k in range(d):
+                acc += Z[i, k, s] * kw[k]
+            rhs[i * q + s] = -acc
+
+
+if HAVE_NUMBA:
+    _band_stencil_jit = numba.njit(cache=True, nogil=True)(_band_stencil_py)
+    _band_reduced_csr_jit = numba.njit(cache=True, nogil=True)(_band_reduced_csr_py)
+
+
+def band_stencil(mask, verts, local, shape, O, offsets, flat, C):
+    """``(inc, nbr, present)`` of a band (see :func:`_band_stencil_py`); compiled with numba."""
+    nv, (S, n1, _), no = len(verts), O.shape, len(offsets)
+    inc = np.empty((nv, S * n1), dtype=np.bool_)
+    nbr = np.empty((nv, no), dtype=np.int32)
+    present = np.empty((nv, no), dtype=np.bool_)
+    _band_stencil_jit(np.ascontiguousarray(mask), np.ascontiguousarray(verts, dtype=np.int64),
+                      np.ascontiguousarray(local), np.asarray(shape, dtype=np.int64),
+                      np.ascontiguousarray(O, dtype=np.int64),
+                      np.ascontiguousarray(offsets, dtype=np.int64),
+                      np.ascontiguousarray(flat, dtype=np.int64), np.ascontiguousarray(C),
+                      inc, nbr, present)
+    return inc, nbr, present
+
+
+def band_reduced_csr(inc, Wo, Wb, nbr, present, Z, w):
+    """CSR arrays of Z^T K Z and -Z^T K w from the slot incidence (no stored blocks)."""
+    nv, q = Z.shape[0], Z.shape[2]
+    per_row = np.repeat(present.sum(axis=1) * q, q)
+    indptr = np.zeros(nv * q + 1, dtype=np.int64)
+    np.cumsum(per_row, out=indptr[1:])
+    data = np.empty(int(indptr[-1]))
+    indices = np.empty(int(indptr[-1]), dtype=np.int32)
+    rhs = np.empty(nv * q)
+    _band_reduced_csr_jit(inc, np.ascontiguousarray(Wo), np.ascontiguousarray(Wb), nbr, present,
+                          np.ascontiguousarray(Z), np.ascontiguousarray(w), indptr, data, indices,
+                          rhs)
     return data, indices, indptr, rhs

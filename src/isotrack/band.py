@@ -87,6 +87,16 @@ def _simplex_mask(grid: Grid, vertex_ok: np.ndarray) -> np.ndarray:
     return np.stack(masks, axis=1)
 
 
+def _simplex_vertex_set(grid: Grid, mask: np.ndarray) -> np.ndarray:
+    """Flat indices (increasing) of the vertices of the simplices in ``mask`` (cells x types)."""
+    hit = np.zeros(grid.shape, dtype=bool)
+    cmask = mask.reshape(grid.cell_shape + (mask.shape[1],))
+    for p, offs in enumerate(grid.simplex_offsets):
+        for view in _corner_views(grid, hit, offs):
+            view |= cmask[..., p]
+    return np.flatnonzero(hit)
+
+
 def _crossing_mask(grid: Grid, values: np.ndarray) -> np.ndarray:
     """Simplices (cells x types) on which F changes sign: the surface passes through them."""
     inside = values <= 0
@@ -98,6 +108,64 @@ def _crossing_mask(grid: Grid, values: np.ndarray) -> np.ndarray:
         masks.append((some_in & ~all_in).reshape(-1))
     return np.stack(masks, axis=1)
 
+
+
+def _surface_box(grid: Grid, values: np.ndarray, eps: float):
+    """The vertex box holding every vertex within ``eps`` (plus two cells) of F = 0.
+
+    The surface crosses only cells with a sign change on an axis-aligned edge
+    (a sign change on any simplex edge implies one along the cell's axis path),
+    so the box of those edges, grown by the band width, holds the band. Fast
+    marching within the box gives the same distances as on the whole grid:
+    distances below the band width depend only on values closer than that.
+
+    Returns ``(box, sub)``: a tuple of vertex slices and the sub-grid they span.
+    """
+    inside = values <= 0
+    d = grid.dim
+    lo, hi = np.zeros(d, dtype=int), np.zeros(d, dtype=int)
+    for k in range(d):  # extent along axis k of the edges on which F changes sign
+        other = tuple(j for j in range(d) if j != k)
+        along = np.zeros(grid.shape[k], dtype=bool)
+        for j in range(d):
+            a = [slice(None)] * d
+            b = [slice(None)] * d
+            a[j], b[j] = slice(0, -1), slice(1, None)
+            change = inside[tuple(a)] != inside[tuple(b)]
+            hit = np.any(change, axis=other) if other else change
+            if j == k:
+                along[:-1] |= hit
+                along[1:] |= hit
+            else:
+                along |= hit
+        idx = np.flatnonzero(along)
+        if len(idx) == 0:
+            raise EmptyBandError("F does not change sign between any two grid vertices: "
+                                 "the surface F = 0 does not cross the grid")
+        lo[k], hi[k] = idx[0], idx[-1]
+    grow = np.ceil((eps + 3 * grid.spacing.max()) / grid.spacing).astype(int) + 1
+    lo = np.maximum(lo - grow, 0)
+    hi = np.minimum(hi + grow, np.asarray(grid.shape) - 1)
+    box = tuple(slice(int(a), int(b) + 1) for a, b in zip(lo, hi))
+    sub = Grid.from_spacing(tuple(int(b - a + 1) for a, b in zip(lo, hi)),
+                            grid.lower + lo * grid.spacing, grid.spacing)
+    return box, sub
+
+
+def _flat_map(sub_shape, start, strides):
+    """Function mapping flat indices of a sub-box (origin ``start``) to the full grid's."""
+    sub_strides = np.array([int(np.prod(sub_shape[k + 1:])) for k in range(len(sub_shape))])
+    base = int(np.dot(start, strides))
+
+    def to_global(flat):
+        out = np.full(len(flat), base, dtype=np.int64)
+        rem = np.asarray(flat, dtype=np.int64)
+        for k in range(len(sub_shape)):
+            q, rem = np.divmod(rem, sub_strides[k])
+            out += q * strides[k]
+        return out
+
+    return to_global
 
 def narrow_band(grid: Grid, values: np.ndarray, vertex_data, *, eps: float,
                 eps_bar: float | None = None, crit_rtol: float = 1e-2) -> Band:
@@ -135,17 +203,22 @@ def narrow_band(grid: Grid, values: np.ndarray, vertex_data, *, eps: float,
     if values.min() > 0 or values.max() < 0:
         raise EmptyBandError(f"the surface F = 0 does not cross the grid (F ranges over "
                              f"[{values.min():.3g}, {values.max():.3g}]): the band is empty")
-    dist = skfmm.distance(values, dx=grid.spacing, narrow=eps + 2 * grid.spacing.max())
+    # everything below runs on the box around the surface: the band lies within eps of it
+    box, sub = _surface_box(grid, values, eps)
+    v = np.ascontiguousarray(values[box])
+    dist = skfmm.distance(v, dx=grid.spacing, narrow=eps + 2 * grid.spacing.max())
     dist = np.abs(np.ma.filled(dist, np.inf))
     # the paper's band, plus every simplex the surface passes through: with eps close to
     # the cell size a surface point could otherwise fall in a simplex with a vertex
     # farther than eps (a cell diagonal is sqrt(d) cells) and be lost
-    mask = _simplex_mask(grid, dist <= eps) | _crossing_mask(grid, values)
-    cells, types = np.nonzero(mask)
-    cand = np.unique(grid.simplex_vertices(cells, types))
-    if len(cand) == 0:
+    mask = _simplex_mask(sub, dist <= eps) | _crossing_mask(sub, v)
+    cand_sub = _simplex_vertex_set(sub, mask)
+    if len(cand_sub) == 0:
         raise EmptyBandError(f"no simplex lies within eps = {eps:g} of the surface: "
                              "the band is empty (is the grid too coarse?)")
+    start = np.array([b.start for b in box])
+    to_global = _flat_map(sub.shape, start, grid.strides)
+    cand = to_global(cand_sub)
     F, G, D = vertex_data(cand)
     gnorm = np.linalg.norm(G, axis=1)
     finite = np.isfinite(gnorm) & np.isfinite(F) & np.isfinite(D)
@@ -162,16 +235,19 @@ def narrow_band(grid: Grid, values: np.ndarray, vertex_data, *, eps: float,
         pts = grid.points(cand)
         d, _ = cKDTree(critical).query(pts, distance_upper_bound=max(eps_bar, 1e-300))
         excluded = crit | (d <= eps_bar)
-        ok = np.ones(grid.n_vertices, dtype=bool)
-        ok[cand[excluded]] = False
-        mask &= _simplex_mask(grid, ok.reshape(grid.shape))
-        cells, types = np.nonzero(mask)
-        keep_flat = np.unique(grid.simplex_vertices(cells, types))
-        sel = np.searchsorted(cand, keep_flat)
-        cand, F, G, D = keep_flat, F[sel], G[sel], D[sel]
+        ok = np.ones(sub.n_vertices, dtype=bool)
+        ok[cand_sub[excluded]] = False
+        mask &= _simplex_mask(sub, ok.reshape(sub.shape))
+        keep_sub = _simplex_vertex_set(sub, mask)
+        sel = np.searchsorted(cand_sub, keep_sub)
+        cand, F, G, D = cand[sel], F[sel], G[sel], D[sel]
         if len(cand) == 0:
             raise EmptyBandError("every band simplex lies near a critical point of F "
                                  "(grad F ~ 0): the band is empty")
+    full = np.zeros(grid.cell_shape + (grid.n_simplex_types,), dtype=bool)
+    full[tuple(slice(b.start, b.stop - 1) for b in box)] = mask.reshape(
+        sub.cell_shape + (grid.n_simplex_types,))
+    mask = full.reshape(grid.n_cells, -1)
     local = np.full(grid.n_vertices, -1, dtype=np.int32)
     local[cand] = np.arange(len(cand), dtype=np.int32)
     return Band(grid, mask, cand, local, F, G, D, critical)

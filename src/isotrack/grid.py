@@ -121,8 +121,13 @@ class Grid:
     # --------------------------------------------------------------- vertices
     def points(self, index=None) -> np.ndarray:
         """Coordinates of vertices with flat ``index`` (all if None), ``(n, d)``."""
-        if index is None:
-            index = np.arange(self.n_vertices)
+        if index is None:  # all of them: by broadcasting, the same floats as below
+            out = np.empty(self.shape + (self.dim,))
+            for k, n in enumerate(self.shape):
+                view = [1] * self.dim
+                view[k] = n
+                out[..., k] = self.lower[k] + np.arange(n).reshape(view) * self.spacing[k]
+            return out.reshape(-1, self.dim)
         multi = np.unravel_index(np.asarray(index), self.shape)
         return self.lower + np.stack(multi, axis=-1) * self.spacing
 

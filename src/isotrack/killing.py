@@ -45,6 +45,7 @@ __all__ = [
     "tangent_basis",
     "normal_component",
     "reduced_system",
+    "band_system",
     "killing_fields",
     "aggregate_killing_basis",
     "lumped_mass",
@@ -84,6 +85,24 @@ def _stencil(grid: Grid):
                 W[p * n1 + a, o] += Kloc[p, a, b]
                 C[p * n1 + a, o] += 1.0
     return offsets, flat, W, C
+
+
+@lru_cache(maxsize=16)
+def _stencil_slots(grid: Grid):
+    """The tables of :func:`_stencil` by slot: ``Wo[s, b]`` offset index, ``Wb[s, b]`` block.
+
+    Slot ``s = p (d+1) + a`` (vertex a of simplex type p) couples to local vertex
+    b at stencil offset ``Wo[s, b]`` with the local block ``Wb[s, b] = K_loc[p, a, b]``:
+    the d+1 non-zero entries of row s of W.
+    """
+    O = grid.simplex_offsets
+    S, n1, d = O.shape
+    offsets = _stencil(grid)[0]
+    diffs = O[:, None, :, :] - O[:, :, None, :]  # [p, a, b] -> O_b - O_a
+    match = np.all(diffs[:, :, :, None, :] == offsets[None, None, None, :, :], axis=-1)
+    Wo = np.argmax(match, axis=-1).reshape(S * n1, n1)
+    Wb = local_stiffness(grid).reshape(S * n1, n1, d, d)
+    return Wo.astype(np.int64), Wb
 
 
 def _incidence(band: Band) -> np.ndarray:
@@ -205,6 +224,42 @@ def reduced_system(blocks, nbr, present, Z, w, *, compiled=None):
     Kw = np.where(present[:, :, None], Kw, 0.0).sum(axis=1)  # (nv, d): (K w)_i
     rhs = -np.einsum("nka,nk->na", Z, Kw).ravel()
     return blocks_to_csr(R, nbr, present), rhs
+
+
+def band_system(band: Band, Z: np.ndarray, w: np.ndarray, *, compiled=None):
+    """The reduced system of eq. 12 straight from the band, without stored stiffness blocks.
+
+    The same matrix and right-hand side as ``reduced_system(*stencil_blocks(band), Z, w)``
+    (to round-off: the blocks are summed in another order), with the stencil
+    blocks ``inc @ W`` formed per vertex inside the compiled kernel, so the
+    (nv, n_off, d, d) array of blocks never exists (1 KB per band vertex in 3D).
+    ``compiled=False`` (or numba absent) takes the numpy path.
+
+    Returns
+    -------
+    A : (nv q, nv q) CSR matrix
+    rhs : (nv q,) float
+    nbr, present : (nv, n_off)
+        As from :func:`stencil_blocks` (the band's vertex graph).
+    """
+    from ._kernels import HAVE_NUMBA, band_reduced_csr, band_stencil
+
+    if compiled is None:
+        compiled = HAVE_NUMBA
+    if not compiled:
+        blocks, nbr, present = stencil_blocks(band)
+        A, rhs = reduced_system(blocks, nbr, present, Z, w, compiled=False)
+        return A, rhs, nbr, present
+    grid = band.grid
+    offsets, flat, _, C = _stencil(grid)
+    Wo, Wb = _stencil_slots(grid)
+    inc, nbr, present = band_stencil(band.simplex_mask, band.vertices, band.local, grid.shape,
+                                     grid.simplex_offsets, offsets, flat, C)
+    data, indices, indptr, rhs = band_reduced_csr(inc, Wo, Wb, nbr, present, Z, w)
+    n = len(indptr) - 1
+    A = sp.csr_matrix((data, indices, indptr), shape=(n, n))
+    A.has_sorted_indices = True
+    return A, rhs, nbr, present
 
 
 def killing_fields(points: np.ndarray, center=None) -> np.ndarray:

@@ -24,10 +24,10 @@ from .field import VelocityField
 from .integrate import antisymmetric_part, exponential_step, project_to_surface
 from .killing import (
     aggregate_killing_basis,
+    band_system,
     killing_fields,
     lumped_mass,
     normal_component,
-    reduced_system,
     soft_constraint_system,
     stencil_blocks,
     tangent_basis,
@@ -42,7 +42,7 @@ ON_LOST = ("keep", "delete", "spring")
 # Two-level solver: aggregates of AGGREGATE[d] cells per side while the band has at most
 # AGGREGATE_UP_TO[d] vertices; beyond that they grow so that the coarse system (and its
 # sparse LU) stays the same size, trading a few more iterations for linear growth.
-AGGREGATE = {2: 6, 3: 4}
+AGGREGATE = {2: 6, 3: 5}
 AGGREGATE_UP_TO = {2: 60_000, 3: 25_000}
 
 
@@ -212,11 +212,11 @@ class Tracker:
         normals = g / gnorm[:, None]
         Z = tangent_basis(normals)
         w = normal_component(g, band.dt)
-        blocks, nbr, present = stencil_blocks(band)
         if self.normal_smoothing is None:  # the paper: exact normal part, tangential unknowns
-            A, rhs = reduced_system(blocks, nbr, present, Z, w)
+            A, rhs, nbr, present = band_system(band, Z, w)
             frames = Z
         else:  # normal part as a penalty: all d components unknown
+            blocks, nbr, present = stencil_blocks(band)
             mu = 4.0 / self.normal_smoothing**2
             speed = -band.dt / gnorm
             A, rhs = soft_constraint_system(blocks, nbr, present, normals, speed,
