@@ -131,3 +131,19 @@ def test_cli_errors(capsys):
     with pytest.raises(SystemExit):
         main(["bench", "--grid", "a,b"])
     assert "must be grid sizes" in capsys.readouterr().err
+
+
+def test_sequence_on_two_processes_gives_the_same_floats(monkeypatch):
+    """The parallel whole-sequence run is timed and must match the serial one exactly."""
+    monkeypatch.setattr(bench, "TARGETS", (("2D 40^2 time", "time2d40", 1.0),))
+    rep = bench.run(grids3d=(), grids2d=(40,), frames=2, seeds=10, peers=False,
+                    baselines=False, track_frames=6, workers=2)
+    d = rep["cases"][0]["runs"]["default"]
+    assert d["track_frames"] == 6 and d["track_workers"] == 2
+    assert d["track_parallel_identical"]
+    assert d["track_parallel_s_per_frame"] > 0
+    (t,) = [t for t in rep["targets"] if "2D" in t["target"]]
+    assert t["value"] == min(d["track_s_per_frame"], d["track_parallel_s_per_frame"])
+    assert "processes (same floats)" in bench.format_report(rep)
+    with pytest.raises(InputError, match="workers"):
+        bench.run(grids3d=(), grids2d=(40,), frames=1, workers=-1)

@@ -126,66 +126,81 @@ def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, p
             present[i, o] = cnt[o] > 0.5 and j >= 0
 
 
-def _band_reduced_csr_py(inc, Wo, Wb, nbr, present, Z, w, indptr, data, indices, rhs):
-    """Z^T K Z and -Z^T K w with the stiffness blocks formed on the fly from the slots.
+def _make_band_reduced_csr(D: int, Q: int, NO: int, N1: int):
+    """The kernel below for d = D, q = Q, NO stencil offsets and N1 = d + 1 slots per type.
 
-    Slot s (simplex type p, local vertex a) adds the local block ``Wb[s, b]`` to
-    stencil offset ``Wo[s, b]`` for each local vertex b: the sums of
-    :func:`_reduced_csr_py` without storing the (nv, n_off, d, d) blocks.
+    The sizes are closure constants, so numba unrolls the small d x d loops:
+    2.6x faster than the same code with run-time sizes (28 ms -> 11 ms at 75^3).
     """
-    nv, no = nbr.shape
-    ns, n1 = Wo.shape
-    d = Z.shape[1]
-    q = Z.shape[2]
-    blk = np.empty((no, d, d))
-    kw = np.zeros(d)
-    for i in range(nv):
-        cnt = 0
-        for o in range(no):
-            if present[i, o]:
-                cnt += 1
-            for k in range(d):
-                for m in range(d):
-                    blk[o, k, m] = 0.0
-        for s in range(ns):
-            if inc[i, s]:
-                for b in range(n1):
-                    o = Wo[s, b]
-                    for k in range(d):
-                        for m in range(d):
-                            blk[o, k, m] += Wb[s, b, k, m]
-        base = indptr[i * q]
-        kw[:] = 0.0
-        col = 0
-        for o in range(no):
-            if not present[i, o]:
-                continue
-            j = nbr[i, o]
-            for t in range(q):
-                for k in range(d):
-                    tmp = 0.0
-                    for m in range(d):
-                        tmp += blk[o, k, m] * Z[j, m, t]
-                    for s in range(q):
-                        pos = base + s * cnt * q + col * q + t
-                        if k == 0:
-                            data[pos] = 0.0
-                            indices[pos] = j * q + t
-                        data[pos] += Z[i, k, s] * tmp
-            for k in range(d):
-                for m in range(d):
-                    kw[k] += blk[o, k, m] * w[j, m]
-            col += 1
-        for s in range(q):
-            acc = 0.0
-            for k in range(d):
-                acc += Z[i, k, s] * kw[k]
-            rhs[i * q + s] = -acc
+
+    def band_reduced_csr(inc, Wo, Wb, nbr, present, Z, w, indptr, data, indices, rhs):
+        """Z^T K Z and -Z^T K w with the stiffness blocks formed on the fly from the slots.
+
+        Slot s (simplex type p, local vertex a) adds the local block ``Wb[s, b]``
+        to stencil offset ``Wo[s, b]`` for each local vertex b: the sums of
+        :func:`_reduced_csr_py` without storing the (nv, n_off, d, d) blocks.
+        """
+        nv = nbr.shape[0]
+        ns = inc.shape[1]
+        blk = np.empty((NO, D, D))
+        kw = np.zeros(D)
+        for i in range(nv):
+            cnt = 0
+            for o in range(NO):
+                if present[i, o]:
+                    cnt += 1
+            blk[:] = 0.0
+            for s in range(ns):
+                if inc[i, s]:
+                    for b in range(N1):
+                        o = Wo[s, b]
+                        for k in range(D):
+                            for m in range(D):
+                                blk[o, k, m] += Wb[s, b, k, m]
+            base = indptr[i * Q]
+            kw[:] = 0.0
+            col = 0
+            for o in range(NO):
+                if not present[i, o]:
+                    continue
+                j = nbr[i, o]
+                for t in range(Q):
+                    for s in range(Q):
+                        acc = 0.0
+                        for k in range(D):
+                            tmp = 0.0
+                            for m in range(D):
+                                tmp += blk[o, k, m] * Z[j, m, t]
+                            acc += Z[i, k, s] * tmp
+                        pos = base + s * cnt * Q + col * Q + t
+                        data[pos] = acc
+                        indices[pos] = j * Q + t
+                for k in range(D):
+                    for m in range(D):
+                        kw[k] += blk[o, k, m] * w[j, m]
+                col += 1
+            for s in range(Q):
+                acc = 0.0
+                for k in range(D):
+                    acc += Z[i, k, s] * kw[k]
+                rhs[i * Q + s] = -acc
+
+    band_reduced_csr.__qualname__ = f"band_reduced_csr_d{D}_q{Q}"
+    return band_reduced_csr
+
+
+_BAND_REDUCED: dict = {}
+
+
+def _band_reduced_kernel(D, Q, NO, N1):
+    key = (D, Q, NO, N1)
+    if key not in _BAND_REDUCED:  # numba keys its cache on the closure's constants too
+        _BAND_REDUCED[key] = numba.njit(cache=True, nogil=True)(_make_band_reduced_csr(*key))
+    return _BAND_REDUCED[key]
 
 
 if HAVE_NUMBA:
     _band_stencil_jit = numba.njit(cache=True, nogil=True)(_band_stencil_py)
-    _band_reduced_csr_jit = numba.njit(cache=True, nogil=True)(_band_reduced_csr_py)
 
 
 def band_stencil(mask, verts, local, shape, O, offsets, flat, C):
@@ -212,7 +227,7 @@ def band_reduced_csr(inc, Wo, Wb, nbr, present, Z, w):
     data = np.empty(int(indptr[-1]))
     indices = np.empty(int(indptr[-1]), dtype=np.int32)
     rhs = np.empty(nv * q)
-    _band_reduced_csr_jit(inc, np.ascontiguousarray(Wo), np.ascontiguousarray(Wb), nbr, present,
-                          np.ascontiguousarray(Z), np.ascontiguousarray(w), indptr, data, indices,
-                          rhs)
+    kernel = _band_reduced_kernel(Z.shape[1], q, nbr.shape[1], Wo.shape[1])
+    kernel(inc, np.ascontiguousarray(Wo), np.ascontiguousarray(Wb), nbr, present,
+           np.ascontiguousarray(Z), np.ascontiguousarray(w), indptr, data, indices, rhs)
     return data, indices, indptr, rhs

@@ -40,17 +40,18 @@ import numpy as np
 __all__ = ["run", "format_report", "paper_field", "QUICK", "FULL", "PEERS", "TARGETS"]
 
 #: ``--quick``: small grids, under 2 minutes on 2 cores.
-QUICK = dict(grids3d=(32, 40, 50), grids2d=(100,), frames=3)
-#: full mode: the grids of the targets of issue 4.
-FULL = dict(grids3d=(50, 75, 100, 150, 200), grids2d=(200,), frames=10, paper_frames=2)
+QUICK = dict(grids3d=(32, 40, 50), grids2d=(100,), frames=3, track_frames=3, workers=0)
+#: full mode: the grids and the 50-frame sequences of the targets of issue 4.
+FULL = dict(grids3d=(50, 75, 100, 150, 200), grids2d=(200,), frames=10, paper_frames=2,
+            track_frames=50, workers=None)
 
 SCENES = {3: "ellipsoid-rotate", 2: "ellipse-rotate"}
 
 #: Targets (issue 4): (name, what is measured, limit).
 TARGETS = (
-    ("3D 75^3 default time per frame (s)", "time3d75", 0.125),
-    ("2D 200^2 default time per frame (s)", "time2d200", 0.010),
-    ("3D 150^3 default time per frame (s)", "time3d150", 1.5),
+    ("3D 75^3 default wall time per frame of the sequence (s)", "time3d75", 0.125),
+    ("2D 200^2 default wall time per frame of the sequence (s)", "time2d200", 0.010),
+    ("3D 150^3 default wall time per frame of the sequence (s)", "time3d150", 1.5),
     ("growth exponent of default time vs band vertices (3D)", "growth", 1.1),
     ("peak memory of default per band vertex (bytes)", "bytes_per_vertex", 2048.0),
 )
@@ -166,7 +167,8 @@ def _field_error(scene, f) -> float | None:
     return float(np.linalg.norm(f.vertex_values - exact, axis=1).max()) / scale
 
 
-def _case(scene, dim, n, frames, *, eps, paper_frames, baselines, peers, seeds, progress):
+def _case(scene, dim, n, frames, *, eps, paper_frames, baselines, peers, seeds, progress,
+          track_frames=None, workers=0):
     from . import scenes
 
     sc = scenes.get(scene, grid=n, frames=max(frames, 2))
@@ -210,18 +212,48 @@ def _case(scene, dim, n, frames, *, eps, paper_frames, baselines, peers, seeds, 
     out["ratio"] = p["time_per_frame"] / q["time_per_frame"]
     out["default_vs_paper"] = diff
     if seeds:
-        t0 = time.perf_counter()
-        res = tracker.track(sc.seeds(seeds), times)
-        q["track_s_per_frame"] = (time.perf_counter() - t0) / len(times)
-        truth = sc.truth(res.positions[0], times[-1])
-        alive = res.alive[-1]
-        q["track_alive"] = float(alive.mean())
-        if truth is not None and alive.any():  # max over the particles still followed
-            q["track_error"] = float(np.linalg.norm(res.positions[-1][alive] - truth[alive],
-                                                    axis=1).max() / sc.size)
+        _track_runs(sc, scene, n, eps, seeds, track_frames or len(times), workers, q, progress)
     if peers:
         out["peers"] = _run_peers({"scene": sc, "times": times, "eps": eps}, peers)
     return out
+
+
+def _track_runs(sc, scene, n, eps, seeds, track_frames, workers, q, progress):
+    """The whole sequence through ``Tracker.track``: serial, then on ``workers`` processes.
+
+    Wall time per frame includes everything a user waits for (the pool's start-up too).
+    """
+    from . import scenes
+    from .tracker import Tracker
+
+    if track_frames != len(sc.times):
+        sc = scenes.get(scene, grid=n, frames=max(int(track_frames), 2))
+    times = sc.times[: max(int(track_frames), 1)]
+    tracker = Tracker(sc.levelset, sc.grid, eps=eps)
+    x0 = sc.seeds(seeds)
+    if progress is not None:
+        progress(f"{sc.name} {n}: {len(times)} frames, serial")
+    t0 = time.perf_counter()
+    res = tracker.track(x0, times)
+    q["track_frames"] = len(times)
+    q["track_s_per_frame"] = (time.perf_counter() - t0) / len(times)
+    truth = sc.truth(res.positions[0], times[-1])
+    alive = res.alive[-1]
+    q["track_alive"] = float(alive.mean())
+    if truth is not None and alive.any():  # max over the particles still followed
+        q["track_error"] = float(np.linalg.norm(res.positions[-1][alive] - truth[alive],
+                                                axis=1).max() / sc.size)
+    n_workers = (_cpus() if _cpus() > 1 else 0) if workers is None else int(workers)
+    if n_workers > 0 and len(times) > 1:
+        if progress is not None:
+            progress(f"{sc.name} {n}: {len(times)} frames, {n_workers} processes")
+        t0 = time.perf_counter()
+        par = tracker.track(x0, times, scheduler=n_workers)
+        q["track_workers"] = n_workers
+        q["track_parallel_s_per_frame"] = (time.perf_counter() - t0) / len(times)
+        # the same floats as the serial run, or the parallel run is wrong
+        q["track_parallel_identical"] = bool(np.array_equal(par.positions, res.positions,
+                                                            equal_nan=True))
 
 
 def _summarise(r):
@@ -247,7 +279,8 @@ def _growth(cases, name) -> float | None:
 
 def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["frames"],
         paper_frames=None, eps=3 / 64, scene3d=SCENES[3], scene2d=SCENES[2], baselines=True,
-        peers=True, seeds=100, progress=None, mode="custom") -> dict:
+        peers=True, seeds=100, track_frames=None, workers=0, progress=None,
+        mode="custom") -> dict:
     """Run the benchmark; returns the report as a JSON-ready dict.
 
     Parameters
@@ -270,6 +303,13 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
         :data:`isotrack.peers.BENCH_PEERS`; or a dict in the form of :data:`PEERS`.
     seeds : int
         Particles of the whole-sequence ``Tracker.track`` run of the default (0: none).
+    track_frames : int, optional
+        Frames of that run (default ``frames``), over the same time span.
+    workers : int or None
+        Also run that sequence with ``scheduler=workers`` processes, as a user
+        with that many cores would (None: one per CPU when there are several;
+        0: not). The time targets take the faster of the serial and parallel
+        runs: wall time for the whole sequence divided by its frames.
     progress : callable ``progress(str)``, optional
 
     Returns
@@ -292,6 +332,8 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
 
     if frames < 1:
         raise InputError(f"bench needs at least 1 frame, got {frames}")
+    if workers is not None and workers < 0:
+        raise InputError(f"bench workers must be 0 (none) or more, got {workers}")
     for n in list(grids3d) + list(grids2d):
         if n < 2 or 1.0 / (n - 1) > eps:
             raise InputError(f"bench grid {n} is too coarse for eps = {eps:g}: one cell "
@@ -305,6 +347,7 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
         for n in grids:
             cases.append(_case(scene, dim, int(n), int(frames), eps=eps, paper_frames=paper_frames,
                                baselines=baselines, peers=peers, seeds=seeds,
+                               track_frames=track_frames, workers=workers,
                                progress=progress))
     growth = {name: _growth(cases, name) for name in ("default", "paper-cg")}
     return {
@@ -341,7 +384,10 @@ def _targets(cases, growth) -> list:
     found = {}
     for c in cases:
         r = c["runs"]["default"]
-        found[f"time{c['dim']}d{c['grid']}"] = r["time_per_frame"]
+        # as a user runs it: the whole sequence's wall time per frame, serial or on all
+        # cores, whichever is faster; the per-frame sum where no sequence was tracked
+        user = [r[k] for k in ("track_s_per_frame", "track_parallel_s_per_frame") if k in r]
+        found[f"time{c['dim']}d{c['grid']}"] = min(user) if user else r["time_per_frame"]
         found["bytes_per_vertex"] = max(found.get("bytes_per_vertex", 0.0), r["bytes_per_vertex"])
     if growth.get("default") is not None and sum(c["dim"] == 3 for c in cases) >= 3:
         found["growth"] = growth["default"]
@@ -381,8 +427,13 @@ def format_report(rep: dict) -> str:
         d = c["runs"]["default"]
         extra = ""
         if "track_s_per_frame" in d:
-            extra = (f"; whole sequence (track) {d['track_s_per_frame']:.4f} s per frame, "
-                     f"{100 * d['track_alive']:.0f}% of particles followed to the end")
+            extra = (f"\n{'':22s} whole sequence of {d['track_frames']} frames (track): "
+                     f"{d['track_s_per_frame']:.4f} s per frame serial")
+            if "track_parallel_s_per_frame" in d:
+                same = "same floats" if d["track_parallel_identical"] else "NOT THE SAME FLOATS"
+                extra += (f", {d['track_parallel_s_per_frame']:.4f} on {d['track_workers']} "
+                          f"processes ({same})")
+            extra += f"; {100 * d['track_alive']:.0f}% of particles followed to the end"
             if "track_error" in d:
                 extra += f" (error {d['track_error']:.1e} of the size)"
         lines.append(f"{'':22s} speed ratio paper/default {c['ratio']:.1f}x; default vs paper "

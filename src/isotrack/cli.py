@@ -123,6 +123,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--paper-frames", type=_positive_int, default=None, metavar="K",
                    help="run the slow paper configuration on the first K frames only "
                         "(default all quick, 2 full)")
+    b.add_argument("--track-frames", type=_positive_int, default=None, metavar="T",
+                   help="frames of the whole-sequence track run (default 3 quick, 50 full)")
+    b.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="also track the sequence on N processes (default: one per CPU in "
+                        "full mode, none in quick mode; 0: none)")
     b.add_argument("--scene-3d", default="ellipsoid-rotate", help="default ellipsoid-rotate")
     b.add_argument("--scene-2d", default="ellipse-rotate", help="default ellipse-rotate")
     b.add_argument("--out", default=None, help="also write the JSON report to this file")
@@ -475,7 +480,8 @@ def _cmd_bench(args) -> int:
 
     cfg = dict(bench.QUICK if args.quick else bench.FULL)
     for key, val in (("grids3d", args.grid), ("grids2d", args.grid_2d), ("frames", args.frames),
-                     ("paper_frames", args.paper_frames)):
+                     ("paper_frames", args.paper_frames), ("track_frames", args.track_frames),
+                     ("workers", args.workers)):
         if val is not None:
             cfg[key] = val
     quiet = args.json or not sys.stderr.isatty()

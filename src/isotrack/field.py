@@ -86,21 +86,22 @@ class VelocityField:
         x, types, bary, in_band, verts = self._locate(x)
         vb = self.vertex_values[verts[in_band]]  # (k, d+1, d)
         off = None if (not extend or in_band.all()) else ~in_band
-        idx = None if off is None else self._tree.query(x[off])[1]
+        if off is not None:  # first order from the nearest band vertex
+            idx = self.nearest_vertex(x[off])
+            Joff = self.vertex_jacobians(idx)
         V = J = None
         if values:
             V = np.full(x.shape, np.nan)
             V[in_band] = np.einsum("ka,kad->kd", bary[in_band], vb)
-            if off is not None:  # first order from the nearest band vertex
+            if off is not None:
                 y = self.band.points[idx]
-                V[off] = self.vertex_values[idx] + np.einsum(
-                    "nkl,nl->nk", self.vertex_jacobians[idx], x[off] - y)
+                V[off] = self.vertex_values[idx] + np.einsum("nkl,nl->nk", Joff, x[off] - y)
         if jacobian:
             J = np.full(x.shape + (self.dim,), np.nan)
             g = self.grid.simplex_gradients[types[in_band]]  # (k, d+1, d)
             J[in_band] = np.einsum("kai,kal->kil", vb, g)
             if off is not None:
-                J[off] = self.vertex_jacobians[idx]
+                J[off] = Joff
         return V, J
 
     # ----------------------------------------------------------- extension
@@ -110,6 +111,34 @@ class VelocityField:
 
         return cKDTree(self.band.points)
 
+    def nearest_vertex(self, x, *, reach: int = 2) -> np.ndarray:
+        """Band-local index of the band vertex nearest to each point ``(n, d)``.
+
+        Searched among the grid vertices within ``reach`` cells of the nearest
+        one (a vertex found closer than ``reach - 1/2`` cells is the nearest of
+        all); the few points farther from the band go to a k-d tree of the
+        band, built only then.
+        """
+        x = np.asarray(x, dtype=float)
+        grid = self.grid
+        u = (x - grid.lower) / grid.spacing
+        base = np.rint(u).astype(np.int64)  # (n, d)
+        r = np.arange(-reach, reach + 1)
+        offs = np.stack(np.meshgrid(*[r] * self.dim, indexing="ij"), axis=-1).reshape(-1, self.dim)
+        cand = base[:, None, :] + offs[None, :, :]  # (n, c, d)
+        inside = np.all((cand >= 0) & (cand < np.asarray(grid.shape)), axis=2)
+        flat = np.where(inside, np.clip(cand, 0, None) @ grid.strides, 0)
+        loc = np.where(inside, self.band.local[np.minimum(flat, grid.n_vertices - 1)], -1)
+        dist = np.where(loc >= 0, np.linalg.norm((cand - u[:, None, :]) * grid.spacing, axis=2),
+                        np.inf)
+        k = np.argmin(dist, axis=1)
+        best = dist[np.arange(len(x)), k]
+        out = loc[np.arange(len(x)), k].astype(np.int64)
+        far = ~(best <= (reach - 0.5) * grid.spacing.min())
+        if far.any():
+            out[far] = self._tree.query(x[far])[1]
+        return out
+
     @cached_property
     def simplex_jacobians(self) -> np.ndarray:
         """DV on every band simplex, ``(m, d, d)`` (in ``band.simplices()`` order)."""
@@ -117,17 +146,34 @@ class VelocityField:
         g = self.grid.simplex_gradients[types]
         return np.einsum("mai,mal->mil", self.vertex_values[verts], g)
 
-    @cached_property
-    def vertex_jacobians(self) -> np.ndarray:
-        """Mean DV over the band simplices around each band vertex, ``(nv, d, d)``."""
-        _, _, verts = self.band.simplices()
-        J = self.simplex_jacobians
-        acc = np.zeros((self.band.n_vertices, self.dim, self.dim))
-        cnt = np.zeros(self.band.n_vertices)
-        for a in range(verts.shape[1]):  # d+1 scatters, vectorised over simplices
-            np.add.at(acc, verts[:, a], J)
-            np.add.at(cnt, verts[:, a], 1.0)
-        return acc / cnt[:, None, None]
+    def vertex_jacobians(self, index) -> np.ndarray:
+        """Mean DV over the band simplices around band vertices ``index``, ``(n, d, d)``.
+
+        For each of the S(d+1) simplex slots a vertex can occupy, the simplex
+        (if it is in the band) and its constant DV = sum_b v_b g_b^T; only the
+        vertices asked for are visited.
+        """
+        grid = self.grid
+        index = np.asarray(index, dtype=np.int64)
+        O = grid.simplex_offsets  # (S, d+1, d)
+        S, n1, d = O.shape
+        multi = np.stack(np.unravel_index(self.band.vertices[index], grid.shape), axis=1)
+        cshape = np.asarray(grid.cell_shape)
+        acc = np.zeros((len(index), d, d))
+        cnt = np.zeros(len(index))
+        g_all = grid.simplex_gradients  # (S, d+1, d)
+        for p in range(S):  # S (d+1) slots, vectorised over the vertices
+            for a in range(n1):
+                c = multi - O[p, a]
+                ok = np.all((c >= 0) & (c < cshape), axis=1)
+                cell = np.ravel_multi_index(tuple(np.clip(c, 0, cshape - 1).T), grid.cell_shape)
+                ok &= self.band.simplex_mask[cell, p]
+                if not ok.any():
+                    continue
+                verts = self.band.local[(c[ok][:, None, :] + O[p][None]) @ grid.strides]
+                acc[ok] += np.einsum("mbi,bl->mil", self.vertex_values[verts], g_all[p])
+                cnt[ok] += 1.0
+        return acc / np.maximum(cnt, 1.0)[:, None, None]
 
     # --------------------------------------------------------- diagnostics
     def energy(self) -> float:

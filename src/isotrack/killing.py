@@ -47,6 +47,7 @@ __all__ = [
     "reduced_system",
     "band_system",
     "killing_fields",
+    "killing_frame_part",
     "aggregate_killing_basis",
     "lumped_mass",
     "soft_constraint_system",
@@ -287,6 +288,25 @@ def killing_fields(points: np.ndarray, center=None) -> np.ndarray:
     return out
 
 
+def killing_frame_part(frames: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``frames^T R`` for the affine Killing fields R at ``y`` (rotations about 0), ``(n, q, r)``.
+
+    The same numbers as ``einsum("nda,ndr->nar", frames, killing_fields(y, center=0))``
+    without forming R: translation k gives ``frames[:, k, a]``, rotation k
+    (3D) gives ``t_a . (e_k x y) = (y x t_a)_k``, the 2D rotation
+    ``-y_1 t_0 + y_0 t_1``. ``frames`` is ``(n, d, q)``: q tangents (or normals) per point.
+    """
+    f = np.asarray(frames, dtype=float).transpose(0, 2, 1)  # (n, q, d)
+    y = np.asarray(y, dtype=float)
+    if y.shape[1] == 2:
+        rot = (-y[:, 1, None] * f[:, :, 0] + y[:, 0, None] * f[:, :, 1])[:, :, None]
+    else:
+        y0, y1, y2 = (y[:, k, None] for k in range(3))
+        rot = np.stack([y1 * f[:, :, 2] - y2 * f[:, :, 1], y2 * f[:, :, 0] - y0 * f[:, :, 2],
+                        y0 * f[:, :, 1] - y1 * f[:, :, 0]], axis=2)
+    return np.concatenate([f, rot], axis=2)
+
+
 def aggregate_killing_basis(band: Band, Z: np.ndarray, *, size: int = 4):
     """Coarse space of the two-level solver: Killing fields on aggregates.
 
@@ -304,29 +324,28 @@ def aggregate_killing_basis(band: Band, Z: np.ndarray, *, size: int = 4):
         field, so rigid motions are solved by the coarse correction alone.
     """
     grid = band.grid
-    d = grid.dim
     q = Z.shape[2]  # d - 1 tangent frames, or d for full fields (Z = identity)
     nv = band.n_vertices
     multi = np.stack(np.unravel_index(band.vertices, grid.shape), axis=1) // size
     coarse_shape = np.asarray(grid.shape) // size + 1
     key = np.ravel_multi_index(tuple(multi.T), tuple(coarse_shape))
-    _, agg = np.unique(key, return_inverse=True)
-    na = int(agg.max()) + 1
+    used = np.zeros(int(np.prod(coarse_shape)), dtype=bool)
+    used[key] = True
+    na = int(used.sum())
+    agg = (np.cumsum(used) - 1)[key]  # aggregates numbered in increasing key, as np.unique
     x = band.points
+    # sums over aggregates as one sparse product with the (na, nv) membership matrix
+    member = sp.csr_matrix((np.ones(nv), agg, np.arange(nv + 1)), shape=(nv, na)).T.tocsr()
     count = np.bincount(agg, minlength=na)
-    cent = np.zeros((na, d))
-    np.add.at(cent, agg, x)
-    cent /= count[:, None]
-    R = killing_fields((x - cent[agg]) / (size * grid.spacing.max()), center=np.zeros(d))
-    ZR = np.einsum("nda,ndr->nar", Z, R)  # (nv, q, r)
+    cent = (member @ x) / count[:, None]
+    ZR = killing_frame_part(Z, (x - cent[agg]) / (size * grid.spacing.max()))  # (nv, q, r)
     r = ZR.shape[2]
-    G = np.zeros((na, r, r))
-    np.add.at(G, agg, np.einsum("nar,nas->nrs", ZR, ZR))
-    lam, U = np.linalg.eigh(G)  # ascending
+    G = (member @ (ZR[:, :, :, None] * ZR[:, :, None, :]).sum(axis=1).reshape(nv, r * r))
+    lam, U = np.linalg.eigh(G.reshape(na, r, r))  # ascending
     keep = lam > 1e-8 * lam[:, -1:]
     scale = np.where(keep, 1.0 / np.sqrt(np.where(keep, lam, 1.0)), 0.0)
     C = U * scale[:, None, :]  # (na, r, r): columns orthonormalise the aggregate's fields
-    vals = np.einsum("nar,nrk->nak", ZR, C[agg])  # (nv, q, r)
+    vals = np.matmul(ZR, C[agg])  # (nv, q, r)
     col_id = np.cumsum(keep.ravel()) - 1  # kept (aggregate, k) -> column
     cols = np.where(keep[agg], col_id.reshape(na, r)[agg], -1)  # (nv, r)
     m = int(keep.sum())

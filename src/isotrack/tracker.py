@@ -25,7 +25,7 @@ from .integrate import antisymmetric_part, exponential_step, project_to_surface
 from .killing import (
     aggregate_killing_basis,
     band_system,
-    killing_fields,
+    killing_frame_part,
     lumped_mass,
     normal_component,
     soft_constraint_system,
@@ -379,10 +379,10 @@ def _slow_modes(points, normals, Z, nbr, present, symmetry_rtol, *, deflation=Tr
     rows = np.repeat(np.arange(nv), nbr.shape[1])[present.ravel()]
     graph = coo_matrix((np.ones(len(rows)), (rows, nbr[present])), shape=(nv, nv))
     n_comp, label = connected_components(graph, directed=False)
-    R = killing_fields(points)  # (nv, d, r)
-    ZR = np.einsum("nda,ndr->nar", Z, R)  # tangential part, reduced coordinates
-    NR = np.einsum("nd,ndr->nr", normals, R)  # normal part
-    r = R.shape[2]
+    y = points - points.mean(axis=0)  # the Killing fields about the centroid
+    ZR = killing_frame_part(Z, y)  # tangential part, reduced coordinates (nv, q, r)
+    NR = killing_frame_part(normals[:, :, None], y)[:, 0, :]  # normal part (nv, r)
+    r = ZR.shape[2]
     cols, nulls = [], []
     for c in range(n_comp):  # components are few; each step is vectorised
         sel = label == c
