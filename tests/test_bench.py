@@ -140,10 +140,12 @@ def test_sequence_on_two_processes_gives_the_same_floats(monkeypatch):
                     baselines=False, track_frames=6, workers=2)
     d = rep["cases"][0]["runs"]["default"]
     assert d["track_frames"] == 6 and d["track_workers"] == 2
-    assert d["track_parallel_identical"]
-    assert d["track_parallel_s_per_frame"] > 0
+    assert d["track_parallel_identical"] and d["track_threads_identical"]
+    assert d["track_parallel_s_per_frame"] > 0 and d["track_threads_s_per_frame"] > 0
     (t,) = [t for t in rep["targets"] if "2D" in t["target"]]
-    assert t["value"] == min(d["track_s_per_frame"], d["track_parallel_s_per_frame"])
-    assert "processes (same floats)" in bench.format_report(rep)
+    assert t["value"] == min(d["track_s_per_frame"], d["track_parallel_s_per_frame"],
+                             d["track_threads_s_per_frame"])
+    text = bench.format_report(rep)
+    assert "processes (same floats)" in text and "threads (same floats)" in text
     with pytest.raises(InputError, match="workers"):
         bench.run(grids3d=(), grids2d=(40,), frames=1, workers=-1)

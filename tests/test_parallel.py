@@ -54,7 +54,10 @@ def test_parse_scheduler():
     assert parse_scheduler(3) == ("processes", 3)
     assert parse_scheduler("processes")[0] == "processes"
     assert parse_scheduler("tcp://127.0.0.1:8786") == ("dask", "tcp://127.0.0.1:8786")
-    for bad, msg in [(0, "at least 1"), (True, "scheduler must be"), ("threads", "scheduler must"),
+    assert parse_scheduler("threads")[0] == "threads"
+    assert parse_scheduler("threads:3") == ("threads", 3)
+    for bad, msg in [(0, "at least 1"), (True, "scheduler must be"), ("thread", "scheduler must"),
+                     ("threads:0", "N >= 1"), ("threads:x", "N >= 1"),
                      ("tcp://", "scheduler must"), (2.5, "scheduler must")]:
         with pytest.raises(ValueError, match=msg):
             parse_scheduler(bad)
@@ -73,6 +76,23 @@ def test_pack_round_trip(scene):
 def test_source_recorded(seq_file):
     ls = load_sequence(seq_file)
     assert ls.source == ("npz", str(Path(seq_file).resolve()))
+
+
+# ---------------------------------------------------------------- threads
+def test_threads_same_floats_as_serial(scene, seq_file, serial):
+    """Frames computed at once in threads (sharing the sequence's frame cache)."""
+    tr = Tracker(load_sequence(seq_file))
+    res = tr.track(scene.seeds(12), scheduler="threads:3")
+    np.testing.assert_array_equal(res.positions, serial.positions)
+    np.testing.assert_array_equal(res.alive, serial.alive)
+    assert res.stats["iterations"] == serial.stats["iterations"]
+
+
+def test_threads_3d_analytic_same_fields():
+    sc = scenes.get("ellipsoid-shear", grid=24, frames=5)
+    tr = Tracker(sc.levelset, sc.grid, eps=0.1)
+    for a, b in zip(tr.fields(sc.times, scheduler="threads:2"), tr.fields(sc.times)):
+        _same_fields(a, b)
 
 
 # ----------------------------------------------------------- process pool
@@ -233,12 +253,12 @@ def test_cli_track_workers_and_scheduler(seq_file, tmp_path, dask_cluster):
 
     outs = {}
     for name, extra in [("serial", []), ("pool", ["--workers", "2"]),
-                        ("dask", ["--scheduler", dask_cluster])]:
+                        ("threads", ["--threads", "2"]), ("dask", ["--scheduler", dask_cluster])]:
         out = tmp_path / f"{name}.npz"
         assert main(["track", str(seq_file), "--seeds", "10", "--out", str(out), "--quiet",
                      *extra]) == 0
         outs[name] = load_trajectories(out)
-    for name in ("pool", "dask"):
+    for name in ("pool", "threads", "dask"):
         np.testing.assert_array_equal(outs[name].positions, outs["serial"].positions)
 
 

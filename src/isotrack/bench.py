@@ -245,15 +245,16 @@ def _track_runs(sc, scene, n, eps, seeds, track_frames, workers, q, progress):
                                                 axis=1).max() / sc.size)
     n_workers = (_cpus() if _cpus() > 1 else 0) if workers is None else int(workers)
     if n_workers > 0 and len(times) > 1:
-        if progress is not None:
-            progress(f"{sc.name} {n}: {len(times)} frames, {n_workers} processes")
-        t0 = time.perf_counter()
-        par = tracker.track(x0, times, scheduler=n_workers)
+        for kind, sched in (("threads", f"threads:{n_workers}"), ("parallel", n_workers)):
+            if progress is not None:
+                progress(f"{sc.name} {n}: {len(times)} frames, {n_workers} {kind}")
+            t0 = time.perf_counter()
+            par = tracker.track(x0, times, scheduler=sched)
+            q[f"track_{kind}_s_per_frame"] = (time.perf_counter() - t0) / len(times)
+            # the same floats as the serial run, or the parallel run is wrong
+            q[f"track_{kind}_identical"] = bool(np.array_equal(par.positions, res.positions,
+                                                               equal_nan=True))
         q["track_workers"] = n_workers
-        q["track_parallel_s_per_frame"] = (time.perf_counter() - t0) / len(times)
-        # the same floats as the serial run, or the parallel run is wrong
-        q["track_parallel_identical"] = bool(np.array_equal(par.positions, res.positions,
-                                                            equal_nan=True))
 
 
 def _summarise(r):
@@ -306,10 +307,10 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
     track_frames : int, optional
         Frames of that run (default ``frames``), over the same time span.
     workers : int or None
-        Also run that sequence with ``scheduler=workers`` processes, as a user
-        with that many cores would (None: one per CPU when there are several;
-        0: not). The time targets take the faster of the serial and parallel
-        runs: wall time for the whole sequence divided by its frames.
+        Also run that sequence on ``workers`` threads and on as many processes,
+        as a user with that many cores would (None: one per CPU when there are
+        several; 0: not). The time targets take the fastest of the serial and
+        parallel runs: wall time for the whole sequence divided by its frames.
     progress : callable ``progress(str)``, optional
 
     Returns
@@ -386,7 +387,8 @@ def _targets(cases, growth) -> list:
         r = c["runs"]["default"]
         # as a user runs it: the whole sequence's wall time per frame, serial or on all
         # cores, whichever is faster; the per-frame sum where no sequence was tracked
-        user = [r[k] for k in ("track_s_per_frame", "track_parallel_s_per_frame") if k in r]
+        user = [r[k] for k in ("track_s_per_frame", "track_threads_s_per_frame",
+                               "track_parallel_s_per_frame") if k in r]
         found[f"time{c['dim']}d{c['grid']}"] = min(user) if user else r["time_per_frame"]
         found["bytes_per_vertex"] = max(found.get("bytes_per_vertex", 0.0), r["bytes_per_vertex"])
     if growth.get("default") is not None and sum(c["dim"] == 3 for c in cases) >= 3:
@@ -429,10 +431,12 @@ def format_report(rep: dict) -> str:
         if "track_s_per_frame" in d:
             extra = (f"\n{'':22s} whole sequence of {d['track_frames']} frames (track): "
                      f"{d['track_s_per_frame']:.4f} s per frame serial")
-            if "track_parallel_s_per_frame" in d:
-                same = "same floats" if d["track_parallel_identical"] else "NOT THE SAME FLOATS"
-                extra += (f", {d['track_parallel_s_per_frame']:.4f} on {d['track_workers']} "
-                          f"processes ({same})")
+            for kind, what in (("threads", "threads"), ("parallel", "processes")):
+                if f"track_{kind}_s_per_frame" in d:
+                    same = ("same floats" if d[f"track_{kind}_identical"]
+                            else "NOT THE SAME FLOATS")
+                    extra += (f", {d[f'track_{kind}_s_per_frame']:.4f} on {d['track_workers']} "
+                              f"{what} ({same})")
             extra += f"; {100 * d['track_alive']:.0f}% of particles followed to the end"
             if "track_error" in d:
                 extra += f" (error {d['track_error']:.1e} of the size)"

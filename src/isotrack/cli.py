@@ -98,6 +98,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "re-distanced shapes (default 1e-3)")
     t.add_argument("--quiet", action="store_true", help="print nothing on success")
     where = t.add_mutually_exclusive_group()
+    where.add_argument("--threads", type=_positive_int, default=None, metavar="N",
+                       help="solve N frames' fields at once in threads of this process "
+                            "(default: one per core for 3D sequences, 1 for 2D, where threads "
+                            "gain nothing)")
     where.add_argument("--workers", type=_positive_int, default=None, metavar="N",
                        help="solve the frames' fields in a local pool of N processes")
     where.add_argument("--scheduler", type=_scheduler_address, default=None,
@@ -256,6 +260,11 @@ def _cmd_track(args) -> int:
         tr = Tracker(ls, eps=eps, solver=args.solver, rtol=args.rtol,
                      normal_smoothing=args.normal_smoothing, symmetry_rtol=args.symmetry_rtol)
         scheduler = args.scheduler or args.workers
+        if scheduler is None:
+            from .parallel import _cpu_count
+
+            n = args.threads or (_cpu_count() if ls.dim == 3 else 1)
+            scheduler = f"threads:{n}" if n > 1 else None
         res = tr.track(seeds, faces=faces, progress=_progress(args.quiet), scheduler=scheduler,
                        on_frame=run.write, resume=run.partial)
     except InputError as e:

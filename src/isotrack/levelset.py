@@ -15,6 +15,7 @@ time, one-sided at the ends of the grid and of the sequence.
 
 from __future__ import annotations
 
+import threading
 from collections import OrderedDict
 
 import numpy as np
@@ -206,16 +207,31 @@ class SampledLevelSet(LevelSet):
     def frame(self, k: int) -> np.ndarray:
         """Values of frame ``k`` as a float array of the grid's shape (cached)."""
         k = int(k)
-        if k in self._cache:
-            self._cache.move_to_end(k)
-            return self._cache[k]
+        with self._lock:  # frames may be asked for from several threads at once
+            arr = self._cache.get(k)
+            if arr is not None:
+                self._cache.move_to_end(k)
+                return arr
         arr = np.asarray(self._values[k], dtype=float)
         if not isinstance(self._values, np.ndarray):
             _check_finite(arr, f"values[{k}]")
-        self._cache[k] = arr
-        if len(self._cache) > 4:
-            self._cache.popitem(last=False)
+        with self._lock:
+            self._cache[k] = arr
+            while len(self._cache) > 4:
+                self._cache.popitem(last=False)
         return arr
+
+    @property
+    def _lock(self):
+        lock = self.__dict__.get("_frame_lock")
+        if lock is None:  # created on first use: a lock cannot be pickled to workers
+            lock = self.__dict__.setdefault("_frame_lock", threading.Lock())
+        return lock
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state.pop("_frame_lock", None)
+        return state
 
     def _bracket(self, t: float):
         """Frames and weights for linear interpolation in time: [(k, w), ...]."""

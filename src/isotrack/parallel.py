@@ -7,6 +7,11 @@ time order, with a bounded number of frames in flight so that memory stays
 bounded however long the sequence is. :meth:`Tracker.fields` (and so
 :meth:`Tracker.track`) calls it when given a ``scheduler``:
 
+- ``"threads"`` (or ``"threads:N"``): ``N`` threads of this process (default
+  one per available core). No start-up and nothing shipped; the compiled
+  kernels, fast marching and sparse products release the GIL, so in 3D two
+  threads give 1.6x on two cores (75^3: 0.177 -> 0.110 s per frame). In 2D
+  the frames are too small for threads to gain;
 - ``"processes"`` or an int ``N``: a local pool of ``N`` processes
   (``"processes"``: one per available core), :mod:`concurrent.futures`;
 - ``"tcp://HOST:PORT"`` (or a ``distributed.Client``): an existing
@@ -68,18 +73,21 @@ def parse_scheduler(scheduler):
 
     Parameters
     ----------
-    scheduler : "processes", int >= 1, "tcp://HOST:PORT" or a ``distributed.Client``
+    scheduler : "threads", "threads:N", "processes", int >= 1, "tcp://HOST:PORT" or a
+        ``distributed.Client``
 
     Examples
     --------
     >>> parse_scheduler(2)
     ('processes', 2)
+    >>> parse_scheduler("threads:3")
+    ('threads', 3)
     >>> parse_scheduler("tcp://127.0.0.1:8786")
     ('dask', 'tcp://127.0.0.1:8786')
     """
     if isinstance(scheduler, bool):
-        raise ValueError(f"scheduler must be 'processes', a number of processes or "
-                         f"'tcp://HOST:PORT', got {scheduler!r}")
+        raise ValueError(f"scheduler must be 'threads', 'processes', a number of processes "
+                         f"or 'tcp://HOST:PORT', got {scheduler!r}")
     if isinstance(scheduler, (int, np.integer)):
         if scheduler < 1:
             raise ValueError(f"the number of worker processes must be at least 1, "
@@ -88,13 +96,21 @@ def parse_scheduler(scheduler):
     if isinstance(scheduler, str):
         if scheduler == "processes":
             return "processes", _cpu_count()
+        if scheduler == "threads":
+            return "threads", _cpu_count()
+        if scheduler.startswith("threads:"):
+            n = scheduler.split(":", 1)[1]
+            if not (n.isdigit() and int(n) >= 1):
+                raise ValueError(f"scheduler 'threads:N' needs a number of threads N >= 1, "
+                                 f"got {scheduler!r}")
+            return "threads", int(n)
         if scheduler.startswith(("tcp://", "tls://")) and len(scheduler.split("://", 1)[1]):
             return "dask", scheduler
-        raise ValueError(f"scheduler must be 'processes', a number of processes or "
-                         f"'tcp://HOST:PORT', got {scheduler!r}")
+        raise ValueError(f"scheduler must be 'threads', 'processes', a number of processes "
+                         f"or 'tcp://HOST:PORT', got {scheduler!r}")
     if hasattr(scheduler, "submit") and hasattr(scheduler, "scatter"):
         return "dask", scheduler
-    raise ValueError(f"scheduler must be 'processes', a number of processes or "
+    raise ValueError(f"scheduler must be 'threads', 'processes', a number of processes or "
                      f"'tcp://HOST:PORT', got {scheduler!r}")
 
 
@@ -267,7 +283,9 @@ def field_stream(tracker, times, scheduler, *, window=None):
     """
     kind, target = parse_scheduler(scheduler)
     times = [float(t) for t in np.asarray(times, dtype=float).reshape(-1)]
-    if kind == "processes":
+    if kind == "threads":
+        yield from _thread_stream(tracker, times, target, window)
+    elif kind == "processes":
         yield from _pool_stream(tracker, times, target, window)
     else:
         yield from _dask_stream(tracker, times, target, window)
@@ -290,7 +308,7 @@ def _pool_task(t):
     return _frame_task(*_POOL_JOB, t)
 
 
-def _in_order(submit, times, window, fetch, grid, cancel):
+def _in_order(submit, times, window, fetch, grid, cancel, unpack=unpack_field):
     """Submit ``times`` with at most ``window`` in flight; yield unpacked fields in order."""
     pending = deque()
     it = iter(times)
@@ -304,10 +322,22 @@ def _in_order(submit, times, window, fetch, grid, cancel):
             for t in it:  # keep the window full
                 pending.append(submit(t))
                 break
-            yield unpack_field(fetch(fut), grid)
+            yield unpack(fetch(fut), grid)
     finally:
         for fut in pending:
             cancel(fut)
+
+
+def _thread_stream(tracker, times, n, window):
+    from concurrent.futures import ThreadPoolExecutor
+
+    ex = ThreadPoolExecutor(max_workers=n, thread_name_prefix="isotrack-frame")
+    try:
+        yield from _in_order(lambda t: ex.submit(tracker.field, t), times, window or n + 1,
+                             lambda f: f.result(), tracker.grid, lambda f: f.cancel(),
+                             unpack=lambda field, grid: field)
+    finally:
+        ex.shutdown(wait=True, cancel_futures=True)
 
 
 def _pool_stream(tracker, times, n, window):

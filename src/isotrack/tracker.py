@@ -242,7 +242,10 @@ class Tracker:
         """The fields at ``times``, in order (an iterator).
 
         ``scheduler`` says where the independent per-frame solves run: None
-        (in this process), or see :func:`isotrack.parallel.field_stream`.
+        (in this process, one after the other), ``"threads"`` (several at once
+        in this process), ``"processes"`` or N (a local pool), or a dask
+        scheduler address: see :func:`isotrack.parallel.field_stream`. The
+        fields are the same floats whichever runs them.
         """
         if scheduler is None:
             for t in times:
