@@ -25,16 +25,19 @@ def _system(name, grid):
     return band, Z, A, b
 
 
-@pytest.mark.parametrize("name,grid", [("ellipse-shear", 120), ("ellipsoid-shear", 30)])
-def test_coarse_space_is_orthonormal_and_holds_every_rigid_motion(name, grid):
+@pytest.mark.parametrize("name,grid,size", [("ellipse-shear", 120, 4), ("ellipsoid-shear", 30, 4),
+                                            ("ellipse-rotate", 400, 6)])
+def test_coarse_space_is_orthonormal_and_holds_every_rigid_motion(name, grid, size):
+    """Every rigid motion, to round-off: at 400^2 a 1e-8 cut of nearly dependent fields in
+    small edge aggregates left 4.5e-7 of the rotation outside (15-25 more iterations)."""
     band, Z, A, b = _system(name, grid)
-    P = aggregate_killing_basis(band, Z, size=4)
+    P = aggregate_killing_basis(band, Z, size=size)
     G = (P.T @ P).toarray()
-    np.testing.assert_allclose(G, np.eye(G.shape[0]), atol=1e-10)
+    np.testing.assert_allclose(G, np.eye(G.shape[0]), atol=1e-8)
     R = killing_fields(band.points)
     ZR = np.einsum("nda,ndr->nar", Z, R).reshape(-1, R.shape[2])
     resid = ZR - P @ (P.T @ ZR)
-    assert np.abs(resid).max() < 1e-6 * np.abs(ZR).max()
+    assert np.abs(resid).max() < 1e-11 * np.abs(ZR).max()
 
 
 def test_two_level_iterations_stay_flat_under_refinement():

@@ -15,7 +15,8 @@ try:  # numba is an optional accelerator
 except ImportError:  # pragma: no cover - exercised where numba is absent
     HAVE_NUMBA = False
 
-__all__ = ["HAVE_NUMBA", "reduced_csr", "band_stencil", "band_reduced_csr"]
+__all__ = ["HAVE_NUMBA", "reduced_csr", "band_stencil", "band_reduced_csr", "components",
+           "aggregate_gram", "aggregate_values"]
 
 
 def _reduced_csr_py(blocks, nbr, present, Z, w, indptr, data, indices, rhs):
@@ -231,3 +232,114 @@ def band_reduced_csr(inc, Wo, Wb, nbr, present, Z, w):
     kernel(inc, np.ascontiguousarray(Wo), np.ascontiguousarray(Wb), nbr, present,
            np.ascontiguousarray(Z), np.ascontiguousarray(w), indptr, data, indices, rhs)
     return data, indices, indptr, rhs
+
+
+def _components_py(nbr, present, label):
+    """Connected components of the band's vertex graph by union-find; labels 0, 1, ... in order."""
+    nv, no = nbr.shape
+    parent = np.arange(nv)
+    for i in range(nv):
+        for o in range(no):
+            if present[i, o]:
+                a = i
+                while parent[a] != a:  # find, halving the path
+                    parent[a] = parent[parent[a]]
+                    a = parent[a]
+                b = nbr[i, o]
+                while parent[b] != b:
+                    parent[b] = parent[parent[b]]
+                    b = parent[b]
+                if a != b:
+                    if a < b:
+                        parent[b] = a
+                    else:
+                        parent[a] = b
+    n = 0
+    for i in range(nv):  # roots are the smallest vertex of their component
+        r = i
+        while parent[r] != r:
+            r = parent[r]
+        if r == i:
+            label[i] = n
+            n += 1
+        else:
+            label[i] = label[r]
+    return n
+
+
+if HAVE_NUMBA:
+    _components_jit = numba.njit(cache=True, nogil=True)(_components_py)
+
+
+def components(nbr, present):
+    """``(n_components, label)`` of the graph ``i -- nbr[i, o]`` where ``present[i, o]``.
+
+    Components are numbered by their smallest vertex, as scipy's
+    ``connected_components`` numbers them.
+    """
+    label = np.empty(len(nbr), dtype=np.int64)
+    fn = _components_jit if HAVE_NUMBA else None
+    if fn is None:  # pragma: no cover - without numba
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        rows = np.repeat(np.arange(len(nbr)), nbr.shape[1])[present.ravel()]
+        graph = coo_matrix((np.ones(len(rows)), (rows, nbr[present])),
+                           shape=(len(nbr), len(nbr)))
+        return connected_components(graph, directed=False)
+    n = fn(np.ascontiguousarray(nbr), np.ascontiguousarray(present), label)
+    return n, label
+
+
+def _aggregate_gram_py(agg, ZR, G):
+    """``G[a] += sum_s ZR[i, s]^T ZR[i, s]`` over the vertices i of each aggregate a."""
+    nv, q, r = ZR.shape
+    for i in range(nv):
+        a = agg[i]
+        for s in range(q):
+            for k in range(r):
+                z = ZR[i, s, k]
+                for m in range(r):
+                    G[a, k, m] += z * ZR[i, s, m]
+
+
+def _aggregate_values_py(agg, ZR, C, out):
+    """``out[i] = ZR[i] @ C[agg[i]]``: the orthonormalised coarse functions at vertex i."""
+    nv, q, r = ZR.shape
+    for i in range(nv):
+        a = agg[i]
+        for s in range(q):
+            for k in range(r):
+                acc = 0.0
+                for m in range(r):
+                    acc += ZR[i, s, m] * C[a, m, k]
+                out[i, s, k] = acc
+
+
+if HAVE_NUMBA:
+    _aggregate_gram_jit = numba.njit(cache=True, nogil=True)(_aggregate_gram_py)
+    _aggregate_values_jit = numba.njit(cache=True, nogil=True)(_aggregate_values_py)
+
+
+def aggregate_gram(agg, ZR, na):
+    """Gram matrices ``(na, r, r)`` of the coarse functions per aggregate, no (nv, r, r) array."""
+    ZR = np.ascontiguousarray(ZR)
+    if not HAVE_NUMBA:  # pragma: no cover - without numba
+        import scipy.sparse as sp
+
+        nv, _, r = ZR.shape
+        member = sp.csr_matrix((np.ones(nv), agg, np.arange(nv + 1)), shape=(nv, na)).T
+        return (member @ np.einsum("nsk,nsm->nkm", ZR, ZR).reshape(nv, r * r)).reshape(na, r, r)
+    G = np.zeros((na, ZR.shape[2], ZR.shape[2]))
+    _aggregate_gram_jit(np.ascontiguousarray(agg, dtype=np.int64), ZR, G)
+    return G
+
+
+def aggregate_values(agg, ZR, C):
+    """``ZR[i] @ C[agg[i]]`` for every vertex i, ``(nv, q, r)``."""
+    if not HAVE_NUMBA:  # pragma: no cover - without numba
+        return np.matmul(ZR, C[agg])
+    out = np.empty(ZR.shape)
+    _aggregate_values_jit(np.ascontiguousarray(agg, dtype=np.int64), np.ascontiguousarray(ZR),
+                          np.ascontiguousarray(C), out)
+    return out

@@ -121,15 +121,24 @@ class Grid:
     # --------------------------------------------------------------- vertices
     def points(self, index=None) -> np.ndarray:
         """Coordinates of vertices with flat ``index`` (all if None), ``(n, d)``."""
-        if index is None:  # all of them: by broadcasting, the same floats as below
-            out = np.empty(self.shape + (self.dim,))
-            for k, n in enumerate(self.shape):
-                view = [1] * self.dim
-                view[k] = n
-                out[..., k] = self.lower[k] + np.arange(n).reshape(view) * self.spacing[k]
-            return out.reshape(-1, self.dim)
+        if index is None:
+            return self.slab_points(0, self.shape[0])
         multi = np.unravel_index(np.asarray(index), self.shape)
         return self.lower + np.stack(multi, axis=-1) * self.spacing
+
+    def slab_points(self, start: int, stop: int) -> np.ndarray:
+        """Coordinates of the vertices with first index in ``[start, stop)``, ``(n, d)``.
+
+        In flat-index order; the same floats as :meth:`points` (by broadcasting).
+        """
+        shape = (stop - start,) + self.shape[1:]
+        out = np.empty(shape + (self.dim,))
+        for k, n in enumerate(shape):
+            view = [1] * self.dim
+            view[k] = n
+            idx = np.arange(start, stop) if k == 0 else np.arange(n)
+            out[..., k] = self.lower[k] + idx.reshape(view) * self.spacing[k]
+        return out.reshape(-1, self.dim)
 
     def meshgrid(self) -> list[np.ndarray]:
         """Vertex coordinates as d arrays of the grid's shape ('ij' indexing)."""

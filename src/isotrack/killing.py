@@ -323,6 +323,8 @@ def aggregate_killing_basis(band: Band, Z: np.ndarray, *, size: int = 4):
         The prolongation; its range contains every projected global Killing
         field, so rigid motions are solved by the coarse correction alone.
     """
+    from ._kernels import aggregate_gram, aggregate_values
+
     grid = band.grid
     q = Z.shape[2]  # d - 1 tangent frames, or d for full fields (Z = identity)
     nv = band.n_vertices
@@ -340,19 +342,23 @@ def aggregate_killing_basis(band: Band, Z: np.ndarray, *, size: int = 4):
     cent = (member @ x) / count[:, None]
     ZR = killing_frame_part(Z, (x - cent[agg]) / (size * grid.spacing.max()))  # (nv, q, r)
     r = ZR.shape[2]
-    G = (member @ (ZR[:, :, :, None] * ZR[:, :, None, :]).sum(axis=1).reshape(nv, r * r))
-    lam, U = np.linalg.eigh(G.reshape(na, r, r))  # ascending
-    keep = lam > 1e-8 * lam[:, -1:]
+    lam, U = np.linalg.eigh(aggregate_gram(agg, ZR, na))  # ascending
+    # drop only fields dependent to round-off: a 1e-8 cut also dropped nearly dependent
+    # ones in small edge aggregates and lost up to 4.5e-7 of a rigid motion (400^2 ellipse)
+    keep = lam > 1e-12 * lam[:, -1:]
     scale = np.where(keep, 1.0 / np.sqrt(np.where(keep, lam, 1.0)), 0.0)
     C = U * scale[:, None, :]  # (na, r, r): columns orthonormalise the aggregate's fields
-    vals = np.matmul(ZR, C[agg])  # (nv, q, r)
-    col_id = np.cumsum(keep.ravel()) - 1  # kept (aggregate, k) -> column
-    cols = np.where(keep[agg], col_id.reshape(na, r)[agg], -1)  # (nv, r)
+    vals = aggregate_values(agg, ZR, C)  # (nv, q, r)
+    col_id = (np.cumsum(keep.ravel()) - 1).reshape(na, r)  # kept (aggregate, k) -> column
     m = int(keep.sum())
-    mask = np.broadcast_to(cols[:, None, :] >= 0, (nv, q, r))
-    rows = np.broadcast_to(np.arange(nv * q).reshape(nv, q, 1), (nv, q, r))
-    colsb = np.broadcast_to(cols[:, None, :], (nv, q, r))
-    return sp.csr_matrix((vals[mask], (rows[mask], colsb[mask])), shape=(nv * q, m))
+    # CSR straight away: row (i, s) holds the kept columns of i's aggregate, increasing
+    mask = np.broadcast_to(keep[agg][:, None, :], (nv, q, r))
+    cols = np.broadcast_to(col_id[agg][:, None, :], (nv, q, r))[mask]
+    indptr = np.zeros(nv * q + 1, dtype=np.int64)
+    np.cumsum(np.repeat(keep.sum(axis=1)[agg], q), out=indptr[1:])
+    P = sp.csr_matrix((vals[mask], cols.astype(np.int32), indptr), shape=(nv * q, m))
+    P.has_sorted_indices = True
+    return P
 
 
 def lumped_mass(band: Band) -> np.ndarray:

@@ -85,10 +85,20 @@ class AnalyticLevelSet(LevelSet):
         self.fd_step = float(fd_step)
         self.times = None if times is None else _check_times(np.asarray(times, float), "times")
 
+    #: Grid vertices per call of F in :meth:`grid_values`: F's temporaries stay a few MB
+    #: whatever the grid (the whole 75^3 grid at once peaked at 45 MB, more than the frame).
+    CHUNK = 1 << 16
+
     def grid_values(self, grid, t):
         if grid.dim != self.dim:
             raise ValueError(f"grid is {grid.dim}D but the level set is {self.dim}D")
-        return self.values(grid.points(), t).reshape(grid.shape)
+        out = np.empty(grid.n_vertices)
+        row = grid.n_vertices // grid.shape[0]  # vertices per index of the first axis
+        slab = max(1, self.CHUNK // row)
+        for i in range(0, grid.shape[0], slab):  # slabs along the first axis
+            j = min(i + slab, grid.shape[0])
+            out[i * row: j * row] = self.values(grid.slab_points(i, j), t)
+        return out.reshape(grid.shape)
 
     def values(self, x, t):
         x = np.asarray(x, dtype=float)

@@ -331,6 +331,11 @@ def _in_order(submit, times, window, fetch, grid, cancel, unpack=unpack_field):
 def _thread_stream(tracker, times, n, window):
     from concurrent.futures import ThreadPoolExecutor
 
+    from threadpoolctl import threadpool_limits
+
+    # the frames share the cores out; BLAS threads on top of them only contend
+    # (75^3 on two cores: 0.144 s per frame with BLAS's own threads, 0.110 without)
+    limits = threadpool_limits(limits=1)
     ex = ThreadPoolExecutor(max_workers=n, thread_name_prefix="isotrack-frame")
     try:
         yield from _in_order(lambda t: ex.submit(tracker.field, t), times, window or n + 1,
@@ -338,6 +343,7 @@ def _thread_stream(tracker, times, n, window):
                              unpack=lambda field, grid: field)
     finally:
         ex.shutdown(wait=True, cancel_futures=True)
+        limits.restore_original_limits()
 
 
 def _pool_stream(tracker, times, n, window):

@@ -42,7 +42,7 @@ ON_LOST = ("keep", "delete", "spring")
 # Two-level solver: aggregates of AGGREGATE[d] cells per side while the band has at most
 # AGGREGATE_UP_TO[d] vertices; beyond that they grow so that the coarse system (and its
 # sparse LU) stays the same size, trading a few more iterations for linear growth.
-AGGREGATE = {2: 6, 3: 5}
+AGGREGATE = {2: 8, 3: 5}
 AGGREGATE_UP_TO = {2: 60_000, 3: 25_000}
 
 
@@ -374,14 +374,11 @@ def _slow_modes(points, normals, Z, nbr, present, symmetry_rtol, *, deflation=Tr
     ``deflation``) and ``(n, j)`` orthonormal null-space vectors in reduced
     coordinates.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    from ._kernels import components
 
     nv, d = points.shape
     q = Z.shape[2]  # d - 1 tangent frames (or d: identity frames, full fields)
-    rows = np.repeat(np.arange(nv), nbr.shape[1])[present.ravel()]
-    graph = coo_matrix((np.ones(len(rows)), (rows, nbr[present])), shape=(nv, nv))
-    n_comp, label = connected_components(graph, directed=False)
+    n_comp, label = components(nbr, present)
     y = points - points.mean(axis=0)  # the Killing fields about the centroid
     ZR = killing_frame_part(Z, y)  # tangential part, reduced coordinates (nv, q, r)
     NR = killing_frame_part(normals[:, :, None], y)[:, 0, :]  # normal part (nv, r)
