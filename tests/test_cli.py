@@ -121,3 +121,14 @@ def test_demo_runs_and_reports_the_error(tmp_path, capsys):
     assert load_trajectories(tmp_path / "tracks.npz").positions.shape == (11, 20, 2)
     line = [s for s in out.splitlines() if s.startswith("tracking error")][0]
     assert float(line.split("mean ")[1].split(",")[0]) < 1e-6
+
+
+def test_backend_cupy_without_cupy_is_one_line(seq, tmp_path, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "cupy", None)
+    out = tmp_path / "o.npz"
+    assert main(["track", str(seq), "--seeds", "4", "--out", str(out), "--backend", "cupy"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "backend='cupy' needs CuPy" in err, err
+    assert not out.exists()

@@ -200,3 +200,36 @@ def test_cupy_equals_numpy(name, grid):
     assert isinstance(x, np.ndarray)
     assert info.method == "auto-cupy" and info.converged
     assert np.linalg.norm(x - x0) <= 1e-6 * np.linalg.norm(x0)
+
+
+# ------------------------------------------------------ Tracker(backend="cupy")
+def _numpy_as_cupy(monkeypatch):
+    """Let backend='cupy' run through its code path on the numpy modules."""
+    import isotrack.gpu as gpu
+
+    real = gpu.array_modules
+    monkeypatch.setattr(gpu, "array_modules",
+                        lambda backend: real("numpy") if backend == "cupy" else real(backend))
+
+
+@pytest.mark.parametrize("name,grid", [("ellipse-shear", 80), ("ellipsoid-rotate", 24)])
+def test_tracker_backend_wiring_gives_the_cpu_field(monkeypatch, name, grid):
+    _numpy_as_cupy(monkeypatch)
+    sc = scenes.get(name, grid=grid, frames=3)
+    eps = 0.1 if sc.dim == 3 else 3 / 64
+    f_gpu = Tracker(sc.levelset, sc.grid, eps=eps, backend="cupy").field(0.3)
+    f_cpu = Tracker(sc.levelset, sc.grid, eps=eps).field(0.3)
+    assert f_gpu.info.method == "auto-numpy" and f_gpu.info.converged
+    V, W = f_gpu.vertex_values, f_cpu.vertex_values
+    assert np.linalg.norm(V - W) <= 1e-8 * np.linalg.norm(W)
+
+
+def test_tracker_backend_cupy_errors(monkeypatch):
+    sc = scenes.get("ellipse-rotate", grid=40, frames=3)
+    monkeypatch.setitem(sys.modules, "cupy", None)
+    with pytest.raises(InputError, match="backend='cupy' needs CuPy"):
+        Tracker(sc.levelset, sc.grid, backend="cupy")
+    with pytest.raises(ValueError, match="solver 'auto' or 'pcg'"):
+        Tracker(sc.levelset, sc.grid, backend="cupy", solver="cg")
+    with pytest.raises(ValueError, match="backend must be"):
+        Tracker(sc.levelset, sc.grid, backend="torch")

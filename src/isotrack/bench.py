@@ -132,10 +132,10 @@ def paper_field(tracker, t: float):
 
 
 # ------------------------------------------------------------------ running
-def _configs(scene, eps, baselines):
+def _configs(scene, eps, baselines, backend="numpy"):
     from .tracker import Tracker
 
-    default = Tracker(scene.levelset, scene.grid, eps=eps)
+    default = Tracker(scene.levelset, scene.grid, eps=eps, backend=backend)
     out = {"paper-cg": lambda t: paper_field(default, t), "default": default.field}
     if baselines and importlib.util.find_spec("isotrack.baselines") is not None:
         for m in ("stam-schmidt", "normal"):
@@ -168,14 +168,14 @@ def _field_error(scene, f) -> float | None:
 
 
 def _case(scene, dim, n, frames, *, eps, paper_frames, baselines, peers, seeds, progress,
-          track_frames=None, workers=0):
+          track_frames=None, workers=0, backend="numpy"):
     from . import scenes
 
     sc = scenes.get(scene, grid=n, frames=max(frames, 2))
     if sc.dim != dim:
         raise ValueError(f"scene {scene!r} is {sc.dim}D, not {dim}D")
     times = sc.times[:frames] if frames > 1 else sc.times[:1]
-    tracker, configs = _configs(sc, eps, baselines)
+    tracker, configs = _configs(sc, eps, baselines, backend)
     runs = {}
     for name, fn in configs.items():  # warm-up (one-time set-up: caches, compiled kernels)
         try:
@@ -212,13 +212,14 @@ def _case(scene, dim, n, frames, *, eps, paper_frames, baselines, peers, seeds, 
     out["ratio"] = p["time_per_frame"] / q["time_per_frame"]
     out["default_vs_paper"] = diff
     if seeds:
-        _track_runs(sc, scene, n, eps, seeds, track_frames or len(times), workers, q, progress)
+        _track_runs(sc, scene, n, eps, seeds, track_frames or len(times), workers, q, progress,
+                    backend)
     if peers:
         out["peers"] = _run_peers({"scene": sc, "times": times, "eps": eps}, peers)
     return out
 
 
-def _track_runs(sc, scene, n, eps, seeds, track_frames, workers, q, progress):
+def _track_runs(sc, scene, n, eps, seeds, track_frames, workers, q, progress, backend="numpy"):
     """The whole sequence through ``Tracker.track``: serial, then on ``workers`` processes.
 
     Wall time per frame includes everything a user waits for (the pool's start-up too).
@@ -229,7 +230,7 @@ def _track_runs(sc, scene, n, eps, seeds, track_frames, workers, q, progress):
     if track_frames != len(sc.times):
         sc = scenes.get(scene, grid=n, frames=max(int(track_frames), 2))
     times = sc.times[: max(int(track_frames), 1)]
-    tracker = Tracker(sc.levelset, sc.grid, eps=eps)
+    tracker = Tracker(sc.levelset, sc.grid, eps=eps, backend=backend)
     x0 = sc.seeds(seeds)
     if progress is not None:
         progress(f"{sc.name} {n}: {len(times)} frames, serial")
@@ -280,7 +281,7 @@ def _growth(cases, name) -> float | None:
 
 def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["frames"],
         paper_frames=None, eps=3 / 64, scene3d=SCENES[3], scene2d=SCENES[2], baselines=True,
-        peers=True, seeds=100, track_frames=None, workers=0, progress=None,
+        peers=True, seeds=100, track_frames=None, workers=0, backend="numpy", progress=None,
         mode="custom") -> dict:
     """Run the benchmark; returns the report as a JSON-ready dict.
 
@@ -306,6 +307,8 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
         Particles of the whole-sequence ``Tracker.track`` run of the default (0: none).
     track_frames : int, optional
         Frames of that run (default ``frames``), over the same time span.
+    backend : {"numpy", "cupy"}
+        The default configuration's backend (``"cupy"``: the solve on a GPU).
     workers : int or None
         Also run that sequence on ``workers`` threads and on as many processes,
         as a user with that many cores would (None: one per CPU when there are
@@ -349,10 +352,11 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
             cases.append(_case(scene, dim, int(n), int(frames), eps=eps, paper_frames=paper_frames,
                                baselines=baselines, peers=peers, seeds=seeds,
                                track_frames=track_frames, workers=workers,
-                               progress=progress))
+                               backend=backend, progress=progress))
     growth = {name: _growth(cases, name) for name in ("default", "paper-cg")}
     return {
         "mode": mode,
+        "backend": backend,
         "eps": eps,
         "frames": int(frames),
         "rtol": _default_rtol(),

@@ -88,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continue the interrupted run whose frames are in OUT's .partial.npz")
     t.add_argument("--solver", default="auto", choices=("auto", "deflated", "pcg", "cg"))
     t.add_argument("--rtol", type=_positive_float, default=1e-10)
+    t.add_argument("--backend", default="numpy", choices=("numpy", "cupy"),
+                   help="where the linear solve runs: this CPU or an NVIDIA GPU (needs CuPy)")
     t.add_argument("--normal-smoothing", type=_positive_float, default=None, metavar="L",
                    help="treat the normal speed as a least-squares fit smoothed over length L "
                         "(domain units) instead of exact: for re-distanced or segmented "
@@ -132,6 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--workers", type=int, default=None, metavar="N",
                    help="also track the sequence on N processes (default: one per CPU in "
                         "full mode, none in quick mode; 0: none)")
+    b.add_argument("--backend", default="numpy", choices=("numpy", "cupy"),
+                   help="backend of isotrack's default configuration (cupy: solve on a GPU)")
     b.add_argument("--scene-3d", default="ellipsoid-rotate", help="default ellipsoid-rotate")
     b.add_argument("--scene-2d", default="ellipse-rotate", help="default ellipse-rotate")
     b.add_argument("--out", default=None, help="also write the JSON report to this file")
@@ -255,10 +259,12 @@ def _cmd_track(args) -> int:
     run = _Checkpoint(args.out, seeds, ls.times,
                       dict(eps=eps, solver=args.solver, rtol=args.rtol,
                            normal_smoothing=args.normal_smoothing,
-                           symmetry_rtol=args.symmetry_rtol), resume=args.resume)
+                           symmetry_rtol=args.symmetry_rtol, backend=args.backend),
+                      resume=args.resume)
     try:
         tr = Tracker(ls, eps=eps, solver=args.solver, rtol=args.rtol,
-                     normal_smoothing=args.normal_smoothing, symmetry_rtol=args.symmetry_rtol)
+                     normal_smoothing=args.normal_smoothing, symmetry_rtol=args.symmetry_rtol,
+                     backend=args.backend)
         scheduler = args.scheduler or args.workers
         if scheduler is None:
             from .parallel import _cpu_count
@@ -494,7 +500,7 @@ def _cmd_bench(args) -> int:
         if val is not None:
             cfg[key] = val
     quiet = args.json or not sys.stderr.isatty()
-    rep = bench.run(**cfg, scene3d=args.scene_3d, scene2d=args.scene_2d,
+    rep = bench.run(**cfg, scene3d=args.scene_3d, scene2d=args.scene_2d, backend=args.backend,
                     baselines=not args.no_baselines, peers=not args.no_peers,
                     mode="quick" if args.quick else "full",
                     progress=None if quiet else lambda s: print(f"\r{s:60s}", end="",

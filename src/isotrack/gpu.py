@@ -7,12 +7,17 @@ the tests run it), CuPy, :mod:`cupyx.scipy.sparse` and
 :mod:`cupyx.scipy.linalg` on an NVIDIA GPU. CuPy is imported only when
 ``backend="cupy"`` is asked for.
 
-What runs on the device:
+What runs on the device (``Tracker(backend="cupy")`` uses :func:`solve_xp`):
 
-- the reduced system ``Z^T K Z a = -Z^T K w`` of paper eq. 12, assembled from
-  the stencil blocks of :func:`isotrack.killing.stencil_blocks` into a device
-  CSR matrix (:func:`reduced_system_xp`, the numpy reference path of
-  :func:`isotrack.killing.reduced_system` written in ``xp``);
+- the reduced system ``Z^T K Z a = -Z^T K w`` of paper eq. 12 can be
+  assembled there from the stencil blocks of
+  :func:`isotrack.killing.stencil_blocks` (:func:`reduced_system_xp`, the
+  numpy reference path of :func:`isotrack.killing.reduced_system` written in
+  ``xp``). The tracker does not: its host kernel
+  (:func:`isotrack.killing.band_system`, 12 ms at 75^3) never forms the
+  1 KB-per-vertex blocks that this path would have to build and ship, so it
+  assembles on the host and ships the CSR matrix (14 MB at 75^3). Which is
+  faster on a given GPU is still to be measured;
 - the whole two-level preconditioned conjugate gradients of
   :func:`isotrack.solvers.solve` (``solver="auto"``): block-Jacobi smoothing,
   the Galerkin coarse matrix ``P^T A P`` and its dense Cholesky factorisation
@@ -21,7 +26,7 @@ What runs on the device:
   projection onto the complement of a known null space (:func:`solve_xp`).
 
 What stays on the host: the level-set values, fast marching and the narrow
-band (:mod:`isotrack.band`), the stencil blocks, the tangent frames and the
+band (:mod:`isotrack.band`), the assembly, the tangent frames and the
 normal part, the aggregation basis ``P``
 (:func:`isotrack.killing.aggregate_killing_basis`) and the null space
 (``Tracker._slow_modes``); they are transferred once per frame.

@@ -142,6 +142,10 @@ class Tracker:
         (Theorem 3): the field gets no component along it (least norm). The
         default 1e-3 also catches shapes that are symmetric up to sampling
         error (a re-distanced circle), whose spin the data cannot determine.
+    backend : {"numpy", "cupy"}
+        Where the linear solve runs: this CPU, or an NVIDIA GPU with CuPy
+        (:mod:`isotrack.gpu`; solvers "auto" and "pcg"). The band and the
+        assembly stay on the CPU's compiled kernels; the fields agree to 1e-6.
     on_lost : {"keep", "delete", "spring"}
         Particles that can no longer be followed (they left the band, or sit
         where grad F vanishes, section 5.6): "keep" freezes them at their last
@@ -174,8 +178,15 @@ class Tracker:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         if on_lost not in ON_LOST:
             raise ValueError(f"on_lost must be one of {ON_LOST}, got {on_lost!r}")
-        if backend != "numpy":
-            raise ValueError(f"backend must be 'numpy', got {backend!r}")
+        if backend not in ("numpy", "cupy"):
+            raise ValueError(f"backend must be 'numpy' or 'cupy', got {backend!r}")
+        if backend == "cupy":
+            if solver not in ("auto", "pcg"):
+                raise ValueError(f"backend='cupy' solves with solver 'auto' or 'pcg', "
+                                 f"not {solver!r}")
+            from .gpu import array_modules
+
+            array_modules("cupy")  # a clear error now, not at the first frame
         self.ls, self.grid = ls, grid
         self.eps, self.eps_bar, self.crit_rtol = float(eps), eps_bar, float(crit_rtol)
         self.solver, self.rtol = solver, float(rtol)
@@ -228,8 +239,15 @@ class Tracker:
         P = (aggregate_killing_basis(band, frames, size=aggregate_size(band.n_vertices, d))
              if self.solver == "auto" else None)
         t2 = _time.perf_counter()
-        a, info = solve(A, rhs, solver=self.solver, rtol=self.rtol, block=q,
-                        deflation=D, coarse=P, null_space=null)
+        if self.backend == "cupy":  # the solve on the GPU (isotrack.gpu)
+            from .gpu import array_modules, solve_xp
+
+            xp, xsp, xla = array_modules("cupy")
+            a, info = solve_xp(A, rhs, P=P, null_space=null, block=q, rtol=self.rtol,
+                               xp=xp, xsp=xsp, xla=xla)
+        else:
+            a, info = solve(A, rhs, solver=self.solver, rtol=self.rtol, block=q,
+                            deflation=D, coarse=P, null_space=null)
         V = np.einsum("nda,na->nd", frames, a.reshape(-1, q))
         if self.normal_smoothing is None:
             V += w
