@@ -65,7 +65,7 @@ def block_jacobi(A, q: int):
         return lambda r: np.einsum("nst,nt->ns", inv, r.reshape(n, q)).ravel()
     diag = A.diagonal()
     a, c = diag[0::2], diag[1::2]
-    b = np.asarray(A[np.arange(0, 2 * n, 2), np.arange(1, 2 * n, 2)]).ravel()
+    b = A.diagonal(1)[0::2]  # A[2j, 2j+1]
     det = a * c - b * b
     ia, ib, ic = c / det, -b / det, a / det  # closed-form 2 x 2 inverse, vectorised
 
@@ -108,8 +108,9 @@ class TwoLevel:
         from scipy.sparse.linalg import splu
 
         self.A, self.P, self.omega = A, P, float(omega)
+        self.PT = P.T.tocsr()  # restriction, once (a transposed view makes each product slow)
         self.smooth = block_jacobi(A, block)
-        Ac = (P.T @ (A @ P)).tocsc()
+        Ac = (self.PT @ (A @ P)).tocsc()
         reg = reg * max(float(abs(Ac.diagonal()).max()), 1e-300)
         # Ac + reg I is symmetric positive definite: symmetric mode without pivoting
         # (a Cholesky in LU's clothes) keeps the ordering's sparsity, 3x faster than pivoting
@@ -119,7 +120,7 @@ class TwoLevel:
 
     def coarse(self, r):
         """The Galerkin coarse correction ``P (P^T A P)^-1 P^T r``."""
-        return self.P @ self.lu.solve(self.P.T @ r)
+        return self.P @ self.lu.solve(self.PT @ r)
 
     def __call__(self, r):
         A, w = self.A, self.omega
