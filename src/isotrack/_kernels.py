@@ -16,7 +16,7 @@ except ImportError:  # pragma: no cover - exercised where numba is absent
     HAVE_NUMBA = False
 
 __all__ = ["HAVE_NUMBA", "reduced_csr", "band_stencil", "band_reduced_csr", "components",
-           "aggregate_gram", "aggregate_values"]
+           "aggregate_gram", "aggregate_values", "frame_part", "aggregate_keys"]
 
 
 def _reduced_csr_py(blocks, nbr, present, Z, w, indptr, data, indices, rhs):
@@ -343,3 +343,64 @@ def aggregate_values(agg, ZR, C):
     _aggregate_values_jit(np.ascontiguousarray(agg, dtype=np.int64), np.ascontiguousarray(ZR),
                           np.ascontiguousarray(C), out)
     return out
+
+
+def _frame_part_py(f, y, out):
+    """``out[i, a] = frames_i[:, a]^T R(y_i)``: see :func:`isotrack.killing.killing_frame_part`."""
+    n, d, q = f.shape
+    for i in range(n):
+        for a in range(q):
+            for k in range(d):
+                out[i, a, k] = f[i, k, a]
+            if d == 2:
+                out[i, a, 2] = -y[i, 1] * f[i, 0, a] + y[i, 0] * f[i, 1, a]
+            else:
+                out[i, a, 3] = y[i, 1] * f[i, 2, a] - y[i, 2] * f[i, 1, a]
+                out[i, a, 4] = y[i, 2] * f[i, 0, a] - y[i, 0] * f[i, 2, a]
+                out[i, a, 5] = y[i, 0] * f[i, 1, a] - y[i, 1] * f[i, 0, a]
+
+
+def _aggregate_keys_py(vertices, shape, size, coarse_shape, lower, spacing, key, x, used):
+    """Coarse-cell key and coordinates of every band vertex; marks the coarse cells used."""
+    nv = vertices.shape[0]
+    d = shape.shape[0]
+    for i in range(nv):
+        rem = vertices[i]
+        k_flat = 0
+        stride = 1
+        for k in range(d - 1, -1, -1):
+            m = rem % shape[k]
+            rem //= shape[k]
+            x[i, k] = lower[k] + m * spacing[k]
+            k_flat += (m // size) * stride
+            stride *= coarse_shape[k]
+        key[i] = k_flat
+        used[k_flat] = True
+
+
+if HAVE_NUMBA:
+    _frame_part_jit = numba.njit(cache=True, nogil=True)(_frame_part_py)
+    _aggregate_keys_jit = numba.njit(cache=True, nogil=True)(_aggregate_keys_py)
+
+
+def frame_part(frames, y):
+    """Compiled :func:`isotrack.killing.killing_frame_part` (the same floats)."""
+    n, d, q = frames.shape
+    out = np.empty((n, q, 3 if d == 2 else 6))
+    _frame_part_jit(np.ascontiguousarray(frames, dtype=float), np.ascontiguousarray(y, dtype=float),
+                    out)
+    return out
+
+
+def aggregate_keys(vertices, shape, size, lower, spacing):
+    """``(key, x, used)``: coarse cell of each vertex, its coordinates, coarse cells in use."""
+    shape = np.asarray(shape, dtype=np.int64)
+    coarse_shape = shape // size + 1
+    nv = len(vertices)
+    key = np.empty(nv, dtype=np.int64)
+    x = np.empty((nv, len(shape)))
+    used = np.zeros(int(np.prod(coarse_shape)), dtype=np.bool_)
+    _aggregate_keys_jit(np.ascontiguousarray(vertices, dtype=np.int64), shape, int(size),
+                        coarse_shape, np.asarray(lower, dtype=float),
+                        np.asarray(spacing, dtype=float), key, x, used)
+    return key, x, used

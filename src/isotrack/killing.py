@@ -296,6 +296,10 @@ def killing_frame_part(frames: np.ndarray, y: np.ndarray) -> np.ndarray:
     (3D) gives ``t_a . (e_k x y) = (y x t_a)_k``, the 2D rotation
     ``-y_1 t_0 + y_0 t_1``. ``frames`` is ``(n, d, q)``: q tangents (or normals) per point.
     """
+    from ._kernels import HAVE_NUMBA, frame_part
+
+    if HAVE_NUMBA:
+        return frame_part(frames, y)
     f = np.asarray(frames, dtype=float).transpose(0, 2, 1)  # (n, q, d)
     y = np.asarray(y, dtype=float)
     if y.shape[1] == 2:
@@ -323,19 +327,22 @@ def aggregate_killing_basis(band: Band, Z: np.ndarray, *, size: int = 4):
         The prolongation; its range contains every projected global Killing
         field, so rigid motions are solved by the coarse correction alone.
     """
-    from ._kernels import aggregate_gram, aggregate_values
+    from ._kernels import HAVE_NUMBA, aggregate_gram, aggregate_keys, aggregate_values
 
     grid = band.grid
     q = Z.shape[2]  # d - 1 tangent frames, or d for full fields (Z = identity)
     nv = band.n_vertices
-    multi = np.stack(np.unravel_index(band.vertices, grid.shape), axis=1) // size
-    coarse_shape = np.asarray(grid.shape) // size + 1
-    key = np.ravel_multi_index(tuple(multi.T), tuple(coarse_shape))
-    used = np.zeros(int(np.prod(coarse_shape)), dtype=bool)
-    used[key] = True
+    if HAVE_NUMBA:
+        key, x, used = aggregate_keys(band.vertices, grid.shape, size, grid.lower, grid.spacing)
+    else:  # pragma: no cover - without numba
+        multi = np.stack(np.unravel_index(band.vertices, grid.shape), axis=1) // size
+        coarse_shape = np.asarray(grid.shape) // size + 1
+        key = np.ravel_multi_index(tuple(multi.T), tuple(coarse_shape))
+        used = np.zeros(int(np.prod(coarse_shape)), dtype=bool)
+        used[key] = True
+        x = band.points
     na = int(used.sum())
     agg = (np.cumsum(used) - 1)[key]  # aggregates numbered in increasing key, as np.unique
-    x = band.points
     # sums over aggregates as one sparse product with the (na, nv) membership matrix
     member = sp.csr_matrix((np.ones(nv), agg, np.arange(nv + 1)), shape=(nv, na)).T.tocsr()
     count = np.bincount(agg, minlength=na)

@@ -412,7 +412,10 @@ def _slow_modes(points, normals, Z, nbr, present, symmetry_rtol, *, deflation=Tr
         Ncomp = NR[sel] / np.sqrt(sel.sum())
         scale = np.linalg.norm(ZR[sel].reshape(-1, r), axis=0) / np.sqrt(sel.sum())
         Ncomp = Ncomp / np.maximum(scale, 1e-300)
-        _, s, vt = np.linalg.svd(Ncomp, full_matrices=False)
+        # singular values and right vectors of Ncomp from its r x r Gram matrix: the
+        # threshold (symmetry_rtol, 1e-3) is far above the round-off this squares
+        lam, V = np.linalg.eigh(Ncomp.T @ Ncomp)
+        s, vt = np.sqrt(np.maximum(lam[::-1], 0.0)), V[:, ::-1].T
         s_full = np.zeros(r)
         s_full[: len(s)] = s
         null_c = vt[s_full < symmetry_rtol * max(1.0, s_full.max())]
