@@ -274,3 +274,21 @@ def test_round_noisy_shape_gets_no_spurious_spin():
         errs[rt] = np.sqrt(np.mean(np.sum((f.vertex_values - v) ** 2, axis=1))) / np.linalg.norm(v)
     assert errs[1e-3] > 0.05, errs
     assert errs[0.05] < 0.01, errs
+
+
+def test_default_tolerance_follows_the_data_and_costs_no_accuracy():
+    """1e-10 with exact derivatives; 1e-6 with finite differences, within 1e-6 of a tight solve."""
+    sc = scenes.get("ellipsoid-rotate", grid=30, frames=11)
+    assert Tracker(sc.levelset, sc.grid, eps=0.1).rtol == 1e-10
+    seq = sc.levelset.sample(sc.grid, sc.times)  # values only: derivatives by differences
+    assert not seq.exact_derivatives
+    tr = Tracker(seq, eps=0.1)
+    assert tr.rtol == 1e-6
+    f = tr.field(0.5)
+    g = Tracker(seq, eps=0.1, rtol=1e-13).field(0.5)
+    V, W = f.vertex_values, g.vertex_values
+    assert np.linalg.norm(V - W) <= 1e-6 * np.linalg.norm(W)
+    exact = sc.velocity(f.points, 0.5)  # the finite differences' error is far larger
+    assert np.linalg.norm(W - exact) > 100 * np.linalg.norm(V - W)
+    with pytest.raises(ValueError, match="rtol must be in"):
+        Tracker(seq, rtol=0.0)

@@ -371,11 +371,12 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
 
 
 def _default_rtol() -> float:
-    import inspect
-
+    """The default tolerance on the bench's scenes (analytic, exact derivatives)."""
+    from . import scenes
     from .tracker import Tracker
 
-    return float(inspect.signature(Tracker).parameters["rtol"].default)
+    sc = scenes.get(SCENES[2], grid=8, frames=2)
+    return Tracker(sc.levelset, sc.grid).rtol
 
 
 def _cpus() -> int:

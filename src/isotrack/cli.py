@@ -87,7 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true",
                    help="continue the interrupted run whose frames are in OUT's .partial.npz")
     t.add_argument("--solver", default="auto", choices=("auto", "deflated", "pcg", "cg"))
-    t.add_argument("--rtol", type=_positive_float, default=1e-10)
+    t.add_argument("--rtol", type=_positive_float, default=None,
+                   help="relative residual of the linear solves (default 1e-10 when the "
+                        "sequence stores grad and dt, else 1e-6: finite differences in the "
+                        "data are far less accurate than that)")
     t.add_argument("--backend", default="numpy", choices=("numpy", "cupy"),
                    help="where the linear solve runs: this CPU or an NVIDIA GPU (needs CuPy)")
     t.add_argument("--normal-smoothing", type=_positive_float, default=None, metavar="L",

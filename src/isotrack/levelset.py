@@ -32,6 +32,11 @@ class LevelSet:
     dim: int
     times: np.ndarray | None = None
 
+    @property
+    def exact_derivatives(self) -> bool:
+        """Whether grad F and dF/dt are given, not finite differences of F."""
+        return getattr(self, "_grad", None) is not None and getattr(self, "_dt", None) is not None
+
     def grid_values(self, grid: Grid, t: float) -> np.ndarray:
         raise NotImplementedError
 

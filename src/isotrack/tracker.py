@@ -121,8 +121,14 @@ class Tracker:
         A vertex is critical where ``|grad F| <= crit_rtol * median |grad F|``.
     solver : {"auto", "deflated", "pcg", "cg"}
         Linear solver (see :mod:`isotrack.solvers`); "cg" is the paper's plain CG.
-    rtol : float
-        Relative residual at which the solve stops.
+    rtol : float, optional
+        Relative residual at which the solve stops. Default: tied to the
+        accuracy of the data, 1e-10 where grad F and dF/dt are exact
+        (``ls.exact_derivatives``), 1e-6 where they are finite differences:
+        there the field's discretisation error (2.8e-3 on the rotating
+        ellipsoid sampled at 75^3) dwarfs the solver's, 1e-6 moves the field
+        by 7e-8 of its norm from a 1e-13 solve and the tracks by nothing
+        visible (4.760e-3 either way), in half the iterations (27 -> 13).
     method : {"akvf", "stam-schmidt", "normal"}
         Velocity model: the AKVF (the paper), or a baseline for comparison
         (:mod:`isotrack.baselines`) evaluated at the same band vertices and
@@ -164,7 +170,7 @@ class Tracker:
     """
 
     def __init__(self, ls, grid=None, *, eps=3 / 64, eps_bar=None, crit_rtol=1e-2,
-                 solver="auto", rtol=1e-10, method="akvf", backend="numpy", on_lost="keep",
+                 solver="auto", rtol=None, method="akvf", backend="numpy", on_lost="keep",
                  normal_smoothing=None, symmetry_rtol=1e-3):
         if grid is None:
             grid = getattr(ls, "grid", None)
@@ -189,6 +195,10 @@ class Tracker:
             array_modules("cupy")  # a clear error now, not at the first frame
         self.ls, self.grid = ls, grid
         self.eps, self.eps_bar, self.crit_rtol = float(eps), eps_bar, float(crit_rtol)
+        if rtol is None:
+            rtol = 1e-10 if ls.exact_derivatives else 1e-6
+        if not (np.isfinite(rtol) and 0 < rtol < 1):
+            raise ValueError(f"rtol must be in (0, 1), got {rtol}")
         self.solver, self.rtol = solver, float(rtol)
         self.method, self.on_lost, self.backend = method, on_lost, backend
         if normal_smoothing is not None and not (np.isfinite(normal_smoothing)
