@@ -28,7 +28,8 @@ def test_report_fields(report):
             assert set(r["mean"]) >= {"band", "assembly", "solve"}
             assert r["time_per_frame"] == pytest.approx(sum(r["mean"].values()))
             assert len(r["frames"]) == 2
-            assert r["peak_bytes"] > 0 and r["bytes_per_vertex"] > 0 and r["warmup_s"] > 0
+            assert r["peak_bytes"] > 0 and r["bytes_per_vertex"] > 0
+            assert r["warmup_s"] > 0 or name == "paper-cg"
             assert r["converged"]
         assert c["runs"]["paper-cg"]["iterations"] > 0  # plain CG from zero iterates
     assert set(report["growth"]) == {"default", "paper-cg"}

@@ -17,7 +17,8 @@ Both run side by side in one process, frame by frame on the same frames:
 On the rotating ellipsoid (radii 0.3, 0.2, 0.15; ``ellipsoid-rotate``) and the
 rotating ellipse (``ellipse-rotate``), eps = 3/64. Per configuration: time per
 frame for band, assembly and solve (``VelocityField.timings``) after one
-untimed warm-up frame (its time is ``warmup_s``), solver iterations, peak
+untimed warm-up frame (its time is ``warmup_s``; none for ``paper-cg``,
+which has no compiled kernels or caches of its own), solver iterations, peak
 memory of one frame (tracemalloc, in a separate untimed pass after the timed
 ones, so tracing costs no time in them), the field error against the
 exact velocity at the band vertices (the motions are rigid, so the AKVF is
@@ -178,6 +179,9 @@ def _case(scene, dim, n, frames, *, eps, paper_frames, baselines, peers, seeds, 
     tracker, configs = _configs(sc, eps, baselines, backend)
     runs = {}
     for name, fn in configs.items():  # warm-up (one-time set-up: caches, compiled kernels)
+        if name == "paper-cg":  # nothing of its own to warm (its band code is the default's),
+            runs[name] = {"warmup_s": 0.0, "frames": []}  # and one frame of it is minutes
+            continue
         try:
             t0 = time.perf_counter()
             fn(times[0])
