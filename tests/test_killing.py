@@ -169,3 +169,11 @@ def test_band_system_equals_stored_block_path(band, compiled):
     assert A1.nnz == A2.nnz
     assert abs(A1 - A2).max() <= 1e-14 * abs(A2).max()
     np.testing.assert_allclose(b1, b2, rtol=0, atol=1e-14 * np.abs(b2).max())
+
+
+def test_row_norms_equal_numpy_norms(rng):
+    from isotrack._util import row_norms
+
+    for d in (2, 3):
+        a = rng.normal(size=(1000, d)) * 10.0 ** rng.integers(-5, 5, size=(1000, 1))
+        np.testing.assert_allclose(row_norms(a), np.linalg.norm(a, axis=1), rtol=1e-15)

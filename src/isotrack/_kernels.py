@@ -16,7 +16,8 @@ except ImportError:  # pragma: no cover - exercised where numba is absent
     HAVE_NUMBA = False
 
 __all__ = ["HAVE_NUMBA", "reduced_csr", "band_stencil", "band_reduced_csr", "components",
-           "aggregate_gram", "aggregate_values", "frame_part", "aggregate_keys"]
+           "aggregate_gram", "aggregate_values", "frame_part", "aggregate_keys",
+           "aggregate_centroids"]
 
 
 def _reduced_csr_py(blocks, nbr, present, Z, w, indptr, data, indices, rhs):
@@ -378,7 +379,21 @@ def _aggregate_keys_py(vertices, shape, size, coarse_shape, lower, spacing, key,
         used[k_flat] = True
 
 
+def _aggregate_centroids_py(agg, x, cent, count):
+    """Sum and count of the coordinates per aggregate (then divided: the centroids)."""
+    nv, d = x.shape
+    for i in range(nv):
+        a = agg[i]
+        count[a] += 1.0
+        for k in range(d):
+            cent[a, k] += x[i, k]
+    for a in range(cent.shape[0]):
+        for k in range(d):
+            cent[a, k] /= count[a]
+
+
 if HAVE_NUMBA:
+    _aggregate_centroids_jit = numba.njit(cache=True, nogil=True)(_aggregate_centroids_py)
     _frame_part_jit = numba.njit(cache=True, nogil=True)(_frame_part_py)
     _aggregate_keys_jit = numba.njit(cache=True, nogil=True)(_aggregate_keys_py)
 
@@ -404,3 +419,11 @@ def aggregate_keys(vertices, shape, size, lower, spacing):
                         coarse_shape, np.asarray(lower, dtype=float),
                         np.asarray(spacing, dtype=float), key, x, used)
     return key, x, used
+
+
+def aggregate_centroids(agg, x, na):
+    """Centroid ``(na, d)`` of the points ``x`` of each aggregate."""
+    cent = np.zeros((na, x.shape[1]))
+    _aggregate_centroids_jit(np.ascontiguousarray(agg, dtype=np.int64), np.ascontiguousarray(x),
+                             cent, np.zeros(na))
+    return cent

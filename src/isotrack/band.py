@@ -14,9 +14,11 @@ vertices: a scale-free test, so F and c * F give the same band.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
+from ._util import row_norms
 from .errors import EmptyBandError, InputError
 from .grid import Grid
 
@@ -59,7 +61,7 @@ class Band:
     def n_simplices(self) -> int:
         return int(self.simplex_mask.sum())
 
-    @property
+    @cached_property
     def points(self) -> np.ndarray:
         """Band vertex coordinates, ``(nv, d)``."""
         return self.grid.points(self.vertices)
@@ -220,7 +222,7 @@ def narrow_band(grid: Grid, values: np.ndarray, vertex_data, *, eps: float,
     to_global = _flat_map(sub.shape, start, grid.strides)
     cand = to_global(cand_sub)
     F, G, D = vertex_data(cand)
-    gnorm = np.linalg.norm(G, axis=1)
+    gnorm = row_norms(G)
     finite = np.isfinite(gnorm) & np.isfinite(F) & np.isfinite(D)
     if not finite.any():
         raise InputError("the level-set data is NaN or Inf on the whole band")

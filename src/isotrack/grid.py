@@ -205,6 +205,15 @@ class Grid:
     def type_of_permutation(self) -> dict[tuple[int, ...], int]:
         return {perm: p for p, perm in enumerate(itertools.permutations(range(self.dim)))}
 
+    @cached_property
+    def _type_of_code(self) -> np.ndarray:
+        """Simplex type of each permutation, indexed by its base-d code."""
+        d = self.dim
+        table = np.full(d**d, -1, dtype=np.int64)
+        for p_tuple, p in self.type_of_permutation.items():
+            table[int(np.dot(p_tuple, d ** np.arange(d - 1, -1, -1)))] = p
+        return table
+
     def locate(self, x) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The Freudenthal simplex containing each point.
 
@@ -234,11 +243,8 @@ class Grid:
         perm = np.argsort(-f, axis=1, kind="stable")
         # Encode each permutation as an integer and look its type up.
         d = self.dim
-        code = (perm * (d ** np.arange(d - 1, -1, -1))).sum(axis=1)
-        table = np.full(d**d, -1, dtype=np.int64)
-        for p_tuple, p in self.type_of_permutation.items():
-            table[int(np.dot(p_tuple, d ** np.arange(d - 1, -1, -1)))] = p
-        types = table[code]
+        code = perm @ (d ** np.arange(d - 1, -1, -1))
+        types = self._type_of_code[code]
         fs = np.take_along_axis(f, perm, axis=1)  # decreasing
         bary = np.empty((len(x), d + 1))
         bary[:, 0] = 1.0 - fs[:, 0]

@@ -34,6 +34,7 @@ from functools import lru_cache
 import numpy as np
 import scipy.sparse as sp
 
+from ._util import row_norms
 from .band import Band
 from .grid import Grid
 
@@ -191,7 +192,7 @@ def tangent_basis(normals: np.ndarray) -> np.ndarray:
     e = np.zeros_like(n)
     e[np.arange(len(n)), axis] = 1.0
     t1 = np.cross(n, e)
-    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t1 /= row_norms(t1)[:, None]
     t2 = np.cross(n, t1)
     return np.stack([t1, t2], axis=2)
 
@@ -327,7 +328,13 @@ def aggregate_killing_basis(band: Band, Z: np.ndarray, *, size: int = 4):
         The prolongation; its range contains every projected global Killing
         field, so rigid motions are solved by the coarse correction alone.
     """
-    from ._kernels import HAVE_NUMBA, aggregate_gram, aggregate_keys, aggregate_values
+    from ._kernels import (
+        HAVE_NUMBA,
+        aggregate_centroids,
+        aggregate_gram,
+        aggregate_keys,
+        aggregate_values,
+    )
 
     grid = band.grid
     q = Z.shape[2]  # d - 1 tangent frames, or d for full fields (Z = identity)
@@ -343,10 +350,12 @@ def aggregate_killing_basis(band: Band, Z: np.ndarray, *, size: int = 4):
         x = band.points
     na = int(used.sum())
     agg = (np.cumsum(used) - 1)[key]  # aggregates numbered in increasing key, as np.unique
-    # sums over aggregates as one sparse product with the (na, nv) membership matrix
-    member = sp.csr_matrix((np.ones(nv), agg, np.arange(nv + 1)), shape=(nv, na)).T.tocsr()
-    count = np.bincount(agg, minlength=na)
-    cent = (member @ x) / count[:, None]
+    if HAVE_NUMBA:
+        cent = aggregate_centroids(agg, x, na)
+    else:  # pragma: no cover - without numba
+        cent = np.zeros((na, grid.dim))
+        np.add.at(cent, agg, x)
+        cent /= np.bincount(agg, minlength=na)[:, None]
     ZR = killing_frame_part(Z, (x - cent[agg]) / (size * grid.spacing.max()))  # (nv, q, r)
     r = ZR.shape[2]
     lam, U = np.linalg.eigh(aggregate_gram(agg, ZR, na))  # ascending

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import expm
 
+from ._util import row_norms
 from .grid import Grid
 from .levelset import AnalyticLevelSet
 
@@ -121,24 +122,37 @@ def _affine_scene(name, description, radii, M, Mdot, c, cdot, *, rigid, grid, fr
     rbar = float(np.prod(r) ** (1 / d))
 
     def F0(X):
-        return rbar * (np.linalg.norm(X / r, axis=1) - 1.0)
+        return rbar * (row_norms(X / r) - 1.0)
 
     def gradF0(X):
-        q = np.linalg.norm(X / r, axis=1)
+        q = row_norms(X / r)
         return rbar * (X / r**2) / np.maximum(q, 1e-300)[:, None]
 
+    maps = {}  # a dict, not lru_cache: closures must pickle (cloudpickle) for process workers
+
+    def at(t):  # the affine map at t, once per frame (F, grad and dt all ask for it)
+        out = maps.get(t)
+        if out is None:
+            Minv = np.linalg.inv(M(t))
+            out = (Minv, c(t), Mdot(t) @ Minv, cdot(t))
+            if len(maps) > 16:
+                maps.clear()
+            maps[t] = out
+        return out
+
     def ref(x, t):
-        return (x - c(t)) @ np.linalg.inv(M(t)).T
+        Minv, ct, _, _ = at(float(t))
+        return (x - ct) @ Minv.T
 
     def velocity(x, t):
-        L = Mdot(t) @ np.linalg.inv(M(t))
-        return (x - c(t)) @ L.T + cdot(t)
+        _, ct, L, cd = at(float(t))
+        return (x - ct) @ L.T + cd
 
     def F(x, t):
         return F0(ref(x, t))
 
     def grad(x, t):
-        return gradF0(ref(x, t)) @ np.linalg.inv(M(t))  # M^-T grad F0, row-wise
+        return gradF0(ref(x, t)) @ at(float(t))[0]  # M^-T grad F0, row-wise
 
     def dt(x, t):
         return -np.einsum("nd,nd->n", grad(x, t), velocity(x, t))

@@ -104,18 +104,17 @@ class TwoLevel:
     """
 
     def __init__(self, A, P, *, block=1, omega=0.7, reg=1e-14):
-        import scipy.sparse as sp
         from scipy.sparse.linalg import splu
 
         self.A, self.P, self.omega = A, P, float(omega)
         self.PT = P.T.tocsr()  # restriction, once (a transposed view makes each product slow)
         self.smooth = block_jacobi(A, block)
         Ac = (self.PT @ (A @ P)).tocsc()
-        reg = reg * max(float(abs(Ac.diagonal()).max()), 1e-300)
+        diag = Ac.diagonal()
+        Ac.setdiag(diag + reg * max(float(abs(diag).max()), 1e-300))  # every diagonal entry exists
         # Ac + reg I is symmetric positive definite: symmetric mode without pivoting
         # (a Cholesky in LU's clothes) keeps the ordering's sparsity, 3x faster than pivoting
-        self.lu = splu((Ac + reg * sp.identity(Ac.shape[0], format="csc")).tocsc(),
-                       permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+        self.lu = splu(Ac, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                        options=dict(SymmetricMode=True))
 
     def coarse(self, r):

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._util import row_norms
 from .band import narrow_band
 from .errors import InputError
 from .field import VelocityField
@@ -229,7 +230,7 @@ class Tracker:
                                  timings={"band": t1 - t0, "assembly": t2 - t1, "solve": 0.0})
         d = self.grid.dim
         g = band.grad
-        gnorm = np.linalg.norm(g, axis=1)
+        gnorm = row_norms(g)
         normals = g / gnorm[:, None]
         Z = tangent_basis(normals)
         w = normal_component(g, band.dt)
@@ -413,25 +414,25 @@ def _slow_modes(points, normals, Z, nbr, present, symmetry_rtol, *, deflation=Tr
     r = ZR.shape[2]
     cols, nulls = [], []
     for c in range(n_comp):  # components are few; each step is vectorised
-        sel = label == c
+        sel = slice(None) if n_comp == 1 else label == c  # one component: views, no copies
         if deflation:
             block = np.zeros((nv, q, r))
             block[sel] = ZR[sel]
             cols.append(block.reshape(-1, r))
-        # Killing fields with vanishing normal part on this component
-        Ncomp = NR[sel] / np.sqrt(sel.sum())
-        scale = np.linalg.norm(ZR[sel].reshape(-1, r), axis=0) / np.sqrt(sel.sum())
-        Ncomp = Ncomp / np.maximum(scale, 1e-300)
-        # singular values and right vectors of Ncomp from its r x r Gram matrix: the
-        # threshold (symmetry_rtol, 1e-3) is far above the round-off this squares
-        lam, V = np.linalg.eigh(Ncomp.T @ Ncomp)
+        # Killing fields with vanishing normal part on this component: the singular
+        # values and right vectors of Ncomp = NR / (sqrt(n) scale), from its r x r Gram
+        # matrix (the threshold symmetry_rtol, 1e-3, is far above the round-off it squares)
+        Zc, Nc = ZR[sel].reshape(-1, r), NR[sel]
+        n_c = len(Nc)
+        scale = np.maximum(np.sqrt((Zc * Zc).sum(axis=0) / n_c), 1e-300)
+        lam, V = np.linalg.eigh((Nc.T @ Nc) / (n_c * np.outer(scale, scale)))
         s, vt = np.sqrt(np.maximum(lam[::-1], 0.0)), V[:, ::-1].T
         s_full = np.zeros(r)
         s_full[: len(s)] = s
         null_c = vt[s_full < symmetry_rtol * max(1.0, s_full.max())]
         for cvec in null_c:
             u = np.zeros((nv, q))
-            u[sel] = ZR[sel] @ (cvec / np.maximum(scale, 1e-300))
+            u[sel] = ZR[sel] @ (cvec / scale)
             nulls.append(u.ravel())
     D = np.concatenate(cols, axis=1) if deflation else None
     if nulls:
