@@ -4,7 +4,8 @@
 
 Rotating ellipsoid sampled on 50^3, 70^3, 90^3 with three frames 1e-3 apart
 (FD in space and time): RMS relative field error and the fitted order.
-Then the time to build Z^T K Z at 75^3 with the numba kernel and with numpy.
+Then the time to build Z^T K Z at 75^3: the compiled kernel that forms the stencil
+blocks itself (band_system) against the numpy path through stored blocks.
 """
 
 import time
@@ -12,7 +13,13 @@ import time
 import numpy as np
 
 from isotrack import Tracker, scenes
-from isotrack.killing import normal_component, reduced_system, stencil_blocks, tangent_basis
+from isotrack.killing import (
+    band_system,
+    normal_component,
+    reduced_system,
+    stencil_blocks,
+    tangent_basis,
+)
 
 t, delta = 0.3, 1e-3
 hs, errs = [], []
@@ -30,10 +37,11 @@ sc = scenes.get("ellipsoid-shear", grid=75, frames=3)
 band = Tracker(sc.levelset, sc.grid).band(0.3)
 normals = band.grad / np.linalg.norm(band.grad, axis=1, keepdims=True)
 Z, w = tangent_basis(normals), normal_component(band.grad, band.dt)
-parts = stencil_blocks(band)
-reduced_system(*parts, Z, w, compiled=True)  # compile once
-for compiled in (True, False):
-    t0 = time.perf_counter()
-    reduced_system(*parts, Z, w, compiled=compiled)
-    print(f"Z^T K Z at 75^3 ({band.n_vertices} vertices), "
-          f"{'numba' if compiled else 'numpy'}: {time.perf_counter() - t0:.3f} s")
+band_system(band, Z, w)  # compile (or load) the kernels once
+t0 = time.perf_counter()
+band_system(band, Z, w)
+t1 = time.perf_counter()
+reduced_system(*stencil_blocks(band), Z, w)
+t2 = time.perf_counter()
+print(f"Z^T K Z at 75^3 ({band.n_vertices} vertices): numba, blocks formed in the kernel "
+      f"{t1 - t0:.3f} s; numpy, stored blocks {t2 - t1:.3f} s")

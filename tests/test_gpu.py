@@ -80,7 +80,7 @@ CASES = [("ellipse-rotate", 60), ("ellipsoid-rotate", 24), ("ellipse-shear", 80)
 @pytest.mark.parametrize("name,grid", CASES)
 def test_reduced_system_equals_the_numpy_reference(name, grid):
     _, args, _, _ = _frame(name, grid)
-    A0, b0 = reduced_system(*args, compiled=False)
+    A0, b0 = reduced_system(*args)
     A1, b1 = reduced_system_xp(*args, *NP[:2])
     assert A1.shape == A0.shape and A1.has_sorted_indices
     np.testing.assert_array_equal(A1.indptr, A0.indptr)
@@ -94,7 +94,7 @@ def test_reduced_system_equals_the_numpy_reference(name, grid):
 def test_solution_equals_solvers_solve(name, grid):
     band, args, P, null = _frame(name, grid)
     q = args[3].shape[2]
-    A, b = reduced_system(*args, compiled=False)
+    A, b = reduced_system(*args)
     x0, info0 = solve(A, b, solver="auto", coarse=P, null_space=null, block=q, rtol=1e-10)
     x1, info1 = solve_xp(*reduced_system_xp(*args, *NP[:2]), P=P, null_space=null, block=q,
                          rtol=1e-10, xp=NP[0], xsp=NP[1], xla=NP[2])
@@ -134,9 +134,9 @@ def test_block_jacobi_equals_the_host_smoother(q, rng):
         normals = band.grad / np.linalg.norm(band.grad, axis=1, keepdims=True)
         A, _ = soft_constraint_system(*args[:3], normals, -band.dt, lumped_mass(band), 40.0)
     elif q == 2:
-        A, _ = reduced_system(*args, compiled=False)
+        A, _ = reduced_system(*args)
     else:
-        A, _ = reduced_system(*_frame("ellipse-shear", 80)[1], compiled=False)
+        A, _ = reduced_system(*_frame("ellipse-shear", 80)[1])
     r = rng.standard_normal(A.shape[0])
     want = block_jacobi(A, q)(r)
     got = _block_jacobi_xp(A, q, np)(r)

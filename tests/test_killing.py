@@ -136,21 +136,6 @@ def test_normal_component_has_the_square():
     np.testing.assert_allclose(normal_component(2 * g, 2 * Ft), w)
 
 
-def test_compiled_reduced_system_equals_numpy_reference(band):
-    from isotrack._kernels import HAVE_NUMBA
-
-    if not HAVE_NUMBA:
-        pytest.skip("numba is not installed")
-    normals = band.grad / np.linalg.norm(band.grad, axis=1, keepdims=True)
-    Z = tangent_basis(normals)
-    w = normal_component(band.grad, band.dt)
-    blocks, nbr, present = stencil_blocks(band)
-    A1, b1 = reduced_system(blocks, nbr, present, Z, w, compiled=True)
-    A2, b2 = reduced_system(blocks, nbr, present, Z, w, compiled=False)
-    assert abs(A1 - A2).max() <= 1e-14 * abs(A2).max()
-    np.testing.assert_allclose(b1, b2, rtol=0, atol=1e-14 * np.abs(b2).max())
-
-
 @pytest.mark.parametrize("compiled", [True, False])
 def test_band_system_equals_stored_block_path(band, compiled):
     """The fused kernel (blocks formed per vertex, never stored) gives the same system."""
@@ -162,7 +147,7 @@ def test_band_system_equals_stored_block_path(band, compiled):
     Z = tangent_basis(normals)
     w = normal_component(band.grad, band.dt)
     blocks, nbr, present = stencil_blocks(band)
-    A2, b2 = reduced_system(blocks, nbr, present, Z, w, compiled=False)
+    A2, b2 = reduced_system(blocks, nbr, present, Z, w)
     A1, b1, nbr1, present1 = band_system(band, Z, w, compiled=compiled)
     np.testing.assert_array_equal(nbr1, nbr)
     np.testing.assert_array_equal(present1, present)

@@ -122,7 +122,7 @@ def reduced_system_xp(blocks, nbr, present, Z, w, xp, xsp):
     """Reduced matrix ``Z^T K Z`` and right-hand side ``-Z^T K w`` (paper eq. 12) in ``xp``.
 
     The same matrix and right-hand side as
-    ``isotrack.killing.reduced_system(blocks, nbr, present, Z, w, compiled=False)``
+    ``isotrack.killing.reduced_system(blocks, nbr, present, Z, w)``
     (unknown ``i*(d-1) + s``), computed with the array module ``xp`` from the
     host arrays of :func:`isotrack.killing.stencil_blocks`, the tangent frames
     ``Z`` (nv, d, d-1) and the normal part ``w`` (nv, d).

@@ -202,23 +202,13 @@ def normal_component(grad: np.ndarray, dt: np.ndarray) -> np.ndarray:
     return -(dt / np.einsum("nd,nd->n", grad, grad))[:, None] * grad
 
 
-def reduced_system(blocks, nbr, present, Z, w, *, compiled=None):
-    """Reduced matrix Z^T K Z and right-hand side -Z^T K w (eq. 12).
+def reduced_system(blocks, nbr, present, Z, w):
+    """Reduced matrix Z^T K Z and right-hand side -Z^T K w (eq. 12), from stored blocks.
 
-    Unknown ``i*(d-1) + s``: tangential coefficient s at band vertex i.
-    ``compiled`` chooses the numba kernel (default: when numba is installed)
-    or the numpy reference path; both give the same matrix.
+    Unknown ``i*(d-1) + s``: tangential coefficient s at band vertex i. The
+    numpy reference of :func:`band_system`, which the tracker uses: the same
+    sums in a compiled kernel that never stores the blocks.
     """
-    from ._kernels import HAVE_NUMBA, reduced_csr
-
-    if compiled is None:
-        compiled = HAVE_NUMBA
-    if compiled:
-        data, indices, indptr, rhs = reduced_csr(blocks, nbr, present, Z, w)
-        n = len(indptr) - 1
-        A = sp.csr_matrix((data, indices, indptr), shape=(n, n))
-        A.has_sorted_indices = True
-        return A, rhs
     Zn = Z[np.maximum(nbr, 0)]  # (nv, n_off, d, d-1)
     KZ = np.einsum("nokl,nolb->nokb", blocks, Zn)
     R = np.einsum("nka,nokb->noab", Z, KZ)
@@ -250,7 +240,7 @@ def band_system(band: Band, Z: np.ndarray, w: np.ndarray, *, compiled=None):
         compiled = HAVE_NUMBA
     if not compiled:
         blocks, nbr, present = stencil_blocks(band)
-        A, rhs = reduced_system(blocks, nbr, present, Z, w, compiled=False)
+        A, rhs = reduced_system(blocks, nbr, present, Z, w)
         return A, rhs, nbr, present
     grid = band.grid
     offsets, flat, _, C = _stencil(grid)
