@@ -9,6 +9,10 @@ grad F vanishes and the constraint (eq. 8) degenerates.
 A vertex is a discrete critical point when its gradient is not finite or
 ``|grad F| <= crit_rtol * median |grad F|`` over the candidate band
 vertices: a scale-free test, so F and c * F give the same band.
+
+Everything after F itself runs on the box of vertices around F = 0 grown by
+the band width (:func:`_surface_box`): fast marching and the simplex masks
+cost the box, not the grid, with the same floats as on the whole grid.
 """
 
 from __future__ import annotations

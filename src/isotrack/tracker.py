@@ -3,8 +3,13 @@
 Per frame (independent of every other frame):
 
 1. F_t on the grid, distance by fast marching, the narrow band (``band.py``);
-2. tangent frames Z, normal part w, stencil stiffness, reduced system (``killing.py``);
-3. a deflated conjugate-gradient solve (``solvers.py``) -> :class:`VelocityField`.
+2. tangent frames Z, normal part w, the reduced system straight from the band's
+   stencil (``killing.band_system``);
+3. conjugate gradients preconditioned by a two-level method on aggregated
+   Killing fields (``solvers.py``; on a GPU ``gpu.py``) -> :class:`VelocityField`.
+
+Frames can be solved several at once (threads, processes, a dask cluster:
+``parallel.py``); the floats are the same.
 
 Then, sequentially and cheaply, the exponential integrator with V-dot by a
 forward difference between frames and the projection onto F = 0
