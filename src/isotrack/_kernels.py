@@ -78,7 +78,8 @@ def _make_band_reduced_csr(D: int, Q: int, NO: int, N1: int):
 
         Slot s (simplex type p, local vertex a) adds the local block ``Wb[s, b]``
         to stencil offset ``Wo[s, b]`` for each local vertex b: the sums of
-        :func:`_reduced_csr_py` without storing the (nv, n_off, d, d) blocks.
+        :func:`isotrack.killing.reduced_system` without storing the
+        (nv, n_off, d, d) blocks.
         """
         nv = nbr.shape[0]
         ns = inc.shape[1]
@@ -299,8 +300,8 @@ def _frame_part_py(f, y, out):
                 out[i, a, 5] = y[i, 0] * f[i, 1, a] - y[i, 1] * f[i, 0, a]
 
 
-def _aggregate_keys_py(vertices, shape, size, coarse_shape, lower, spacing, key, x, used):
-    """Coarse-cell key and coordinates of every band vertex; marks the coarse cells used."""
+def _aggregate_keys_py(vertices, shape, size, coarse_shape, key, used):
+    """Coarse-cell key of every band vertex; marks the coarse cells used."""
     nv = vertices.shape[0]
     d = shape.shape[0]
     for i in range(nv):
@@ -310,7 +311,6 @@ def _aggregate_keys_py(vertices, shape, size, coarse_shape, lower, spacing, key,
         for k in range(d - 1, -1, -1):
             m = rem % shape[k]
             rem //= shape[k]
-            x[i, k] = lower[k] + m * spacing[k]
             k_flat += (m // size) * stride
             stride *= coarse_shape[k]
         key[i] = k_flat
@@ -345,23 +345,29 @@ def frame_part(frames, y):
     return out
 
 
-def aggregate_keys(vertices, shape, size, lower, spacing):
-    """``(key, x, used)``: coarse cell of each vertex, its coordinates, coarse cells in use."""
+def aggregate_keys(vertices, shape, size):
+    """``(key, used)``: the cell of the ``size`` times coarser grid of each flat vertex
+    index, and which coarse cells hold one."""
     shape = np.asarray(shape, dtype=np.int64)
     coarse_shape = shape // size + 1
-    nv = len(vertices)
-    key = np.empty(nv, dtype=np.int64)
-    x = np.empty((nv, len(shape)))
     used = np.zeros(int(np.prod(coarse_shape)), dtype=np.bool_)
+    if not HAVE_NUMBA:  # pragma: no cover - without numba
+        multi = np.stack(np.unravel_index(vertices, tuple(shape)), axis=1) // size
+        key = np.ravel_multi_index(tuple(multi.T), tuple(coarse_shape))
+        used[key] = True
+        return key, used
+    key = np.empty(len(vertices), dtype=np.int64)
     _aggregate_keys_jit(np.ascontiguousarray(vertices, dtype=np.int64), shape, int(size),
-                        coarse_shape, np.asarray(lower, dtype=float),
-                        np.asarray(spacing, dtype=float), key, x, used)
-    return key, x, used
+                        coarse_shape, key, used)
+    return key, used
 
 
 def aggregate_centroids(agg, x, na):
     """Centroid ``(na, d)`` of the points ``x`` of each aggregate."""
     cent = np.zeros((na, x.shape[1]))
+    if not HAVE_NUMBA:  # pragma: no cover - without numba
+        np.add.at(cent, agg, x)
+        return cent / np.bincount(agg, minlength=na)[:, None]
     _aggregate_centroids_jit(np.ascontiguousarray(agg, dtype=np.int64), np.ascontiguousarray(x),
                              cent, np.zeros(na))
     return cent

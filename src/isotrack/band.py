@@ -158,15 +158,14 @@ def _surface_box(grid: Grid, values: np.ndarray, eps: float):
     return box, sub
 
 
-def _flat_map(sub_shape, start, strides):
+def _flat_map(sub_strides, start, strides):
     """Function mapping flat indices of a sub-box (origin ``start``) to the full grid's."""
-    sub_strides = np.array([int(np.prod(sub_shape[k + 1:])) for k in range(len(sub_shape))])
     base = int(np.dot(start, strides))
 
     def to_global(flat):
         out = np.full(len(flat), base, dtype=np.int64)
         rem = np.asarray(flat, dtype=np.int64)
-        for k in range(len(sub_shape)):
+        for k in range(len(sub_strides)):
             q, rem = np.divmod(rem, sub_strides[k])
             out += q * strides[k]
         return out
@@ -223,7 +222,7 @@ def narrow_band(grid: Grid, values: np.ndarray, vertex_data, *, eps: float,
         raise EmptyBandError(f"no simplex lies within eps = {eps:g} of the surface: "
                              "the band is empty (is the grid too coarse?)")
     start = np.array([b.start for b in box])
-    to_global = _flat_map(sub.shape, start, grid.strides)
+    to_global = _flat_map(sub.strides, start, grid.strides)
     cand = to_global(cand_sub)
     F, G, D = vertex_data(cand)
     gnorm = row_norms(G)

@@ -187,16 +187,8 @@ def vertex_hessian(ls, grid, t: float, index, *, step: float | None = None) -> n
     array([[[2., 0.],
             [0., 2.]]])
     """
-    index = np.asarray(index)
-    if _sampled(ls, grid):
-        def G(idx):
-            return sum(w * ls._frame_gradient_at(k, idx) for k, w in ls._bracket(t))
-
-        return _grid_difference(G, grid, index)
-    x = grid.points(index)
-    h = step if step is not None else _default_step(ls, grid, getattr(ls, "_grad", None)
-                                                    is not None)
-    return central_differences(ls.gradient, x, t, h)
+    return _vertex_difference(ls, grid, t, index, step, "_frame_gradient_at", "gradient",
+                              "_grad")
 
 
 def vertex_grad_dt(ls, grid, t: float, index, *, step: float | None = None) -> np.ndarray:
@@ -206,16 +198,27 @@ def vertex_grad_dt(ls, grid, t: float, index, *, step: float | None = None) -> n
     the time derivative the tracker uses; analytic ones: centered
     differences of ``ls.time_derivative`` with ``step`` (as in :func:`vertex_hessian`).
     """
+    return _vertex_difference(ls, grid, t, index, step, "_frame_dt_at", "time_derivative", "_dt")
+
+
+def _vertex_difference(ls, grid, t, index, step, frame_method, method, exact_attr):
+    """Spatial derivative at vertices of the quantity ``ls.<method>`` (see the two above).
+
+    Sampled sequences difference the per-frame ``ls.<frame_method>`` between
+    neighbouring vertices, interpolated in time; analytic ones difference
+    ``ls.<method>`` with ``step`` (finer where ``ls.<exact_attr>`` is given).
+    """
     index = np.asarray(index)
     if _sampled(ls, grid):
-        def D(idx):
-            return sum(w * ls._frame_dt_at(k, idx) for k, w in ls._bracket(t))
+        at = getattr(ls, frame_method)
 
-        return _grid_difference(D, grid, index)
-    x = grid.points(index)
-    h = step if step is not None else _default_step(ls, grid, getattr(ls, "_dt", None)
-                                                    is not None)
-    return central_differences(ls.time_derivative, x, t, h)
+        def value(idx):
+            return sum(w * at(k, idx) for k, w in ls._bracket(t))
+
+        return _grid_difference(value, grid, index)
+    h = step if step is not None else _default_step(ls, grid,
+                                                    getattr(ls, exact_attr, None) is not None)
+    return central_differences(getattr(ls, method), grid.points(index), t, h)
 
 
 # -------------------------------------------------------------- the model

@@ -31,12 +31,13 @@ from __future__ import annotations
 
 import importlib.util
 import math
-import os
 import platform
 import time
 import tracemalloc
 
 import numpy as np
+
+from .parallel import cpu_count
 
 __all__ = ["run", "format_report", "paper_field", "QUICK", "FULL", "PEERS", "TARGETS"]
 
@@ -248,7 +249,7 @@ def _track_runs(sc, scene, n, eps, seeds, track_frames, workers, q, progress, ba
     if truth is not None and alive.any():  # max over the particles still followed
         q["track_error"] = float(np.linalg.norm(res.positions[-1][alive] - truth[alive],
                                                 axis=1).max() / sc.size)
-    n_workers = (_cpus() if _cpus() > 1 else 0) if workers is None else int(workers)
+    n_workers = (cpu_count() if cpu_count() > 1 else 0) if workers is None else int(workers)
     if n_workers > 0 and len(times) > 1:
         for kind, sched in (("threads", f"threads:{n_workers}"), ("parallel", n_workers)):
             if progress is not None:
@@ -364,7 +365,7 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
         "eps": eps,
         "frames": int(frames),
         "rtol": _default_rtol(),
-        "machine": {"cpus": _cpus(), "python": platform.python_version(),
+        "machine": {"cpus": cpu_count(), "python": platform.python_version(),
                     "numpy": np.__version__, "platform": platform.platform()},
         "cases": cases,
         "growth": growth,
@@ -381,13 +382,6 @@ def _default_rtol() -> float:
 
     sc = scenes.get(SCENES[2], grid=8, frames=2)
     return Tracker(sc.levelset, sc.grid).rtol
-
-
-def _cpus() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:
-        return os.cpu_count() or 1
 
 
 def _targets(cases, growth) -> list:

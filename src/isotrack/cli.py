@@ -270,9 +270,9 @@ def _cmd_track(args) -> int:
                      backend=args.backend)
         scheduler = args.scheduler or args.workers
         if scheduler is None:
-            from .parallel import _cpu_count
+            from .parallel import cpu_count
 
-            n = args.threads or (_cpu_count() if ls.dim == 3 else 1)
+            n = args.threads or (cpu_count() if ls.dim == 3 else 1)
             scheduler = f"threads:{n}" if n > 1 else None
         res = tr.track(seeds, faces=faces, progress=_progress(args.quiet), scheduler=scheduler,
                        on_frame=run.write, resume=run.partial)

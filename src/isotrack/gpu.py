@@ -12,7 +12,7 @@ What runs on the device (``Tracker(backend="cupy")`` uses :func:`solve_xp`):
 - the reduced system ``Z^T K Z a = -Z^T K w`` of paper eq. 12 can be
   assembled there from the stencil blocks of
   :func:`isotrack.killing.stencil_blocks` (:func:`reduced_system_xp`, the
-  numpy reference path of :func:`isotrack.killing.reduced_system` written in
+  numpy reference :func:`isotrack.killing.reduced_system` run with
   ``xp``). The tracker does not: its host kernel
   (:func:`isotrack.killing.band_system`, 12 ms at 75^3) never forms the
   1 KB-per-vertex blocks that this path would have to build and ship, so it
@@ -42,7 +42,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import InputError
-from .solvers import SolveInfo
+from .solvers import SolveInfo, pcg_iterations
 
 __all__ = ["array_modules", "reduced_system_xp", "solve_xp", "to_host"]
 
@@ -101,50 +101,26 @@ def _backend_name(xp) -> str:
     return xp.__name__.split(".")[0]
 
 
-def _blocks_to_csr_xp(blocks, nbr, present, xp, xsp):
-    """:func:`isotrack.killing.blocks_to_csr` in ``xp``: CSR from ``(nv, n_off, q, q)`` blocks."""
-    nv, n_off, q, _ = blocks.shape
-    mask = xp.ascontiguousarray(xp.broadcast_to(present[:, None, :, None], (nv, q, n_off, q)))
-    vals = blocks.transpose(0, 2, 1, 3)[mask]  # (i, s, o, t) order
-    cols = nbr[:, None, :, None] * q + xp.arange(q)[None, None, None, :]
-    cols = xp.broadcast_to(cols, (nv, q, n_off, q))[mask]
-    per_row = xp.repeat(present.sum(axis=1) * q, q)
-    nnz = int(vals.shape[0])
-    idx = np.int32 if max(nnz, nv * q) < np.iinfo(np.int32).max else np.int64
-    indptr = xp.zeros(nv * q + 1, dtype=idx)
-    indptr[1:] = xp.cumsum(per_row)
-    A = xsp.csr_matrix((vals, cols.astype(idx), indptr), shape=(nv * q, nv * q))
-    A.has_sorted_indices = True  # offsets are sorted by flat displacement
-    return A
-
-
 def reduced_system_xp(blocks, nbr, present, Z, w, xp, xsp):
     """Reduced matrix ``Z^T K Z`` and right-hand side ``-Z^T K w`` (paper eq. 12) in ``xp``.
 
-    The same matrix and right-hand side as
-    ``isotrack.killing.reduced_system(blocks, nbr, present, Z, w)``
-    (unknown ``i*(d-1) + s``), computed with the array module ``xp`` from the
-    host arrays of :func:`isotrack.killing.stencil_blocks`, the tangent frames
-    ``Z`` (nv, d, d-1) and the normal part ``w`` (nv, d).
+    :func:`isotrack.killing.reduced_system` itself (unknown ``i*(d-1) + s``),
+    run with the array module ``xp`` on the host arrays of
+    :func:`isotrack.killing.stencil_blocks`, the tangent frames ``Z``
+    (nv, d, d-1) and the normal part ``w`` (nv, d), transferred.
 
     Returns
     -------
     A : (n, n) ``xsp.csr_matrix`` on the device
     rhs : (n,) ``xp`` array on the device
     """
-    B = xp.asarray(np.ascontiguousarray(blocks), dtype=np.float64)  # (nv, n_off, d, d)
-    nb = xp.asarray(np.ascontiguousarray(nbr))
-    pr = xp.asarray(np.ascontiguousarray(present), dtype=bool)
-    Zd = xp.asarray(np.ascontiguousarray(Z), dtype=np.float64)  # (nv, d, q)
-    wd = xp.asarray(np.ascontiguousarray(w), dtype=np.float64)  # (nv, d)
-    j = xp.maximum(nb, 0)
-    # eq. 12, block by block: R[i, o] = Z_i^T K[i, nbr[i, o]] Z_nbr[i, o]
-    KZ = xp.einsum("nokl,nolb->nokb", B, Zd[j])
-    R = xp.einsum("nka,nokb->noab", Zd, KZ)
-    Kw = xp.einsum("nokl,nol->nok", B, wd[j])
-    Kw = xp.where(pr[:, :, None], Kw, 0.0).sum(axis=1)  # (nv, d): (K w)_i
-    rhs = -xp.einsum("nka,nk->na", Zd, Kw).ravel()
-    return _blocks_to_csr_xp(R, nb, pr, xp, xsp), rhs
+    from .killing import reduced_system
+
+    def dev(a, dtype):
+        return xp.asarray(np.ascontiguousarray(a), dtype=dtype)
+
+    return reduced_system(dev(blocks, np.float64), dev(nbr, nbr.dtype), dev(present, bool),
+                          dev(Z, np.float64), dev(w, np.float64), xp=xp, xsp=xsp)
 
 
 def _device_csr(M, xp, xsp):
@@ -307,29 +283,8 @@ def solve_xp(A, b, *, P, null_space, block, rtol, maxiter=None, xp, xsp, xla):
 
         x = xp.zeros(n)
 
-    r = b - matvec(x)
-    it = 0
-    res = float(xp.linalg.norm(r)) / bnorm
-    if res > rtol:
-        z = precond(r)
-        p = z
-        rz = dot(r, z)
-    while res > rtol and it < maxiter:
-        Ap = matvec(p)
-        pAp = dot(p, Ap)
-        if pAp <= 0:
-            break
-        alpha = rz / pAp
-        x += alpha * p  # x and r are this solve's own arrays
-        r -= alpha * Ap
-        it += 1
-        res = np.sqrt(dot(r, r)) / bnorm
-        if res <= rtol:
-            break
-        z = precond(r)
-        rz_new = dot(r, z)
-        p = z + (rz_new / rz) * p
-        rz = rz_new
+    x, it = pcg_iterations(matvec, precond, b, x, bnorm=bnorm, rtol=rtol, maxiter=maxiter,
+                           dot=dot)
     x = perp(x)
     # the true residual, not the recursively updated one
     res = float(xp.linalg.norm(b - matvec(x))) / bnorm

@@ -150,19 +150,22 @@ def stencil_blocks(band: Band):
     return blocks, nbr, present
 
 
-def blocks_to_csr(blocks: np.ndarray, nbr: np.ndarray, present: np.ndarray) -> sp.csr_matrix:
+def blocks_to_csr(blocks, nbr, present, *, xp=np, xsp=sp):
     """CSR matrix from per-vertex stencil blocks ``(nv, n_off, q, q)``; unknown ``i*q + s``.
 
     Offsets are sorted by flat displacement, so column indices come out sorted.
+    ``xp``, ``xsp``: the array module and its sparse module (CuPy's on a GPU,
+    :mod:`isotrack.gpu`), of which the inputs are arrays.
     """
     nv, n_off, q, _ = blocks.shape
-    data = np.broadcast_to(present[:, None, :, None], (nv, q, n_off, q))
-    vals = blocks.transpose(0, 2, 1, 3)[data]  # (i, s, o, t) order
-    cols = (nbr[:, None, :, None] * q + np.arange(q)[None, None, None, :])
-    cols = np.broadcast_to(cols, (nv, q, n_off, q))[data]
-    per_row = np.repeat(present.sum(axis=1) * q, q)
-    indptr = np.concatenate([[0], np.cumsum(per_row)])
-    A = sp.csr_matrix((vals, cols.astype(np.int32), indptr), shape=(nv * q, nv * q))
+    mask = xp.ascontiguousarray(xp.broadcast_to(present[:, None, :, None], (nv, q, n_off, q)))
+    vals = blocks.transpose(0, 2, 1, 3)[mask]  # (i, s, o, t) order
+    cols = nbr[:, None, :, None] * q + xp.arange(q)[None, None, None, :]
+    cols = xp.broadcast_to(cols, (nv, q, n_off, q))[mask]
+    idx = np.int32 if max(int(vals.shape[0]), nv * q) < np.iinfo(np.int32).max else np.int64
+    indptr = xp.zeros(nv * q + 1, dtype=idx)
+    indptr[1:] = xp.cumsum(xp.repeat(present.sum(axis=1) * q, q))
+    A = xsp.csr_matrix((vals, cols.astype(idx), indptr), shape=(nv * q, nv * q))
     A.has_sorted_indices = True
     return A
 
@@ -202,20 +205,21 @@ def normal_component(grad: np.ndarray, dt: np.ndarray) -> np.ndarray:
     return -(dt / np.einsum("nd,nd->n", grad, grad))[:, None] * grad
 
 
-def reduced_system(blocks, nbr, present, Z, w):
+def reduced_system(blocks, nbr, present, Z, w, *, xp=np, xsp=sp):
     """Reduced matrix Z^T K Z and right-hand side -Z^T K w (eq. 12), from stored blocks.
 
     Unknown ``i*(d-1) + s``: tangential coefficient s at band vertex i. The
     numpy reference of :func:`band_system`, which the tracker uses: the same
-    sums in a compiled kernel that never stores the blocks.
+    sums in a compiled kernel that never stores the blocks. With CuPy's
+    ``xp``, ``xsp`` (and device arrays) it runs on a GPU (:mod:`isotrack.gpu`).
     """
-    Zn = Z[np.maximum(nbr, 0)]  # (nv, n_off, d, d-1)
-    KZ = np.einsum("nokl,nolb->nokb", blocks, Zn)
-    R = np.einsum("nka,nokb->noab", Z, KZ)
-    Kw = np.einsum("nokl,nol->nok", blocks, w[np.maximum(nbr, 0)])
-    Kw = np.where(present[:, :, None], Kw, 0.0).sum(axis=1)  # (nv, d): (K w)_i
-    rhs = -np.einsum("nka,nk->na", Z, Kw).ravel()
-    return blocks_to_csr(R, nbr, present), rhs
+    j = xp.maximum(nbr, 0)
+    KZ = xp.einsum("nokl,nolb->nokb", blocks, Z[j])  # K[i, nbr[i, o]] Z_nbr
+    R = xp.einsum("nka,nokb->noab", Z, KZ)
+    Kw = xp.einsum("nokl,nol->nok", blocks, w[j])
+    Kw = xp.where(present[:, :, None], Kw, 0.0).sum(axis=1)  # (nv, d): (K w)_i
+    rhs = -xp.einsum("nka,nk->na", Z, Kw).ravel()
+    return blocks_to_csr(R, nbr, present, xp=xp, xsp=xsp), rhs
 
 
 def band_system(band: Band, Z: np.ndarray, w: np.ndarray, *, compiled=None):
@@ -318,34 +322,16 @@ def aggregate_killing_basis(band: Band, Z: np.ndarray, *, size: int = 4):
         The prolongation; its range contains every projected global Killing
         field, so rigid motions are solved by the coarse correction alone.
     """
-    from ._kernels import (
-        HAVE_NUMBA,
-        aggregate_centroids,
-        aggregate_gram,
-        aggregate_keys,
-        aggregate_values,
-    )
+    from ._kernels import aggregate_centroids, aggregate_gram, aggregate_keys, aggregate_values
 
     grid = band.grid
     q = Z.shape[2]  # d - 1 tangent frames, or d for full fields (Z = identity)
     nv = band.n_vertices
-    if HAVE_NUMBA:
-        key, x, used = aggregate_keys(band.vertices, grid.shape, size, grid.lower, grid.spacing)
-    else:  # pragma: no cover - without numba
-        multi = np.stack(np.unravel_index(band.vertices, grid.shape), axis=1) // size
-        coarse_shape = np.asarray(grid.shape) // size + 1
-        key = np.ravel_multi_index(tuple(multi.T), tuple(coarse_shape))
-        used = np.zeros(int(np.prod(coarse_shape)), dtype=bool)
-        used[key] = True
-        x = band.points
+    key, used = aggregate_keys(band.vertices, grid.shape, size)
     na = int(used.sum())
     agg = (np.cumsum(used) - 1)[key]  # aggregates numbered in increasing key, as np.unique
-    if HAVE_NUMBA:
-        cent = aggregate_centroids(agg, x, na)
-    else:  # pragma: no cover - without numba
-        cent = np.zeros((na, grid.dim))
-        np.add.at(cent, agg, x)
-        cent /= np.bincount(agg, minlength=na)[:, None]
+    x = band.points  # cached on the band: the symmetry test uses the same array
+    cent = aggregate_centroids(agg, x, na)
     ZR = killing_frame_part(Z, (x - cent[agg]) / (size * grid.spacing.max()))  # (nv, q, r)
     r = ZR.shape[2]
     lam, U = np.linalg.eigh(aggregate_gram(agg, ZR, na))  # ascending

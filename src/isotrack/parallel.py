@@ -95,9 +95,9 @@ def parse_scheduler(scheduler):
         return "processes", int(scheduler)
     if isinstance(scheduler, str):
         if scheduler == "processes":
-            return "processes", _cpu_count()
+            return "processes", cpu_count()
         if scheduler == "threads":
-            return "threads", _cpu_count()
+            return "threads", cpu_count()
         if scheduler.startswith("threads:"):
             n = scheduler.split(":", 1)[1]
             if not (n.isdigit() and int(n) >= 1):
@@ -114,7 +114,7 @@ def parse_scheduler(scheduler):
                      f"'tcp://HOST:PORT', got {scheduler!r}")
 
 
-def _cpu_count() -> int:
+def cpu_count() -> int:
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
@@ -356,7 +356,7 @@ def _pool_stream(tracker, times, n, window):
     method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
     ex = ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context(method),
                              initializer=_pool_init,
-                             initargs=(token, recipe, max(1, _cpu_count() // n)))
+                             initargs=(token, recipe, max(1, cpu_count() // n)))
     try:
         yield from _in_order(lambda t: ex.submit(_pool_task, t), times, window or 2 * n,
                              lambda f: f.result(), tracker.grid, lambda f: f.cancel())

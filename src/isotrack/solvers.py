@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SolveInfo", "solve", "SOLVERS", "TwoLevel"]
+__all__ = ["SolveInfo", "solve", "SOLVERS", "TwoLevel", "pcg_iterations"]
 
 SOLVERS = ("auto", "deflated", "pcg", "cg")
 
@@ -49,6 +49,41 @@ class SolveInfo:
 def _dot(u, v) -> float:
     """Inner product without BLAS threads (which only contend at these sizes)."""
     return float(np.einsum("i,i->", u, v))
+
+
+def pcg_iterations(matvec, precond, b, x, *, bnorm, rtol, maxiter, dot, project=None):
+    """Preconditioned conjugate gradients from ``x`` until ``||r|| <= rtol * bnorm``.
+
+    Written against the operators given, so that host (numpy) and device
+    (CuPy, :mod:`isotrack.gpu`) vectors run the same loop. ``project``
+    (default none) maps each search direction, for deflation. ``x`` is
+    updated in place. Returns ``(x, iterations)``.
+    """
+    project = project or (lambda v: v)
+    r = b - matvec(x)
+    it = 0
+    res = np.sqrt(dot(r, r)) / bnorm
+    if res > rtol:
+        z = precond(r)
+        p = project(z)
+        rz = dot(r, z)
+    while res > rtol and it < maxiter:
+        Ap = matvec(p)
+        pAp = dot(p, Ap)
+        if pAp <= 0:
+            break
+        alpha = rz / pAp
+        x += alpha * p
+        r -= alpha * Ap
+        it += 1
+        res = np.sqrt(dot(r, r)) / bnorm
+        if res <= rtol:
+            break
+        z = precond(r)
+        rz_new = dot(r, z)
+        p = project(z) + (rz_new / rz) * p
+        rz = rz_new
+    return x, it
 
 
 def block_jacobi(A, q: int):
@@ -212,29 +247,8 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
 
         x = x + D @ (Einv @ (D.T @ (b - matvec(x))))
 
-    r = b - matvec(x)
-    it = 0
-    res = float(np.linalg.norm(r)) / bnorm
-    if res > rtol:
-        z = precond(r)
-        p = project(z)
-        rz = _dot(r, z)
-    while res > rtol and it < maxiter:
-        Ap = matvec(p)
-        pAp = _dot(p, Ap)
-        if pAp <= 0:
-            break
-        alpha = rz / pAp
-        x += alpha * p
-        r -= alpha * Ap
-        it += 1
-        res = np.sqrt(_dot(r, r)) / bnorm
-        if res <= rtol:
-            break
-        z = precond(r)
-        rz_new = _dot(r, z)
-        p = project(z) + (rz_new / rz) * p
-        rz = rz_new
+    x, it = pcg_iterations(matvec, precond, b, x, bnorm=bnorm, rtol=rtol, maxiter=maxiter,
+                           dot=_dot, project=project)
     x = perp(x)
     # the true residual, not the recursively updated one
     res = float(np.linalg.norm(b - matvec(x))) / bnorm
