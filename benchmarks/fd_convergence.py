@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from isotrack import Tracker, scenes
-from isotrack.killing import (
+from isotrack.core.killing import (
     band_system,
     normal_component,
     reduced_system,

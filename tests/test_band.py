@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from isotrack.band import narrow_band
-from isotrack.grid import Grid
+from isotrack.core.band import narrow_band
+from isotrack.core.grid import Grid
 
 
 def _ellipse(grid):
@@ -68,7 +68,7 @@ def test_every_band_vertex_is_near_the_surface_and_crossings_are_in():
 
 
 def test_no_sign_change_is_reported():
-    from isotrack.errors import EmptyBandError
+    from isotrack.core.errors import EmptyBandError
 
     grid = Grid((20, 20))
     v = np.zeros(grid.shape) - 1.0

@@ -1,10 +1,10 @@
-"""Baselines: Stam & Schmidt 2011 and the normal-only model (isotrack.baselines)."""
+"""Baselines: Stam & Schmidt 2011 and the normal-only model (isotrack.core.baselines)."""
 
 import numpy as np
 import pytest
 
 from isotrack import AnalyticLevelSet, Grid, SampledLevelSet, Tracker, scenes
-from isotrack.baselines import (
+from isotrack.core.baselines import (
     baseline_velocity,
     normal_velocity,
     stam_schmidt_reference,

@@ -7,8 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from isotrack import InputError, Tracker, bench, scenes
+from isotrack import InputError, Tracker, scenes
 from isotrack.cli import main
+from isotrack.experiments import bench
 
 
 @pytest.fixture(scope="module")

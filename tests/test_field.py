@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from isotrack import Tracker, scenes
-from isotrack.field import VelocityField
+from isotrack.core.field import VelocityField
 
 
 @pytest.fixture(scope="module", params=["ellipse-rotate", "ellipsoid-rotate"])

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from isotrack import scenes
-from isotrack.errors import InputError
-from isotrack.gpu import _block_jacobi_xp, array_modules, reduced_system_xp, solve_xp
-from isotrack.grid import Grid
-from isotrack.killing import (
+from isotrack.core.errors import InputError
+from isotrack.core.gpu import _block_jacobi_xp, array_modules, reduced_system_xp, solve_xp
+from isotrack.core.grid import Grid
+from isotrack.core.killing import (
     aggregate_killing_basis,
     lumped_mass,
     normal_component,
@@ -24,9 +24,9 @@ from isotrack.killing import (
     stencil_blocks,
     tangent_basis,
 )
-from isotrack.levelset import AnalyticLevelSet
-from isotrack.solvers import block_jacobi, solve
-from isotrack.tracker import Tracker, _slow_modes, aggregate_size
+from isotrack.core.levelset import AnalyticLevelSet
+from isotrack.core.solvers import block_jacobi, solve
+from isotrack.core.tracker import Tracker, _slow_modes, aggregate_size
 
 NP = array_modules("numpy")
 
@@ -205,7 +205,7 @@ def test_cupy_equals_numpy(name, grid):
 # ------------------------------------------------------ Tracker(backend="cupy")
 def _numpy_as_cupy(monkeypatch):
     """Let backend='cupy' run through its code path on the numpy modules."""
-    import isotrack.gpu as gpu
+    import isotrack.core.gpu as gpu
 
     real = gpu.array_modules
     monkeypatch.setattr(gpu, "array_modules",

@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from isotrack.integrate import (
+from isotrack.core.integrate import (
     antisymmetric_part,
     exponential_step,
     project_to_surface,
     rodrigues_coefficients,
 )
-from isotrack.levelset import AnalyticLevelSet
+from isotrack.core.levelset import AnalyticLevelSet
 
 
 def _skew(w):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from isotrack import Tracker, scenes
-from isotrack.killing import (
+from isotrack.core.killing import (
     assemble_reference,
     band_system,
     blocks_to_csr,
@@ -139,7 +139,7 @@ def test_normal_component_has_the_square():
 @pytest.mark.parametrize("compiled", [True, False])
 def test_band_system_equals_stored_block_path(band, compiled):
     """The fused kernel (blocks formed per vertex, never stored) gives the same system."""
-    from isotrack._kernels import HAVE_NUMBA
+    from isotrack.core._kernels import HAVE_NUMBA
 
     if compiled and not HAVE_NUMBA:
         pytest.skip("numba is not installed")
@@ -157,7 +157,7 @@ def test_band_system_equals_stored_block_path(band, compiled):
 
 
 def test_row_norms_equal_numpy_norms(rng):
-    from isotrack._util import row_norms
+    from isotrack.core._util import row_norms
 
     for d in (2, 3):
         a = rng.normal(size=(1000, d)) * 10.0 ** rng.integers(-5, 5, size=(1000, 1))

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from isotrack import InputError, Tracker
 from isotrack.cli import main
-from isotrack.labels import label_levelset, label_scene, link_cell, load_labels
+from isotrack.io.labels import label_levelset, label_scene, link_cell, load_labels
 
 CELLS = files("isotrack") / "data" / "data_small.npz"
 

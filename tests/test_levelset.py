@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from isotrack import AnalyticLevelSet, Grid, InputError, SampledLevelSet
-from isotrack.levelset import fd_gradient_at
+from isotrack.core.levelset import fd_gradient_at
 
 
 def _quadratic(x, t):

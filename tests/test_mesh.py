@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from isotrack import InputError
 from isotrack.cli import main
-from isotrack.mesh import Mesh, load_mesh, save_obj, save_ply, weld, write_frames
+from isotrack.io.mesh import Mesh, load_mesh, save_obj, save_ply, weld, write_frames
 
 SPOT = files("isotrack") / "data" / "spot_triangulated.obj"
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from isotrack import Grid, InputError
-from isotrack.mesh import load_mesh
-from isotrack.meshsdf import (
+from isotrack.io.mesh import load_mesh
+from isotrack.scenes.meshsdf import (
     MeshDistance,
     _face_constants,
     _sqdist_pairs,

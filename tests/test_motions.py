@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from isotrack import InputError, Tracker
-from isotrack.mesh import Mesh, load_mesh, write_frames
-from isotrack.motions import MOTIONS, mesh_scene, motion_map
+from isotrack.io.mesh import Mesh, load_mesh, write_frames
+from isotrack.scenes.motions import MOTIONS, mesh_scene, motion_map
 
 SPOT = files("isotrack") / "data" / "spot_triangulated.obj"
 

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from isotrack import Tracker, scenes
-from isotrack.paper_scenes import (
+from isotrack.experiments.reproduce import TABLE1_PAPER
+from isotrack.scenes.paper import (
     BAR_JOINTS,
     BAR_RADIUS,
     SCENES,
@@ -13,7 +14,6 @@ from isotrack.paper_scenes import (
     volume,
     volume_preserving_mcf,
 )
-from isotrack.reproduce import TABLE1_PAPER
 
 SMALL = {"bar": 24, "mcf": 24, "barycenter": 40, "table1-rotate-space": 20,
          "table1-rotate-translate-space": 20, "table1-rotate-time": 20,

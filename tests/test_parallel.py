@@ -16,9 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from isotrack import InputError, Tracker, parallel, scenes
+from isotrack import InputError, Tracker, scenes
+from isotrack.core import parallel
+from isotrack.core.parallel import field_stream, pack_field, parse_scheduler, unpack_field
 from isotrack.io import load_sequence
-from isotrack.parallel import field_stream, pack_field, parse_scheduler, unpack_field
 
 
 @pytest.fixture(scope="module")

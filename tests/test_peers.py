@@ -5,8 +5,9 @@ import sys
 import numpy as np
 import pytest
 
-from isotrack import peers, scenes
-from isotrack.errors import InputError
+from isotrack import scenes
+from isotrack.core.errors import InputError
+from isotrack.experiments import peers
 
 pytest.importorskip("pycpd")
 

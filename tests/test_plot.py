@@ -1,16 +1,17 @@
-"""Pictures and animations: `isotrack plot`, isotrack.plot, isotrack.render3d (issue 5, item 3)."""
+"""Pictures and animations: `isotrack plot`, isotrack.viz.plot, isotrack.viz.render3d."""
 
 import numpy as np
 import pytest
 from matplotlib import image as mimage
 from PIL import Image
 
-from isotrack import Tracker, TrackResult, plot, render3d, scenes
+from isotrack import Tracker, TrackResult, scenes
 from isotrack.cli import main
-from isotrack.errors import InputError
-from isotrack.grid import Grid
+from isotrack.core.errors import InputError
+from isotrack.core.grid import Grid
+from isotrack.core.levelset import AnalyticLevelSet
 from isotrack.io import load_sequence, load_trajectories, save_trajectories
-from isotrack.levelset import AnalyticLevelSet
+from isotrack.viz import plot, render3d
 
 
 def _case(tmp_path_factory, name, grid, frames, n):

@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from isotrack import reproduce
 from isotrack.cli import main
+from isotrack.experiments import reproduce
 
 
 @pytest.fixture(scope="module")

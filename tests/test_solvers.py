@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from isotrack import Tracker, scenes
-from isotrack.killing import (
+from isotrack.core.killing import (
     aggregate_killing_basis,
     killing_fields,
     normal_component,
@@ -12,7 +12,7 @@ from isotrack.killing import (
     stencil_blocks,
     tangent_basis,
 )
-from isotrack.solvers import solve
+from isotrack.core.solvers import solve
 
 
 def _system(name, grid):

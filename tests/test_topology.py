@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from isotrack import InputError, Tracker, VelocityField, scenes
-from isotrack.topology import SpringStrategy, spring_edges
+from isotrack.core.topology import SpringStrategy, spring_edges
 
 N_SEEDS = 40
 

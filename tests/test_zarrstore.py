@@ -15,7 +15,7 @@ from hypothesis.extra import numpy as hnp
 from isotrack import Grid, InputError, SampledLevelSet, Tracker, scenes
 from isotrack.cli import main
 from isotrack.io import load_sequence, save_sequence
-from isotrack.zarrstore import convert, load_zarr, save_zarr
+from isotrack.io.zarrstore import convert, load_zarr, save_zarr
 
 zarr = pytest.importorskip("zarr")
 

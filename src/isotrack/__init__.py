@@ -8,11 +8,11 @@ reproduces rigid motion exactly.
 >>> from isotrack import Grid, AnalyticLevelSet, SampledLevelSet, Tracker
 """
 
-from .errors import EmptyBandError, InputError
-from .field import VelocityField
-from .grid import Grid
-from .levelset import AnalyticLevelSet, SampledLevelSet
-from .tracker import Tracker, TrackResult
+from .core.errors import EmptyBandError, InputError
+from .core.field import VelocityField
+from .core.grid import Grid
+from .core.levelset import AnalyticLevelSet, SampledLevelSet
+from .core.tracker import Tracker, TrackResult
 
 __all__ = [
     "Grid",

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .core.errors import InputError
 
 DEMO_SCENE = "ellipsoid-rotate-translate"
 
@@ -225,8 +225,8 @@ def _cmd_make_scene(args) -> int:
 
 def _seeds_arg(value, ls, seq_path):
     """Seeds from a file, or a number of seeds spread over the first surface of ``ls``."""
-    from .io import load_seeds
-    from .seeding import surface_points
+    from .core.seeding import surface_points
+    from .io.npz import load_seeds
 
     if value.isdigit():
         try:
@@ -252,8 +252,8 @@ def _progress(quiet):
 
 
 def _cmd_track(args) -> int:
-    from .io import load_sequence
-    from .tracker import Tracker
+    from .core.tracker import Tracker
+    from .io.npz import load_sequence
 
     ls = load_sequence(args.sequence)
     mesh, seeds, faces = _track_seeds(args, ls)
@@ -270,7 +270,7 @@ def _cmd_track(args) -> int:
                      backend=args.backend)
         scheduler = args.scheduler or args.workers
         if scheduler is None:
-            from .parallel import cpu_count
+            from .core.parallel import cpu_count
 
             n = args.threads or (cpu_count() if ls.dim == 3 else 1)
             scheduler = f"threads:{n}" if n > 1 else None
@@ -281,7 +281,7 @@ def _cmd_track(args) -> int:
         raise InputError(f"{args.sequence}: {e}") from None
     res.save(args.out)
     if mesh is not None and args.mesh_out:
-        from .mesh import write_frames
+        from .io.mesh import write_frames
 
         write_frames(args.mesh_out, mesh, res.positions, res.times, alive=res.alive,
                      fmt=args.mesh_format)
@@ -296,7 +296,7 @@ def _cmd_track(args) -> int:
 
 def _track_seeds(args, ls):
     """``(mesh or None, seeds (P, d), faces or None)`` from ``--seeds``; checks --mesh-out."""
-    from .mesh import MESH_SUFFIXES, load_mesh
+    from .io.mesh import MESH_SUFFIXES, load_mesh
 
     if Path(args.seeds).suffix.lower() not in MESH_SUFFIXES:
         if args.mesh_out:
@@ -348,8 +348,8 @@ class _Checkpoint:
         self.partial = self._load() if resume else None
 
     def _load(self):
-        from .io import _get, _open_npz
-        from .tracker import TrackResult
+        from .core.tracker import TrackResult
+        from .io.npz import _get, _open_npz
 
         if not self.path.is_file():
             raise InputError(f"{self.path}: no interrupted run to resume (run without --resume)")
@@ -373,7 +373,7 @@ class _Checkpoint:
     def write(self, k, positions, alive):
         import os
 
-        from .io import atomic_write
+        from .io.npz import atomic_write
 
         with atomic_write(self.path, ".npz") as tmp:
             with open(tmp, "wb") as fh:
@@ -400,8 +400,8 @@ def _check_sequence_out(out):
 
 
 def _make_scene_mesh(args) -> int:
-    from .mesh import load_mesh
-    from .motions import mesh_scene
+    from .io.mesh import load_mesh
+    from .scenes.motions import mesh_scene
 
     mesh = load_mesh(args.mesh)
     grid = args.grid or 64
@@ -425,7 +425,7 @@ def _make_scene_mesh(args) -> int:
 
 
 def _make_scene_labels(args) -> int:
-    from .labels import label_scene, load_labels
+    from .io.labels import label_scene, load_labels
 
     if args.cell is None:
         raise InputError(f"{args.labels}: --labels needs --cell ID (a label id in frame "
@@ -441,7 +441,7 @@ def _make_scene_labels(args) -> int:
 
 
 def _cmd_convert(args) -> int:
-    from .zarrstore import convert
+    from .io.zarrstore import convert
 
     convert(args.input, args.output)
     print(f"wrote {args.output}")
@@ -450,8 +450,8 @@ def _cmd_convert(args) -> int:
 
 def _cmd_demo(args) -> int:
     from . import scenes
-    from .plot import plot_result, plot_tracks
-    from .tracker import Tracker
+    from .core.tracker import Tracker
+    from .viz.plot import plot_result, plot_tracks
 
     if scenes.is_experiment(args.scene):  # the experiment's own default resolution
         sc = scenes.get(args.scene, grid=args.grid, frames=max(args.frames, 2))
@@ -494,7 +494,7 @@ def _cmd_demo(args) -> int:
 def _cmd_bench(args) -> int:
     import json
 
-    from . import bench
+    from .experiments import bench
 
     cfg = dict(bench.QUICK if args.quick else bench.FULL)
     for key, val in (("grids3d", args.grid), ("grids2d", args.grid_2d), ("frames", args.frames),
@@ -512,7 +512,7 @@ def _cmd_bench(args) -> int:
         print(file=sys.stderr)
     text = json.dumps(rep, indent=1, allow_nan=False)
     if args.out:
-        from .io import atomic_write
+        from .io.npz import atomic_write
 
         with atomic_write(args.out, ".json") as tmp:
             tmp.write_text(text + "\n")
@@ -521,8 +521,8 @@ def _cmd_bench(args) -> int:
 
 
 def _cmd_plot(args) -> int:
-    from . import plot
-    from .io import load_sequence, load_trajectories
+    from .io.npz import load_sequence, load_trajectories
+    from .viz import plot
 
     res = load_trajectories(args.trajectories)
     ls = load_sequence(args.sequence)
@@ -538,7 +538,7 @@ def _cmd_plot(args) -> int:
     if out is not None:
         field = None
         if ls.dim == 2 and not args.no_field:
-            from .tracker import Tracker
+            from .core.tracker import Tracker
 
             eps = 3 / 64 * float(np.max(ls.grid.upper - ls.grid.lower))
             try:
@@ -561,7 +561,7 @@ def _cmd_plot(args) -> int:
 
 
 def _cmd_reproduce(args) -> int:
-    from . import reproduce
+    from .experiments import reproduce
 
     only = None
     if args.only is not None:

@@ -31,9 +31,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import expm
 
-from ._util import row_norms
-from .grid import Grid
-from .levelset import AnalyticLevelSet
+from ..core._util import row_norms
+from ..core.grid import Grid
+from ..core.levelset import AnalyticLevelSet
 
 __all__ = ["Scene", "get", "names", "describe"]
 
@@ -81,7 +81,7 @@ class Scene:
         """``n`` points spread over the t = 0 surface, ``(n, d)``."""
         if self._seeds is not None:
             return self._seeds(int(n))
-        from .seeding import surface_points
+        from ..core.seeding import surface_points
 
         return surface_points(self.levelset, self.grid, self.times[0], n, seed=seed)
 
@@ -331,7 +331,7 @@ def _blobs_merge(grid, frames):
     def seeds(k):
         # evenly by angle on each blob, starting at the facing poles: those on the
         # line between the centres are the ones stranded at the merge
-        from .integrate import project_to_surface
+        from ..core.integrate import project_to_surface
 
         nl, nr = k - k // 2, k // 2
         phi = np.concatenate([2 * np.pi * np.arange(nl) / nl,
@@ -355,7 +355,7 @@ _DEFAULT_GRID = {2: 200, 3: 75}
 
 def _paper_scenes() -> dict:
     """The section-5 experiment scenes: name -> (description, factory(grid, frames) -> Scene)."""
-    from .paper_scenes import SCENES
+    from .paper import SCENES
 
     return SCENES
 

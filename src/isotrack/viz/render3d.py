@@ -8,7 +8,7 @@ the first frame, the right panel the chosen frame with a few trajectories.
 VTK renders without a display through EGL or OSMesa where the system has one
 (Mesa's llvmpipe does). Whether it can is probed once per process in a child
 process (:func:`can_render`), because a VTK that finds no OpenGL at all may
-abort the process that asks; :mod:`isotrack.plot` falls back to matplotlib 3D
+abort the process that asks; :mod:`isotrack.viz.plot` falls back to matplotlib 3D
 when it cannot. Nothing here is imported by the core.
 """
 

@@ -36,9 +36,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from .grid import Grid
-from .levelset import AnalyticLevelSet, SampledLevelSet
-from .scenes import Scene
+from ..core.grid import Grid
+from ..core.levelset import AnalyticLevelSet, SampledLevelSet
+from .affine import Scene
 
 __all__ = ["SCENES", "table1", "volume_preserving_mcf", "volume", "capsule_chain",
            "wasserstein_sdfs", "BAR_JOINTS", "BAR_LENGTH", "BAR_RADIUS"]
@@ -122,7 +122,7 @@ def table1(kind: str, derivatives: str, *, grid: int = 75, frames: int | None = 
     >>> sc.times.tolist()
     [0.0, 0.25, 0.5, 0.75, 1.0]
     """
-    from . import scenes
+    from . import affine as scenes
 
     if kind not in ("rotate", "rotate-translate"):
         raise ValueError(f"kind must be 'rotate' or 'rotate-translate', got {kind!r}")

@@ -39,7 +39,7 @@ from functools import cached_property
 
 import numpy as np
 
-from .errors import InputError
+from ..core.errors import InputError
 
 __all__ = ["signed_distance", "sdf_grid", "sdf_reference", "winding_number",
            "closest_point_on_triangles", "MeshDistance"]

@@ -155,7 +155,7 @@ def blocks_to_csr(blocks, nbr, present, *, xp=np, xsp=sp):
 
     Offsets are sorted by flat displacement, so column indices come out sorted.
     ``xp``, ``xsp``: the array module and its sparse module (CuPy's on a GPU,
-    :mod:`isotrack.gpu`), of which the inputs are arrays.
+    :mod:`isotrack.core.gpu`), of which the inputs are arrays.
     """
     nv, n_off, q, _ = blocks.shape
     mask = xp.ascontiguousarray(xp.broadcast_to(present[:, None, :, None], (nv, q, n_off, q)))
@@ -211,7 +211,7 @@ def reduced_system(blocks, nbr, present, Z, w, *, xp=np, xsp=sp):
     Unknown ``i*(d-1) + s``: tangential coefficient s at band vertex i. The
     numpy reference of :func:`band_system`, which the tracker uses: the same
     sums in a compiled kernel that never stores the blocks. With CuPy's
-    ``xp``, ``xsp`` (and device arrays) it runs on a GPU (:mod:`isotrack.gpu`).
+    ``xp``, ``xsp`` (and device arrays) it runs on a GPU (:mod:`isotrack.core.gpu`).
     """
     j = xp.maximum(nbr, 0)
     KZ = xp.einsum("nokl,nolb->nokb", blocks, Z[j])  # K[i, nbr[i, o]] Z_nbr

@@ -2,7 +2,7 @@
 
 :func:`mesh_scene` moves the vertices of a closed mesh by one of
 :data:`MOTIONS` and samples the signed distance function of the moved mesh
-on a grid for every frame (:func:`isotrack.meshsdf.sdf_grid`). The grid box
+on a grid for every frame (:func:`isotrack.scenes.meshsdf.sdf_grid`). The grid box
 is the mesh's own coordinates: a cube centred on the mesh's bounding box,
 twice its longest side across, so the tracked mesh and the files written
 stay in the user's units.
@@ -29,10 +29,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InputError
-from .grid import Grid
-from .levelset import SampledLevelSet
-from .scenes import Scene
+from ..core.errors import InputError
+from ..core.grid import Grid
+from ..core.levelset import SampledLevelSet
+from .affine import Scene
 
 __all__ = ["MOTIONS", "MeshScene", "mesh_scene", "motion_map"]
 
@@ -136,7 +136,7 @@ def mesh_scene(mesh, motion: str = "rotate", *, grid: int = 64, frames: int = 21
         Frames over t in [0, 1] (at least 2).
     band : float, optional
         Width (domain units) within which the SDF is exact; default 6 cells
-        (see :func:`isotrack.meshsdf.sdf_grid`).
+        (see :func:`isotrack.scenes.meshsdf.sdf_grid`).
     progress : callable, optional
         ``progress(k, frames)`` after each frame.
 

@@ -1,6 +1,6 @@
 """Reading and writing the file formats of DESIGN.md.
 
-Every loader checks what it reads and raises :class:`~isotrack.errors.InputError`
+Every loader checks what it reads and raises :class:`~isotrack.core.errors.InputError`
 with one line naming the file, the array and what is wrong. Every writer
 writes to a temporary file beside the target and renames it into place, so a
 failed or interrupted run never leaves a partial output file.
@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .grid import Grid
+from ..core.errors import InputError
+from ..core.grid import Grid
 
 __all__ = ["load_sequence", "save_sequence", "save_trajectories", "load_trajectories",
            "load_seeds", "atomic_write", "output_parent"]
@@ -109,9 +109,9 @@ def _get(npz, path, name, *, ndim=None, required=True):
 def load_sequence(path):
     """Read a sequence ``.npz`` (values, times, origin, spacing[, dt, grad]) as SampledLevelSet.
 
-    A path ending in ``.zarr`` is opened lazily as a Zarr store (:mod:`isotrack.zarrstore`).
+    A path ending in ``.zarr`` is opened lazily as a Zarr store (:mod:`isotrack.io.zarrstore`).
     """
-    from .levelset import SampledLevelSet
+    from ..core.levelset import SampledLevelSet
 
     if str(path).rstrip("/\\").lower().endswith(".zarr"):
         from .zarrstore import load_zarr
@@ -132,7 +132,7 @@ def load_sequence(path):
                              grad=None if grad is None else grad.astype(float))
     except InputError as e:
         raise InputError(f"{path}: {e}") from None
-    # (format, absolute path): lets other processes re-open the file (isotrack.parallel)
+    # (format, absolute path): lets other processes re-open the file (isotrack.core.parallel)
     ls.source = ("npz", str(Path(path).resolve()))
     return ls
 
@@ -204,7 +204,7 @@ def save_trajectories(path, result) -> None:
 
 def load_trajectories(path):
     """Read a trajectories ``.npz`` back as a TrackResult."""
-    from .tracker import TrackResult
+    from ..core.tracker import TrackResult
 
     with _open_npz(path) as npz:
         pos = _get(npz, path, "positions", ndim=3)

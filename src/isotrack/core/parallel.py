@@ -45,14 +45,14 @@ from collections import OrderedDict, deque
 
 import numpy as np
 
-from . import __version__
+from .. import __version__
 from .errors import InputError
 
 __all__ = ["field_stream", "parse_scheduler", "OPENERS", "pack_field", "unpack_field"]
 
 
 def _open_npz(path):
-    from .io import load_sequence
+    from ..io.npz import load_sequence
 
     return load_sequence(path)
 
@@ -132,7 +132,7 @@ class _SourceRef:
     def open(self):
         opener = OPENERS.get(self.fmt)
         if opener is None:
-            from .io import load_sequence as opener
+            from ..io.npz import load_sequence as opener
         ls = opener(self.path)
         if ls.grid != self.grid or not np.array_equal(ls.times, self.times):
             raise InputError(f"{self.path}: the file the worker read is not the sequence being "

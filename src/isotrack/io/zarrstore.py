@@ -4,7 +4,7 @@ A store (a directory ``SEQ.zarr``) holds the arrays of the sequence ``.npz``
 format of DESIGN.md: ``values`` (T, n1, n2[, n3]) chunked one frame per
 chunk, ``times``, ``origin``, ``spacing`` and optional ``dt`` and ``grad``
 (chunked by frame too). :func:`load_zarr` returns a
-:class:`~isotrack.levelset.SampledLevelSet` over the Zarr arrays themselves:
+:class:`~isotrack.core.levelset.SampledLevelSet` over the Zarr arrays themselves:
 a frame is read when the tracker asks for it, and only a few are cached, so
 memory does not grow with the number of frames.
 
@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .io import output_parent, sequence_grid
+from ..core.errors import InputError
+from .npz import output_parent, sequence_grid
 
 __all__ = ["load_zarr", "save_zarr", "convert", "is_zarr_path"]
 
@@ -43,13 +43,13 @@ def _zarr(path):
 
 
 def load_zarr(path):
-    """Open a sequence store lazily as a :class:`~isotrack.levelset.SampledLevelSet`.
+    """Open a sequence store lazily as a :class:`~isotrack.core.levelset.SampledLevelSet`.
 
     Frames of ``values`` (and ``dt``, ``grad``) are read on demand. Raises
     :class:`InputError` naming the store and the array for anything missing
     or malformed; NaN or Inf in a frame is reported when that frame is read.
     """
-    from .levelset import SampledLevelSet
+    from ..core.levelset import SampledLevelSet
 
     path = Path(path)
     if not path.is_dir():
@@ -92,7 +92,7 @@ def load_zarr(path):
         ls = SampledLevelSet(values, times, grid, dt=dt, grad=grad)
     except InputError as e:
         raise InputError(f"{path}: {e}") from None
-    # (format, absolute path): other processes re-open the store (isotrack.parallel)
+    # (format, absolute path): other processes re-open the store (isotrack.core.parallel)
     ls.source = ("zarr", str(path.resolve()))
     return ls
 
@@ -179,7 +179,7 @@ def convert(src, dst) -> None:
     --------
     ``convert("seq.npz", "seq.zarr")`` and back.
     """
-    from .io import load_sequence, save_sequence
+    from .npz import load_sequence, save_sequence
 
     src_z, dst_z = is_zarr_path(src), is_zarr_path(dst)
     kinds = {True: "a .zarr store", False: "an .npz file"}

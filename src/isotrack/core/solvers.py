@@ -15,7 +15,7 @@ Named solvers (``solver=`` of :class:`~isotrack.Tracker`):
   (Saad, Yeung, Erhel & Guyomarc'h 2000).
 - ``"auto"`` (default): CG preconditioned by a two-level method: damped
   block-Jacobi smoothing around a Galerkin coarse correction on aggregated
-  Killing fields (:func:`isotrack.killing.aggregate_killing_basis`),
+  Killing fields (:func:`isotrack.core.killing.aggregate_killing_basis`),
   started from the coarse solution. The coarse space contains every rigid
   motion, so a rigid frame is solved by the first coarse correction; the
   iteration count stays nearly flat under refinement where plain CG grows
@@ -55,7 +55,7 @@ def pcg_iterations(matvec, precond, b, x, *, bnorm, rtol, maxiter, dot, project=
     """Preconditioned conjugate gradients from ``x`` until ``||r|| <= rtol * bnorm``.
 
     Written against the operators given, so that host (numpy) and device
-    (CuPy, :mod:`isotrack.gpu`) vectors run the same loop. ``project``
+    (CuPy, :mod:`isotrack.core.gpu`) vectors run the same loop. ``project``
     (default none) maps each search direction, for deflation. ``x`` is
     updated in place. Returns ``(x, iterations)``.
     """

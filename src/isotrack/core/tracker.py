@@ -83,7 +83,7 @@ class TrackResult:
 
     def save(self, path) -> None:
         """Write the trajectories ``.npz`` format of DESIGN.md (atomically)."""
-        from .io import save_trajectories
+        from ..io.npz import save_trajectories
 
         save_trajectories(path, self)
 
@@ -126,7 +126,7 @@ class Tracker:
     crit_rtol : float
         A vertex is critical where ``|grad F| <= crit_rtol * median |grad F|``.
     solver : {"auto", "deflated", "pcg", "cg"}
-        Linear solver (see :mod:`isotrack.solvers`); "cg" is the paper's plain CG.
+        Linear solver (see :mod:`isotrack.core.solvers`); "cg" is the paper's plain CG.
     rtol : float, optional
         Relative residual at which the solve stops. Default: tied to the
         accuracy of the data, 1e-10 where grad F and dF/dt are exact
@@ -137,7 +137,7 @@ class Tracker:
         visible (4.760e-3 either way), in half the iterations (27 -> 13).
     method : {"akvf", "stam-schmidt", "normal"}
         Velocity model: the AKVF (the paper), or a baseline for comparison
-        (:mod:`isotrack.baselines`) evaluated at the same band vertices and
+        (:mod:`isotrack.core.baselines`) evaluated at the same band vertices and
         integrated by the same integrator.
     normal_smoothing : float, optional
         None (default): the normal part of the field is the data's,
@@ -145,7 +145,7 @@ class Tracker:
         (eq. 10). A length (domain units): the normal constraint becomes a
         least-squares penalty weighed against the Killing energy, which
         smooths noise in the normal speeds over about that length
-        (:func:`isotrack.killing.soft_constraint_system`). Use it for
+        (:func:`isotrack.core.killing.soft_constraint_system`). Use it for
         sequences of re-distanced frames (fast marching, segmentations),
         whose finite-difference F_t is noisy; rigid motions stay exact.
     symmetry_rtol : float
@@ -156,14 +156,14 @@ class Tracker:
         error (a re-distanced circle), whose spin the data cannot determine.
     backend : {"numpy", "cupy"}
         Where the linear solve runs: this CPU, or an NVIDIA GPU with CuPy
-        (:mod:`isotrack.gpu`; solvers "auto" and "pcg"). The band and the
+        (:mod:`isotrack.core.gpu`; solvers "auto" and "pcg"). The band and the
         assembly stay on the CPU's compiled kernels; the fields agree to 1e-6.
     on_lost : {"keep", "delete", "spring"}
         Particles that can no longer be followed (they left the band, or sit
         where grad F vanishes, section 5.6): "keep" freezes them at their last
         position, "delete" removes them (positions NaN from then on), "spring"
         pulls them back to the surface with a mass-spring system on the seeds
-        (:mod:`isotrack.topology`).
+        (:mod:`isotrack.core.topology`).
 
     Examples
     --------
@@ -255,7 +255,7 @@ class Tracker:
         P = (aggregate_killing_basis(band, frames, size=aggregate_size(band.n_vertices, d))
              if self.solver == "auto" else None)
         t2 = _time.perf_counter()
-        if self.backend == "cupy":  # the solve on the GPU (isotrack.gpu)
+        if self.backend == "cupy":  # the solve on the GPU (isotrack.core.gpu)
             from .gpu import array_modules, solve_xp
 
             xp, xsp, xla = array_modules("cupy")
@@ -278,7 +278,7 @@ class Tracker:
         ``scheduler`` says where the independent per-frame solves run: None
         (in this process, one after the other), ``"threads"`` (several at once
         in this process), ``"processes"`` or N (a local pool), or a dask
-        scheduler address: see :func:`isotrack.parallel.field_stream`. The
+        scheduler address: see :func:`isotrack.core.parallel.field_stream`. The
         fields are the same floats whichever runs them.
         """
         if scheduler is None:

@@ -7,7 +7,7 @@ Tracking" (or those named in ``only``) and writes to a directory
   where it gives one, ours, Stam & Schmidt's [SS11] for the rigid scenes,
   the grid, the frames and the time taken, then a note per experiment;
 - one PNG per figure of the paper (2D with matplotlib; 3D with pyvista
-  offscreen where it renders, else matplotlib 3D, see :mod:`isotrack.plot`);
+  offscreen where it renders, else matplotlib 3D, see :mod:`isotrack.viz.plot`);
 - ``metrics.json``: every number of the report, and more.
 
 Parts that other modules provide (the Stam & Schmidt baseline, the
@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import atomic_write
+from ..io.npz import atomic_write
 
 __all__ = ["run", "EXPERIMENTS", "Row", "TABLE1_PAPER", "TABLE1_METRIC", "settings"]
 
@@ -130,7 +130,7 @@ def _figure(w, h):
 
 def _track(sc, n, *, method="akvf", eps=PAPER_EPS, on_lost="keep", seeds=None):
     """Track ``n`` seeds of scene ``sc``: ``(tracker, result, seconds)``."""
-    from .tracker import Tracker
+    from ..core.tracker import Tracker
 
     tr = Tracker(sc.levelset, sc.grid, eps=eps, method=method, on_lost=on_lost)
     x = sc.seeds(n) if seeds is None else seeds
@@ -148,7 +148,7 @@ def _final_error(sc, res) -> np.ndarray:
 def _baseline_available() -> str:
     """'' where the Stam & Schmidt baseline can be used, else why not."""
     try:
-        from . import baselines  # noqa: F401
+        from ..core import baselines  # noqa: F401
     except ImportError as e:
         return f"baseline not available ({e})"
     return ""
@@ -225,9 +225,9 @@ def _zoom(ax, pts, pad=0.08):
 
 
 def _picture3d(ctx, res, sc, name, title) -> None:
-    """A 3D figure through :func:`isotrack.plot.plot_result`, else a matplotlib scatter."""
+    """A 3D figure through :func:`isotrack.viz.plot.plot_result`, else a matplotlib scatter."""
     try:
-        from .plot import plot_result
+        from ..viz.plot import plot_result
     except ImportError:
         plot_result = None
     path = ctx.out / name
@@ -235,7 +235,7 @@ def _picture3d(ctx, res, sc, name, title) -> None:
         used = plot_result(res, sc.levelset, path, grid=sc.grid, title=title)
         ctx.figures.append(f"{name} ({used})")
         return
-    fig = _figure(7, 6)  # pragma: no cover - only without isotrack.plot.plot_result
+    fig = _figure(7, 6)  # pragma: no cover - only without isotrack.viz.plot.plot_result
     ax = fig.add_subplot(projection="3d")
     ax.scatter(*res.positions[-1].T, c=res.positions[0, :, 0], cmap="turbo", s=5)
     ax.set_title(title, fontsize=9)
@@ -245,7 +245,7 @@ def _picture3d(ctx, res, sc, name, title) -> None:
 # ------------------------------------------------------------ experiments
 def _exp_rigid(ctx) -> list[Row]:
     """Fig. 5 and 6: rigid motions are recovered exactly; Stam & Schmidt errs on rotation."""
-    from . import scenes
+    from .. import scenes
 
     s = ctx.s
     rows, results = [], {}
@@ -308,14 +308,14 @@ def _exp_rigid(ctx) -> list[Row]:
 
 
 def _track_field(sc, t, eps=PAPER_EPS):
-    from .tracker import Tracker
+    from ..core.tracker import Tracker
 
     return Tracker(sc.levelset, sc.grid, eps=eps).field(float(t))
 
 
 def _exp_linear(ctx) -> list[Row]:
     """Fig. 7: linear non-rigid motions (shear, dilation): bounded departures; [SS11] alike."""
-    from . import scenes
+    from .. import scenes
 
     s = ctx.s
     rows, results = [], {}
@@ -364,8 +364,8 @@ def _exp_spot(ctx) -> list[Row]:
     """Fig. 8: the Spot mesh's signed distance under rotation, dilation, shear and squash."""
     from importlib.resources import files
 
-    from .mesh import load_mesh
-    from .motions import mesh_scene
+    from ..io.mesh import load_mesh
+    from ..scenes.motions import mesh_scene
 
     s = ctx.s
     mesh = load_mesh(files("isotrack") / "data" / "spot_triangulated.obj")
@@ -404,7 +404,7 @@ def _exp_spot(ctx) -> list[Row]:
 
 def _exp_blob(ctx) -> list[Row]:
     """Fig. 9, 10, 12: the three-Gaussian blob returns to its start turned by 120 degrees."""
-    from . import scenes
+    from .. import scenes
 
     s = ctx.s
     sc = scenes.get("blob", grid=s["blob_grid"], frames=s["blob_frames"])
@@ -444,8 +444,8 @@ def _rot_z(theta):
 
 def _exp_bar(ctx) -> list[Row]:
     """Fig. 11, 12: the articulated bar; rigid segments away from the joints stay rigid."""
-    from . import scenes
-    from .paper_scenes import BAR_JOINTS, BAR_RADIUS
+    from .. import scenes
+    from ..scenes.paper import BAR_JOINTS, BAR_RADIUS
 
     s = ctx.s
     sc = scenes.get("bar", grid=s["bar_grid"], frames=s["bar_frames"])
@@ -474,7 +474,7 @@ EPS_SWEEP = (1 / 128, 1 / 64, 1 / 32, 3 / 64, 1 / 16)
 
 def _exp_eps(ctx) -> list[Row]:
     """Fig. 13: tracking is insensitive to the band width eps."""
-    from . import scenes
+    from .. import scenes
 
     s = ctx.s
     sc = scenes.get("pinch-rotate", grid=s["eps_grid"], frames=s["eps_frames"])
@@ -514,7 +514,7 @@ def _exp_eps(ctx) -> list[Row]:
 
 def _exp_levelset_function(ctx) -> list[Row]:
     """Fig. 14: p(F) tracks like F; (0.1 + |x|^2) F less so."""
-    from . import scenes
+    from .. import scenes
 
     s = ctx.s
     names = ("pinch", "pinch-cubic", "pinch-scaled")
@@ -557,7 +557,7 @@ def _exp_levelset_function(ctx) -> list[Row]:
 
 def _exp_square(ctx) -> list[Row]:
     """Fig. 15: the rotating square's signed distance (discontinuous derivatives)."""
-    from . import scenes
+    from .. import scenes
 
     s = ctx.s
     sc = scenes.get("square-rotate", grid=s["grid2"], frames=s["square_frames"])
@@ -573,7 +573,7 @@ def _exp_square(ctx) -> list[Row]:
     fig = _figure(9, 4.4)
     ax = fig.add_subplot(1, 2, 1)
     X, Y = sc.grid.meshgrid()
-    from .tracker import Tracker
+    from ..core.tracker import Tracker
 
     band = Tracker(sc.levelset, sc.grid).band(0.0)
     pts = band.points
@@ -602,8 +602,8 @@ def _exp_square(ctx) -> list[Row]:
 
 
 def _table1_rows(ctx, derivatives) -> list[Row]:
-    from .paper_scenes import table1
-    from .tracker import Tracker
+    from ..core.tracker import Tracker
+    from ..scenes.paper import table1
 
     s = ctx.s
     rows = []
@@ -722,7 +722,7 @@ def _table1_figure(ctx) -> None:
 
 def _exp_barycenter(ctx) -> list[Row]:
     """Fig. 16: shape interpolation by convolutional Wasserstein barycenters."""
-    from . import scenes
+    from .. import scenes
 
     s = ctx.s
     t0 = time.perf_counter()
@@ -763,8 +763,8 @@ def _flow_figure(ctx, sc, res, name, title):
 
 def _exp_mcf(ctx) -> list[Row]:
     """Fig. 17: volume-preserving mean curvature flow (Smereka's semi-implicit scheme)."""
-    from . import scenes
-    from .paper_scenes import volume
+    from .. import scenes
+    from ..scenes.paper import volume
 
     s = ctx.s
     rows = []
@@ -804,11 +804,11 @@ def _exp_mcf(ctx) -> list[Row]:
 
 def _exp_topology(ctx) -> list[Row]:
     """Fig. 18: two blobs merging and separating, tracked with 'delete' and with 'spring'."""
-    from . import scenes
+    from .. import scenes
 
     if "blobs-merge" not in scenes.names():
         raise ImportError("the 'blobs-merge' scene is not available")
-    from . import topology  # noqa: F401
+    from ..core import topology  # noqa: F401
 
     s = ctx.s
     sc = scenes.get("blobs-merge", grid=s["grid2"], frames=s["topo_frames"])

@@ -149,7 +149,7 @@ def _grid_difference(fn, grid, index):
     """Centered differences of ``fn(flat_index) -> (n, ...)`` between grid neighbours.
 
     Returns ``(n, ..., d)``: the derivative along each axis, one-sided (first
-    order) on the grid's faces, as in :func:`isotrack.levelset.fd_gradient_at`.
+    order) on the grid's faces, as in :func:`isotrack.core.levelset.fd_gradient_at`.
     """
     index = np.asarray(index)
     multi = np.unravel_index(index, grid.shape)

@@ -4,13 +4,13 @@ Both run side by side in one process, frame by frame on the same frames:
 
 - ``paper-cg``, the paper-faithful configuration (section 4.1 and 5.4): the
   band, a plain COO assembly of the full stiffness K
-  (:func:`isotrack.killing.assemble_reference`), the reduced system as the
+  (:func:`isotrack.core.killing.assemble_reference`), the reduced system as the
   explicit sparse products Z^T K Z and -Z^T K w (eq. 12), and plain
   conjugate gradients without preconditioner from a cold (zero) start;
 - ``default``: ``Tracker(ls, grid, eps=eps)`` with its defaults, one
   :meth:`Tracker.field` per frame, and the whole sequence through
   :meth:`Tracker.track` (wall time per frame, as a user would run it);
-- the baselines ``stam-schmidt`` and ``normal`` (:mod:`isotrack.baselines`),
+- the baselines ``stam-schmidt`` and ``normal`` (:mod:`isotrack.core.baselines`),
   where that module exists;
 - peers: other tools registered in :data:`PEERS`.
 
@@ -37,7 +37,7 @@ import tracemalloc
 
 import numpy as np
 
-from .parallel import cpu_count
+from ..core.parallel import cpu_count
 
 __all__ = ["run", "format_report", "paper_field", "QUICK", "FULL", "PEERS", "TARGETS"]
 
@@ -65,13 +65,14 @@ TARGETS = (
 #: (:class:`isotrack.scenes.Scene`), ``times`` (frames) and ``eps``. The dict
 #: returned should hold ``per_frame_s`` and may hold ``error`` (relative) and
 #: anything else; raising ImportError marks the peer as skipped (package missing).
-#: :func:`run` times these and :data:`isotrack.peers.BENCH_PEERS` (coherent point drift).
+#: :func:`run` times these and :data:`isotrack.experiments.peers.BENCH_PEERS`
+#: (coherent point drift).
 PEERS: dict = {}
 
 
 def _registered_peers() -> dict:
     out = {}
-    if importlib.util.find_spec("isotrack.peers") is not None:
+    if importlib.util.find_spec("isotrack.experiments.peers") is not None:
         from .peers import BENCH_PEERS
 
         out.update(BENCH_PEERS)
@@ -106,9 +107,9 @@ def paper_field(tracker, t: float):
     """
     import scipy.sparse as sp
 
-    from .field import VelocityField
-    from .killing import assemble_reference, normal_component, tangent_basis
-    from .solvers import solve
+    from ..core.field import VelocityField
+    from ..core.killing import assemble_reference, normal_component, tangent_basis
+    from ..core.solvers import solve
 
     t0 = time.perf_counter()
     band = tracker.band(t)
@@ -135,11 +136,11 @@ def paper_field(tracker, t: float):
 
 # ------------------------------------------------------------------ running
 def _configs(scene, eps, baselines, backend="numpy"):
-    from .tracker import Tracker
+    from ..core.tracker import Tracker
 
     default = Tracker(scene.levelset, scene.grid, eps=eps, backend=backend)
     out = {"paper-cg": lambda t: paper_field(default, t), "default": default.field}
-    if baselines and importlib.util.find_spec("isotrack.baselines") is not None:
+    if baselines and importlib.util.find_spec("isotrack.core.baselines") is not None:
         for m in ("stam-schmidt", "normal"):
             out[m] = Tracker(scene.levelset, scene.grid, eps=eps, method=m).field
     return default, out
@@ -171,7 +172,7 @@ def _field_error(scene, f) -> float | None:
 
 def _case(scene, dim, n, frames, *, eps, paper_frames, baselines, peers, seeds, progress,
           track_frames=None, workers=0, backend="numpy"):
-    from . import scenes
+    from .. import scenes
 
     sc = scenes.get(scene, grid=n, frames=max(frames, 2))
     if sc.dim != dim:
@@ -229,8 +230,8 @@ def _track_runs(sc, scene, n, eps, seeds, track_frames, workers, q, progress, ba
 
     Wall time per frame includes everything a user waits for (the pool's start-up too).
     """
-    from . import scenes
-    from .tracker import Tracker
+    from .. import scenes
+    from ..core.tracker import Tracker
 
     if track_frames != len(sc.times):
         sc = scenes.get(scene, grid=n, frames=max(int(track_frames), 2))
@@ -304,10 +305,10 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
         Built-in scenes of the cases (default the rotating ellipsoid and ellipse; the
         errors are against ``scene.velocity``, exact for the AKVF on rigid scenes only).
     baselines : bool
-        Also time the baselines (where :mod:`isotrack.baselines` exists).
+        Also time the baselines (where :mod:`isotrack.core.baselines` exists).
     peers : bool or dict
         Also time the peers: True, those of :data:`PEERS` and
-        :data:`isotrack.peers.BENCH_PEERS`; or a dict in the form of :data:`PEERS`.
+        :data:`isotrack.experiments.peers.BENCH_PEERS`; or a dict in the form of :data:`PEERS`.
     seeds : int
         Particles of the whole-sequence ``Tracker.track`` run of the default (0: none).
     track_frames : int, optional
@@ -337,7 +338,7 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
     >>> rep["cases"][0]["ratio"] > 0                              # doctest: +SKIP
     True
     """
-    from .errors import InputError
+    from ..core.errors import InputError
 
     if frames < 1:
         raise InputError(f"bench needs at least 1 frame, got {frames}")
@@ -377,8 +378,8 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
 
 def _default_rtol() -> float:
     """The default tolerance on the bench's scenes (analytic, exact derivatives)."""
-    from . import scenes
-    from .tracker import Tracker
+    from .. import scenes
+    from ..core.tracker import Tracker
 
     sc = scenes.get(SCENES[2], grid=8, frames=2)
     return Tracker(sc.levelset, sc.grid).rtol

@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .grid import Grid
-from .levelset import SampledLevelSet
+from ..core.errors import InputError
+from ..core.grid import Grid
+from ..core.levelset import SampledLevelSet
 
 __all__ = ["load_labels", "link_cell", "label_levelset", "label_scene"]
 
@@ -36,7 +36,7 @@ def load_labels(path, *, key: str | None = None) -> np.ndarray:
     if not path.is_file():
         raise InputError(f"{path}: no such file")
     if path.suffix == ".npz":
-        from .io import _open_npz
+        from .npz import _open_npz
 
         with _open_npz(path) as npz:
             names = npz.files
@@ -204,7 +204,7 @@ def label_scene(labels, cell: int, *, frame: int = 0, name: str = "labels", **op
     (``truth`` returns None); ``seeds(n)`` spreads ``n`` points over the
     outline in the first frame.
     """
-    from .scenes import Scene
+    from ..scenes import Scene
 
     ls, ids = label_levelset(labels, cell, frame=frame, name=name, **options)
     g = ls.grid

@@ -11,28 +11,28 @@ What runs on the device (``Tracker(backend="cupy")`` uses :func:`solve_xp`):
 
 - the reduced system ``Z^T K Z a = -Z^T K w`` of paper eq. 12 can be
   assembled there from the stencil blocks of
-  :func:`isotrack.killing.stencil_blocks` (:func:`reduced_system_xp`, the
-  numpy reference :func:`isotrack.killing.reduced_system` run with
+  :func:`isotrack.core.killing.stencil_blocks` (:func:`reduced_system_xp`, the
+  numpy reference :func:`isotrack.core.killing.reduced_system` run with
   ``xp``). The tracker does not: its host kernel
-  (:func:`isotrack.killing.band_system`, 12 ms at 75^3) never forms the
+  (:func:`isotrack.core.killing.band_system`, 12 ms at 75^3) never forms the
   1 KB-per-vertex blocks that this path would have to build and ship, so it
   assembles on the host and ships the CSR matrix (14 MB at 75^3). Which is
   faster on a given GPU is still to be measured;
 - the whole two-level preconditioned conjugate gradients of
-  :func:`isotrack.solvers.solve` (``solver="auto"``): block-Jacobi smoothing,
+  :func:`isotrack.core.solvers.solve` (``solver="auto"``): block-Jacobi smoothing,
   the Galerkin coarse matrix ``P^T A P`` and its dense Cholesky factorisation
   (the coarse space has a few thousand unknowns, which a GPU factorises in
   milliseconds), the triangular solves of every coarse correction, and the
   projection onto the complement of a known null space (:func:`solve_xp`).
 
 What stays on the host: the level-set values, fast marching and the narrow
-band (:mod:`isotrack.band`), the assembly, the tangent frames and the
+band (:mod:`isotrack.core.band`), the assembly, the tangent frames and the
 normal part, the aggregation basis ``P``
-(:func:`isotrack.killing.aggregate_killing_basis`) and the null space
+(:func:`isotrack.core.killing.aggregate_killing_basis`) and the null space
 (``Tracker._slow_modes``); they are transferred once per frame.
 
-The results equal the CPU path (:func:`isotrack.killing.reduced_system` and
-:func:`isotrack.solvers.solve`) to 1e-6 relative; the tests assert 1e-14 for
+The results equal the CPU path (:func:`isotrack.core.killing.reduced_system` and
+:func:`isotrack.core.solvers.solve`) to 1e-6 relative; the tests assert 1e-14 for
 the matrix and 1e-8 for the solution with the numpy modules, and 1e-6 between
 the CuPy and numpy modules where a GPU is present.
 """
@@ -55,7 +55,7 @@ def array_modules(backend: str):
 
     ``"numpy"`` gives ``(numpy, scipy.sparse, scipy.linalg)``; ``"cupy"`` gives
     ``(cupy, cupyx.scipy.sparse, cupyx.scipy.linalg)``, imported here, and
-    raises :class:`~isotrack.errors.InputError` (one line) when CuPy is not
+    raises :class:`~isotrack.core.errors.InputError` (one line) when CuPy is not
     installed or no CUDA device can be used.
     """
     if backend == "numpy":
@@ -104,9 +104,9 @@ def _backend_name(xp) -> str:
 def reduced_system_xp(blocks, nbr, present, Z, w, xp, xsp):
     """Reduced matrix ``Z^T K Z`` and right-hand side ``-Z^T K w`` (paper eq. 12) in ``xp``.
 
-    :func:`isotrack.killing.reduced_system` itself (unknown ``i*(d-1) + s``),
+    :func:`isotrack.core.killing.reduced_system` itself (unknown ``i*(d-1) + s``),
     run with the array module ``xp`` on the host arrays of
-    :func:`isotrack.killing.stencil_blocks`, the tangent frames ``Z``
+    :func:`isotrack.core.killing.stencil_blocks`, the tangent frames ``Z``
     (nv, d, d-1) and the normal part ``w`` (nv, d), transferred.
 
     Returns
@@ -139,7 +139,7 @@ def _device_csr(M, xp, xsp):
 
 
 def _block_jacobi_xp(A, q: int, xp):
-    """:func:`isotrack.solvers.block_jacobi` in ``xp``: ``r -> M r`` with M the q x q block inverse.
+    """:func:`isotrack.core.solvers.block_jacobi` in ``xp``: ``r -> M r``, M the q x q block inverse.
 
     The block entries are read from the diagonals of A (``A.diagonal(k)``),
     which both scipy and cupyx provide; q = 2 uses the closed-form inverse.
@@ -172,7 +172,7 @@ def _block_jacobi_xp(A, q: int, xp):
 def _dense_coarse_solver(Ac, xp, xla, reg=1e-14):
     """``r -> Ac^-1 r`` by a dense Cholesky of the regularised Galerkin matrix on the device.
 
-    Regularised like :class:`isotrack.solvers.TwoLevel` (``reg`` of the
+    Regularised like :class:`isotrack.core.solvers.TwoLevel` (``reg`` of the
     largest diagonal entry: 1e-10 where A has a null space, so coarse null
     modes of a symmetric shape stay harmless, round-off level otherwise).
     Should the factorisation still fail (it does not for a PSD matrix), an
@@ -212,7 +212,7 @@ def solve_xp(A, b, *, P, null_space, block, rtol, maxiter=None, xp, xsp, xla):
     b : (n,) ``xp`` or host array
     P : (n, m) host scipy CSR matrix, or None
         Prolongation of the two-level preconditioner
-        (:func:`isotrack.killing.aggregate_killing_basis`); transferred. None
+        (:func:`isotrack.core.killing.aggregate_killing_basis`); transferred. None
         leaves block-Jacobi PCG (method ``"pcg-<backend>"``).
     null_space : (n, k) host array with orthonormal columns, or None
         Known (near-)null space: the system is solved on its orthogonal
@@ -225,11 +225,11 @@ def solve_xp(A, b, *, P, null_space, block, rtol, maxiter=None, xp, xsp, xla):
     maxiter : int, optional
         Default ``max(1000, 2 n)``.
 
-    The preconditioner is one V(1,1) cycle of :class:`isotrack.solvers.TwoLevel`
+    The preconditioner is one V(1,1) cycle of :class:`isotrack.core.solvers.TwoLevel`
     (damped block Jacobi with weight 0.7 around the Galerkin coarse correction
     ``P (P^T A P)^-1 P^T``, the coarse matrix factorised by a dense Cholesky),
     and the iteration starts from the coarse solution, as in
-    :func:`isotrack.solvers.solve`.
+    :func:`isotrack.core.solvers.solve`.
 
     Returns
     -------

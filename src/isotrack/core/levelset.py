@@ -204,13 +204,13 @@ class SampledLevelSet(LevelSet):
     @classmethod
     def load(cls, path) -> SampledLevelSet:
         """Read the sequence ``.npz`` format of DESIGN.md (values, times, origin, spacing)."""
-        from .io import load_sequence
+        from ..io.npz import load_sequence
 
         return load_sequence(path)
 
     def save(self, path) -> None:
         """Write the sequence ``.npz`` format of DESIGN.md (atomically)."""
-        from .io import save_sequence
+        from ..io.npz import save_sequence
 
         save_sequence(path, self)
 

@@ -3,7 +3,7 @@
 - 2D (matplotlib): the zero level sets of the first, chosen and last frames,
   the arrows of the frame's AKVF, the paths so far and the particles
   coloured by their initial x coordinate (lost particles as grey crosses).
-- 3D (pyvista offscreen, :mod:`isotrack.render3d`): the zero level set
+- 3D (pyvista offscreen, :mod:`isotrack.viz.render3d`): the zero level set
   surface of the first and of the chosen frame with the particles on it,
   coloured by their initial x, as the paper's Fig. 7 (right) and Fig. 12.
   Where pyvista is missing or VTK cannot render offscreen, matplotlib 3D
@@ -11,14 +11,14 @@
 
 :func:`plot_result` writes one picture (PNG), :func:`animate` a GIF (Pillow)
 or MP4 (ffmpeg) of all frames; both write atomically and check their inputs
-first (:func:`check_inputs`), raising :class:`~isotrack.errors.InputError`.
+first (:func:`check_inputs`), raising :class:`~isotrack.core.errors.InputError`.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .errors import InputError
+from ..core.errors import InputError
 
 __all__ = ["plot_tracks", "plot_result", "animate", "check_inputs", "check_output",
            "ffmpeg_available", "CMAP"]
@@ -246,7 +246,7 @@ def _surface_mpl(ax, ls, grid, t):
         ax.add_collection3d(Poly3DCollection(verts[faces], facecolor=(0.6, 0.6, 0.6, 0.3),
                                              edgecolor="none"))
     elif faces is None:  # no VTK: the grid vertices next to the surface, as faint points
-        from .seeding import surface_points
+        from ..core.seeding import surface_points
 
         try:
             pts = surface_points(ls, grid, t, 1500)
@@ -342,7 +342,7 @@ def plot_result(result, levelset, path, *, grid=None, frame=None, field=None, ba
     >>> plot_result(res, sc.levelset, "frame.png", grid=sc.grid)  # doctest: +SKIP
     'matplotlib'
     """
-    from .io import atomic_write
+    from ..io.npz import atomic_write
 
     k = check_inputs(result, levelset, frame=frame, grid=grid, names=names)
     path = check_output(path, "picture")
@@ -420,7 +420,7 @@ def animate(result, levelset, path, *, grid=None, backend="auto", fps: float = 1
     """
     import matplotlib.animation as manimation
 
-    from .io import atomic_write
+    from ..io.npz import atomic_write
 
     check_inputs(result, levelset, frame=0, grid=grid, names=names)
     path = check_output(path, "animation")

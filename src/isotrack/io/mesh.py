@@ -14,7 +14,7 @@ parser of this module (vertices ``v``, texture coordinates ``vt`` and
 polygons ``f``, fan-triangulated), which keeps per-corner texture
 coordinates exactly; PLY, OFF and STL files are read with
 trimesh (the ``mesh`` extra). Every failure is an
-:class:`~isotrack.errors.InputError` naming the file.
+:class:`~isotrack.core.errors.InputError` naming the file.
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .io import output_parent
+from ..core.errors import InputError
+from .npz import output_parent
 
 __all__ = ["Mesh", "load_mesh", "weld", "save_ply", "save_obj", "write_frames",
            "MESH_SUFFIXES"]
@@ -311,7 +311,7 @@ def save_ply(path, vertices, faces, uv=None) -> None:
         Per-vertex texture coordinates (``s``, ``t``: read by Blender, MeshLab,
         ParaView and trimesh).
     """
-    from .io import atomic_write
+    from .npz import atomic_write
 
     V = np.asarray(vertices, dtype="<f8")
     F = np.asarray(faces)
@@ -341,7 +341,7 @@ def save_obj(path, vertices, faces, uv=None, face_uv=None) -> None:
     ``uv`` (U, 2) with ``face_uv`` (F, 3) indices; ``face_uv`` defaults to
     ``faces`` (per-vertex texture coordinates).
     """
-    from .io import atomic_write
+    from .npz import atomic_write
 
     V = np.asarray(vertices, dtype=float)
     F = np.asarray(faces, dtype=np.int64) + 1
@@ -462,7 +462,7 @@ def _write_xdmf(path, mesh: Mesh, positions, times, alive) -> None:
                       "</Attribute>"]
         parts.append("</Grid>")
     parts += ["</Grid>", "</Domain>", "</Xdmf>"]
-    from .io import atomic_write
+    from .npz import atomic_write
 
     with atomic_write(path, ".xdmf") as tmp:
         Path(tmp).write_text("\n".join(parts) + "\n", encoding="ascii")

@@ -78,7 +78,7 @@ def _make_band_reduced_csr(D: int, Q: int, NO: int, N1: int):
 
         Slot s (simplex type p, local vertex a) adds the local block ``Wb[s, b]``
         to stencil offset ``Wo[s, b]`` for each local vertex b: the sums of
-        :func:`isotrack.killing.reduced_system` without storing the
+        :func:`isotrack.core.killing.reduced_system` without storing the
         (nv, n_off, d, d) blocks.
         """
         nv = nbr.shape[0]
@@ -286,7 +286,7 @@ def aggregate_values(agg, ZR, C):
 
 
 def _frame_part_py(f, y, out):
-    """``out[i, a] = frames_i[:, a]^T R(y_i)``: see :func:`isotrack.killing.killing_frame_part`."""
+    """``out[i, a] = frames_i[:, a]^T R(y_i)``: see :func:`..killing.killing_frame_part`."""
     n, d, q = f.shape
     for i in range(n):
         for a in range(q):
@@ -337,7 +337,7 @@ if HAVE_NUMBA:
 
 
 def frame_part(frames, y):
-    """Compiled :func:`isotrack.killing.killing_frame_part` (the same floats)."""
+    """Compiled :func:`isotrack.core.killing.killing_frame_part` (the same floats)."""
     n, d, q = frames.shape
     out = np.empty((n, q, 3 if d == 2 else 6))
     _frame_part_jit(np.ascontiguousarray(frames, dtype=float), np.ascontiguousarray(y, dtype=float),

@@ -5,7 +5,7 @@ coherent point drift", IEEE TPAMI 2010) through the ``pycpd`` package
 (``pip install isotrack[peers]``): the zero level set of every frame is
 extracted as a point cloud (grid vertices next to a sign change, projected
 onto F = 0 and thinned by farthest-point sampling, as
-:func:`isotrack.seeding.surface_points`), the cloud of frame k is registered
+:func:`isotrack.core.seeding.surface_points`), the cloud of frame k is registered
 onto that of frame k + 1, and the seeds are carried through the composed
 per-frame transforms:
 
@@ -25,7 +25,7 @@ set's time derivative instead.
 
 :func:`peer_report` runs both variants and isotrack's :class:`~isotrack.Tracker`
 on the same seeds of a built-in scene; :data:`BENCH_PEERS` holds callables
-in the form of :data:`isotrack.bench.PEERS`.
+in the form of :data:`isotrack.experiments.bench.PEERS`.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ import time
 
 import numpy as np
 
-from .errors import InputError
+from ..core.errors import InputError
 
 __all__ = ["track_cpd", "peer_report", "surface_cloud", "cpd_displacement", "BENCH_PEERS"]
 
@@ -59,9 +59,9 @@ def surface_cloud(ls, grid, t: float, n: int, *, seed: int = 0) -> np.ndarray:
     """Points ``(m, d)``, m <= n, on F_t = 0: what a point-cloud method is given of frame ``t``.
 
     Grid vertices next to a sign change, projected onto F = 0 and thinned to
-    ``n`` by farthest-point sampling (:func:`isotrack.seeding.surface_points`).
+    ``n`` by farthest-point sampling (:func:`isotrack.core.seeding.surface_points`).
     """
-    from .seeding import surface_points
+    from ..core.seeding import surface_points
 
     return surface_points(ls, grid, t, n, seed=seed)
 
@@ -221,8 +221,8 @@ def peer_report(scene_name: str, grid: int | None = None, frames: int = 11, n_se
         the scene's diameter ``scene.size``; wall seconds per frame step.
         A method whose package is missing has ``{"skipped": reason}``.
     """
-    from . import scenes
-    from .tracker import Tracker
+    from .. import scenes
+    from ..core.tracker import Tracker
 
     sc = scenes.get(scene_name, grid=grid, frames=max(int(frames), 2))
     x0 = sc.seeds(int(n_seeds))
@@ -248,7 +248,7 @@ def peer_report(scene_name: str, grid: int | None = None, frames: int = 11, n_se
 
 
 def _bench_peer(mode):
-    """A callable in the form of :data:`isotrack.bench.PEERS` for CPD ``mode``."""
+    """A callable in the form of :data:`isotrack.experiments.bench.PEERS` for CPD ``mode``."""
 
     def run(case, *, n_seeds: int = 50, n_points: int = 300):
         sc = case["scene"]
@@ -267,5 +267,6 @@ def _bench_peer(mode):
 
 
 #: ``{"cpd-rigid": fn, "cpd-deformable": fn}``, each ``fn(case) -> {"per_frame_s", "error",
-#: "max_error"}`` as :data:`isotrack.bench.PEERS` expects (ImportError if pycpd is missing).
+#: "max_error"}`` as :data:`isotrack.experiments.bench.PEERS` expects (ImportError if
+#: pycpd is missing).
 BENCH_PEERS = {f"cpd-{m}": _bench_peer(m) for m in MODES}

@@ -1,0 +1,1 @@
+"""The paper's experiments (reproduce), the benchmark (bench) and peer trackers (peers)."""
