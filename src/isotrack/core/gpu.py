@@ -139,7 +139,7 @@ def _device_csr(M, xp, xsp):
 
 
 def _block_jacobi_xp(A, q: int, xp):
-    """:func:`isotrack.core.solvers.block_jacobi` in ``xp``: ``r -> M r``, M the q x q block inverse.
+    """:func:`.solvers.block_jacobi` in ``xp``: ``r -> M r``, M the q x q block inverse.
 
     The block entries are read from the diagonals of A (``A.diagonal(k)``),
     which both scipy and cupyx provide; q = 2 uses the closed-form inverse.
