@@ -1,5 +1,11 @@
-"""Built-in moving shapes with known ground truth, mesh motions and label-image cells."""
+"""Built-in moving shapes with known ground truth, mesh motions and label-image cells.
 
-from .affine import Scene, describe, get, is_experiment, names
+>>> from isotrack import scenes
+>>> "ellipsoid-rotate" in scenes.names()
+True
+"""
 
-__all__ = ["Scene", "get", "names", "describe", "is_experiment"]
+from . import affine, paper  # noqa: F401  (each registers its scenes)
+from .registry import Scene, describe, get, is_experiment, names, register
+
+__all__ = ["Scene", "get", "names", "describe", "is_experiment", "register"]

@@ -26,7 +26,7 @@ Affine scenes move a reference ellipse (radii 0.3, 0.2) or ellipsoid (radii
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 from scipy.linalg import expm
@@ -34,56 +34,9 @@ from scipy.linalg import expm
 from ..core._util import row_norms
 from ..core.grid import Grid
 from ..core.levelset import AnalyticLevelSet
+from .registry import Scene, register
 
-__all__ = ["Scene", "get", "names", "describe"]
-
-
-@dataclass
-class Scene:
-    """A built-in moving shape.
-
-    Attributes
-    ----------
-    name, description : str
-    levelset : AnalyticLevelSet
-    grid : Grid
-    times : (T,) float
-    size : float
-        Diameter of the shape at t = 0, in domain units (the scale of errors).
-    rigid : bool
-        Whether the motion is rigid (the AKVF then equals ``velocity``).
-    """
-
-    name: str
-    description: str
-    levelset: AnalyticLevelSet
-    grid: Grid
-    times: np.ndarray
-    size: float
-    rigid: bool = False
-    _truth: object = field(default=None, repr=False)
-    _velocity: object = field(default=None, repr=False)
-    _seeds: object = field(default=None, repr=False)
-
-    @property
-    def dim(self) -> int:
-        return self.grid.dim
-
-    def truth(self, x0, t):
-        """Exact positions at time ``t`` of points ``x0`` (n, d) on the t = 0 surface, or None."""
-        return None if self._truth is None else self._truth(np.asarray(x0, float), float(t))
-
-    def velocity(self, x, t):
-        """Exact Eulerian velocity (n, d) at points x (n, d), or None where unknown."""
-        return None if self._velocity is None else self._velocity(np.asarray(x, float), float(t))
-
-    def seeds(self, n: int, *, seed: int = 0) -> np.ndarray:
-        """``n`` points spread over the t = 0 surface, ``(n, d)``."""
-        if self._seeds is not None:
-            return self._seeds(int(n))
-        from ..core.seeding import surface_points
-
-        return surface_points(self.levelset, self.grid, self.times[0], n, seed=seed)
+__all__ = ["RADII"]
 
 
 # ------------------------------------------------------------------ geometry
@@ -353,50 +306,10 @@ _KINDS = {2: ("rotate", "translate", "rotate-translate", "shear", "dilate"),
 _DEFAULT_GRID = {2: 200, 3: 75}
 
 
-def _paper_scenes() -> dict:
-    """The section-5 experiment scenes: name -> (description, factory(grid, frames) -> Scene)."""
-    from .paper import SCENES
-
-    return SCENES
-
-
-def is_experiment(name: str) -> bool:
-    """Whether ``name`` is one of the section-5 experiment scenes (with its own resolution)."""
-    return name in _paper_scenes()
-
-
-def names() -> list[str]:
-    """Names of the built-in scenes."""
-    out = [f"{'ellipse' if d == 2 else 'ellipsoid'}-{k}" for d in (2, 3) for k in _KINDS[d]]
-    return out + ["blob", "blobs-merge"] + list(_paper_scenes())
-
-
-def get(name: str, *, grid: int | None = None, frames: int = 51) -> Scene:
-    """The built-in scene ``name`` on a ``grid``^d grid with ``frames`` frames over [0, 1].
-
-    Examples
-    --------
-    >>> sc = get("ellipsoid-rotate", grid=30, frames=6)
-    >>> sc.grid.shape, len(sc.times)
-    ((30, 30, 30), 6)
-    """
-    if name not in names():
-        raise ValueError(f"unknown scene {name!r}; choose one of: {', '.join(names())}")
-    if frames < 2:
-        raise ValueError(f"a scene needs at least 2 frames, got {frames}")
-    if name == "blob":
-        return _blob(grid or 75, frames)
-    if name == "blobs-merge":
-        return _blobs_merge(grid or 200, frames)
-    if name in _paper_scenes():
-        return _paper_scenes()[name][1](grid, frames)
-    shape, kind = name.split("-", 1)
-    d = 2 if shape == "ellipse" else 3
-    return _make_affine(d, kind, grid or _DEFAULT_GRID[d], frames)
-
-
-def describe() -> list[tuple[str, str]]:
-    """``(name, one-line description)`` of every built-in scene."""
-    extra = _paper_scenes()
-    return [(n, extra[n][0] if n in extra else get(n, grid=3, frames=2).description)
-            for n in names()]
+for _d, _kinds in _KINDS.items():
+    for _kind in _kinds:
+        register(f"{'ellipse' if _d == 2 else 'ellipsoid'}-{_kind}")(
+            partial(lambda d, kind, grid, frames: _make_affine(d, kind, grid or _DEFAULT_GRID[d],
+                                                               frames), _d, _kind))
+register("blob")(lambda grid, frames: _blob(grid or 75, frames))
+register("blobs-merge")(lambda grid, frames: _blobs_merge(grid or 200, frames))

@@ -32,7 +32,7 @@ import numpy as np
 from ..core.errors import InputError
 from ..core.grid import Grid
 from ..core.levelset import SampledLevelSet
-from .affine import Scene
+from .registry import Scene
 
 __all__ = ["MOTIONS", "MeshScene", "mesh_scene", "motion_map"]
 

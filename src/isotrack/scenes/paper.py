@@ -38,7 +38,7 @@ import numpy as np
 
 from ..core.grid import Grid
 from ..core.levelset import AnalyticLevelSet, SampledLevelSet
-from .affine import Scene
+from .registry import Scene, register
 
 __all__ = ["SCENES", "table1", "volume_preserving_mcf", "volume", "capsule_chain",
            "wasserstein_sdfs", "BAR_JOINTS", "BAR_LENGTH", "BAR_RADIUS"]
@@ -122,7 +122,7 @@ def table1(kind: str, derivatives: str, *, grid: int = 75, frames: int | None = 
     >>> sc.times.tolist()
     [0.0, 0.25, 0.5, 0.75, 1.0]
     """
-    from . import affine as scenes
+    from .registry import get
 
     if kind not in ("rotate", "rotate-translate"):
         raise ValueError(f"kind must be 'rotate' or 'rotate-translate', got {kind!r}")
@@ -134,7 +134,7 @@ def table1(kind: str, derivatives: str, *, grid: int = 75, frames: int | None = 
         times = np.arange(0.0, 1.0 + 1e-9, dt)
     else:
         times = np.linspace(0.0, 1.0, 51 if frames is None else int(frames))
-    base = scenes.get(f"ellipsoid-{kind}", grid=grid, frames=max(len(times), 2))
+    base = get(f"ellipsoid-{kind}", grid=grid, frames=max(len(times), 2))
     ls0 = base.levelset
     if derivatives == "space":
         ls = AnalyticLevelSet(ls0.values, 3, grad=_fd_gradient(ls0.values, base.grid.spacing),
@@ -634,3 +634,5 @@ SCENES: dict = {
     "mcf-2d": ("2D volume-preserving mean curvature flow, Smereka's scheme (Fig. 17)",
                lambda grid, frames: _mcf(grid, frames, dim=2)),
 }
+for _name, (_text, _factory) in SCENES.items():
+    register(_name, _text, experiment=True)(_factory)
