@@ -37,7 +37,12 @@ class VelocityField:
         What the linear solve did.
     timings : dict
         Seconds spent in ``band``, ``assembly`` and ``solve``.
+    modes : FrameModes or None
+        Rigid part and weakly determined Killing fields, for the tracker's
+        continuity in time (:mod:`isotrack.core.continuity`); None unless asked for.
     """
+
+    modes = None
 
     def __init__(self, band: Band, vertex_values: np.ndarray, *, time: float = 0.0,
                  info=None, timings=None):

@@ -222,8 +222,9 @@ def pack_field(field) -> dict:
     """What the integrator needs of a :class:`VelocityField`, without grid-sized arrays.
 
     Returns a dict of small arrays (band vertices, band simplices as flat
-    indices into ``band.simplex_mask``, vertex data, vertex values) and the
-    solve info and timings; :func:`unpack_field` rebuilds the same field.
+    indices into ``band.simplex_mask``, vertex data, vertex values), the
+    solve info and timings and the continuity summary ``modes`` (or None);
+    :func:`unpack_field` rebuilds the same field.
     """
     b = field.band
     n = b.grid.n_cells * b.grid.n_simplex_types
@@ -231,7 +232,8 @@ def pack_field(field) -> dict:
     return dict(time=field.time, info=field.info, timings=dict(field.timings),
                 vertex_values=field.vertex_values, vertices=b.vertices,
                 simplices=flat.astype(np.int32 if n < 2**31 else np.int64),
-                F=b.F, grad=b.grad, dt=b.dt, critical=b.critical)
+                F=b.F, grad=b.grad, dt=b.dt, critical=b.critical,
+                modes=getattr(field, "modes", None))
 
 
 def unpack_field(payload: dict, grid):
@@ -246,8 +248,10 @@ def unpack_field(payload: dict, grid):
     local[verts] = np.arange(len(verts), dtype=np.int32)
     band = Band(grid, mask.reshape(grid.n_cells, grid.n_simplex_types), verts, local,
                 payload["F"], payload["grad"], payload["dt"], payload["critical"])
-    return VelocityField(band, payload["vertex_values"], time=payload["time"],
-                         info=payload["info"], timings=payload["timings"])
+    out = VelocityField(band, payload["vertex_values"], time=payload["time"],
+                        info=payload["info"], timings=payload["timings"])
+    out.modes = payload.get("modes")  # the continuity summary, where the tracker made one
+    return out
 
 
 def _frame_task(token: str, recipe: bytes, t: float) -> dict:

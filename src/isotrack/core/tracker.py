@@ -25,6 +25,7 @@ import numpy as np
 
 from ._util import row_norms
 from .band import narrow_band
+from .continuity import carry_stream, frame_modes, run_start
 from .errors import InputError
 from .field import VelocityField
 from .integrate import antisymmetric_part, exponential_step, project_to_surface
@@ -154,6 +155,18 @@ class Tracker:
         (Theorem 3): the field gets no component along it (least norm). The
         default 1e-3 also catches shapes that are symmetric up to sampling
         error (a re-distanced circle), whose spin the data cannot determine.
+    temporal_symmetry : bool
+        Continue the Killing fields that a frame barely determines (near
+        symmetries, Theorem 3) from the frames around it, both ways in time,
+        so that a spin is kept through the frames where the shape is
+        (nearly) round (:mod:`isotrack.core.continuity`; the paper's future
+        work, section 6). Applies to :meth:`fields` and :meth:`track`, not to
+        a single :meth:`field`. False: every frame's own least-norm field.
+    weak_rtol : float
+        Killing fields whose normal part is below this fraction of their
+        tangential part are weakly determined: :attr:`temporal_symmetry`
+        weighs what the frame shows of them against its neighbours, the
+        less the weaker; at or above it, a frame is left as solved.
     backend : {"numpy", "cupy"}
         Where the linear solve runs: this CPU, or an NVIDIA GPU with CuPy
         (:mod:`isotrack.core.gpu`; solvers "auto" and "pcg"). The band and the
@@ -177,7 +190,8 @@ class Tracker:
 
     def __init__(self, ls, grid=None, *, eps=3 / 64, eps_bar=None, crit_rtol=1e-2,
                  solver="auto", rtol=None, method="akvf", backend="numpy", on_lost="keep",
-                 normal_smoothing=None, symmetry_rtol=1e-3):
+                 normal_smoothing=None, symmetry_rtol=1e-3, temporal_symmetry=True,
+                 weak_rtol=0.2):
         if grid is None:
             grid = getattr(ls, "grid", None)
             if grid is None:
@@ -212,6 +226,9 @@ class Tracker:
             raise ValueError(f"normal_smoothing must be a positive length, got {normal_smoothing}")
         self.normal_smoothing = None if normal_smoothing is None else float(normal_smoothing)
         self.symmetry_rtol = float(symmetry_rtol)
+        if not (np.isfinite(weak_rtol) and 0 < weak_rtol < 1):
+            raise ValueError(f"weak_rtol must be in (0, 1), got {weak_rtol}")
+        self.temporal_symmetry, self.weak_rtol = bool(temporal_symmetry), float(weak_rtol)
 
     # ------------------------------------------------------------- one frame
     def band(self, t: float):
@@ -267,9 +284,16 @@ class Tracker:
         V = np.einsum("nda,na->nd", frames, a.reshape(-1, q))
         if self.normal_smoothing is None:
             V += w
+        modes = None
+        if self.temporal_symmetry:  # what the continuity pass needs (isotrack.core.continuity)
+            modes = frame_modes(band, normals, frames, V, nbr, present,
+                                origin=0.5 * (self.grid.lower + self.grid.upper),
+                                weak_rtol=self.weak_rtol)
         t3 = _time.perf_counter()
-        return VelocityField(band, V, time=t, info=info,
-                             timings={"band": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2})
+        out = VelocityField(band, V, time=t, info=info,
+                            timings={"band": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2})
+        out.modes = modes
+        return out
 
     # --------------------------------------------------------------- tracking
     def fields(self, times, *, scheduler=None):
@@ -282,12 +306,14 @@ class Tracker:
         fields are the same floats whichever runs them.
         """
         if scheduler is None:
-            for t in times:
-                yield self.field(t)
+            stream = (self.field(t) for t in times)
         else:
             from .parallel import field_stream
 
-            yield from field_stream(self, times, scheduler)
+            stream = field_stream(self, times, scheduler)
+        if self.temporal_symmetry and self.method == "akvf":
+            stream = carry_stream(stream, self.grid)
+        yield from stream
 
     def track(self, seeds, times=None, *, faces=None, scheduler=None, progress=None,
               on_frame=None, resume=None) -> TrackResult:
@@ -351,7 +377,12 @@ class Tracker:
             from .topology import SpringStrategy
 
             spring = SpringStrategy(pos[0] if start else x, faces=faces, crit_rtol=self.crit_rtol)
-        stream = self.fields(times[start:], scheduler=scheduler)
+        back = start
+        if start and self.temporal_symmetry and self.method == "akvf":
+            back = run_start(self.field, times, start)  # the weak run reaching frame start
+        stream = self.fields(times[back:], scheduler=scheduler)
+        for _ in range(start - back):
+            next(stream)
         cur = next(stream)
         record(cur)
         for m in range(start, T):

@@ -1,0 +1,423 @@
+"""Motion through symmetry: weakly determined Killing fields continued in time.
+
+Where a shape has a rotational symmetry, the spin about it leaves F_t
+unchanged (Theorem 3) and one frame cannot see it: the solve takes the
+least-norm field, with no spin. Near such a frame the spin is seen only
+faintly. The paper leaves the fix as future work (section 6, "Symmetries":
+consider the AKVFs of several time steps so that temporal continuity is
+kept). This module does that in two steps.
+
+Per frame, beside the solve (in parallel with the other frames),
+:func:`frame_modes` summarises the field of each connected component of the
+band: its rigid part (the least-squares affine Killing field, about a fixed
+origin) and the Killing fields that the data barely determine, with their
+visibility ``s`` (normal part relative to tangential part; ``s = 0`` for an
+exact symmetry; the same measure that ``symmetry_rtol`` thresholds). A
+direction is *weak* where ``s < weak_rtol``.
+
+Then, once over the sequence (:func:`carry_stream`, cheap: a least-squares
+problem with a few unknowns per weak frame), the coefficients ``beta`` of the
+weak directions in a run of consecutive frames that have any are chosen to
+minimise
+
+    sum_k sum_j h(s_kj) beta_kj^2 + sum_k || theta_k+1 - theta_k ||_G^2,
+    theta_k = theta*_k + D_k beta_k,      h(s) = rho^2 / (1 - rho^2),  rho = s / weak_rtol,
+
+with ``theta*`` the rigid parts of the per-frame fields, ``D`` the rigid
+parts of the weak directions' fields and ``G`` the mean of the Killing
+fields' Gram matrices over the two frames' points (the mean squared velocity
+of a rigid motion). The frames just before and after a run have no weak
+direction: their rigid parts are fixed and join the run's ends, so a spin
+seen on either side (later frames included) is carried into the run. The
+first term keeps what a frame sees in proportion to how well it sees it; an
+exact symmetry (``h = 0``) takes its spin from the neighbours only. The field
+of a weak frame gets ``sum_j beta_j (K_j - (n . K_j) n)`` at its band
+vertices, K_j the Killing field of direction j: its normal part, the data's,
+is unchanged.
+
+What it does not do. A frame without weak directions is not touched (rigid
+analytic scenes stay exact). The first-difference penalty is a discrete
+Laplacian: the carried coefficients are weighted means of what the frames
+show (a maximum principle), so no spin larger than any seen is invented; at
+the ends of the sequence the spin is held, not extrapolated; a spin that no
+frame shows (a spinning sphere) stays zero: where nothing fixes a direction,
+the minimum-norm solution is taken.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .killing import killing_fields, killing_frame_part
+
+__all__ = ["FrameModes", "frame_modes", "carry", "carry_stream", "apply_correction",
+           "run_start", "MAX_RUN"]
+
+#: Longest run of weak frames held back before its correction is released (memory bound:
+#: each held frame is kept packed, its band only); a longer run is solved in pieces, each
+#: continuing from the last piece's corrected rigid part.
+MAX_RUN = 64
+#: A direction is determined, whatever its visibility, where adding it to the field at the
+#: field's RMS speed would cost more than this many times the field's own Killing energy
+#: (Cauchy-Schwarz: the frame then fixes it to 1% of the speed): a rigid frame, whose
+#: energy is round-off, is never touched.
+DETERMINED = 1e4
+
+
+@dataclass
+class Component:
+    """One connected component of the band at one frame (all arrays in Killing coordinates
+    ``theta = (b, w)``: ``V(x) = b + W (x - origin)``, translations first).
+
+    Attributes
+    ----------
+    centroid : (d,) float
+    radius : float
+        RMS distance of the component's vertices from their centroid.
+    gram : (r, r) float
+        ``mean_i R_i^T R_i`` over the component's vertices (r = 3 in 2D, 6 in 3D).
+    theta : (r,) float
+        Rigid part of the field: the least-squares Killing field.
+    weak : (r, j) float
+        The weak directions, unit RMS velocity (``c^T gram c = 1``).
+    visibility : (j,) float
+        Their ``s`` (normal part / tangential part).
+    shift : (r, j) float
+        Rigid part of each weak direction's correction field ``K - (n . K) n``.
+    """
+
+    centroid: np.ndarray
+    radius: float
+    gram: np.ndarray
+    theta: np.ndarray
+    weak: np.ndarray
+    visibility: np.ndarray
+    shift: np.ndarray
+
+
+@dataclass
+class FrameModes:
+    """The per-frame summary that the continuity pass needs (small; it travels with the field).
+
+    Attributes
+    ----------
+    origin : (d,) float
+        Centre of the Killing coordinates (the same for every frame: the grid's centre).
+    weak_rtol : float
+    components : list of Component
+    label : (nv,) int32 or None
+        Component of each band vertex; only where some component has weak directions.
+    """
+
+    origin: np.ndarray
+    weak_rtol: float
+    components: list = field(default_factory=list)
+    label: np.ndarray | None = None
+
+    @property
+    def has_weak(self) -> bool:
+        return any(c.weak.shape[1] for c in self.components)
+
+
+def _recentre(c, centre, origin):
+    """Killing coefficients about ``centre`` -> about ``origin`` (columns of ``c`` (r, j))."""
+    d = len(origin)
+    R = killing_fields(np.asarray(origin, float)[None], center=centre)[0]  # (d, r)
+    return np.concatenate([R @ c, c[d:]], axis=0)
+
+
+def _energies(band, fields, label, n_comp):
+    """Killing energy ``int ||DV + DV^T||^2`` of each field on each component, ``(n_comp, k)``.
+
+    ``fields`` is ``(nv, d, k)``: k piecewise-linear fields on the band (the energy of
+    :meth:`VelocityField.energy`); a simplex counts for the component of its first vertex.
+    """
+    grid = band.grid
+    _, types, verts = band.simplices()
+    g = grid.simplex_gradients[types]  # (m, d+1, d)
+    J = np.einsum("madk,mal->mdlk", fields[verts], g)  # DV per simplex and field
+    P = J + J.transpose(0, 2, 1, 3)
+    e = grid.simplex_volume * np.einsum("mdlk,mdlk->mk", P, P)
+    out = np.zeros((n_comp, fields.shape[2]))
+    if n_comp == 1:
+        out[0] = e.sum(axis=0)
+    else:
+        np.add.at(out, label[verts[:, 0]], e)
+    return out
+
+
+def frame_modes(band, normals, frames, values, nbr, present, *, origin,
+                weak_rtol) -> FrameModes:
+    """Rigid parts and weakly determined Killing fields of one frame's field, per component.
+
+    A Killing direction K (unit RMS velocity) is weak where its visibility ``s``,
+    the RMS of its normal part relative to that of its part in ``frames`` (the
+    tracker's symmetry test, the same numbers), is below ``weak_rtol`` times the
+    largest (or 1), unless the field is so nearly rigid that it fixes K anyway:
+    where ``E(K - (n . K) n) U^2 > DETERMINED E(V)``, E the Killing energy on the
+    component and U the field's RMS speed there (a rigid frame, E(V) ~ 0).
+
+    Parameters
+    ----------
+    band : Band
+    normals : (nv, d) float
+        Unit normals ``grad F / |grad F|`` at the band vertices.
+    frames : (nv, d, q) float
+        The solve's frames (``q = d - 1`` tangents, or the identity).
+    values : (nv, d) float
+        The field at the band vertices.
+    nbr, present : (nv, n_off)
+        The band's vertex graph (:func:`isotrack.core.killing.stencil_blocks`).
+    origin : (d,) float
+        Centre of the Killing coordinates, the same for every frame.
+    weak_rtol : float
+        Visibility below which a direction is weak.
+
+    Returns
+    -------
+    FrameModes
+    """
+    from ._kernels import components
+
+    points = band.points
+    nv, d = points.shape
+    origin = np.asarray(origin, float)
+    n_comp, label = components(nbr, present)
+    m0 = points.mean(axis=0)
+    y = points - m0  # visibility exactly as the tracker's symmetry test measures it
+    ZR = killing_frame_part(frames, y)
+    NR = killing_frame_part(normals[:, :, None], y)[:, 0, :]
+    r = ZR.shape[2]
+    comps, cand = [], []
+    for c in range(n_comp):
+        sel = slice(None) if n_comp == 1 else label == c
+        x = points[sel]
+        n_c = len(x)
+        Zc, Nc = ZR[sel].reshape(-1, r), NR[sel]
+        scale = np.maximum(np.sqrt(np.einsum("nr,nr->r", Zc, Zc) / n_c), 1e-300)
+        lam, U = np.linalg.eigh(np.einsum("nr,ns->rs", Nc, Nc) / (n_c * np.outer(scale, scale)))
+        s = np.sqrt(np.maximum(lam, 0.0))  # ascending
+        keep = s < weak_rtol * max(1.0, float(s.max()))
+        R = killing_fields(x, center=origin)  # (n_c, d, r)
+        G = np.einsum("ndr,nds->rs", R, R) / n_c
+        V = values[sel]
+        theta = np.linalg.solve(G, np.einsum("ndr,nd->r", R, V) / n_c)
+        C = _recentre(U[:, keep] / scale[:, None], m0, origin)
+        C = C / np.sqrt(np.einsum("rj,rs,sj->j", C, G, C))
+        K = np.einsum("ndr,rj->ndj", R, C)  # candidate Killing fields at the vertices
+        nrm = normals[sel]
+        u = K - nrm[:, :, None] * np.einsum("nd,ndj->nj", nrm, K)[:, None, :]
+        D = np.linalg.solve(G, np.einsum("ndr,ndj->rj", R, u) / n_c)
+        cen = x.mean(axis=0)
+        rad = float(np.sqrt(np.einsum("nd,nd->", x - cen, x - cen) / n_c))
+        comps.append(Component(cen, rad, G, theta, C, s[keep], D))
+        cand.append((sel, u, float(np.einsum("nd,nd->", V, V) / n_c)))
+    n_cand = sum(u.shape[2] for _, u, _ in cand)
+    if n_cand:  # the energy guard: a (nearly) rigid field determines every direction
+        F = np.zeros((nv, d, 1 + n_cand))
+        F[:, :, 0] = values
+        k = 1
+        for sel, u, _ in cand:
+            F[sel, :, k: k + u.shape[2]] = u
+            k += u.shape[2]
+        E = _energies(band, F, label, n_comp)
+        k = 1
+        for c, (comp, (_, u, speed2)) in enumerate(zip(comps, cand)):
+            j = u.shape[2]
+            q = E[c, k: k + j] * speed2  # vs E[c, 0] * DETERMINED
+            k += j
+            weak = ~(q > DETERMINED * E[c, 0])
+            comps[c] = replace(comp, weak=comp.weak[:, weak], visibility=comp.visibility[weak],
+                               shift=comp.shift[:, weak])
+    out = FrameModes(origin, float(weak_rtol), comps)
+    if out.has_weak:
+        out.label = np.asarray(label, dtype=np.int32)
+    return out
+
+
+# ------------------------------------------------------------ second pass
+def _match(a: FrameModes, b: FrameModes):
+    """Pairs ``(i, k)`` of components of consecutive frames that are the same body.
+
+    Mutual nearest centroids, closer than the larger of the two RMS radii.
+    """
+    if not a.components or not b.components:
+        return []
+    ca = np.array([c.centroid for c in a.components])
+    cb = np.array([c.centroid for c in b.components])
+    dist = np.linalg.norm(ca[:, None] - cb[None], axis=2)
+    pairs = []
+    for i in range(len(ca)):
+        k = int(np.argmin(dist[i]))
+        if int(np.argmin(dist[:, k])) == i and dist[i, k] < max(a.components[i].radius,
+                                                                 b.components[k].radius):
+            pairs.append((i, k))
+    return pairs
+
+
+def _sqrt_psd(G):
+    """``L^T`` with ``L L^T = G`` for a symmetric positive semi-definite G (eigenvalues >= 0)."""
+    lam, U = np.linalg.eigh(0.5 * (G + G.T))
+    return (U * np.sqrt(np.maximum(lam, 0.0))).T
+
+
+def carry(modes: list) -> list:
+    """The coefficients of the weak directions of consecutive frames (the least squares above).
+
+    Parameters
+    ----------
+    modes : list of FrameModes or None
+        Consecutive frames; None breaks the chain (a frame without a summary).
+
+    Returns
+    -------
+    list of list of (j,) float arrays
+        ``beta[k][c]``: the coefficients of component c's weak directions at frame k
+        (empty arrays where there are none).
+    """
+    offs, n = [], 0
+    for m in modes:
+        row = []
+        for c in (m.components if m is not None else []):
+            row.append(n)
+            n += c.weak.shape[1]
+        offs.append(row)
+    beta = [[np.zeros(c.weak.shape[1]) for c in (m.components if m is not None else [])]
+            for m in modes]
+    if n == 0:
+        return beta
+    rows, rhs = [], []
+    for k, m in enumerate(modes):  # data: what each frame sees, as well as it sees it
+        if m is None:
+            continue
+        for ci, c in enumerate(m.components):
+            rho = np.minimum(c.visibility / m.weak_rtol, 1.0 - 1e-12)
+            h = rho**4 / (1.0 - rho**2)  # 0 for a symmetry, fixed as s -> weak_rtol
+            for j in range(len(h)):
+                row = np.zeros(n)
+                row[offs[k][ci] + j] = np.sqrt(h[j])
+                rows.append(row)
+                rhs.append(0.0)
+    for k in range(len(modes) - 1):  # smoothness: rigid parts of consecutive frames
+        a, b = modes[k], modes[k + 1]
+        if a is None or b is None:
+            continue
+        for ia, ib in _match(a, b):
+            ca, cb = a.components[ia], b.components[ib]
+            if not (ca.weak.shape[1] or cb.weak.shape[1]):
+                continue
+            L = _sqrt_psd(0.5 * (ca.gram + cb.gram))  # (r, r)
+            block = np.zeros((L.shape[0], n))
+            block[:, offs[k + 1][ib]: offs[k + 1][ib] + cb.weak.shape[1]] = L @ cb.shift
+            block[:, offs[k][ia]: offs[k][ia] + ca.weak.shape[1]] = -(L @ ca.shift)
+            rows.extend(block)
+            rhs.extend(L @ (ca.theta - cb.theta))
+    A, y = np.array(rows), np.array(rhs)
+    x = np.linalg.lstsq(A, y, rcond=1e-12)[0]  # minimum norm where nothing fixes a direction
+    for k, m in enumerate(modes):
+        for ci, c in enumerate(m.components if m is not None else []):
+            beta[k][ci] = x[offs[k][ci]: offs[k][ci] + c.weak.shape[1]]
+    return beta
+
+
+def apply_correction(field, beta):
+    """The field with ``sum_j beta_j (K_j - (n . K_j) n)`` added on each weak component.
+
+    Returns a new :class:`~isotrack.core.field.VelocityField` (same band, info and
+    timings, ``modes`` kept) or ``field`` itself where every coefficient is zero.
+    """
+    from ._util import row_norms
+    from .field import VelocityField
+
+    m = field.modes
+    if not any(np.any(b != 0) for b in beta):
+        return field
+    band = field.band
+    V = field.vertex_values.copy()
+    g = band.grad
+    normals = g / row_norms(g)[:, None]
+    many = len(m.components) > 1
+    for ci, (c, b) in enumerate(zip(m.components, beta)):
+        if not len(b) or not np.any(b != 0):
+            continue
+        sel = m.label == ci if many else slice(None)
+        R = killing_fields(band.points[sel], center=m.origin)
+        K = R @ (c.weak @ b)  # (n_c, d)
+        nrm = normals[sel]
+        V[sel] += K - nrm * np.einsum("nd,nd->n", nrm, K)[:, None]
+    out = VelocityField(band, V, time=field.time, info=field.info, timings=field.timings)
+    out.modes = m
+    return out
+
+
+def _fixed(m: FrameModes, beta) -> FrameModes:
+    """``m`` with its weak directions fixed at ``beta`` (a boundary for the next piece)."""
+    comps = []
+    for c, b in zip(m.components, beta):
+        r = len(c.theta)
+        comps.append(replace(c, theta=c.theta + c.shift @ b, weak=np.zeros((r, 0)),
+                             visibility=np.zeros(0), shift=np.zeros((r, 0))))
+    return FrameModes(m.origin, m.weak_rtol, comps)
+
+
+def _solve_run(before, run, after, grid):
+    """Correct the held frames ``run`` (packed) between boundaries; yield them in order."""
+    from .parallel import unpack_field
+
+    chain = [before] + [p["modes"] for p in run] + [after]
+    beta = carry(chain)[1:-1]
+    fields = []
+    for p, b in zip(run, beta):
+        fields.append(apply_correction(unpack_field(p, grid), b))
+    return fields, beta
+
+
+def carry_stream(fields, grid, *, max_run: int = MAX_RUN):
+    """Fields in time order -> the same fields with weak directions continued in time.
+
+    Frames without weak directions pass at once; a run of frames with weak
+    directions is held (packed: its band arrays only) until the next frame
+    without, then corrected together (:func:`carry`) and released in order.
+    Each field must carry ``modes`` (:func:`frame_modes`; None: passed as is,
+    and it breaks the chain).
+    """
+    from .parallel import pack_field
+
+    before, run = None, []
+    for f in fields:
+        m = getattr(f, "modes", None)
+        if m is None or not m.has_weak:
+            if run:
+                out, _ = _solve_run(before, run, m, grid)
+                yield from out
+                run = []
+            before = m
+            yield f
+            continue
+        p = pack_field(f)
+        p["modes"] = m
+        run.append(p)
+        if len(run) >= max_run:
+            out, beta = _solve_run(before, run, None, grid)
+            before = _fixed(run[-1]["modes"], beta[-1])
+            run = []
+            yield from out
+    if run:
+        yield from _solve_run(before, run, None, grid)[0]
+
+
+def run_start(field_at, times, start: int) -> int:
+    """The frame from which a resumed run must recompute its fields to give the same floats.
+
+    The last frame at or before ``start`` that has no weak direction (frames before
+    it do not reach ``start``'s correction), or 0. ``field_at(t)`` is the per-frame field.
+    """
+    k = start
+    while k > 0:
+        m = getattr(field_at(times[k]), "modes", None)
+        if m is None or not m.has_weak:
+            break
+        k -= 1
+    return k

@@ -1,0 +1,232 @@
+"""Motion through symmetry: weak Killing fields continued in time (core/continuity.py)."""
+
+import numpy as np
+import pytest
+
+from isotrack import Tracker, scenes
+from isotrack.core.continuity import Component, FrameModes, carry, frame_modes
+from isotrack.scenes.affine import AXIS, _affine_scene
+from isotrack.scenes.spin import BAR_STRAIGHT_UNTIL, ROUND_AT, SPIN_RATE
+
+
+def spin_angles(P, axis=None, centre=0.5):
+    """Unwrapped angle of points ``(T, n, d)`` about ``axis`` through ``centre`` (2D: e_z)."""
+    y = P - centre
+    if axis is None:
+        a = np.arctan2(y[..., 1], y[..., 0])
+    else:
+        ax = np.asarray(axis, float) / np.linalg.norm(axis)
+        u = np.cross(ax, [1.0, 0.0, 0.0] if abs(ax[0]) < 0.9 else [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(ax, u)
+        a = np.arctan2(y @ v, y @ u)
+    return np.unwrap(a, axis=0)
+
+
+def rotation_figures(sc, res, axis=None):
+    """Total rotation of the tracked points / the truth's, and the points' angular
+    velocity over the two steps around the round frame / the truth's."""
+    P = res.positions
+    truth = np.stack([sc.truth(P[0], t) for t in sc.times])
+    a, b = spin_angles(P, axis).mean(axis=1), spin_angles(truth, axis).mean(axis=1)
+    k = int(np.argmin(np.abs(sc.times - ROUND_AT)))
+    dt = np.diff(sc.times)
+    rate, rate_true = np.diff(a) / dt, np.diff(b) / dt
+    step = slice(k - 1, k + 1)  # the steps into and out of the round frame
+    return (a[-1] - a[0]) / (b[-1] - b[0]), (rate[step] / rate_true[step]).min()
+
+
+# ------------------------------------------------------------- the second pass
+def _modes(theta, s=(), weak_rtol=0.1, centroid=(0.5, 0.5)):
+    """A 2D one-component summary: unit metric, weak directions = the rotation."""
+    r = 3
+    theta = np.asarray(theta, float)
+    C = np.zeros((r, len(s)))
+    C[2, :] = 1.0
+    return FrameModes(np.full(2, 0.5), weak_rtol,
+                      [Component(np.asarray(centroid, float), 0.2, np.eye(r), theta, C,
+                                 np.asarray(s, float), C.copy())])
+
+
+def test_exact_symmetry_between_two_frames_is_interpolated_linearly():
+    """h = 0 inside, spins 1 and 2 fixed at the ends: the discrete harmonic interpolant."""
+    chain = [_modes([0, 0, 1.0])] + [_modes([0, 0, 0.0], s=[0.0]) for _ in range(3)]
+    chain += [_modes([0, 0, 2.0])]
+    beta = carry(chain)
+    got = [b[0][0] for b in beta[1:-1]]
+    assert np.allclose(got, [1.25, 1.5, 1.75], atol=1e-10), got
+    assert [len(b[0]) for b in (beta[0], beta[-1])] == [0, 0]
+
+
+def test_spin_is_held_from_one_side_and_never_invented():
+    chain = [_modes([0, 0, 0.0], s=[0.0]) for _ in range(4)] + [_modes([0, 0, 1.2])]
+    got = [b[0][0] for b in carry(chain)[:-1]]
+    assert np.allclose(got, 1.2, atol=1e-10), got  # held backwards, not extrapolated
+    alone = [_modes([0, 0, 0.0], s=[0.0]) for _ in range(5)]  # nothing fixes the spin
+    assert all(np.all(b[0] == 0) for b in carry(alone))
+
+
+def test_what_a_frame_sees_weighs_by_its_visibility():
+    """A weak frame that sees spin 0 between two frames spinning at 1: nearly 1 when it sees
+    little (s << weak_rtol), nearly its own 0 when it sees almost as well as weak_rtol."""
+    def middle(s):
+        chain = [_modes([0, 0, 1.0]), _modes([0, 0, 0.0], s=[s]), _modes([0, 0, 1.0])]
+        return carry(chain)[1][0][0]
+
+    lo, mid, hi = middle(1e-4), middle(0.05), middle(0.0999)
+    assert lo > 0.999 and hi < 0.01 and lo > mid > hi, (lo, mid, hi)
+    assert 0.0 <= min(lo, mid, hi) and max(lo, mid, hi) <= 1.0  # a weighted mean
+
+
+def test_components_far_apart_do_not_share_spin():
+    a = _modes([0, 0, 1.0], centroid=(0.2, 0.2))
+    b = _modes([0, 0, 0.0], s=[0.0], centroid=(0.8, 0.8))
+    assert carry([a, b])[1][0][0] == 0.0
+
+
+def test_visibility_is_the_symmetry_test_of_the_solve():
+    """Directions frame_modes calls weak below symmetry_rtol are the null space the solve
+    projects out (the same measure), and a round frame's spin direction is the rotation."""
+    from isotrack.core._util import row_norms
+    from isotrack.core.killing import stencil_blocks, tangent_basis
+    from isotrack.core.tracker import _slow_modes
+
+    sc = scenes.get("ellipse-spin-round", grid=96, frames=51)
+    tr = Tracker(sc.levelset, sc.grid)
+    for t, n_null in ((0.5, 1), (0.3, 0)):
+        band = tr.band(t)
+        nrm = band.grad / row_norms(band.grad)[:, None]
+        Z = tangent_basis(nrm)
+        _, nbr, present = stencil_blocks(band)
+        _, null = _slow_modes(band.points, nrm, Z, nbr, present, 1e-3, deflation=False)
+        m = frame_modes(band, nrm, Z, np.zeros_like(band.points), nbr, present,
+                        origin=np.full(2, 0.5), weak_rtol=0.1)
+        (c,) = m.components
+        assert null.shape[1] == n_null == int((c.visibility < 1e-3).sum())
+        assert c.weak.shape[1] == 1  # also weak at t = 0.3 (aspect ratio 1.07)
+        w = c.weak[:, 0] / c.weak[2, 0]
+        assert np.abs(w[:2]).max() < 1e-2  # the spin about the centre, not a translation
+
+
+# ------------------------------------------------------------------ scenes
+def test_ellipse_spinning_through_round_keeps_its_spin():
+    """128^2, 51 frames, round at t = 0.5: the least-norm fields lose 5.6% of the turn and
+    half the spin next to the round frame; continued in time, within 2% and 90%."""
+    sc = scenes.get("ellipse-spin-round", grid=128, frames=51)
+    res = Tracker(sc.levelset, sc.grid).track(sc.seeds(60))
+    total, rate = rotation_figures(sc, res)
+    assert abs(total - 1) < 0.02, total
+    assert rate > 0.9, rate
+    off = Tracker(sc.levelset, sc.grid, temporal_symmetry=False).track(sc.seeds(60))
+    total0, rate0 = rotation_figures(sc, off)  # the paper's least norm: the flaw
+    assert total0 < 0.96 and rate0 < 0.1, (total0, rate0)
+
+
+def test_ellipsoid_spinning_through_a_spheroid_keeps_its_spin():
+    sc = scenes.get("ellipsoid-spin-spheroid", grid=36, frames=26)
+    res = Tracker(sc.levelset, sc.grid).track(sc.seeds(60))
+    total, rate = rotation_figures(sc, res, axis=AXIS)
+    assert abs(total - 1) < 0.02, total
+    assert rate > 0.9, rate
+
+
+@pytest.mark.parametrize("name", ["circle-rest", "sphere-rest", "sphere-spin"])
+def test_shapes_symmetric_in_every_frame_get_no_spin(name):
+    """At rest, or spinning where no frame can see it: the points stay where they are."""
+    sc = scenes.get(name, grid=64 if name == "circle-rest" else 32, frames=11)
+    res = Tracker(sc.levelset, sc.grid).track(sc.seeds(40))
+    assert res.alive.all()
+    assert np.abs(res.positions - res.positions[0]).max() <= 1e-6
+
+
+def test_spin_that_stops_is_not_carried_on():
+    """An ellipse (3 : 1) spinning at 1.2 that stops between t = 0.1 and 0.2, while clearly
+    elongated, and is round at t = 0.5: the frames after carry the rest the data show."""
+    t0, width = 0.1, 0.1
+
+    def angle(t):  # 1.2 t, then eased to a stop over [t0, t0 + width]
+        s = np.clip((t - t0) / width, 0.0, 1.0)
+        return 1.2 * (min(t, t0) + width * (s - s**3 + 0.5 * s**4))
+
+    def omega(t):
+        s = np.clip((t - t0) / width, 0.0, 1.0)
+        return 1.2 * (1 - 3 * s**2 + 2 * s**3)
+
+    k = np.log(3.0) / 2
+    sgn = np.array([1.0, -1.0])
+    J = np.array([[0.0, -1.0], [1.0, 0.0]])
+
+    def rot(a):
+        return np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+
+    def S(t):
+        return np.diag(np.exp(k * sgn * (1 - 2 * t) ** 2))
+
+    def M(t):
+        return rot(angle(t)) @ S(t)
+
+    def Mdot(t):
+        return omega(t) * J @ M(t) + rot(angle(t)) @ (S(t) * (k * sgn * (-4 * (1 - 2 * t))))
+
+    sc = _affine_scene("stop", "", (0.2, 0.2), M, Mdot, lambda t: np.full(2, 0.5),
+                       lambda t: np.zeros(2), rigid=False, grid=128, frames=51)
+    h = 1e-6
+    for t in (0.15, 0.4):
+        assert np.allclose((M(t + h) - M(t - h)) / (2 * h), Mdot(t), atol=1e-6)
+    res = Tracker(sc.levelset, sc.grid).track(sc.seeds(60))
+    a = spin_angles(res.positions).mean(axis=1)
+    rate = np.diff(a) / np.diff(sc.times)
+    late = sc.times[:-1] >= t0 + width
+    assert np.abs(rate[late]).max() < 0.05, rate[late]
+    assert abs((a[-1] - a[0]) - angle(1.0)) < 0.02 * angle(1.0)
+
+
+@pytest.mark.slow
+def test_bar_spin_before_the_bend_is_recovered_from_later_frames():
+    sc = scenes.get("bar-spin", grid=60, frames=26)
+    P = Tracker(sc.levelset, sc.grid).track(sc.seeds(200)).positions
+    truth = np.stack([sc.truth(P[0], t) for t in sc.times])
+    k = int(np.searchsorted(sc.times, BAR_STRAIGHT_UNTIL + 1e-9)) - 1
+    a = spin_angles(P, axis=[1.0, 0.0, 0.0])
+    b = spin_angles(truth, axis=[1.0, 0.0, 0.0])
+    turn, turn_true = (a[k] - a[0]).mean(), (b[k] - b[0]).mean()
+    assert abs(turn_true - SPIN_RATE * sc.times[k]) < 1e-9
+    assert abs(turn / turn_true - 1) < 0.1, (turn, turn_true)
+
+
+# ------------------------------------------------- what must not change
+@pytest.mark.parametrize("name", ["ellipse-rotate-translate", "ellipsoid-screw"])
+def test_determined_frames_are_untouched(name):
+    """No weak direction: the fields are the per-frame solves, float for float."""
+    sc = scenes.get(name, grid=60 if name.startswith("ellipse") else 30, frames=6)
+    on = list(Tracker(sc.levelset, sc.grid).fields(sc.times))
+    off = list(Tracker(sc.levelset, sc.grid, temporal_symmetry=False).fields(sc.times))
+    for f, g in zip(on, off):
+        assert not f.modes.has_weak
+        assert np.array_equal(f.vertex_values, g.vertex_values)
+
+
+def test_same_floats_in_threads_and_processes():
+    sc = scenes.get("ellipse-spin-round", grid=64, frames=11)
+    tr = Tracker(sc.levelset, sc.grid)
+    seeds = sc.seeds(20)
+    serial = tr.track(seeds)
+    assert np.array_equal(serial.positions, tr.track(seeds, scheduler="threads:2").positions)
+    assert np.array_equal(serial.positions, tr.track(seeds, scheduler=2).positions)
+
+
+def test_resume_inside_a_weak_run_equals_the_uninterrupted_run():
+    sc = scenes.get("ellipse-spin-round", grid=64, frames=21)
+    tr = Tracker(sc.levelset, sc.grid)
+    seeds = sc.seeds(20)
+    full = tr.track(seeds)
+    m = int(np.argmin(np.abs(sc.times - 0.5)))  # inside the weak run around the round frame
+    part = type(full)(full.positions[: m + 1], full.alive[: m + 1], full.times[: m + 1])
+    again = tr.track(seeds, resume=part)
+    assert np.array_equal(again.positions, full.positions)
+
+
+def test_weak_rtol_is_checked():
+    sc = scenes.get("circle-rest", grid=16, frames=2)
+    with pytest.raises(ValueError, match="weak_rtol"):
+        Tracker(sc.levelset, sc.grid, weak_rtol=1.5)
