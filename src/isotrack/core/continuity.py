@@ -12,8 +12,10 @@ Per frame, beside the solve (in parallel with the other frames),
 band: its rigid part (the least-squares affine Killing field, about a fixed
 origin) and the Killing fields that the data barely determine, with their
 visibility ``s`` (normal part relative to tangential part; ``s = 0`` for an
-exact symmetry; the same measure that ``symmetry_rtol`` thresholds). A
-direction is *weak* where ``s < weak_rtol``.
+exact symmetry; the measure that ``symmetry_rtol`` thresholds). A direction
+is *weak* where ``s < weak_rtol``, unless the field is so nearly rigid that
+its energy pins the direction anyway (:data:`DETERMINED`): a rigid frame is
+never touched.
 
 Then, once over the sequence (:func:`carry_stream`, cheap: a least-squares
 problem with a few unknowns per weak frame), the coefficients ``beta`` of the
@@ -21,19 +23,23 @@ weak directions in a run of consecutive frames that have any are chosen to
 minimise
 
     sum_k sum_j h(s_kj) beta_kj^2 + sum_k || theta_k+1 - theta_k ||_G^2,
-    theta_k = theta*_k + D_k beta_k,      h(s) = rho^2 / (1 - rho^2),  rho = s / weak_rtol,
+    theta_k = theta*_k + D_k beta_k,    h(s) = rho^4 / (1 - rho^2),  rho = s / weak_rtol,
 
 with ``theta*`` the rigid parts of the per-frame fields, ``D`` the rigid
 parts of the weak directions' fields and ``G`` the mean of the Killing
-fields' Gram matrices over the two frames' points (the mean squared velocity
-of a rigid motion). The frames just before and after a run have no weak
-direction: their rigid parts are fixed and join the run's ends, so a spin
-seen on either side (later frames included) is carried into the run. The
-first term keeps what a frame sees in proportion to how well it sees it; an
-exact symmetry (``h = 0``) takes its spin from the neighbours only. The field
-of a weak frame gets ``sum_j beta_j (K_j - (n . K_j) n)`` at its band
-vertices, K_j the Killing field of direction j: its normal part, the data's,
-is unchanged.
+fields' Gram matrices over the two frames' points (so that both terms are
+mean squared velocities). The frames just before and after a run have no
+weak direction: their rigid parts are fixed and join the run's ends, so a
+spin seen on either side (later frames included) is carried into the run.
+The first term keeps what a frame sees in proportion to how well it sees it:
+an exact symmetry (``h = 0``) takes its spin from the neighbours only, and as
+``s -> weak_rtol`` the frame's own value is kept. The fourth power: what a
+frame shows of a direction it barely sees is off by more than its visibility
+suggests (the bar of ``bar-spin`` at 60^3 shows 0.39 of its spin at s = 0.075,
+0.72 at s = 0.11, 0.91 at s = 0.2), so those frames should count little.
+The field of a weak frame gets ``sum_j beta_j (K_j - (n . K_j) n)`` at its
+band vertices, K_j the Killing field of direction j: its normal part, the
+data's, is unchanged.
 
 What it does not do. A frame without weak directions is not touched (rigid
 analytic scenes stay exact). The first-difference penalty is a discrete
@@ -41,7 +47,9 @@ Laplacian: the carried coefficients are weighted means of what the frames
 show (a maximum principle), so no spin larger than any seen is invented; at
 the ends of the sequence the spin is held, not extrapolated; a spin that no
 frame shows (a spinning sphere) stays zero: where nothing fixes a direction,
-the minimum-norm solution is taken.
+the minimum-norm solution is taken. A single :meth:`Tracker.field` is the
+frame's own least-norm field; :meth:`Tracker.fields` and :meth:`Tracker.track`
+continue it.
 """
 
 from __future__ import annotations
@@ -59,11 +67,12 @@ __all__ = ["FrameModes", "frame_modes", "carry", "carry_stream", "apply_correcti
 #: each held frame is kept packed, its band only); a longer run is solved in pieces, each
 #: continuing from the last piece's corrected rigid part.
 MAX_RUN = 64
-#: A direction is determined, whatever its visibility, where adding it to the field at the
-#: field's RMS speed would cost more than this many times the field's own Killing energy
-#: (Cauchy-Schwarz: the frame then fixes it to 1% of the speed): a rigid frame, whose
-#: energy is round-off, is never touched.
-DETERMINED = 1e4
+#: A direction is determined, whatever its visibility ``s``, where ``s`` exceeds this many
+#: times the field's departure from rigid ``e`` (RMS of V minus its rigid part, relative
+#: to the RMS of V; what a frame shows of a direction is off by about ``e / s``): a rigid
+#: frame (``e`` ~ 1e-11) is never touched, nor one whose only departure is the error of
+#: finite differences (the rigid ellipsoid of Table 1: ``e`` = 0.002-0.012, s >= 0.17).
+DETERMINED = 10.0
 
 
 @dataclass
@@ -128,26 +137,6 @@ def _recentre(c, centre, origin):
     return np.concatenate([R @ c, c[d:]], axis=0)
 
 
-def _energies(band, fields, label, n_comp):
-    """Killing energy ``int ||DV + DV^T||^2`` of each field on each component, ``(n_comp, k)``.
-
-    ``fields`` is ``(nv, d, k)``: k piecewise-linear fields on the band (the energy of
-    :meth:`VelocityField.energy`); a simplex counts for the component of its first vertex.
-    """
-    grid = band.grid
-    _, types, verts = band.simplices()
-    g = grid.simplex_gradients[types]  # (m, d+1, d)
-    J = np.einsum("madk,mal->mdlk", fields[verts], g)  # DV per simplex and field
-    P = J + J.transpose(0, 2, 1, 3)
-    e = grid.simplex_volume * np.einsum("mdlk,mdlk->mk", P, P)
-    out = np.zeros((n_comp, fields.shape[2]))
-    if n_comp == 1:
-        out[0] = e.sum(axis=0)
-    else:
-        np.add.at(out, label[verts[:, 0]], e)
-    return out
-
-
 def frame_modes(band, normals, frames, values, nbr, present, *, origin,
                 weak_rtol) -> FrameModes:
     """Rigid parts and weakly determined Killing fields of one frame's field, per component.
@@ -155,9 +144,8 @@ def frame_modes(band, normals, frames, values, nbr, present, *, origin,
     A Killing direction K (unit RMS velocity) is weak where its visibility ``s``,
     the RMS of its normal part relative to that of its part in ``frames`` (the
     tracker's symmetry test, the same numbers), is below ``weak_rtol`` times the
-    largest (or 1), unless the field is so nearly rigid that it fixes K anyway:
-    where ``E(K - (n . K) n) U^2 > DETERMINED E(V)``, E the Killing energy on the
-    component and U the field's RMS speed there (a rigid frame, E(V) ~ 0).
+    largest (or 1), unless the field is so nearly rigid that it fixes K anyway
+    (:data:`DETERMINED`).
 
     Parameters
     ----------
@@ -190,47 +178,32 @@ def frame_modes(band, normals, frames, values, nbr, present, *, origin,
     ZR = killing_frame_part(frames, y)
     NR = killing_frame_part(normals[:, :, None], y)[:, 0, :]
     r = ZR.shape[2]
-    comps, cand = [], []
+    comps = []
     for c in range(n_comp):
         sel = slice(None) if n_comp == 1 else label == c
         x = points[sel]
         n_c = len(x)
         Zc, Nc = ZR[sel].reshape(-1, r), NR[sel]
-        scale = np.maximum(np.sqrt(np.einsum("nr,nr->r", Zc, Zc) / n_c), 1e-300)
-        lam, U = np.linalg.eigh(np.einsum("nr,ns->rs", Nc, Nc) / (n_c * np.outer(scale, scale)))
+        scale = np.maximum(np.sqrt((Zc * Zc).sum(axis=0) / n_c), 1e-300)
+        lam, U = np.linalg.eigh((Nc.T @ Nc) / (n_c * np.outer(scale, scale)))
         s = np.sqrt(np.maximum(lam, 0.0))  # ascending
-        keep = s < weak_rtol * max(1.0, float(s.max()))
         R = killing_fields(x, center=origin)  # (n_c, d, r)
-        G = np.einsum("ndr,nds->rs", R, R) / n_c
-        V = values[sel]
-        theta = np.linalg.solve(G, np.einsum("ndr,nd->r", R, V) / n_c)
+        R2 = R.reshape(-1, r)
+        G = (R2.T @ R2) / n_c
+        V = values[sel].ravel()
+        theta = np.linalg.solve(G, (R2.T @ V) / n_c)
+        res, speed = V - R2 @ theta, float(V @ V)
+        nonrigid = np.sqrt(float(res @ res) / speed) if speed > 0 else np.inf
+        keep = (s < weak_rtol * max(1.0, float(s.max()))) & (s <= DETERMINED * nonrigid)
         C = _recentre(U[:, keep] / scale[:, None], m0, origin)
         C = C / np.sqrt(np.einsum("rj,rs,sj->j", C, G, C))
         K = np.einsum("ndr,rj->ndj", R, C)  # candidate Killing fields at the vertices
         nrm = normals[sel]
         u = K - nrm[:, :, None] * np.einsum("nd,ndj->nj", nrm, K)[:, None, :]
-        D = np.linalg.solve(G, np.einsum("ndr,ndj->rj", R, u) / n_c)
+        D = np.linalg.solve(G, (R2.T @ u.reshape(len(R2), -1)) / n_c)
         cen = x.mean(axis=0)
         rad = float(np.sqrt(np.einsum("nd,nd->", x - cen, x - cen) / n_c))
         comps.append(Component(cen, rad, G, theta, C, s[keep], D))
-        cand.append((sel, u, float(np.einsum("nd,nd->", V, V) / n_c)))
-    n_cand = sum(u.shape[2] for _, u, _ in cand)
-    if n_cand:  # the energy guard: a (nearly) rigid field determines every direction
-        F = np.zeros((nv, d, 1 + n_cand))
-        F[:, :, 0] = values
-        k = 1
-        for sel, u, _ in cand:
-            F[sel, :, k: k + u.shape[2]] = u
-            k += u.shape[2]
-        E = _energies(band, F, label, n_comp)
-        k = 1
-        for c, (comp, (_, u, speed2)) in enumerate(zip(comps, cand)):
-            j = u.shape[2]
-            q = E[c, k: k + j] * speed2  # vs E[c, 0] * DETERMINED
-            k += j
-            weak = ~(q > DETERMINED * E[c, 0])
-            comps[c] = replace(comp, weak=comp.weak[:, weak], visibility=comp.visibility[weak],
-                               shift=comp.shift[:, weak])
     out = FrameModes(origin, float(weak_rtol), comps)
     if out.has_weak:
         out.label = np.asarray(label, dtype=np.int32)

@@ -164,9 +164,12 @@ class Tracker:
         a single :meth:`field`. False: every frame's own least-norm field.
     weak_rtol : float
         Killing fields whose normal part is below this fraction of their
-        tangential part are weakly determined: :attr:`temporal_symmetry`
-        weighs what the frame shows of them against its neighbours, the
-        less the weaker; at or above it, a frame is left as solved.
+        tangential part are weakly determined (unless the field is nearly
+        rigid): ``temporal_symmetry`` weighs what the frame shows of them
+        against its neighbours, the less the weaker; a frame without any is
+        left as solved. The default 0.2: a thin bar's frames show 0.9 of its
+        spin at 0.2 and 0.4 at 0.075 (60^3), an ellipse's are exact to 4%
+        from 0.004.
     backend : {"numpy", "cupy"}
         Where the linear solve runs: this CPU, or an NVIDIA GPU with CuPy
         (:mod:`isotrack.core.gpu`; solvers "auto" and "pcg"). The band and the
