@@ -230,3 +230,40 @@ def test_weak_rtol_is_checked():
     sc = scenes.get("circle-rest", grid=16, frames=2)
     with pytest.raises(ValueError, match="weak_rtol"):
         Tracker(sc.levelset, sc.grid, weak_rtol=1.5)
+
+
+def test_command_line_switch(tmp_path):
+    """`isotrack track --no-temporal-symmetry` gives the least-norm run, the default the other."""
+    from isotrack.cli import main
+    from isotrack.io import load_sequence
+
+    seq = tmp_path / "seq.npz"
+    assert main(["make-scene", "ellipse-spin-round", "--grid", "48", "--frames", "11",
+                 "--out", str(seq)]) == 0
+    runs = {}
+    for flag in ([], ["--no-temporal-symmetry"]):
+        out = tmp_path / f"tracks{len(flag)}.npz"
+        assert main(["track", str(seq), "--seeds", "20", "--quiet", "--out", str(out)] + flag) == 0
+        with np.load(out) as z:
+            runs[bool(flag)] = z["positions"]
+    ls = load_sequence(seq)
+    res = Tracker(ls, temporal_symmetry=False).track(runs[True][0])
+    assert np.allclose(runs[True], res.positions, rtol=0, atol=1e-12)
+    assert np.abs(runs[True] - runs[False]).max() > 1e-3  # the spin at the round frame
+
+
+def test_runs_longer_than_the_window_are_solved_in_pieces():
+    """max_run bounds the frames held back; each piece goes on from the last one's spin."""
+    from isotrack.core.continuity import carry_stream
+
+    sc = scenes.get("ellipse-spin-round", grid=96, frames=51)
+    tr = Tracker(sc.levelset, sc.grid)
+    k = int(np.argmin(np.abs(sc.times - ROUND_AT)))
+    for max_run in (64, 5):
+        fields = list(carry_stream((tr.field(t) for t in sc.times), sc.grid, max_run=max_run))
+        assert [f.time for f in fields] == list(sc.times)
+        f = fields[k]
+        y, V = f.points - 0.5, f.vertex_values
+        w = np.mean(y[:, 0] * V[:, 1] - y[:, 1] * V[:, 0]) / np.mean((y**2).sum(axis=1))
+        assert f.modes.components[0].visibility[0] < 1e-3  # the round frame
+        assert w > 0.9 * SPIN_RATE, (max_run, w)

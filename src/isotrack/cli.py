@@ -101,6 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="treat Killing fields whose normal part is below R of their tangential "
                         "part as symmetries (no spin along them); e.g. 0.05 for near-round "
                         "re-distanced shapes (default 1e-3)")
+    t.add_argument("--no-temporal-symmetry", dest="temporal_symmetry", action="store_false",
+                   help="take every frame's own least-norm field, with no spin along its "
+                        "near-symmetries (by default their spin comes from the frames around)")
     t.add_argument("--quiet", action="store_true", help="print nothing on success")
     where = t.add_mutually_exclusive_group()
     where.add_argument("--threads", type=_positive_int, default=None, metavar="N",
@@ -262,12 +265,13 @@ def _cmd_track(args) -> int:
     run = _Checkpoint(args.out, seeds, ls.times,
                       dict(eps=eps, solver=args.solver, rtol=args.rtol,
                            normal_smoothing=args.normal_smoothing,
-                           symmetry_rtol=args.symmetry_rtol, backend=args.backend),
+                           symmetry_rtol=args.symmetry_rtol, backend=args.backend,
+                           temporal_symmetry=args.temporal_symmetry),
                       resume=args.resume)
     try:
         tr = Tracker(ls, eps=eps, solver=args.solver, rtol=args.rtol,
                      normal_smoothing=args.normal_smoothing, symmetry_rtol=args.symmetry_rtol,
-                     backend=args.backend)
+                     backend=args.backend, temporal_symmetry=args.temporal_symmetry)
         scheduler = args.scheduler or args.workers
         if scheduler is None:
             from .core.parallel import cpu_count
