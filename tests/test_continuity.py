@@ -183,8 +183,10 @@ def test_spin_that_stops_is_not_carried_on():
 
 @pytest.mark.slow
 def test_bar_spin_before_the_bend_is_recovered_from_later_frames():
+    """Frames with s < 0.3 count as weak here (weak_rtol, default 0.1): the bar's first
+    bent frames show a fraction of its spin (0.4 at s = 0.075, 0.9 at s = 0.2)."""
     sc = scenes.get("bar-spin", grid=60, frames=26)
-    P = Tracker(sc.levelset, sc.grid).track(sc.seeds(200)).positions
+    P = Tracker(sc.levelset, sc.grid, weak_rtol=0.3).track(sc.seeds(200)).positions
     truth = np.stack([sc.truth(P[0], t) for t in sc.times])
     k = int(np.searchsorted(sc.times, BAR_STRAIGHT_UNTIL + 1e-9)) - 1
     a = spin_angles(P, axis=[1.0, 0.0, 0.0])

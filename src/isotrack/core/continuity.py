@@ -23,7 +23,7 @@ weak directions in a run of consecutive frames that have any are chosen to
 minimise
 
     sum_k sum_j h(s_kj) beta_kj^2 + sum_k || theta_k+1 - theta_k ||_G^2,
-    theta_k = theta*_k + D_k beta_k,    h(s) = rho^4 / (1 - rho^2),  rho = s / weak_rtol,
+    theta_k = theta*_k + D_k beta_k,    h(s) = rho^2 / (1 - rho^2),  rho = s / weak_rtol,
 
 with ``theta*`` the rigid parts of the per-frame fields, ``D`` the rigid
 parts of the weak directions' fields and ``G`` the mean of the Killing
@@ -33,10 +33,17 @@ weak direction: their rigid parts are fixed and join the run's ends, so a
 spin seen on either side (later frames included) is carried into the run.
 The first term keeps what a frame sees in proportion to how well it sees it:
 an exact symmetry (``h = 0``) takes its spin from the neighbours only, and as
-``s -> weak_rtol`` the frame's own value is kept. The fourth power: what a
-frame shows of a direction it barely sees is off by more than its visibility
-suggests (the bar of ``bar-spin`` at 60^3 shows 0.39 of its spin at s = 0.075,
-0.72 at s = 0.11, 0.91 at s = 0.2), so those frames should count little.
+``s -> weak_rtol`` the frame's own value is kept.
+
+``weak_rtol`` trades two cases that the data cannot tell apart. The bar of
+``bar-spin`` at 60^3 shows 0.39 of its true spin at s = 0.075, 0.72 at
+s = 0.11, 0.91 at s = 0.2: carried from frames with s up to 0.3
+(``weak_rtol=0.3``) its straight phase gets 97% of the spin, with the default
+0.1 47%. The paper's bar (``bar``, Fig. 11) starts from rest, and its frames
+with s = 0.1-0.2 show a spin about its axis that the truth has only in part:
+carried back to t = 0 from them, its error away from the joints grows from
+1.34e-2 to 1.40e-2 (0.2); with the default 0.1 it is 1.33e-2.
+
 The field of a weak frame gets ``sum_j beta_j (K_j - (n . K_j) n)`` at its
 band vertices, K_j the Killing field of direction j: its normal part, the
 data's, is unchanged.
@@ -267,7 +274,7 @@ def carry(modes: list) -> list:
             continue
         for ci, c in enumerate(m.components):
             rho = np.minimum(c.visibility / m.weak_rtol, 1.0 - 1e-12)
-            h = rho**4 / (1.0 - rho**2)  # 0 for a symmetry, fixed as s -> weak_rtol
+            h = rho**2 / (1.0 - rho**2)  # 0 for a symmetry, fixed as s -> weak_rtol
             for j in range(len(h)):
                 row = np.zeros(n)
                 row[offs[k][ci] + j] = np.sqrt(h[j])

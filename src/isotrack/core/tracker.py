@@ -167,9 +167,10 @@ class Tracker:
         tangential part are weakly determined (unless the field is nearly
         rigid): ``temporal_symmetry`` weighs what the frame shows of them
         against its neighbours, the less the weaker; a frame without any is
-        left as solved. The default 0.2: a thin bar's frames show 0.9 of its
-        spin at 0.2 and 0.4 at 0.075 (60^3), an ellipse's are exact to 4%
-        from 0.004.
+        left as solved. Larger values carry spins through more of the frames
+        that see them poorly: a thin bar's frames show 0.9 of its spin at
+        0.2 and 0.4 at 0.075 (60^3); but a shape that starts from rest gets
+        the spin of those frames too (:mod:`isotrack.core.continuity`).
     backend : {"numpy", "cupy"}
         Where the linear solve runs: this CPU, or an NVIDIA GPU with CuPy
         (:mod:`isotrack.core.gpu`; solvers "auto" and "pcg"). The band and the
@@ -194,7 +195,7 @@ class Tracker:
     def __init__(self, ls, grid=None, *, eps=3 / 64, eps_bar=None, crit_rtol=1e-2,
                  solver="auto", rtol=None, method="akvf", backend="numpy", on_lost="keep",
                  normal_smoothing=None, symmetry_rtol=1e-3, temporal_symmetry=True,
-                 weak_rtol=0.2):
+                 weak_rtol=0.1):
         if grid is None:
             grid = getattr(ls, "grid", None)
             if grid is None:
