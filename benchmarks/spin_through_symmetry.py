@@ -22,12 +22,14 @@ from isotrack import Tracker, scenes
 from isotrack.scenes.affine import AXIS
 from isotrack.scenes.spin import BAR_STRAIGHT_UNTIL, ROUND_AT
 
-CASES = {  # key: (scene, grid, frames, spin axis (None: 2D), seeds)
-    "ellipse": ("ellipse-spin-round", 128, 51, None, 60),
-    "spheroid": ("ellipsoid-spin-spheroid", 48, 51, AXIS, 60),
-    "spheroid-36": ("ellipsoid-spin-spheroid", 36, 26, AXIS, 60),
-    "bar": ("bar-spin", 60, 26, np.array([1.0, 0.0, 0.0]), 200),
-    "sphere-spin": ("sphere-spin", 32, 11, AXIS, 40),
+X = np.array([1.0, 0.0, 0.0])
+CASES = {  # key: (scene, grid, frames, spin axis (None: 2D), seeds, Tracker options)
+    "ellipse": ("ellipse-spin-round", 128, 51, None, 60, {}),
+    "spheroid": ("ellipsoid-spin-spheroid", 48, 51, AXIS, 60, {}),
+    "spheroid-36": ("ellipsoid-spin-spheroid", 36, 26, AXIS, 60, {}),
+    "bar": ("bar-spin", 60, 26, X, 200, {}),
+    "bar-0.3": ("bar-spin", 60, 26, X, 200, {"weak_rtol": 0.3}),
+    "sphere-spin": ("sphere-spin", 32, 11, AXIS, 40, {}),
 }
 
 
@@ -63,16 +65,16 @@ def figures(sc, res, axis):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--only", default=",".join(k for k in CASES if k != "spheroid-36"))
+    ap.add_argument("--only", default="ellipse,spheroid,bar,bar-0.3,sphere-spin")
     args = ap.parse_args(argv)
     print(f"{'case':12s} {'continuity':10s} {'rotation':>9s} {'at round':>9s} "
           f"{'max err':>8s} {'s/frame':>8s}")
     for key in args.only.split(","):
-        name, grid, frames, axis, n = CASES[key]
+        name, grid, frames, axis, n, opts = CASES[key]
         sc = scenes.get(name, grid=grid, frames=frames)
         seeds = sc.seeds(n)
         for on in (False, True):
-            tr = Tracker(sc.levelset, sc.grid, temporal_symmetry=on)
+            tr = Tracker(sc.levelset, sc.grid, temporal_symmetry=on, **opts)
             times = []
             for _ in range(args.repeat):
                 t0 = time.perf_counter()

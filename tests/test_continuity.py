@@ -108,6 +108,22 @@ def test_visibility_is_the_symmetry_test_of_the_solve():
         assert np.abs(w[:2]).max() < 1e-2  # the spin about the centre, not a translation
 
 
+@pytest.mark.parametrize("d", [2, 3])
+def test_moment_formulas_agree_with_the_killing_fields(d, rng):
+    """Gram matrix, projections and fields from moments equal the plain R-matrix sums."""
+    from isotrack.core.continuity import _gram, _killing_at, _project
+    from isotrack.core.killing import killing_fields
+
+    y = rng.normal(size=(50, d)) + 0.3
+    R = killing_fields(y, center=np.zeros(d))  # (n, d, r), the reference
+    r = R.shape[2]
+    v = rng.normal(size=(50, d, 2))
+    C = rng.normal(size=(r, 2))
+    assert np.allclose(_gram(y), np.einsum("ndr,nds->rs", R, R) / 50, atol=1e-13)
+    assert np.allclose(_project(y, v), np.einsum("ndr,ndj->rj", R, v) / 50, atol=1e-13)
+    assert np.allclose(_killing_at(y, C), np.einsum("ndr,rj->ndj", R, C), atol=1e-13)
+
+
 # ------------------------------------------------------------------ scenes
 def test_ellipse_spinning_through_round_keeps_its_spin():
     """128^2, 51 frames, round at t = 0.5: the least-norm fields lose 5.6% of the turn and

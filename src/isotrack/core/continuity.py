@@ -144,6 +144,47 @@ def _recentre(c, centre, origin):
     return np.concatenate([R @ c, c[d:]], axis=0)
 
 
+def _gram(y):
+    """``mean_i R_i^T R_i`` of the affine Killing fields about 0 at points ``y`` (n, d), (r, r).
+
+    From the first and second moments of ``y``, without forming R
+    (:func:`isotrack.core.killing.killing_fields` is the reference; a test checks).
+    """
+    n, d = y.shape
+    m = y.mean(axis=0)
+    M = (y.T @ y) / n
+    if d == 2:
+        return np.array([[1.0, 0.0, -m[1]], [0.0, 1.0, m[0]], [-m[1], m[0], M[0, 0] + M[1, 1]]])
+    G = np.eye(6)
+    G[:3, 3:] = np.cross(np.eye(3), m).T  # column k: e_k x m
+    G[3:, :3] = G[:3, 3:].T
+    G[3:, 3:] = np.trace(M) * np.eye(3) - M
+    return G
+
+
+def _project(y, v):
+    """``mean_i R_i^T v_i`` for fields ``v`` (n, d, j) at points ``y`` (n, d): (r, j)."""
+    if y.shape[1] == 2:
+        rot = -y[:, 1, None] * v[:, 0] + y[:, 0, None] * v[:, 1]
+        return np.concatenate([v.mean(axis=0), rot.mean(axis=0)[None]], axis=0)
+    y0, y1, y2 = (y[:, k, None] for k in range(3))
+    rot = np.stack([y1 * v[:, 2] - y2 * v[:, 1], y2 * v[:, 0] - y0 * v[:, 2],
+                    y0 * v[:, 1] - y1 * v[:, 0]], axis=1)  # y x v
+    return np.concatenate([v.mean(axis=0), rot.mean(axis=0)], axis=0)
+
+
+def _killing_at(y, C):
+    """The Killing fields ``R C`` at points ``y`` (n, d), coefficients ``C`` (r, j): (n, d, j)."""
+    d = y.shape[1]
+    if d == 2:
+        Jy = np.stack([-y[:, 1], y[:, 0]], axis=1)
+        return C[None, :2] + Jy[:, :, None] * C[None, 2:3]
+    w0, w1, w2 = C[3], C[4], C[5]
+    y0, y1, y2 = (y[:, k, None] for k in range(3))
+    rot = np.stack([w1 * y2 - w2 * y1, w2 * y0 - w0 * y2, w0 * y1 - w1 * y0], axis=1)  # w x y
+    return C[None, :3] + rot
+
+
 def frame_modes(band, normals, frames, values, nbr, present, *, origin,
                 weak_rtol) -> FrameModes:
     """Rigid parts and weakly determined Killing fields of one frame's field, per component.
@@ -194,20 +235,20 @@ def frame_modes(band, normals, frames, values, nbr, present, *, origin,
         scale = np.maximum(np.sqrt((Zc * Zc).sum(axis=0) / n_c), 1e-300)
         lam, U = np.linalg.eigh((Nc.T @ Nc) / (n_c * np.outer(scale, scale)))
         s = np.sqrt(np.maximum(lam, 0.0))  # ascending
-        R = killing_fields(x, center=origin)  # (n_c, d, r)
-        R2 = R.reshape(-1, r)
-        G = (R2.T @ R2) / n_c
-        V = values[sel].ravel()
-        theta = np.linalg.solve(G, (R2.T @ V) / n_c)
-        res, speed = V - R2 @ theta, float(V @ V)
-        nonrigid = np.sqrt(float(res @ res) / speed) if speed > 0 else np.inf
+        yo = x - origin
+        G = _gram(yo)
+        V = values[sel]
+        theta = np.linalg.solve(G, _project(yo, V[:, :, None])[:, 0])
+        res = V - _killing_at(yo, theta[:, None])[:, :, 0]
+        speed = float(np.einsum("nd,nd->", V, V))
+        nonrigid = np.sqrt(float(np.einsum("nd,nd->", res, res)) / speed) if speed > 0 else np.inf
         keep = (s < weak_rtol * max(1.0, float(s.max()))) & (s <= DETERMINED * nonrigid)
         C = _recentre(U[:, keep] / scale[:, None], m0, origin)
         C = C / np.sqrt(np.einsum("rj,rs,sj->j", C, G, C))
-        K = np.einsum("ndr,rj->ndj", R, C)  # candidate Killing fields at the vertices
+        K = _killing_at(yo, C)  # the weak Killing fields at the vertices
         nrm = normals[sel]
         u = K - nrm[:, :, None] * np.einsum("nd,ndj->nj", nrm, K)[:, None, :]
-        D = np.linalg.solve(G, (R2.T @ u.reshape(len(R2), -1)) / n_c)
+        D = np.linalg.solve(G, _project(yo, u))
         cen = x.mean(axis=0)
         rad = float(np.sqrt(np.einsum("nd,nd->", x - cen, x - cen) / n_c))
         comps.append(Component(cen, rad, G, theta, C, s[keep], D))
@@ -323,8 +364,7 @@ def apply_correction(field, beta):
         if not len(b) or not np.any(b != 0):
             continue
         sel = m.label == ci if many else slice(None)
-        R = killing_fields(band.points[sel], center=m.origin)
-        K = R @ (c.weak @ b)  # (n_c, d)
+        K = _killing_at(band.points[sel] - m.origin, (c.weak @ b)[:, None])[:, :, 0]
         nrm = normals[sel]
         V[sel] += K - nrm * np.einsum("nd,nd->n", nrm, K)[:, None]
     out = VelocityField(band, V, time=field.time, info=field.info, timings=field.timings)
