@@ -11,7 +11,13 @@ from hypothesis import strategies as st
 
 from isotrack import InputError, Tracker
 from isotrack.cli import main
-from isotrack.io.labels import label_levelset, label_scene, link_cell, load_labels
+from isotrack.io.labels import (
+    DivisionWarning,
+    label_levelset,
+    label_scene,
+    link_cell,
+    load_labels,
+)
 
 CELLS = files("isotrack") / "data" / "data_small.npz"
 
@@ -41,8 +47,9 @@ def test_cells_are_linked_by_greatest_overlap():
 
 def test_a_cell_that_disappears_is_reported():
     labels = load_labels(CELLS)
-    with pytest.raises(InputError, match="cell 8 .* is lost at frame 9"):
-        link_cell(labels, 8, name="cells.npz")
+    with pytest.raises(InputError, match="cell 8 .* is lost at frame 9"), \
+            pytest.warns(DivisionWarning, match="cell 8 .* divides between frames 3 and 4"):
+        link_cell(labels, 8, name="cells.npz", through_divisions="larger")
     with pytest.raises(InputError, match=r"no cell with id 99 in frame 0 \(ids there: 1, 2"):
         link_cell(labels, 99)
     with pytest.raises(InputError, match="frame 12 does not exist"):
@@ -107,9 +114,10 @@ def test_cli_label_errors(tmp_path, capsys):
     seq = tmp_path / "cell.npz"
     assert main(["make-scene", "--labels", str(CELLS), "--out", str(seq)]) == 2
     assert "--labels needs --cell" in capsys.readouterr().err
-    assert main(["make-scene", "--labels", str(CELLS), "--cell", "8", "--out", str(seq)]) == 2
-    err = capsys.readouterr().err.strip()
-    assert "data_small.npz: cell 8" in err and "lost at frame 9" in err and "\n" not in err
+    assert main(["make-scene", "--labels", str(CELLS), "--cell", "8", "--through-divisions",
+                 "larger", "--out", str(seq)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "data_small.npz: cell 8" in err[-1] and "lost at frame 9" in err[-1]
     assert not seq.exists()
 
 
@@ -129,8 +137,11 @@ def test_load_labels_errors(tmp_path):
     with pytest.raises(InputError, match="no such file"):
         load_labels(tmp_path / "none.npz")
     (tmp_path / "x.tif").write_bytes(b"II*\0")
-    with pytest.raises(InputError, match=r"\.npy or \.npz"):
+    with pytest.raises(InputError, match=r"x\.tif: cannot read the TIFF stack"):
         load_labels(tmp_path / "x.tif")
+    (tmp_path / "x.png").write_bytes(b"")
+    with pytest.raises(InputError, match=r"\.npy, \.npz, \.tif/\.tiff file or a \.zarr"):
+        load_labels(tmp_path / "x.png")
 
 
 @settings(max_examples=40, deadline=None,

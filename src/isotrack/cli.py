@@ -7,6 +7,7 @@ the input and what is wrong, without a traceback and without writing output.
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -33,17 +34,23 @@ def _positive_float(s):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     p = argparse.ArgumentParser(prog="isotrack", description="Track points on moving implicit "
                                 "surfaces with approximate Killing vector fields.")
-    sub = p.add_subparsers(dest="command", required=True)
+    p.add_argument("--version", action="version", version=f"isotrack {__version__}",
+                   help="print the version and exit")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     d = sub.add_parser("demo", help="the main job on a built-in scene: track, plot, summarise")
     d.add_argument("scene", nargs="?", default=DEMO_SCENE, help=f"default {DEMO_SCENE}")
     d.add_argument("--out", default="demo-out", help="output directory (default demo-out)")
     d.add_argument("--grid", type=_positive_int, default=None,
                    help="vertices per axis (default 50 in 3D, 200 in 2D)")
-    d.add_argument("--frames", type=_positive_int, default=51)
-    d.add_argument("--particles", type=_positive_int, default=300)
+    d.add_argument("--frames", type=_positive_int, default=51,
+                   help="frames over t in [0, 1] (default 51)")
+    d.add_argument("--particles", type=_positive_int, default=300,
+                   help="particles spread over the first surface (default 300)")
 
     sub.add_parser("scenes", help="list the built-in scenes")
 
@@ -57,8 +64,12 @@ def build_parser() -> argparse.ArgumentParser:
                    choices=("rotate", "translate", "shear", "dilate", "squash", "bend"),
                    help="the motion of --mesh over t in [0, 1] (default rotate, 1 radian)")
     m.add_argument("--labels", default=None, metavar="FILE",
-                   help="a label time-lapse (T, H, W) .npz ('labels') or .npy: one cell's "
-                        "signed distance")
+                   help="a label time-lapse (T, H, W): a multi-page .tif/.tiff stack, a .zarr "
+                        "array, .npz ('labels') or .npy; one cell's signed distance")
+    m.add_argument("--through-divisions", default="stop", choices=("stop", "larger"),
+                   help="with --labels, where the cell divides or merges: stop with an error "
+                        "naming the frames and ids (default), or follow the larger part "
+                        "with a warning")
     m.add_argument("--cell", type=_positive_int, default=None, metavar="ID",
                    help="the cell's label id in --frame (with --labels)")
     m.add_argument("--frame", type=int, default=0, help="the frame --cell refers to (default 0)")
@@ -84,9 +95,18 @@ def build_parser() -> argparse.ArgumentParser:
                         "with the mesh's own faces and UVs plus an XDMF time series")
     t.add_argument("--mesh-format", default="ply", choices=("ply", "obj"),
                    help="file format of --mesh-out frames (default ply)")
+    t.add_argument("--napari-out", default=None, metavar="CSV",
+                   help="also write the tracks as a CSV table napari's Tracks layer reads "
+                        "(track_id, t, [z,] y, x; t is the frame index)")
+    t.add_argument("--max-seed-distance", type=_positive_float, default=None, metavar="D",
+                   help="refuse seeds farther than D (domain units) from the first surface "
+                        "instead of projecting them onto it (default: project all, with a "
+                        "warning for those more than a grid cell away)")
     t.add_argument("--resume", action="store_true",
                    help="continue the interrupted run whose frames are in OUT's .partial.npz")
-    t.add_argument("--solver", default="auto", choices=("auto", "deflated", "pcg", "cg"))
+    t.add_argument("--solver", default="auto", choices=("auto", "deflated", "pcg", "cg"),
+                   help="linear solver: auto (two-level preconditioned CG, the default), "
+                        "deflated, pcg, or cg (plain conjugate gradients, as the paper)")
     t.add_argument("--rtol", type=_positive_float, default=None,
                    help="relative residual of the linear solves (default 1e-10 when the "
                         "sequence stores grad and dt, else 1e-6: finite differences in the "
@@ -218,9 +238,29 @@ def _cmd_make_scene(args) -> int:
         seq = sc.levelset.sample(sc.grid, sc.times, exact_derivatives=args.exact_derivatives)
     else:  # scenes that are sampled already (e.g. square-rotate, barycenter, mcf)
         seq = sc.levelset
-    seq.save(args.out)
-    print(f"wrote {args.out}: {sc.name}, {len(sc.times)} frames on a {sc.grid.shape} grid")
+    motion, note = _scene_motion(sc)
+    from .io.npz import save_sequence
+
+    save_sequence(args.out, seq, motion=motion)
+    print(f"wrote {args.out}: {sc.name}, {len(sc.times)} frames on a {sc.grid.shape} grid"
+          f"{note}")
     return 0
+
+
+def _scene_motion(sc):
+    """``(affine maps or None, note for the 'wrote' line)`` of a scene's exact motion."""
+    from .scenes.exact import affine_motion
+
+    x = sc.seeds(4)
+    known = [sc.truth(x, t) is not None for t in sc.times]
+    if not any(known):
+        return None, ""
+    if not all(known):
+        return None, " (its exact motion is known at some frames only and is not stored)"
+    motion = affine_motion(sc)
+    if motion is None:
+        return None, " (its exact motion is not affine and is not stored)"
+    return motion, ", with its exact motion"
 
 
 def _seeds_arg(value, ls, seq_path):
@@ -236,19 +276,39 @@ def _seeds_arg(value, ls, seq_path):
     return load_seeds(value, ls.dim)
 
 
-def _progress(quiet):
-    if quiet or not sys.stderr.isatty():
-        return None
-    start = time.perf_counter()
+#: Seconds between progress lines where stderr is not a terminal (a log file, a pipe).
+PROGRESS_EVERY = 5.0
 
-    def show(k, n, alive):
-        el = time.perf_counter() - start
-        print(f"\rframe {k + 1}/{n}  {el / (k + 1):.2f} s/frame  alive {alive}", end="",
-              file=sys.stderr, flush=True)
-        if k + 1 == n:
-            print(file=sys.stderr)
+
+def _reporter(quiet, text):
+    """``show(k, n, *extra)``: progress on stderr, or None when ``quiet``.
+
+    On a terminal one line is rewritten in place; elsewhere (a log, a pipe)
+    a line is printed at most every :data:`PROGRESS_EVERY` seconds, so a
+    long run shows it is alive without flooding the log. ``text(k, n,
+    elapsed, *extra)`` makes the line.
+    """
+    if quiet:
+        return None
+    tty = sys.stderr.isatty()
+    start = time.perf_counter()
+    last = [start]
+
+    def show(k, n, *extra):
+        now = time.perf_counter()
+        line = text(k, n, now - start, *extra)
+        if tty:
+            print(f"\r{line}", end="\n" if k + 1 == n else "", file=sys.stderr, flush=True)
+        elif now - last[0] >= PROGRESS_EVERY:
+            last[0] = now
+            print(line, file=sys.stderr, flush=True)
 
     return show
+
+
+def _progress(quiet):
+    return _reporter(quiet, lambda k, n, el, alive: f"frame {k + 1}/{n}  "
+                     f"{el / (k + 1):.2f} s/frame  alive {alive}")
 
 
 def _cmd_track(args) -> int:
@@ -264,6 +324,8 @@ def _cmd_track(args) -> int:
                            normal_smoothing=args.normal_smoothing,
                            symmetry_rtol=args.symmetry_rtol, backend=args.backend),
                       resume=args.resume)
+    if args.napari_out is not None:
+        _check_out_file(args.napari_out, ".csv", "--napari-out")
     try:
         tr = Tracker(ls, eps=eps, solver=args.solver, rtol=args.rtol,
                      normal_smoothing=args.normal_smoothing, symmetry_rtol=args.symmetry_rtol,
@@ -275,23 +337,71 @@ def _cmd_track(args) -> int:
             n = args.threads or (cpu_count() if ls.dim == 3 else 1)
             scheduler = f"threads:{n}" if n > 1 else None
         res = tr.track(seeds, faces=faces, progress=_progress(args.quiet), scheduler=scheduler,
-                       on_frame=run.write, resume=run.partial)
+                       on_frame=run.write, resume=run.partial,
+                       max_seed_distance=args.max_seed_distance)
     except InputError as e:
         run.discard()  # a user error would recur on resuming: keep nothing
         raise InputError(f"{args.sequence}: {e}") from None
+    except KeyboardInterrupt:
+        raise _Interrupted(run.interrupted_note()) from None
+    exact = _exact_motion(args.sequence, ls, res)
     res.save(args.out)
+    if args.napari_out is not None:
+        from .io.napari import save_napari_tracks
+
+        rows = save_napari_tracks(args.napari_out, res)
     if mesh is not None and args.mesh_out:
         from .io.mesh import write_frames
 
         write_frames(args.mesh_out, mesh, res.positions, res.times, alive=res.alive,
                      fmt=args.mesh_format)
     run.discard()
-    if not args.quiet:
+    if args.quiet:
+        from .core.tracker import seed_warning
+
+        warn = seed_warning(res)
+        if warn:
+            print(f"isotrack: warning: {warn}", file=sys.stderr)
+    else:
         print(res.summary())
+        if exact is not None:
+            print(exact)
         print(f"wrote {args.out}" + (f" and {len(res.times)} {args.mesh_format.upper()} "
                                      f"frames + frame.xdmf in {args.mesh_out}"
                                      if mesh is not None and args.mesh_out else ""))
+        if args.napari_out is not None:
+            print(f"wrote {args.napari_out}: {rows} rows (track_id, t, "
+                  f"{'z, ' if ls.dim == 3 else ''}y, x) for napari's Tracks layer")
     return 0
+
+
+def _exact_motion(sequence, ls, res):
+    """Where the sequence stores its exact motion: fill ``res.exact_positions``, return the line."""
+    from .io.npz import apply_motion, load_motion
+
+    motion = load_motion(sequence, ls)
+    if motion is None or len(res.times) != len(motion):
+        return None
+    x0 = res.positions[0]
+    res.exact_positions = apply_motion(motion, x0)
+    ok = res.alive & np.isfinite(res.positions).all(axis=2)
+    err = np.linalg.norm(res.positions - res.exact_positions, axis=2)[ok]
+    size = float(np.linalg.norm(np.ptp(x0, axis=0))) if len(x0) > 1 else 0.0
+    if size <= 0 or len(err) == 0:
+        return None
+    return (f"error against the exact motion: mean {err.mean() / size:.2e}, max "
+            f"{err.max() / size:.2e} of the size ({size:.4g}, the diagonal of the seeds' box)")
+
+
+def _check_out_file(path, suffix, flag):
+    from .io.npz import output_parent
+
+    if Path(path).suffix.lower() != suffix:
+        raise InputError(f"{flag} {path}: must be a {suffix} file")
+    try:
+        output_parent(path)
+    except InputError as e:
+        raise InputError(f"{flag} {e}") from None
 
 
 def _track_seeds(args, ls):
@@ -346,6 +456,8 @@ class _Checkpoint:
         self.times = np.asarray(times, dtype=float)
         self.settings = json.dumps(settings, sort_keys=True)
         self.partial = self._load() if resume else None
+        self.saved = 0 if self.partial is None else len(self.partial.times)
+        self.n_frames = len(self.times)
 
     def _load(self):
         from .core.tracker import TrackResult
@@ -381,6 +493,7 @@ class _Checkpoint:
                          seeds=self.seeds, settings=np.array(self.settings))
                 fh.flush()
                 os.fsync(fh.fileno())  # durable before the rename makes it current
+        self.saved = k + 1
         try:
             fd = os.open(self.path.parent if str(self.path.parent) else ".", os.O_RDONLY)
             try:
@@ -392,6 +505,21 @@ class _Checkpoint:
 
     def discard(self):
         self.path.unlink(missing_ok=True)
+
+    def interrupted_note(self) -> str:
+        """What an interrupted run left and the command that continues it."""
+        if not self.saved or not self.path.is_file():
+            return "interrupted before the first frame was saved; nothing was written"
+        argv = [a for a in _ARGV if a != "--resume"] + ["--resume"]
+        return (f"interrupted: {self.saved} of {self.n_frames} frames are saved in "
+                f"{self.path}; continue with: isotrack {shlex.join(argv)}")
+
+
+class _Interrupted(Exception):
+    """Ctrl-C, with what the command saved and how to go on."""
+
+
+_ARGV: list[str] = []  # the command line of this run (for the resume command)
 
 
 def _check_sequence_out(out):
@@ -405,20 +533,20 @@ def _make_scene_mesh(args) -> int:
 
     mesh = load_mesh(args.mesh)
     grid = args.grid or 64
-    show = None
-    if sys.stderr.isatty():
-        def show(k, n):
-            print(f"\rsigned distance: frame {k + 1}/{n}", end="\n" if k + 1 == n else "",
-                  file=sys.stderr, flush=True)
+    show = _reporter(False, lambda k, n, el: f"signed distance: frame {k + 1}/{n} "
+                     f"({el:.0f} s)")
     t0 = time.perf_counter()
     sc = mesh_scene(mesh, args.motion, grid=grid, frames=max(args.frames, 2), progress=show)
     wall = time.perf_counter() - t0
-    sc.levelset.save(args.out)
+    motion, note = _scene_motion(sc)
+    from .io.npz import save_sequence
+
+    save_sequence(args.out, sc.levelset, motion=motion)
     g = sc.grid
     print(f"wrote {args.out}: {args.mesh} ({len(mesh.welded_vertices)} vertices, "
           f"{len(mesh.faces)} triangles) under '{args.motion}', {len(sc.times)} frames on a "
           f"{g.shape} grid from {np.round(g.lower, 6).tolist()} to "
-          f"{np.round(g.upper, 6).tolist()} ({wall / len(sc.times):.2f} s per frame)")
+          f"{np.round(g.upper, 6).tolist()} ({wall / len(sc.times):.2f} s per frame){note}")
     print(f"track its vertices: isotrack track {args.out} --seeds {args.mesh} "
           "--out tracks.npz --mesh-out frames")
     return 0
@@ -430,8 +558,25 @@ def _make_scene_labels(args) -> int:
     if args.cell is None:
         raise InputError(f"{args.labels}: --labels needs --cell ID (a label id in frame "
                          f"{args.frame})")
+    import warnings
+
+    from .io.labels import DivisionWarning
+
     labels = load_labels(args.labels)
-    sc = label_scene(labels, args.cell, frame=args.frame, name=args.labels)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", DivisionWarning)
+        try:
+            sc = label_scene(labels, args.cell, frame=args.frame, name=args.labels,
+                             through_divisions=args.through_divisions)
+        except InputError as e:
+            if " divides between " in str(e) or " merges between " in str(e):
+                raise InputError(f"{e} (--through-divisions larger follows the larger "
+                                 "part)") from None
+            raise
+        finally:
+            for w in caught:
+                if issubclass(w.category, DivisionWarning):
+                    print(f"isotrack: warning: {w.message}", file=sys.stderr)
     sc.levelset.save(args.out)
     print(f"wrote {args.out}: {sc.description}; {len(sc.times)} frames on a "
           f"{sc.grid.shape} grid (pixel units)")
@@ -588,10 +733,51 @@ COMMANDS = {"demo": _cmd_demo, "scenes": _cmd_scenes, "make-scene": _cmd_make_sc
             "reproduce": _cmd_reproduce}
 
 
+def _unknown_option(parser, argv):
+    """The first ``--option`` of ``argv`` its command does not know, as an error line, or None.
+
+    argparse reports a missing required option before an unknown one, so
+    ``track ... --output c.npz`` would say "--out is required": this names
+    the unknown flag (and the nearest known one) instead.
+    """
+    import difflib
+
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    cmd = next((a for a in argv if a in sub.choices), None)
+    if cmd is None:
+        return None
+    known = [o for o in sub.choices[cmd]._option_string_actions if o.startswith("--")]
+    after = argv[argv.index(cmd) + 1:]
+    for tok in after:
+        if tok == "--":
+            break
+        if not tok.startswith("--"):
+            continue
+        name = tok.split("=", 1)[0]
+        if name in known or sum(o.startswith(name) for o in known) == 1:  # argparse prefixes
+            continue
+        near = difflib.get_close_matches(name, known, n=1)
+        hint = f" (did you mean {near[0]}?)" if near else ""
+        return (f"isotrack {cmd}: error: unknown option {name}{hint}; "
+                f"see isotrack {cmd} --help")
+    return None
+
+
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    global _ARGV
+    argv = list(sys.argv[1:] if argv is None else argv)
+    _ARGV = argv
+    parser = build_parser()
+    bad = _unknown_option(parser, argv)
+    if bad is not None:
+        print(bad, file=sys.stderr)
+        return 2
+    args = parser.parse_args(argv)
     try:
         return COMMANDS[args.command](args)
+    except _Interrupted as e:
+        print(f"isotrack: {e}", file=sys.stderr)
+        return 130
     except InputError as e:
         print(f"isotrack: error: {e}", file=sys.stderr)
         return 2
@@ -600,7 +786,8 @@ def main(argv=None) -> int:
               else f"isotrack: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("isotrack: interrupted", file=sys.stderr)
+        print("isotrack: interrupted (files are written whole or not at all: none is left "
+              "half-written)", file=sys.stderr)
         return 130
 
 

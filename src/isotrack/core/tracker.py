@@ -41,7 +41,7 @@ from .killing import (
 from .levelset import _check_times
 from .solvers import SOLVERS, solve
 
-__all__ = ["Tracker", "TrackResult"]
+__all__ = ["Tracker", "TrackResult", "seed_warning"]
 
 METHODS = ("akvf", "stam-schmidt", "normal")
 ON_LOST = ("keep", "delete", "spring")
@@ -71,6 +71,9 @@ class TrackResult:
     times : (T,) float
     faces : (F, 3) int or None
         Triangles of the seed mesh, where the seeds came from one.
+    exact_positions : (T, P, d) float or None
+        Where the sequence carries its exact motion: the positions the
+        particles should have (the motion applied to ``positions[0]``).
     stats : dict
         Per-frame band sizes, timings (s), solver iterations and residuals.
     """
@@ -80,6 +83,7 @@ class TrackResult:
     times: np.ndarray
     faces: np.ndarray | None = None
     stats: dict = field(default_factory=dict)
+    exact_positions: np.ndarray | None = None
 
     def save(self, path) -> None:
         """Write the trajectories ``.npz`` format of DESIGN.md (atomically)."""
@@ -105,10 +109,25 @@ class TrackResult:
         if s.get("iterations"):
             it = np.asarray(s["iterations"])
             lines.append(f"solver iterations per frame: {it.mean():.0f} (max {it.max()})")
+        warn = seed_warning(self)
+        if warn:
+            lines.append(f"WARNING: {warn}")
         bad = s.get("not_converged", 0)
         if bad:
             lines.append(f"WARNING: the solver did not converge on {bad} frame(s)")
         return "\n".join(lines)
+
+
+def seed_warning(result) -> str | None:
+    """One line if the first projection moved seeds by more than a grid cell, else None."""
+    moved, cell = result.stats.get("seed_distance"), result.stats.get("cell")
+    if moved is None or cell is None:
+        return None
+    far = np.asarray(moved) > cell
+    if not far.any():
+        return None
+    return (f"{int(far.sum())} of {len(far)} seeds were more than a grid cell ({cell:.3g}) "
+            f"off the surface and were projected onto it (largest move {np.max(moved):.3g})")
 
 
 class Tracker:
@@ -290,10 +309,15 @@ class Tracker:
             yield from field_stream(self, times, scheduler)
 
     def track(self, seeds, times=None, *, faces=None, scheduler=None, progress=None,
-              on_frame=None, resume=None) -> TrackResult:
+              on_frame=None, resume=None, max_seed_distance=None) -> TrackResult:
         """Track ``seeds`` (P, d) through ``times`` (default: the sequence's frames).
 
         Seeds off the surface are first projected onto F = 0 at the first time.
+        How far each moved is ``result.stats["seed_distance"]`` (P,); seeds
+        moved by more than a grid cell are counted in the summary's warning.
+        ``max_seed_distance`` (domain units), if given, refuses seeds that
+        lie farther than that from the surface (InputError naming how many
+        and the farthest) instead of projecting them.
         ``faces`` (F, 3), the triangles of a seed mesh, are kept in the result
         (and used by ``on_lost="spring"``). ``progress``, if given, is called
         as ``progress(k, n_frames, alive_count)``.
@@ -327,8 +351,19 @@ class Tracker:
         x, gnorm = project_to_surface(self.ls, seeds, times[0], iterations=10)
         ok = np.isfinite(x).all(axis=1) & self.grid.contains(x) & (gnorm > 0)
         x = np.where(ok[:, None], x, seeds)
+        moved = row_norms(x - seeds)
+        if max_seed_distance is not None:
+            if not float(max_seed_distance) > 0:
+                raise ValueError(f"max_seed_distance must be positive, got {max_seed_distance}")
+            far = moved > float(max_seed_distance)
+            if far.any():
+                k = int(np.argmax(moved))
+                raise InputError(f"{int(far.sum())} of {P} seeds lie farther than "
+                                 f"{float(max_seed_distance):g} from the surface (largest "
+                                 f"{moved[k]:.3g}: seed {k} at {np.round(seeds[k], 6).tolist()})")
         stats = {"band_vertices": [], "iterations": [], "residuals": [], "not_converged": 0,
-                 "timings": {"band": [], "assembly": [], "solve": []}}
+                 "timings": {"band": [], "assembly": [], "solve": []},
+                 "seed_distance": moved, "cell": float(np.max(self.grid.spacing))}
 
         def record(f):
             stats["band_vertices"].append(f.band.n_vertices)

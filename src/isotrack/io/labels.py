@@ -23,19 +23,39 @@ from ..core.errors import InputError
 from ..core.grid import Grid
 from ..core.levelset import SampledLevelSet
 
-__all__ = ["load_labels", "link_cell", "label_levelset", "label_scene"]
+__all__ = ["LABEL_SUFFIXES", "DIVISIONS", "DivisionWarning", "load_labels", "link_cell",
+           "label_levelset", "label_scene"]
+
+
+LABEL_SUFFIXES = (".npz", ".npy", ".tif", ".tiff", ".zarr")
 
 
 def load_labels(path, *, key: str | None = None) -> np.ndarray:
     """Read a label time-lapse ``(T, H, W)`` of non-negative integer ids.
 
-    ``path`` is a ``.npy`` file or an ``.npz`` file with an array ``key``
-    (default ``labels``, or the only array of the file).
+    Parameters
+    ----------
+    path : str or Path
+        A ``.npy`` file; an ``.npz`` file with an array ``key`` (default
+        ``labels``, or the only array of the file); a multi-page TIFF stack
+        ``.tif``/``.tiff`` (one page per frame, as tifffile, Fiji and napari
+        write them; needs ``isotrack[tiff]``); or a Zarr array ``.zarr`` (or a
+        Zarr group holding an array ``key``, default ``labels``; needs
+        ``isotrack[zarr]``).
+    key : str, optional
+        The array's name inside an ``.npz`` file or a Zarr group.
+
+    Returns
+    -------
+    labels : (T, H, W) int64 array
     """
     path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".zarr":
+        return _load_zarr_labels(path, key)
     if not path.is_file():
         raise InputError(f"{path}: no such file")
-    if path.suffix == ".npz":
+    if suffix == ".npz":
         from .npz import _open_npz
 
         with _open_npz(path) as npz:
@@ -51,7 +71,7 @@ def load_labels(path, *, key: str | None = None) -> np.ndarray:
                 raise InputError(f"{path}: array '{key}' cannot be read ({_short(e)})") from None
             if not isinstance(arr, np.ndarray):  # a zip member not in .npy format
                 raise InputError(f"{path}: array '{key}' cannot be read (not in .npy format)")
-    elif path.suffix == ".npy":
+    elif suffix == ".npy":
         key = key or "labels"
         try:
             with open(path, "rb") as fh:
@@ -60,9 +80,56 @@ def load_labels(path, *, key: str | None = None) -> np.ndarray:
             raise InputError(f"{path}: cannot read labels ({_short(e)})") from None
         if not isinstance(arr, np.ndarray):
             raise InputError(f"{path}: not a .npy array file")
+    elif suffix in (".tif", ".tiff"):
+        return _check_labels(_read_tiff(path), f"{path}: the TIFF stack")
     else:
-        raise InputError(f"{path}: labels must be a .npy or .npz file")
+        raise InputError(f"{path}: labels must be a .npy, .npz, .tif/.tiff file or a .zarr "
+                         "store")
     return _check_labels(arr, f"{path}: array '{key}'")
+
+
+def _read_tiff(path: Path) -> np.ndarray:
+    """All pages of a TIFF stack as one array; a single 2D page is one frame."""
+    try:
+        import tifffile
+    except ImportError:
+        raise InputError(f"{path}: TIFF label stacks need the tifffile package "
+                         "(pip install 'isotrack[tiff]')") from None
+    try:
+        arr = tifffile.imread(path)
+    except Exception as e:  # tifffile raises many kinds on damaged files
+        raise InputError(f"{path}: cannot read the TIFF stack ({_short(e)})") from None
+    arr = np.asarray(arr)
+    if arr.ndim == 2:
+        arr = arr[None]
+    if arr.ndim == 4 and 1 in arr.shape[1:2]:  # (T, 1, H, W): a singleton channel or plane
+        arr = arr[:, 0]
+    return arr
+
+
+def _load_zarr_labels(path: Path, key: str | None) -> np.ndarray:
+    from .zarrstore import _zarr
+
+    if not path.is_dir():
+        raise InputError(f"{path}: no such Zarr store (a directory)")
+    zarr = _zarr(path)
+    try:
+        node = zarr.open(str(path), mode="r")
+    except Exception as e:  # not a store, damaged metadata, ...
+        raise InputError(f"{path}: cannot open the Zarr store ({_short(e)})") from None
+    where = f"{path}"
+    if not hasattr(node, "shape"):  # a group: the array ``key`` in it
+        key = key or "labels"
+        names = sorted(node.array_keys()) if hasattr(node, "array_keys") else []
+        if key not in names:
+            raise InputError(f"{path}: missing array '{key}' (arrays present: "
+                             f"{', '.join(names) or 'none'})")
+        node, where = node[key], f"{path}: array '{key}'"
+    try:
+        arr = np.asarray(node[...])
+    except Exception as e:
+        raise InputError(f"{where} cannot be read ({_short(e)})") from None
+    return _check_labels(arr, where)
 
 
 def _short(e: Exception) -> str:
@@ -82,7 +149,39 @@ def _check_labels(arr, where: str) -> np.ndarray:
     return arr.astype(np.int64)
 
 
-def link_cell(labels, cell: int, *, frame: int = 0, name: str = "labels"):
+DIVISIONS = ("stop", "larger")
+
+
+class DivisionWarning(UserWarning):
+    """A linked cell divided or merged and was followed on (``through_divisions="larger"``)."""
+
+
+def _split(overlaps, own_area):
+    """Ids among ``overlaps`` ({id: pixels}) that share the overlap: two or more parts.
+
+    A part counts when it has at least half the largest part's pixels and a
+    tenth of ``own_area`` (the mask they overlap), so a neighbour touching the
+    cell's edge is not taken for a daughter.
+    """
+    if not overlaps:
+        return []
+    top = max(overlaps.values())
+    parts = [i for i, o in overlaps.items() if o >= 0.5 * top and o >= 0.1 * own_area]
+    return sorted(parts, key=lambda i: -overlaps[i])
+
+
+def _overlaps(labels_frame, mask):
+    under = labels_frame[mask]
+    under = under[under > 0]
+    if len(under) == 0:
+        return {}
+    counts = np.bincount(under)
+    ids = np.flatnonzero(counts)
+    return dict(zip(ids.tolist(), counts[ids].tolist()))
+
+
+def link_cell(labels, cell: int, *, frame: int = 0, name: str = "labels",
+              through_divisions: str = "stop"):
     """Follow the cell with id ``cell`` in ``frame`` through all frames by greatest overlap.
 
     Parameters
@@ -94,6 +193,13 @@ def link_cell(labels, cell: int, *, frame: int = 0, name: str = "labels"):
         The frame where ``cell`` names it.
     name : str
         Named in error messages (e.g. the file).
+    through_divisions : {"stop", "larger"}
+        What happens where the cell divides (its mask overlaps two or more
+        labels of the next frame about equally) or merges (another cell's
+        mask overlaps the label it goes to as much as its own does): "stop"
+        raises InputError naming the frames and the ids; "larger" follows the
+        larger part (the daughter with more pixels; through a merge, the
+        merged cell) and warns with a :class:`DivisionWarning`.
 
     Returns
     -------
@@ -108,6 +214,11 @@ def link_cell(labels, cell: int, *, frame: int = 0, name: str = "labels"):
     >>> link_cell(lab, 4)[1].tolist()
     [4, 7]
     """
+    import warnings
+
+    if through_divisions not in DIVISIONS:
+        raise InputError(f"through_divisions must be one of {', '.join(DIVISIONS)}, got "
+                         f"{through_divisions!r}")
     labels = _check_labels(labels, f"{name}")
     T = len(labels)
     if not 0 <= frame < T:
@@ -120,22 +231,47 @@ def link_cell(labels, cell: int, *, frame: int = 0, name: str = "labels"):
     masks = np.zeros(labels.shape, dtype=bool)
     ids = np.zeros(T, dtype=np.int64)
     masks[frame], ids[frame] = labels[frame] == cell, cell
+    who = f"{name}: cell {cell} (of frame {frame})"
     for step in (1, -1):  # forwards, then backwards (a loop over frames)
         k = frame
         while 0 <= k + step < T:
-            under = labels[k + step][masks[k]]
-            under = under[under > 0]
-            if len(under) == 0:
-                raise InputError(f"{name}: cell {cell} (of frame {frame}) is lost at frame "
-                                 f"{k + step}: no label there overlaps it in frame {k}")
-            nxt = int(np.argmax(np.bincount(under)))
-            masks[k + step], ids[k + step] = labels[k + step] == nxt, nxt
-            k += step
+            j = k + step
+            over = _overlaps(labels[j], masks[k])
+            if not over:
+                raise InputError(f"{who} is lost at frame {j}: no label there overlaps it in "
+                                 f"frame {k}")
+            area = {i: int(np.count_nonzero(labels[j] == i)) for i in over}
+            parts = _split(over, int(masks[k].sum()))
+            # forwards, parts in frame j are daughters; backwards they are cells that merged
+            event = "divides" if step == 1 else "merges"
+            if len(parts) < 2:
+                nxt, parts = max(over, key=over.get), []
+            else:
+                nxt = max(parts, key=lambda i: area[i])  # the larger part
+            if not parts:  # the other way round: other labels of frame k in the one chosen
+                back = _overlaps(labels[k], labels[j] == nxt)
+                both = _split(back, int(area[nxt]))
+                if len(both) >= 2 and ids[k] in both:
+                    parts, event = both, "merges" if step == 1 else "divides"
+            if parts:
+                a, b = sorted((k, j))
+                where = j if (event == "divides") == (step == 1) else k
+                sizes = {i: int(np.count_nonzero(labels[where] == i)) for i in parts}
+                listed = " and ".join(f"{i} ({sizes[i]} px)" for i in sorted(parts))
+                text = (f"{who} {event} between frames {a} and {b}: ids {listed} of frame "
+                        f"{where}")
+                if through_divisions == "stop":
+                    raise InputError(text)
+                warnings.warn(DivisionWarning(f"{text}; followed id {nxt} of frame {j} "
+                                              f"({area[nxt]} px)"), stacklevel=2)
+            masks[j], ids[j] = labels[j] == nxt, nxt
+            k = j
     return masks, ids
 
 
 def label_levelset(labels, cell: int, *, frame: int = 0, times=None, margin: int = 6,
-                   upsample: int = 4, smooth: float = 1.0, name: str = "labels"):
+                   upsample: int = 4, smooth: float = 1.0, name: str = "labels",
+                   through_divisions: str = "stop"):
     """The signed distance sequence of one cell of a label time-lapse.
 
     Parameters
@@ -154,18 +290,22 @@ def label_levelset(labels, cell: int, *, frame: int = 0, times=None, margin: int
         before its boundary (the 0.5 level) is taken; 0 for none.
     name : str
         Named in error messages.
+    through_divisions : {"stop", "larger"}
+        At a division or merge: raise, or follow the larger part (see :func:`link_cell`).
 
     Returns
     -------
     ls : SampledLevelSet
-        In pixel units, on the grid of the crop; inside negative.
+        In pixel units, on the grid of the crop; inside negative;
+        ``ls.image_convention`` is True (plots draw rows down).
     ids : (T,) int
         The cell's id in each frame.
     """
     import skfmm
     from scipy import ndimage
 
-    masks, ids = link_cell(labels, cell, frame=frame, name=name)
+    masks, ids = link_cell(labels, cell, frame=frame, name=name,
+                           through_divisions=through_divisions)
     T, H, W = masks.shape
     if int(upsample) < 1 or margin < 0 or smooth < 0:
         raise InputError(f"upsample must be >= 1, margin and smooth >= 0 (got {upsample}, "
@@ -192,9 +332,11 @@ def label_levelset(labels, cell: int, *, frame: int = 0, times=None, margin: int
     times = np.arange(T, dtype=float) if times is None else np.asarray(times, dtype=float)
     grid = Grid.from_spacing(tuple(n), lo.astype(float), h)
     try:
-        return SampledLevelSet(values, times, grid), ids
+        ls = SampledLevelSet(values, times, grid)
     except InputError as e:
         raise InputError(f"{name}: {e}") from None
+    ls.image_convention = True  # pixels (row, column): drawn as the image is
+    return ls, ids
 
 
 def label_scene(labels, cell: int, *, frame: int = 0, name: str = "labels", **options):

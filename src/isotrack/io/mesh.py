@@ -300,7 +300,7 @@ def _read_trimesh(path: Path) -> Mesh:
 
 
 # ------------------------------------------------------------------- writing
-def save_ply(path, vertices, faces, uv=None) -> None:
+def save_ply(path, vertices, faces, uv=None, *, alive=None) -> None:
     """Write a binary PLY file (double x, y, z; double s, t texture coordinates), atomically.
 
     Parameters
@@ -310,6 +310,9 @@ def save_ply(path, vertices, faces, uv=None) -> None:
     uv : (N, 2) float array, optional
         Per-vertex texture coordinates (``s``, ``t``: read by Blender, MeshLab,
         ParaView and trimesh).
+    alive : (N,) bool array, optional
+        Written as the vertex property ``uchar alive`` (1 tracked, 0 lost: the
+        vertex keeps its last position), which ParaView, MeshLab and trimesh read.
     """
     from .npz import atomic_write
 
@@ -318,15 +321,19 @@ def save_ply(path, vertices, faces, uv=None) -> None:
     props = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
     if uv is not None:
         props += [("s", "<f8"), ("t", "<f8")]
+    if alive is not None:
+        props += [("alive", "u1")]
     vrec = np.empty(len(V), dtype=props)
     vrec["x"], vrec["y"], vrec["z"] = V[:, 0], V[:, 1], V[:, 2]
     if uv is not None:
         vrec["s"], vrec["t"] = uv[:, 0], uv[:, 1]
+    if alive is not None:
+        vrec["alive"] = np.asarray(alive, dtype=bool)
     frec = np.empty(len(F), dtype=[("n", "u1"), ("i", "<i4", (3,))])
     frec["n"], frec["i"] = 3, F
     header = ["ply", "format binary_little_endian 1.0", "comment written by isotrack",
               f"element vertex {len(V)}"]
-    header += [f"property double {name}" for name, _ in props]
+    header += [f"property {'uchar' if dt == 'u1' else 'double'} {name}" for name, dt in props]
     header += [f"element face {len(F)}", "property list uchar int vertex_indices",
                "end_header"]
     with atomic_write(path, ".ply") as tmp, open(tmp, "wb") as fh:
@@ -335,17 +342,22 @@ def save_ply(path, vertices, faces, uv=None) -> None:
         fh.write(frec.tobytes())
 
 
-def save_obj(path, vertices, faces, uv=None, face_uv=None) -> None:
+def save_obj(path, vertices, faces, uv=None, face_uv=None, *, alive=None) -> None:
     """Write a Wavefront OBJ file (``v``, ``vt``, ``f v/vt``), atomically.
 
     ``uv`` (U, 2) with ``face_uv`` (F, 3) indices; ``face_uv`` defaults to
-    ``faces`` (per-vertex texture coordinates).
+    ``faces`` (per-vertex texture coordinates). ``alive`` (N,) bool: OBJ has
+    no vertex properties, so lost vertices are listed in a comment line
+    ``# lost vertices (1-based): i j ...`` when there are any.
     """
     from .npz import atomic_write
 
     V = np.asarray(vertices, dtype=float)
     F = np.asarray(faces, dtype=np.int64) + 1
     lines = ["# written by isotrack"]
+    if alive is not None and not np.all(alive):
+        lost = np.flatnonzero(~np.asarray(alive, dtype=bool)) + 1
+        lines.append("# lost vertices (1-based): " + " ".join(map(str, lost.tolist())))
     body = [np.char.add("v ", _rows(V))]
     if uv is not None:
         T = (F - 1 if face_uv is None else np.asarray(face_uv, dtype=np.int64)) + 1
@@ -385,7 +397,8 @@ def write_frames(directory, mesh: Mesh, positions, times, *, alive=None, fmt="pl
         Tracked positions of ``mesh.welded_vertices``.
     times : (T,) float array
     alive : (T, W) bool array, optional
-        Stored as point data ``alive`` in the time series.
+        Stored as the PLY vertex property ``alive``, an OBJ comment listing
+        lost vertices, and point data ``alive`` in the time series.
     fmt : {"ply", "obj"}
     series : bool
         Also write ``{prefix}.xdmf``, an XDMF 3 time series that ParaView and
@@ -415,11 +428,13 @@ def write_frames(directory, mesh: Mesh, positions, times, *, alive=None, fmt="pl
     try:
         for k in range(len(times)):  # one file per frame
             full = positions[k][mesh.weld_index]  # (V, 3) in the file's order
+            ok = None if alive is None else np.asarray(alive[k], dtype=bool)[mesh.weld_index]
             name = f"{prefix}_{k:0{digits}d}.{fmt}"
             if fmt == "ply":
-                save_ply(tmpdir / name, full[src], faces_split, uv_split)
+                save_ply(tmpdir / name, full[src], faces_split, uv_split,
+                         alive=None if ok is None else ok[src])
             else:
-                save_obj(tmpdir / name, full, mesh.faces, mesh.uv, mesh.face_uv)
+                save_obj(tmpdir / name, full, mesh.faces, mesh.uv, mesh.face_uv, alive=ok)
             names.append(name)
         if series:
             _write_xdmf(tmpdir / f"{prefix}.xdmf", mesh, positions, times, alive)

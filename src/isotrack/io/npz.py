@@ -18,7 +18,7 @@ from ..core.errors import InputError
 from ..core.grid import Grid
 
 __all__ = ["load_sequence", "save_sequence", "save_trajectories", "load_trajectories",
-           "load_seeds", "atomic_write", "output_parent"]
+           "load_seeds", "load_motion", "apply_motion", "atomic_write", "output_parent"]
 
 
 def output_parent(path, *, directory=False) -> Path:
@@ -125,6 +125,7 @@ def load_sequence(path):
         spacing = _get(npz, path, "spacing")
         dt = _get(npz, path, "dt", required=False)
         grad = _get(npz, path, "grad", required=False)
+        image = _get(npz, path, "image_convention", required=False)
     grid = sequence_grid(path, values.shape, times, origin, spacing)
     try:
         ls = SampledLevelSet(values.astype(float), times.astype(float), grid,
@@ -134,6 +135,7 @@ def load_sequence(path):
         raise InputError(f"{path}: {e}") from None
     # (format, absolute path): lets other processes re-open the file (isotrack.core.parallel)
     ls.source = ("npz", str(Path(path).resolve()))
+    ls.image_convention = bool(image is not None and image.size == 1 and image.item())
     return ls
 
 
@@ -177,27 +179,82 @@ def sequence_grid(path, values_shape, times, origin, spacing) -> Grid:
     return Grid.from_spacing(shape[1:], origin, spacing)
 
 
-def save_sequence(path, ls) -> None:
-    """Write a SampledLevelSet as a sequence ``.npz`` (or ``.zarr`` store), atomically."""
+def save_sequence(path, ls, *, motion=None) -> None:
+    """Write a SampledLevelSet as a sequence ``.npz`` (or ``.zarr`` store), atomically.
+
+    ``motion``, optional, is the exact motion of the surface where it is
+    known: ``(T, d, d + 1)`` affine maps, one per frame, taking a point ``X``
+    of the first frame's surface to ``motion[k, :, :d] @ X + motion[k, :, d]``
+    at ``times[k]``; stored as the array ``motion_affine`` (see :func:`load_motion`).
+    """
+    if motion is not None:
+        motion = _check_motion(np.asarray(motion, dtype=float), ls.n_frames, ls.dim,
+                               "motion_affine")
     if str(path).rstrip("/\\").lower().endswith(".zarr"):
         from .zarrstore import save_zarr
 
-        return save_zarr(path, ls)
+        return save_zarr(path, ls, extra=None if motion is None else
+                         {"motion_affine": motion})
     arrays = dict(values=np.stack([ls.frame(k) for k in range(ls.n_frames)]), times=ls.times,
                   origin=ls.grid.lower, spacing=ls.grid.spacing)
     if ls._dt is not None:
         arrays["dt"] = np.asarray(ls._dt)
     if ls._grad is not None:
         arrays["grad"] = np.asarray(ls._grad)
+    if motion is not None:
+        arrays["motion_affine"] = motion
+    if getattr(ls, "image_convention", False):  # pixels of an image: plots draw rows down
+        arrays["image_convention"] = np.array(1, dtype=np.uint8)
     with atomic_write(path, ".npz") as tmp:
         np.savez_compressed(tmp, **arrays)
 
 
+def _check_motion(motion, T, d, where):
+    if motion.shape != (T, d, d + 1):
+        raise InputError(f"{where} must have shape ({T}, {d}, {d + 1}) (one affine map per "
+                         f"frame), got {motion.shape}")
+    if not np.all(np.isfinite(motion)):
+        raise InputError(f"{where} contains NaN or Inf")
+    return motion
+
+
+def load_motion(path, ls):
+    """The exact motion stored with the sequence ``ls`` read from ``path``, or None.
+
+    The optional array ``motion_affine`` ``(T, d, d + 1)`` of a sequence
+    ``.npz`` or Zarr store (written by :func:`save_sequence`); row ``k`` maps
+    a point ``X`` of the first frame's surface to ``M @ X + c`` at
+    ``ls.times[k]`` with ``M, c = motion[k, :, :d], motion[k, :, d]``.
+    """
+    where = f"{path}: array 'motion_affine'"
+    if str(path).rstrip("/\\").lower().endswith(".zarr"):
+        from .zarrstore import _zarr
+
+        group = _zarr(path).open_group(str(path), mode="r")
+        if "motion_affine" not in group:
+            return None
+        m = np.asarray(group["motion_affine"][...])
+    else:
+        with _open_npz(path) as npz:
+            m = _get(npz, path, "motion_affine", required=False)
+        if m is None:
+            return None
+    return _check_motion(np.asarray(m, dtype=float), ls.n_frames, ls.dim, where)
+
+
+def apply_motion(motion, x0) -> np.ndarray:
+    """Positions ``(T, P, d)`` of points ``x0`` (P, d) under affine maps ``motion`` (T, d, d+1)."""
+    d = motion.shape[1]
+    return np.einsum("tij,pj->tpi", motion[:, :, :d], x0) + motion[:, None, :, d]
+
+
 def save_trajectories(path, result) -> None:
-    """Write positions, alive, times[, faces] (atomically)."""
+    """Write positions, alive, times[, faces][, exact_positions] (atomically)."""
     arrays = dict(positions=result.positions, alive=result.alive, times=result.times)
     if result.faces is not None:
         arrays["faces"] = np.asarray(result.faces)
+    if getattr(result, "exact_positions", None) is not None:
+        arrays["exact_positions"] = np.asarray(result.exact_positions, dtype=float)
     with atomic_write(path, ".npz") as tmp:
         np.savez_compressed(tmp, **arrays)
 
@@ -211,7 +268,12 @@ def load_trajectories(path):
         alive = _get(npz, path, "alive", ndim=2).astype(bool)
         times = _get(npz, path, "times", ndim=1)
         faces = _get(npz, path, "faces", ndim=2, required=False)
-    return TrackResult(pos, alive, times, faces=faces)
+        exact = _get(npz, path, "exact_positions", ndim=3, required=False)
+    if exact is not None and exact.shape != pos.shape:
+        raise InputError(f"{path}: array 'exact_positions' has shape {exact.shape}, but "
+                         f"'positions' has {pos.shape}")
+    return TrackResult(pos, alive, times, faces=faces,
+                       exact_positions=None if exact is None else exact.astype(float))
 
 
 def load_seeds(path, dim: int) -> np.ndarray:

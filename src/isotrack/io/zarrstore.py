@@ -123,8 +123,11 @@ class _FloatFrames:
         return np.asarray(self[...], dtype=dtype)
 
 
-def save_zarr(path, ls, *, compressor="default") -> None:
+def save_zarr(path, ls, *, compressor="default", extra=None) -> None:
     """Write a sampled sequence as a Zarr store chunked by frame, atomically.
+
+    ``extra``: optional small arrays ``{name: array}`` stored beside the
+    frames (e.g. ``motion_affine``, :func:`isotrack.io.npz.save_sequence`).
 
     The store is written beside ``path`` under a temporary name and renamed
     into place when complete (an existing store at ``path`` is replaced).
@@ -150,6 +153,8 @@ def save_zarr(path, ls, *, compressor="default") -> None:
                 arr = _create(group, name, (T,) + shape + extra, (1,) + shape + extra)
                 for k in range(T):
                     arr[k] = np.asarray(src[k], dtype=float)
+        for name, data in (extra or {}).items():
+            _put(group, name, np.asarray(data, dtype=float))
         old = None
         if path.exists():  # replace: move the old store aside first
             old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old.", dir=parent))

@@ -181,29 +181,43 @@ def _paths(P, max_paths):
     return np.linspace(0, P - 1, min(P, max_paths)).astype(int) if max_paths else np.zeros(0, int)
 
 
-def _contour(ax, grid, values, **kw):
+def _contour(ax, grid, values, *, image=False, **kw):
     """Zero contour of ``values`` on ``grid``, or nothing where F has no sign change."""
     if values.min() < 0 < values.max():
         X, Y = grid.meshgrid()
-        ax.contour(X, Y, values, [0.0], **kw)
+        if image:  # rows down the picture, columns across
+            ax.contour(Y, X, values, [0.0], **kw)
+        else:
+            ax.contour(X, Y, values, [0.0], **kw)
 
 
-def _draw_2d(ax, result, ls, grid, k, *, field, max_paths, norm, other_sets=True):
-    """The picture of 2D frame ``k`` in ``ax``."""
+def _draw_2d(ax, result, ls, grid, k, *, field, max_paths, norm, other_sets=True, image=False):
+    """The picture of 2D frame ``k`` in ``ax``.
+
+    ``image``: image convention, as imshow and napari draw a picture: the
+    first coordinate (row) runs down, the second (column) across.
+    """
     pos, alive, times = result.positions, result.alive, result.times
+    if image:  # (row, column) -> (across, down) = (column, row), y axis inverted below
+        pos = pos[..., ::-1]
     T = len(times)
     if other_sets and k != 0:
-        _contour(ax, grid, ls.grid_values(grid, times[0]), colors="tab:blue", linewidths=0.8,
-                 alpha=0.6)
+        _contour(ax, grid, ls.grid_values(grid, times[0]), image=image, colors="tab:blue",
+                 linewidths=0.8, alpha=0.6)
     if other_sets and T > 1 and k != T - 1:
-        _contour(ax, grid, ls.grid_values(grid, times[-1]), colors="tab:purple",
+        _contour(ax, grid, ls.grid_values(grid, times[-1]), image=image, colors="tab:purple",
                  linewidths=0.8, linestyles="dashed", alpha=0.6)
-    _contour(ax, grid, ls.grid_values(grid, times[k]), colors="black", linewidths=1.5)
+    _contour(ax, grid, ls.grid_values(grid, times[k]), image=image, colors="black",
+             linewidths=1.5)
     if field is not None and len(field.points):
         pts = field.points[:: max(1, len(field.points) // 400)]
         v = field(pts)
-        ax.quiver(pts[:, 0], pts[:, 1], v[:, 0], v[:, 1], color="0.55", width=0.0025)
-    x0 = pos[0, :, 0]
+        if image:
+            pts, v = pts[:, ::-1], v[:, ::-1]
+        # angles="xy": arrows in data coordinates, right on an inverted axis too
+        ax.quiver(pts[:, 0], pts[:, 1], v[:, 0], v[:, 1], color="0.55", width=0.0025,
+                  angles="xy")
+    x0 = result.positions[0, :, 0]
     cmap = _cmap()
     if k > 0:
         from matplotlib.collections import LineCollection
@@ -219,11 +233,17 @@ def _draw_2d(ax, result, ls, grid, k, *, field, max_paths, norm, other_sets=True
         ax.scatter(pos[k, ~a, 0], pos[k, ~a, 1], c="0.5", marker="x", s=14, zorder=3,
                    label=f"lost ({int((~a).sum())})")
         ax.legend(loc="upper right", fontsize=8)
-    ax.set_xlim(grid.lower[0], grid.upper[0])
-    ax.set_ylim(grid.lower[1], grid.upper[1])
     ax.set_aspect("equal")
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
+    if image:
+        ax.set_xlim(grid.lower[1], grid.upper[1])
+        ax.set_ylim(grid.upper[0], grid.lower[0])  # rows down
+        ax.set_xlabel("column")
+        ax.set_ylabel("row")
+    else:
+        ax.set_xlim(grid.lower[0], grid.upper[0])
+        ax.set_ylim(grid.lower[1], grid.upper[1])
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
 
 
 def _cmap():
@@ -302,7 +322,8 @@ def _default_title(result, k):
 
 
 def plot_result(result, levelset, path, *, grid=None, frame=None, field=None, backend="auto",
-                max_paths=200, title=None, names=("trajectories", "sequence")) -> str:
+                max_paths=200, title=None, names=("trajectories", "sequence"),
+                image=None) -> str:
     """Write the picture of one frame of ``result`` on ``levelset`` to ``path`` (PNG).
 
     Parameters
@@ -328,6 +349,11 @@ def plot_result(result, levelset, path, *, grid=None, frame=None, field=None, ba
     title : str, optional
     names : (str, str)
         How errors name the trajectories and the sequence.
+    image : bool, optional
+        2D: draw in image convention (rows down, columns across, axes named
+        row and column, as imshow and napari show a picture). Default: where
+        the sequence says it is image data (``levelset.image_convention``,
+        set for label sequences by ``make-scene --labels``).
 
     Returns
     -------
@@ -360,9 +386,10 @@ def plot_result(result, levelset, path, *, grid=None, frame=None, field=None, ba
     elif result.positions.shape[2] == 2:
         fig = _figure(6.6, 6)
         ax = fig.add_subplot(1, 1, 1)
-        _draw_2d(ax, result, levelset, grid, k, field=field, max_paths=max_paths, norm=norm)
+        _draw_2d(ax, result, levelset, grid, k, field=field, max_paths=max_paths, norm=norm,
+                 image=_image(levelset, image))
         ax.set_title(title, fontsize=10)
-        _colourbar(fig, [ax], norm)
+        _colourbar(fig, [ax], norm, "initial row" if _image(levelset, image) else "initial x")
     else:
         fig = _figure(11, 5.5)
         ax = _draw_3d_mpl(fig, result, levelset, grid, k, max_paths=max_paths, norm=norm)
@@ -371,6 +398,10 @@ def plot_result(result, levelset, path, *, grid=None, frame=None, field=None, ba
     with atomic_write(path, ".png") as tmp:
         fig.savefig(tmp, format="png", dpi=100 if used == "pyvista" else 110)
     return note or used
+
+
+def _image(levelset, image) -> bool:
+    return bool(getattr(levelset, "image_convention", False) if image is None else image)
 
 
 def _image_figure(img, title):
@@ -385,16 +416,15 @@ def _image_figure(img, title):
     return fig, im
 
 
-def _colourbar(fig, axes, norm):
+def _colourbar(fig, axes, norm, label="initial x"):
     from matplotlib.cm import ScalarMappable
 
-    fig.colorbar(ScalarMappable(norm=norm, cmap=_cmap()), ax=axes, shrink=0.7,
-                 label="initial x")
+    fig.colorbar(ScalarMappable(norm=norm, cmap=_cmap()), ax=axes, shrink=0.7, label=label)
 
 
 def animate(result, levelset, path, *, grid=None, backend="auto", fps: float = 10,
             max_paths=100, title=None, names=("trajectories", "sequence"),
-            progress=None) -> str:
+            progress=None, image=None) -> str:
     """Write an animation of all frames of ``result`` to ``path`` (GIF or MP4).
 
     Each frame is drawn as by :func:`plot_result` (without field arrows,
@@ -404,7 +434,7 @@ def animate(result, levelset, path, *, grid=None, backend="auto", fps: float = 1
 
     Parameters
     ----------
-    result, levelset, grid, backend, max_paths, title, names
+    result, levelset, grid, backend, max_paths, title, names, image
         As :func:`plot_result`.
     path : str or Path
         ``.gif`` or ``.mp4``.
@@ -447,12 +477,12 @@ def animate(result, levelset, path, *, grid=None, backend="auto", fps: float = 1
     elif d == 2:
         fig = _figure(6.6, 6)
         ax = fig.add_subplot(1, 1, 1)
-        _colourbar(fig, [ax], norm)
+        _colourbar(fig, [ax], norm, "initial row" if _image(levelset, image) else "initial x")
 
         def draw(k):
             ax.clear()
             _draw_2d(ax, result, levelset, grid, k, field=None, max_paths=max_paths, norm=norm,
-                     other_sets=False)
+                     other_sets=False, image=_image(levelset, image))
             ax.set_title(f"{base}: t = {result.times[k]:.3g} (frame {k})", fontsize=10)
             if progress is not None:
                 progress(k, T)
