@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 
 from isotrack import InputError, Tracker
 from isotrack.cli import main
-from isotrack.io.labels import label_levelset, label_scene, link_cell, load_labels
+from isotrack.io.labels import load_labels
+from isotrack.scenes.cells import label_levelset, label_scene, link_cell
 
 CELLS = files("isotrack") / "data" / "data_small.npz"
 

@@ -14,8 +14,8 @@ from hypothesis.extra import numpy as hnp
 
 from isotrack import Grid, InputError, SampledLevelSet, Tracker, scenes
 from isotrack.cli import main
-from isotrack.io import load_sequence, save_sequence
-from isotrack.io.zarrstore import convert, load_zarr, save_zarr
+from isotrack.io import convert, load_sequence, save_sequence
+from isotrack.io.zarrstore import load_zarr, save_zarr
 
 zarr = pytest.importorskip("zarr")
 
@@ -100,7 +100,7 @@ def test_cli_convert_and_track_a_store(tmp_path, capsys):
     capsys.readouterr()
     assert main(["convert", str(seq), str(tmp_path / "c.npz")]) == 2
     err = capsys.readouterr().err
-    assert "one .npz file into a .zarr store or back" in err.replace("an .npz", "one .npz")
+    assert "both are in the npz format; convert writes a sequence in another format" in err
     assert not (tmp_path / "c.npz").exists()
 
 

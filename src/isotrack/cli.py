@@ -1,4 +1,4 @@
-"""The ``isotrack`` command line: a thin layer over the public API (DESIGN.md).
+"""The ``isotrack`` command line: a thin layer over the public API (docs/cli.md).
 
 Every command exits 0 on success; bad input exits 2 with one line naming
 the input and what is wrong, without a traceback and without writing output.
@@ -78,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="trajectories .npz to write")
     t.add_argument("--eps", type=_positive_float, default=None,
                    help="band half-width in domain units (default 3/64 of the box's longest "
-                        "side: 3/64 in the unit box)")
+                        "side, and at least two grid cells)")
     t.add_argument("--mesh-out", default=None, metavar="DIR",
                    help="with mesh seeds: write the moving mesh to DIR, one file per frame "
                         "with the mesh's own faces and UVs plus an XDMF time series")
@@ -86,18 +86,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="file format of --mesh-out frames (default ply)")
     t.add_argument("--resume", action="store_true",
                    help="continue the interrupted run whose frames are in OUT's .partial.npz")
-    t.add_argument("--solver", default="auto", choices=("auto", "deflated", "pcg", "cg"))
+    t.add_argument("--solver", default=None, choices=("auto", "deflated", "pcg", "cg"),
+                   help="linear solver: auto (two-level preconditioned CG, the default), "
+                        "deflated, pcg (block Jacobi) or cg (the paper's plain CG)")
     t.add_argument("--rtol", type=_positive_float, default=None,
                    help="relative residual of the linear solves (default 1e-10 when the "
                         "sequence stores grad and dt, else 1e-6: finite differences in the "
                         "data are far less accurate than that)")
-    t.add_argument("--backend", default="numpy", choices=("numpy", "cupy"),
+    t.add_argument("--backend", default=None, choices=("numpy", "cupy"),
                    help="where the linear solve runs: this CPU or an NVIDIA GPU (needs CuPy)")
     t.add_argument("--normal-smoothing", type=_positive_float, default=None, metavar="L",
                    help="treat the normal speed as a least-squares fit smoothed over length L "
                         "(domain units) instead of exact: for re-distanced or segmented "
                         "sequences whose time derivative is noisy")
-    t.add_argument("--symmetry-rtol", type=_positive_float, default=1e-3, metavar="R",
+    t.add_argument("--symmetry-rtol", type=_positive_float, default=None, metavar="R",
                    help="treat Killing fields whose normal part is below R of their tangential "
                         "part as symmetries (no spin along them); e.g. 0.05 for near-round "
                         "re-distanced shapes (default 1e-3)")
@@ -226,7 +228,7 @@ def _cmd_make_scene(args) -> int:
 def _seeds_arg(value, ls, seq_path):
     """Seeds from a file, or a number of seeds spread over the first surface of ``ls``."""
     from .core.seeding import surface_points
-    from .io.npz import load_seeds
+    from .io import load_seeds
 
     if value.isdigit():
         try:
@@ -253,27 +255,23 @@ def _progress(quiet):
 
 def _cmd_track(args) -> int:
     from .core.tracker import Tracker
-    from .io.npz import load_sequence
+    from .io import load_sequence
+    from .io.checkpoint import RunCheckpoint
 
     ls = load_sequence(args.sequence)
     mesh, seeds, faces = _track_seeds(args, ls)
-    eps = args.eps if args.eps is not None else 3 / 64 * float(np.max(ls.grid.upper -
-                                                                       ls.grid.lower))
-    run = _Checkpoint(args.out, seeds, ls.times,
-                      dict(eps=eps, solver=args.solver, rtol=args.rtol,
-                           normal_smoothing=args.normal_smoothing,
-                           symmetry_rtol=args.symmetry_rtol, backend=args.backend),
-                      resume=args.resume)
+    # the library owns the defaults: pass on only what the user set
+    options = {k: v for k, v in dict(eps=args.eps, solver=args.solver, rtol=args.rtol,
+                                     normal_smoothing=args.normal_smoothing,
+                                     symmetry_rtol=args.symmetry_rtol,
+                                     backend=args.backend).items() if v is not None}
+    run = RunCheckpoint(args.out, seeds, ls.times, options, resume=args.resume)
+    if args.threads is not None:
+        scheduler = f"threads:{args.threads}" if args.threads > 1 else None
+    else:
+        scheduler = args.scheduler or args.workers or "auto"
     try:
-        tr = Tracker(ls, eps=eps, solver=args.solver, rtol=args.rtol,
-                     normal_smoothing=args.normal_smoothing, symmetry_rtol=args.symmetry_rtol,
-                     backend=args.backend)
-        scheduler = args.scheduler or args.workers
-        if scheduler is None:
-            from .core.parallel import cpu_count
-
-            n = args.threads or (cpu_count() if ls.dim == 3 else 1)
-            scheduler = f"threads:{n}" if n > 1 else None
+        tr = Tracker(ls, **options)
         res = tr.track(seeds, faces=faces, progress=_progress(args.quiet), scheduler=scheduler,
                        on_frame=run.write, resume=run.partial)
     except InputError as e:
@@ -324,79 +322,10 @@ def _track_seeds(args, ls):
     return mesh, seeds, mesh.welded_faces
 
 
-class _Checkpoint:
-    """The frames of a run as it goes: ``OUT.partial.npz``, rewritten atomically each frame.
-
-    ``write`` is the tracker's ``on_frame``; with ``resume`` an existing
-    checkpoint of the same seeds and settings becomes ``partial`` (the run
-    goes on from its last frame and ends exactly as an uninterrupted run).
-    """
-
-    def __init__(self, out, seeds, times, settings, *, resume):
-        import json
-
-        out = Path(out)
-        if out.suffix != ".npz":
-            raise InputError(f"{out}: trajectories are written as an .npz file")
-        parent = out.parent if str(out.parent) else Path(".")
-        if not parent.is_dir():
-            raise InputError(f"{out}: directory {parent} does not exist")
-        self.path = out.with_name(out.stem + ".partial.npz")
-        self.seeds = np.asarray(seeds, dtype=float)
-        self.times = np.asarray(times, dtype=float)
-        self.settings = json.dumps(settings, sort_keys=True)
-        self.partial = self._load() if resume else None
-
-    def _load(self):
-        from .core.tracker import TrackResult
-        from .io.npz import _get, _open_npz
-
-        if not self.path.is_file():
-            raise InputError(f"{self.path}: no interrupted run to resume (run without --resume)")
-        with _open_npz(self.path) as npz:
-            pos = _get(npz, self.path, "positions", ndim=3)
-            alive = _get(npz, self.path, "alive", ndim=2)
-            times = _get(npz, self.path, "times", ndim=1)
-            seeds = _get(npz, self.path, "seeds", ndim=2)
-            settings = str(npz["settings"]) if "settings" in npz.files else ""
-        if seeds.shape != self.seeds.shape or not np.array_equal(seeds, self.seeds):
-            raise InputError(f"{self.path}: the interrupted run tracked other seeds; run "
-                             "without --resume to start again")
-        if settings != self.settings:
-            raise InputError(f"{self.path}: the interrupted run used other settings "
-                             f"({settings}, now {self.settings}); run without --resume")
-        if len(times) != len(pos) or alive.shape != pos.shape[:2]:
-            raise InputError(f"{self.path}: arrays 'positions', 'alive' and 'times' disagree "
-                             "in shape")
-        return TrackResult(pos.astype(float), alive.astype(bool), times.astype(float))
-
-    def write(self, k, positions, alive):
-        import os
-
-        from .io.npz import atomic_write
-
-        with atomic_write(self.path, ".npz") as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, positions=positions, alive=alive, times=self.times[: k + 1],
-                         seeds=self.seeds, settings=np.array(self.settings))
-                fh.flush()
-                os.fsync(fh.fileno())  # durable before the rename makes it current
-        try:
-            fd = os.open(self.path.parent if str(self.path.parent) else ".", os.O_RDONLY)
-            try:
-                os.fsync(fd)  # and the rename itself
-            finally:
-                os.close(fd)
-        except OSError:  # directories cannot be opened or synced on some systems
-            pass
-
-    def discard(self):
-        self.path.unlink(missing_ok=True)
-
-
 def _check_sequence_out(out):
-    if Path(out).suffix != ".npz" and not str(out).rstrip("/").endswith(".zarr"):
-        raise InputError(f"{out}: a sequence is written as an .npz file or a .zarr store")
+    from .core.formats import lookup
+
+    lookup(out, "save_sequence")  # InputError naming the suffixes that can be written
 
 
 def _make_scene_mesh(args) -> int:
@@ -425,7 +354,8 @@ def _make_scene_mesh(args) -> int:
 
 
 def _make_scene_labels(args) -> int:
-    from .io.labels import label_scene, load_labels
+    from .io.labels import load_labels
+    from .scenes.cells import label_scene
 
     if args.cell is None:
         raise InputError(f"{args.labels}: --labels needs --cell ID (a label id in frame "
@@ -441,7 +371,7 @@ def _make_scene_labels(args) -> int:
 
 
 def _cmd_convert(args) -> int:
-    from .io.zarrstore import convert
+    from .io import convert
 
     convert(args.input, args.output)
     print(f"wrote {args.output}")
@@ -463,9 +393,9 @@ def _cmd_demo(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"scene {sc.name}: {sc.description}")
-    print(f"grid {sc.grid.shape}, {len(sc.times)} frames, {args.particles} particles, "
-          f"eps = 3/64")
     tr = Tracker(sc.levelset, sc.grid)
+    print(f"grid {sc.grid.shape}, {len(sc.times)} frames, {args.particles} particles, "
+          f"eps = {tr.eps:.4g}")
     t0 = time.perf_counter()
     res = tr.track(sc.seeds(args.particles), sc.times, progress=_progress(False))
     wall = time.perf_counter() - t0
@@ -512,7 +442,7 @@ def _cmd_bench(args) -> int:
         print(file=sys.stderr)
     text = json.dumps(rep, indent=1, allow_nan=False)
     if args.out:
-        from .io.npz import atomic_write
+        from .io import atomic_write
 
         with atomic_write(args.out, ".json") as tmp:
             tmp.write_text(text + "\n")
@@ -521,7 +451,7 @@ def _cmd_bench(args) -> int:
 
 
 def _cmd_plot(args) -> int:
-    from .io.npz import load_sequence, load_trajectories
+    from .io import load_sequence, load_trajectories
     from .viz import plot
 
     res = load_trajectories(args.trajectories)
@@ -540,9 +470,8 @@ def _cmd_plot(args) -> int:
         if ls.dim == 2 and not args.no_field:
             from .core.tracker import Tracker
 
-            eps = 3 / 64 * float(np.max(ls.grid.upper - ls.grid.lower))
             try:
-                field = Tracker(ls, eps=eps).field(float(res.times[k]))
+                field = Tracker(ls).field(float(res.times[k]))
             except InputError as e:
                 raise InputError(f"{args.sequence}: {e}") from None
         done.append((out, plot.plot_result(res, ls, out, frame=k, field=field, names=names)))

@@ -20,6 +20,7 @@ from collections import OrderedDict
 
 import numpy as np
 
+from . import formats
 from .errors import InputError
 from .grid import Grid
 
@@ -203,16 +204,22 @@ class SampledLevelSet(LevelSet):
     # ------------------------------------------------------------------- io
     @classmethod
     def load(cls, path) -> SampledLevelSet:
-        """Read the sequence ``.npz`` format of DESIGN.md (values, times, origin, spacing)."""
-        from ..io.npz import load_sequence
-
-        return load_sequence(path)
+        """Read a sequence file: ``.npz`` or a ``.zarr`` store (docs/formats.md), by suffix."""
+        return formats.load_sequence(path)
 
     def save(self, path) -> None:
-        """Write the sequence ``.npz`` format of DESIGN.md (atomically)."""
-        from ..io.npz import save_sequence
+        """Write the sequence as ``.npz`` or a ``.zarr`` store (by suffix), atomically."""
+        formats.save_sequence(path, self)
 
-        save_sequence(path, self)
+    @property
+    def exact_dt(self):
+        """The exact time derivatives given with the sequence, ``(T, n1, n2[, n3])``, or None."""
+        return self._dt
+
+    @property
+    def exact_grad(self):
+        """The exact gradients given with the sequence, ``(T, n1, n2[, n3], d)``, or None."""
+        return self._grad
 
     @property
     def n_frames(self) -> int:

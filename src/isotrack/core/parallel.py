@@ -1,7 +1,7 @@
 """Frames in parallel: the per-frame field solves on other processes or machines.
 
-The field solves of different frames are independent (DESIGN.md "Data
-flow"); only the integrator is sequential. :func:`field_stream` computes
+The field solves of different frames are independent (docs/architecture.md);
+only the integrator is sequential. :func:`field_stream` computes
 ``tracker.field(t)`` for each ``t`` somewhere else and yields the fields in
 time order, with a bounded number of frames in flight so that memory stays
 bounded however long the sequence is. :meth:`Tracker.fields` (and so
@@ -20,9 +20,9 @@ bounded however long the sequence is. :meth:`Tracker.fields` (and so
 
 What is shipped. The tracker goes to every worker once, as a small recipe:
 its options and grid, and its level set, except that a sequence read from a
-file (``ls.source = (format, path)``, set by :func:`isotrack.io.load_sequence`)
+file (``ls.source = (format name, path)``, set by the format's reader)
 travels as that reference and the worker re-opens the file itself (see
-:data:`OPENERS`). Analytic level sets (closures) travel with cloudpickle.
+the table of :mod:`isotrack.core.formats`). Analytic level sets (closures) travel with cloudpickle.
 What comes back per frame is only what the integrator needs: the band
 vertices, the band simplices as flat indices, the vertex data and values,
 the solve info and timings; the grid-sized arrays of the :class:`Band` are
@@ -42,26 +42,21 @@ import pickle
 import threading
 import uuid
 from collections import OrderedDict, deque
+from importlib.metadata import PackageNotFoundError, version
 
 import numpy as np
 
-from .. import __version__
+from . import formats
 from .errors import InputError
 
-__all__ = ["field_stream", "parse_scheduler", "OPENERS", "pack_field", "unpack_field"]
+__all__ = ["field_stream", "parse_scheduler", "default_scheduler", "cpu_count",
+           "pack_field", "unpack_field"]
 
 
-def _open_npz(path):
-    from ..io.npz import load_sequence
-
-    return load_sequence(path)
-
-
-#: Readers by format for sequences that workers re-open: ``format -> callable(path) -> ls``.
-#: A loader that sets ``ls.source = (format, path)`` adds its reader to this literal
-#: (workers import this module, not necessarily the loader's), e.g. ``"zarr": _open_zarr``
-#: with a lazy import inside; formats not listed are read by :func:`isotrack.io.load_sequence`.
-OPENERS = {"npz": _open_npz}
+try:
+    __version__ = version("isotrack")
+except PackageNotFoundError:  # run from a source tree that was never installed
+    __version__ = "unknown"
 
 #: How long to try to reach a dask scheduler before giving up.
 CONNECT_TIMEOUT = "20s"
@@ -114,6 +109,15 @@ def parse_scheduler(scheduler):
                      f"'tcp://HOST:PORT', got {scheduler!r}")
 
 
+def default_scheduler(dim: int):
+    """Where frames run by default: threads, one per core, in 3D; in this thread in 2D.
+
+    2D frames are too small for threads to gain (the bench measures both).
+    """
+    n = cpu_count()
+    return f"threads:{n}" if dim == 3 and n > 1 else None
+
+
 def cpu_count() -> int:
     try:
         return max(1, len(os.sched_getaffinity(0)))
@@ -130,10 +134,7 @@ class _SourceRef:
         self.times, self.grid = np.asarray(times, float), grid
 
     def open(self):
-        opener = OPENERS.get(self.fmt)
-        if opener is None:
-            from ..io.npz import load_sequence as opener
-        ls = opener(self.path)
+        ls = formats.by_name(self.fmt).load_sequence(self.path)
         if ls.grid != self.grid or not np.array_equal(ls.times, self.times):
             raise InputError(f"{self.path}: the file the worker read is not the sequence being "
                              "tracked (other grid or times)")

@@ -1,4 +1,4 @@
-"""The tracking pipeline: band -> Killing system -> solve -> integrate (DESIGN.md "Data flow").
+"""The tracking pipeline: band -> Killing system -> solve -> integrate (docs/architecture.md).
 
 Per frame (independent of every other frame):
 
@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import formats
 from ._util import row_norms
 from .band import narrow_band
 from .errors import InputError
@@ -41,7 +42,7 @@ from .killing import (
 from .levelset import _check_times
 from .solvers import SOLVERS, solve
 
-__all__ = ["Tracker", "TrackResult"]
+__all__ = ["Tracker", "TrackResult", "default_eps"]
 
 METHODS = ("akvf", "stam-schmidt", "normal")
 ON_LOST = ("keep", "delete", "spring")
@@ -50,6 +51,20 @@ ON_LOST = ("keep", "delete", "spring")
 # sparse LU) stays the same size, trading a few more iterations for linear growth.
 AGGREGATE = {2: 8, 3: 5}
 AGGREGATE_UP_TO = {2: 60_000, 3: 25_000}
+
+
+def default_eps(grid) -> float:
+    """The default band half-width on ``grid``: 3/64 of its longest side, at least 2 cells.
+
+    Examples
+    --------
+    >>> from isotrack import Grid
+    >>> default_eps(Grid((75, 75), (0, 0), (1, 1))) == 3 / 64
+    True
+    >>> round(default_eps(Grid((16, 16), (0, 0), (1, 1))), 4)  # two cells of 1/15
+    0.1333
+    """
+    return max(3 / 64 * float(np.max(grid.upper - grid.lower)), 2.0 * float(grid.spacing.max()))
 
 
 def aggregate_size(n_vertices: int, dim: int) -> int:
@@ -82,10 +97,8 @@ class TrackResult:
     stats: dict = field(default_factory=dict)
 
     def save(self, path) -> None:
-        """Write the trajectories ``.npz`` format of DESIGN.md (atomically)."""
-        from ..io.npz import save_trajectories
-
-        save_trajectories(path, self)
+        """Write the trajectories file (``.npz``, docs/formats.md), atomically."""
+        formats.save_trajectories(path, self)
 
     def summary(self) -> str:
         """A few lines for people: frames, band size, time per frame, particles lost."""
@@ -119,8 +132,10 @@ class Tracker:
     ls : AnalyticLevelSet or SampledLevelSet
     grid : Grid, optional
         The background grid; default ``ls.grid`` for sampled sequences.
-    eps : float
-        Narrow-band half-width, in domain units (paper default 3/64 of the unit box).
+    eps : float, optional
+        Narrow-band half-width, in domain units. Default: 3/64 of the grid
+        box's longest side (the paper's 3/64 of the unit box), and never less
+        than two grid cells, so that coarse grids work too (:func:`default_eps`).
     eps_bar : float, optional
         Radius cut out around critical points of F, in domain units; default ``eps / 4``.
     crit_rtol : float
@@ -175,7 +190,7 @@ class Tracker:
     True
     """
 
-    def __init__(self, ls, grid=None, *, eps=3 / 64, eps_bar=None, crit_rtol=1e-2,
+    def __init__(self, ls, grid=None, *, eps=None, eps_bar=None, crit_rtol=1e-2,
                  solver="auto", rtol=None, method="akvf", backend="numpy", on_lost="keep",
                  normal_smoothing=None, symmetry_rtol=1e-3):
         if grid is None:
@@ -200,6 +215,7 @@ class Tracker:
 
             array_modules("cupy")  # a clear error now, not at the first frame
         self.ls, self.grid = ls, grid
+        eps = default_eps(grid) if eps is None else eps
         self.eps, self.eps_bar, self.crit_rtol = float(eps), eps_bar, float(crit_rtol)
         if rtol is None:
             rtol = 1e-10 if ls.exact_derivatives else 1e-6
@@ -276,11 +292,17 @@ class Tracker:
         """The fields at ``times``, in order (an iterator).
 
         ``scheduler`` says where the independent per-frame solves run: None
-        (in this process, one after the other), ``"threads"`` (several at once
-        in this process), ``"processes"`` or N (a local pool), or a dask
+        (in this process, one after the other), ``"auto"`` (threads, one per
+        core, for 3D grids; None in 2D, where threads gain nothing),
+        ``"threads"`` (several at once in this process), ``"processes"`` or N
+        (a local pool), or a dask
         scheduler address: see :func:`isotrack.core.parallel.field_stream`. The
         fields are the same floats whichever runs them.
         """
+        if scheduler == "auto":
+            from .parallel import default_scheduler
+
+            scheduler = default_scheduler(self.grid.dim)
         if scheduler is None:
             for t in times:
                 yield self.field(t)
@@ -289,14 +311,16 @@ class Tracker:
 
             yield from field_stream(self, times, scheduler)
 
-    def track(self, seeds, times=None, *, faces=None, scheduler=None, progress=None,
+    def track(self, seeds, times=None, *, faces=None, scheduler="auto", progress=None,
               on_frame=None, resume=None) -> TrackResult:
         """Track ``seeds`` (P, d) through ``times`` (default: the sequence's frames).
 
         Seeds off the surface are first projected onto F = 0 at the first time.
         ``faces`` (F, 3), the triangles of a seed mesh, are kept in the result
         (and used by ``on_lost="spring"``). ``progress``, if given, is called
-        as ``progress(k, n_frames, alive_count)``.
+        as ``progress(k, n_frames, alive_count)``. ``scheduler`` (default
+        ``"auto"``) says where the per-frame fields are solved (:meth:`fields`);
+        the result is the same floats whichever it is.
 
         ``on_frame(k, positions[:k+1], alive[:k+1])`` is called once each frame
         is done (to write partial results as the run goes). ``resume``, a

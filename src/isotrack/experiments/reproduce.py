@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.npz import atomic_write
+from ..io import atomic_write
 
 __all__ = ["run", "EXPERIMENTS", "Row", "TABLE1_PAPER", "TABLE1_METRIC", "settings"]
 

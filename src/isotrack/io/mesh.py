@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.errors import InputError
-from .npz import output_parent
+from ._common import atomic_write, output_parent
 
 __all__ = ["Mesh", "load_mesh", "weld", "save_ply", "save_obj", "write_frames",
            "MESH_SUFFIXES"]
@@ -311,8 +311,6 @@ def save_ply(path, vertices, faces, uv=None) -> None:
         Per-vertex texture coordinates (``s``, ``t``: read by Blender, MeshLab,
         ParaView and trimesh).
     """
-    from .npz import atomic_write
-
     V = np.asarray(vertices, dtype="<f8")
     F = np.asarray(faces)
     props = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
@@ -341,8 +339,6 @@ def save_obj(path, vertices, faces, uv=None, face_uv=None) -> None:
     ``uv`` (U, 2) with ``face_uv`` (F, 3) indices; ``face_uv`` defaults to
     ``faces`` (per-vertex texture coordinates).
     """
-    from .npz import atomic_write
-
     V = np.asarray(vertices, dtype=float)
     F = np.asarray(faces, dtype=np.int64) + 1
     lines = ["# written by isotrack"]
@@ -462,8 +458,6 @@ def _write_xdmf(path, mesh: Mesh, positions, times, alive) -> None:
                       "</Attribute>"]
         parts.append("</Grid>")
     parts += ["</Grid>", "</Domain>", "</Xdmf>"]
-    from .npz import atomic_write
-
     with atomic_write(path, ".xdmf") as tmp:
         Path(tmp).write_text("\n".join(parts) + "\n", encoding="ascii")
 

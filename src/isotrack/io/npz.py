@@ -1,130 +1,38 @@
-"""Reading and writing the file formats of DESIGN.md.
+"""The ``.npz`` formats: sequences and trajectories (docs/formats.md), and seed files.
 
-Every loader checks what it reads and raises :class:`~isotrack.core.errors.InputError`
-with one line naming the file, the array and what is wrong. Every writer
-writes to a temporary file beside the target and renames it into place, so a
-failed or interrupted run never leaves a partial output file.
+Registered in :mod:`isotrack.core.formats` as ``"npz"``.
 """
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from ..core import formats
 from ..core.errors import InputError
 from ..core.grid import Grid
+from ..core.levelset import SampledLevelSet
+from ..core.tracker import TrackResult
+from ._common import atomic_write, get_array, open_npz
 
 __all__ = ["load_sequence", "save_sequence", "save_trajectories", "load_trajectories",
-           "load_seeds", "atomic_write", "output_parent"]
-
-
-def output_parent(path, *, directory=False) -> Path:
-    """The existing folder an output ``path`` will be written in; InputError if there is none.
-
-    With ``directory``, ``path`` itself must be a folder if it exists.
-    """
-    path = Path(path)
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise InputError(f"{path}: directory {parent} does not exist")
-    if directory and path.exists() and not path.is_dir():
-        raise InputError(f"{path}: exists and is not a directory")
-    return parent
-
-
-class atomic_write:
-    """Context manager yielding a temporary path that replaces ``path`` on success."""
-
-    def __init__(self, path, suffix=""):
-        self.path = Path(path)
-        self.suffix = suffix or self.path.suffix
-
-    def __enter__(self) -> Path:
-        parent = output_parent(self.path)
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=self.suffix, dir=parent)
-        os.close(fd)
-        self.tmp = Path(tmp)
-        return self.tmp
-
-    def __exit__(self, exc_type, exc, tb):
-        if exc_type is None:
-            umask = os.umask(0)
-            os.umask(umask)
-            if self.tmp.is_file():  # mkstemp makes 0600 files; give the usual permissions
-                os.chmod(self.tmp, 0o666 & ~umask)
-            os.replace(self.tmp, self.path)
-        else:
-            self.tmp.unlink(missing_ok=True)
-        return False
-
-
-def _open_npz(path):
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such file")
-    try:
-        fh = open(path, "rb")
-    except OSError as e:
-        raise InputError(f"{path}: cannot open ({e.strerror})") from None
-    try:  # numpy leaks the file it opened when the zip is bad: give it ours
-        npz = np.load(fh, allow_pickle=False)
-    except Exception as e:  # zipfile and numpy's format reader raise many kinds
-        fh.close()
-        raise InputError(f"{path}: not an npz file ({_short(e)})") from None
-    if not isinstance(npz, np.lib.npyio.NpzFile):
-        fh.close()
-        raise InputError(f"{path}: not an npz file (it holds a single array)")
-    npz.fid = fh  # closed with the NpzFile
-    return npz
-
-
-def _short(e: Exception) -> str:
-    """``Type: message`` on one line, at most 200 characters."""
-    return f"{type(e).__name__}: {' '.join(str(e).split())[:200]}"
-
-
-def _get(npz, path, name, *, ndim=None, required=True):
-    if name not in npz.files:
-        if required:
-            have = ", ".join(npz.files) or "none"
-            raise InputError(f"{path}: missing array '{name}' (arrays present: {have})")
-        return None
-    try:
-        arr = npz[name]
-    except Exception as e:  # object arrays (pickle), bad CRC, truncated or bad headers, ...
-        raise InputError(f"{path}: array '{name}' cannot be read ({_short(e)})") from None
-    if not isinstance(arr, np.ndarray):  # a zip member that is not in .npy format
-        raise InputError(f"{path}: array '{name}' cannot be read (not in .npy format)")
-    if arr.dtype.kind not in "fiub":
-        raise InputError(f"{path}: array '{name}' must be numeric, got dtype {arr.dtype}")
-    if ndim is not None and arr.ndim != ndim:
-        raise InputError(f"{path}: array '{name}' must have {ndim} dimension(s), "
-                         f"got shape {arr.shape}")
-    return arr
+           "load_seeds", "sequence_grid"]
 
 
 def load_sequence(path):
     """Read a sequence ``.npz`` (values, times, origin, spacing[, dt, grad]) as SampledLevelSet.
 
-    A path ending in ``.zarr`` is opened lazily as a Zarr store (:mod:`isotrack.io.zarrstore`).
+    Any registered format (a ``.zarr`` store too) is read by
+    :func:`isotrack.io.load_sequence`, which dispatches on the suffix.
     """
-    from ..core.levelset import SampledLevelSet
-
-    if str(path).rstrip("/\\").lower().endswith(".zarr"):
-        from .zarrstore import load_zarr
-
-        return load_zarr(path)
-
-    with _open_npz(path) as npz:
-        values = _get(npz, path, "values")
-        times = _get(npz, path, "times", ndim=1)
-        origin = _get(npz, path, "origin", ndim=1)
-        spacing = _get(npz, path, "spacing")
-        dt = _get(npz, path, "dt", required=False)
-        grad = _get(npz, path, "grad", required=False)
+    with open_npz(path) as npz:
+        values = get_array(npz, path, "values")
+        times = get_array(npz, path, "times", ndim=1)
+        origin = get_array(npz, path, "origin", ndim=1)
+        spacing = get_array(npz, path, "spacing")
+        dt = get_array(npz, path, "dt", required=False)
+        grad = get_array(npz, path, "grad", required=False)
     grid = sequence_grid(path, values.shape, times, origin, spacing)
     try:
         ls = SampledLevelSet(values.astype(float), times.astype(float), grid,
@@ -178,17 +86,13 @@ def sequence_grid(path, values_shape, times, origin, spacing) -> Grid:
 
 
 def save_sequence(path, ls) -> None:
-    """Write a SampledLevelSet as a sequence ``.npz`` (or ``.zarr`` store), atomically."""
-    if str(path).rstrip("/\\").lower().endswith(".zarr"):
-        from .zarrstore import save_zarr
-
-        return save_zarr(path, ls)
+    """Write a SampledLevelSet as a sequence ``.npz``, atomically."""
     arrays = dict(values=np.stack([ls.frame(k) for k in range(ls.n_frames)]), times=ls.times,
                   origin=ls.grid.lower, spacing=ls.grid.spacing)
-    if ls._dt is not None:
-        arrays["dt"] = np.asarray(ls._dt)
-    if ls._grad is not None:
-        arrays["grad"] = np.asarray(ls._grad)
+    if ls.exact_dt is not None:
+        arrays["dt"] = np.asarray(ls.exact_dt)
+    if ls.exact_grad is not None:
+        arrays["grad"] = np.asarray(ls.exact_grad)
     with atomic_write(path, ".npz") as tmp:
         np.savez_compressed(tmp, **arrays)
 
@@ -204,13 +108,12 @@ def save_trajectories(path, result) -> None:
 
 def load_trajectories(path):
     """Read a trajectories ``.npz`` back as a TrackResult."""
-    from ..core.tracker import TrackResult
 
-    with _open_npz(path) as npz:
-        pos = _get(npz, path, "positions", ndim=3)
-        alive = _get(npz, path, "alive", ndim=2).astype(bool)
-        times = _get(npz, path, "times", ndim=1)
-        faces = _get(npz, path, "faces", ndim=2, required=False)
+    with open_npz(path) as npz:
+        pos = get_array(npz, path, "positions", ndim=3)
+        alive = get_array(npz, path, "alive", ndim=2).astype(bool)
+        times = get_array(npz, path, "times", ndim=1)
+        faces = get_array(npz, path, "faces", ndim=2, required=False)
     return TrackResult(pos, alive, times, faces=faces)
 
 
@@ -236,3 +139,9 @@ def load_seeds(path, dim: int) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise InputError(f"{path}: seeds contain NaN or Inf")
     return arr.astype(float)
+
+
+formats.register(formats.FileFormat(
+    "npz", (".npz",), "numpy .npz archive: the whole sequence in memory",
+    load_sequence=load_sequence, save_sequence=save_sequence,
+    load_trajectories=load_trajectories, save_trajectories=save_trajectories))

@@ -1,7 +1,7 @@
 """Level-set sequences in Zarr stores: larger than memory, read frame by frame.
 
 A store (a directory ``SEQ.zarr``) holds the arrays of the sequence ``.npz``
-format of DESIGN.md: ``values`` (T, n1, n2[, n3]) chunked one frame per
+format (docs/formats.md): ``values`` (T, n1, n2[, n3]) chunked one frame per
 chunk, ``times``, ``origin``, ``spacing`` and optional ``dt`` and ``grad``
 (chunked by frame too). :func:`load_zarr` returns a
 :class:`~isotrack.core.levelset.SampledLevelSet` over the Zarr arrays themselves:
@@ -20,10 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core import formats
 from ..core.errors import InputError
-from .npz import output_parent, sequence_grid
+from ..core.levelset import SampledLevelSet
+from ._common import output_parent, short_error
+from .npz import sequence_grid
 
-__all__ = ["load_zarr", "save_zarr", "convert", "is_zarr_path"]
+__all__ = ["load_zarr", "save_zarr", "is_zarr_path"]
 
 FORMAT = "isotrack-sequence"
 
@@ -49,8 +52,6 @@ def load_zarr(path):
     :class:`InputError` naming the store and the array for anything missing
     or malformed; NaN or Inf in a frame is reported when that frame is read.
     """
-    from ..core.levelset import SampledLevelSet
-
     path = Path(path)
     if not path.is_dir():
         raise InputError(f"{path}: no such Zarr store (a directory)")
@@ -59,7 +60,7 @@ def load_zarr(path):
         group = zarr.open_group(str(path), mode="r")
         names = set(group.array_keys())
     except Exception as e:  # zarr raises many kinds for a malformed store
-        raise InputError(f"{path}: not a Zarr store ({_short(e)})") from None
+        raise InputError(f"{path}: not a Zarr store ({short_error(e)})") from None
 
     def get(name, *, required=True, small=False):
         if name not in names:
@@ -71,14 +72,16 @@ def load_zarr(path):
             arr = group[name]
             kind = np.dtype(arr.dtype).kind
         except Exception as e:
-            raise InputError(f"{path}: array '{name}' cannot be opened ({_short(e)})") from None
+            raise InputError(f"{path}: array '{name}' cannot be opened "
+                             f"({short_error(e)})") from None
         if kind not in "fiub":
             raise InputError(f"{path}: array '{name}' must be numeric, got dtype {arr.dtype}")
         if small:
             try:
                 return np.asarray(arr[...], dtype=float)
             except Exception as e:
-                raise InputError(f"{path}: array '{name}' cannot be read ({_short(e)})") from None
+                raise InputError(f"{path}: array '{name}' cannot be read "
+                                 f"({short_error(e)})") from None
         return _FloatFrames(arr, path, name)
 
     values = get("values")
@@ -117,7 +120,7 @@ class _FloatFrames:
             return np.asarray(self._arr[key], dtype=float)
         except Exception as e:  # zarr and its codecs raise many kinds for bad chunks
             raise InputError(f"{self._path}: array '{self._name}'[{key}] cannot be read "
-                             f"({_short(e)})") from None
+                             f"({short_error(e)})") from None
 
     def __array__(self, dtype=None, copy=None):
         return np.asarray(self[...], dtype=dtype)
@@ -144,8 +147,7 @@ def save_zarr(path, ls, *, compressor="default") -> None:
         values = _create(group, "values", (T,) + shape, (1,) + shape)
         for k in range(T):  # one frame in memory at a time
             values[k] = ls.frame(k)
-        for name, extra in (("dt", ()), ("grad", (d,))):
-            src = getattr(ls, f"_{name}")
+        for name, extra, src in (("dt", (), ls.exact_dt), ("grad", (d,), ls.exact_grad)):
             if src is not None:
                 arr = _create(group, name, (T,) + shape + extra, (1,) + shape + extra)
                 for k in range(T):
@@ -172,30 +174,6 @@ def _put(group, name, data):
     arr[...] = data
 
 
-def convert(src, dst) -> None:
-    """Convert a sequence between ``.npz`` and a ``.zarr`` store (by suffix), atomically.
-
-    Examples
-    --------
-    ``convert("seq.npz", "seq.zarr")`` and back.
-    """
-    from .npz import load_sequence, save_sequence
-
-    src_z, dst_z = is_zarr_path(src), is_zarr_path(dst)
-    kinds = {True: "a .zarr store", False: "an .npz file"}
-    if src_z == dst_z:
-        raise InputError(f"{src} -> {dst}: convert turns an .npz file into a .zarr store or "
-                         f"back; both are {kinds[src_z]}")
-    if not src_z and Path(src).suffix != ".npz":
-        raise InputError(f"{src}: expected an .npz sequence or a .zarr store")
-    if not dst_z and Path(dst).suffix != ".npz":
-        raise InputError(f"{dst}: expected an .npz file or a .zarr store to write")
-    ls = load_zarr(src) if src_z else load_sequence(src)
-    if dst_z:
-        save_zarr(dst, ls)
-    else:
-        save_sequence(dst, ls)
-
-
-def _short(e: Exception) -> str:
-    return f"{type(e).__name__}: {' '.join(str(e).split())[:200]}"
+formats.register(formats.FileFormat(
+    "zarr", (".zarr",), "Zarr store (a folder), read one frame at a time",
+    load_sequence=load_zarr, save_sequence=save_zarr, directory=True))

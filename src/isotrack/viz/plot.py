@@ -342,7 +342,7 @@ def plot_result(result, levelset, path, *, grid=None, frame=None, field=None, ba
     >>> plot_result(res, sc.levelset, "frame.png", grid=sc.grid)  # doctest: +SKIP
     'matplotlib'
     """
-    from ..io.npz import atomic_write
+    from ..io import atomic_write
 
     k = check_inputs(result, levelset, frame=frame, grid=grid, names=names)
     path = check_output(path, "picture")
@@ -420,7 +420,7 @@ def animate(result, levelset, path, *, grid=None, backend="auto", fps: float = 1
     """
     import matplotlib.animation as manimation
 
-    from ..io.npz import atomic_write
+    from ..io import atomic_write
 
     check_inputs(result, levelset, frame=0, grid=grid, names=names)
     path = check_output(path, "animation")

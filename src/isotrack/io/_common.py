@@ -1,0 +1,106 @@
+"""What every reader and writer shares: output checks, atomic writes, checked npz arrays.
+
+Every loader checks what it reads and raises :class:`~isotrack.core.errors.InputError`
+with one line naming the file, the array and what is wrong. Every writer
+writes to a temporary file beside the target and renames it into place, so a
+failed or interrupted run never leaves a partial output file.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ..core.errors import InputError
+
+__all__ = ["output_parent", "atomic_write", "open_npz", "short_error", "get_array"]
+
+
+def output_parent(path, *, directory=False) -> Path:
+    """The existing folder an output ``path`` will be written in; InputError if there is none.
+
+    With ``directory``, ``path`` itself must be a folder if it exists.
+    """
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputError(f"{path}: directory {parent} does not exist")
+    if directory and path.exists() and not path.is_dir():
+        raise InputError(f"{path}: exists and is not a directory")
+    return parent
+
+
+class atomic_write:
+    """Context manager yielding a temporary path that replaces ``path`` on success."""
+
+    def __init__(self, path, suffix=""):
+        self.path = Path(path)
+        self.suffix = suffix or self.path.suffix
+
+    def __enter__(self) -> Path:
+        parent = output_parent(self.path)
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=self.suffix, dir=parent)
+        os.close(fd)
+        self.tmp = Path(tmp)
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            umask = os.umask(0)
+            os.umask(umask)
+            if self.tmp.is_file():  # mkstemp makes 0600 files; give the usual permissions
+                os.chmod(self.tmp, 0o666 & ~umask)
+            os.replace(self.tmp, self.path)
+        else:
+            self.tmp.unlink(missing_ok=True)
+        return False
+
+
+def open_npz(path):
+    """``path`` opened as an NpzFile (a context manager); InputError if it is not one."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such file")
+    try:
+        fh = open(path, "rb")
+    except OSError as e:
+        raise InputError(f"{path}: cannot open ({e.strerror})") from None
+    try:  # numpy leaks the file it opened when the zip is bad: give it ours
+        npz = np.load(fh, allow_pickle=False)
+    except Exception as e:  # zipfile and numpy's format reader raise many kinds
+        fh.close()
+        raise InputError(f"{path}: not an npz file ({short_error(e)})") from None
+    if not isinstance(npz, np.lib.npyio.NpzFile):
+        fh.close()
+        raise InputError(f"{path}: not an npz file (it holds a single array)")
+    npz.fid = fh  # closed with the NpzFile
+    return npz
+
+
+def short_error(e: Exception) -> str:
+    """``Type: message`` on one line, at most 200 characters."""
+    return f"{type(e).__name__}: {' '.join(str(e).split())[:200]}"
+
+
+def get_array(npz, path, name, *, ndim=None, required=True):
+    """Array ``name`` of an open npz, checked numeric (and of ``ndim``); None if optional."""
+    if name not in npz.files:
+        if required:
+            have = ", ".join(npz.files) or "none"
+            raise InputError(f"{path}: missing array '{name}' (arrays present: {have})")
+        return None
+    try:
+        arr = npz[name]
+    except Exception as e:  # object arrays (pickle), bad CRC, truncated or bad headers, ...
+        raise InputError(f"{path}: array '{name}' cannot be read ({short_error(e)})") from None
+    if not isinstance(arr, np.ndarray):  # a zip member that is not in .npy format
+        raise InputError(f"{path}: array '{name}' cannot be read (not in .npy format)")
+    if arr.dtype.kind not in "fiub":
+        raise InputError(f"{path}: array '{name}' must be numeric, got dtype {arr.dtype}")
+    if ndim is not None and arr.ndim != ndim:
+        raise InputError(f"{path}: array '{name}' must have {ndim} dimension(s), "
+                         f"got shape {arr.shape}")
+    return arr

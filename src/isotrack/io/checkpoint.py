@@ -1,0 +1,81 @@
+"""The checkpoint behind ``isotrack track --resume``: the frames of a run as it goes.
+
+``OUT.partial.npz`` holds ``positions`` (k, P, d), ``alive`` (k, P), ``times``
+(k,), the ``seeds`` (P, d) and the run's ``settings`` (JSON); it is rewritten
+atomically and durably after every frame and removed when the run ends.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..core.errors import InputError
+from ..core.tracker import TrackResult
+from ._common import atomic_write, get_array, open_npz
+
+__all__ = ["RunCheckpoint"]
+
+
+class RunCheckpoint:
+    """The frames of a run as it goes: ``OUT.partial.npz``, rewritten atomically each frame.
+
+    ``write`` is the tracker's ``on_frame``; with ``resume`` an existing
+    checkpoint of the same seeds and settings becomes ``partial`` (the run
+    goes on from its last frame and ends exactly as an uninterrupted run).
+    """
+
+    def __init__(self, out, seeds, times, settings, *, resume):
+        out = Path(out)
+        if out.suffix != ".npz":
+            raise InputError(f"{out}: trajectories are written as an .npz file")
+        parent = out.parent if str(out.parent) else Path(".")
+        if not parent.is_dir():
+            raise InputError(f"{out}: directory {parent} does not exist")
+        self.path = out.with_name(out.stem + ".partial.npz")
+        self.seeds = np.asarray(seeds, dtype=float)
+        self.times = np.asarray(times, dtype=float)
+        self.settings = json.dumps(settings, sort_keys=True)
+        self.partial = self._load() if resume else None
+
+    def _load(self):
+        if not self.path.is_file():
+            raise InputError(f"{self.path}: no interrupted run to resume (run without --resume)")
+        with open_npz(self.path) as npz:
+            pos = get_array(npz, self.path, "positions", ndim=3)
+            alive = get_array(npz, self.path, "alive", ndim=2)
+            times = get_array(npz, self.path, "times", ndim=1)
+            seeds = get_array(npz, self.path, "seeds", ndim=2)
+            settings = str(npz["settings"]) if "settings" in npz.files else ""
+        if seeds.shape != self.seeds.shape or not np.array_equal(seeds, self.seeds):
+            raise InputError(f"{self.path}: the interrupted run tracked other seeds; run "
+                             "without --resume to start again")
+        if settings != self.settings:
+            raise InputError(f"{self.path}: the interrupted run used other settings "
+                             f"({settings}, now {self.settings}); run without --resume")
+        if len(times) != len(pos) or alive.shape != pos.shape[:2]:
+            raise InputError(f"{self.path}: arrays 'positions', 'alive' and 'times' disagree "
+                             "in shape")
+        return TrackResult(pos.astype(float), alive.astype(bool), times.astype(float))
+
+    def write(self, k, positions, alive):
+        with atomic_write(self.path, ".npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, positions=positions, alive=alive, times=self.times[: k + 1],
+                         seeds=self.seeds, settings=np.array(self.settings))
+                fh.flush()
+                os.fsync(fh.fileno())  # durable before the rename makes it current
+        try:
+            fd = os.open(self.path.parent if str(self.path.parent) else ".", os.O_RDONLY)
+            try:
+                os.fsync(fd)  # and the rename itself
+            finally:
+                os.close(fd)
+        except OSError:  # directories cannot be opened or synced on some systems
+            pass
+
+    def discard(self):
+        self.path.unlink(missing_ok=True)
