@@ -16,6 +16,7 @@ demo: $(STAMP)
 	$(BIN)/isotrack demo --out demo-out
 
 test: $(STAMP)
+	$(BIN)/lint-imports --no-cache
 	$(BIN)/python -m pytest -m "not slow" -q
 
 test-slow: $(STAMP)
