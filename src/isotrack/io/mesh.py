@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.errors import InputError
-from .npz import output_parent
+from ._common import atomic_write, output_parent
 
 __all__ = ["Mesh", "load_mesh", "weld", "save_ply", "save_obj", "write_frames",
            "MESH_SUFFIXES"]
@@ -314,8 +314,6 @@ def save_ply(path, vertices, faces, uv=None, *, alive=None) -> None:
         Written as the vertex property ``uchar alive`` (1 tracked, 0 lost: the
         vertex keeps its last position), which ParaView, MeshLab and trimesh read.
     """
-    from .npz import atomic_write
-
     V = np.asarray(vertices, dtype="<f8")
     F = np.asarray(faces)
     props = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
@@ -350,8 +348,6 @@ def save_obj(path, vertices, faces, uv=None, face_uv=None, *, alive=None) -> Non
     no vertex properties, so lost vertices are listed in a comment line
     ``# lost vertices (1-based): i j ...`` when there are any.
     """
-    from .npz import atomic_write
-
     V = np.asarray(vertices, dtype=float)
     F = np.asarray(faces, dtype=np.int64) + 1
     lines = ["# written by isotrack"]
@@ -477,8 +473,6 @@ def _write_xdmf(path, mesh: Mesh, positions, times, alive) -> None:
                       "</Attribute>"]
         parts.append("</Grid>")
     parts += ["</Grid>", "</Domain>", "</Xdmf>"]
-    from .npz import atomic_write
-
     with atomic_write(path, ".xdmf") as tmp:
         Path(tmp).write_text("\n".join(parts) + "\n", encoding="ascii")
 

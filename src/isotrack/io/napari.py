@@ -47,7 +47,7 @@ def save_napari_tracks(path, result) -> int:
     Returns the number of rows written. Open it with napari (File > Open, or
     ``viewer.add_tracks(np.loadtxt(path, delimiter=",", skiprows=1))``).
     """
-    from .npz import atomic_write
+    from ._common import atomic_write
 
     data = napari_tracks(result)
     d = data.shape[1] - 2

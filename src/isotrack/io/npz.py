@@ -1,131 +1,40 @@
-"""Reading and writing the file formats of DESIGN.md.
+"""The ``.npz`` formats: sequences and trajectories (docs/formats.md), and seed files.
 
-Every loader checks what it reads and raises :class:`~isotrack.core.errors.InputError`
-with one line naming the file, the array and what is wrong. Every writer
-writes to a temporary file beside the target and renames it into place, so a
-failed or interrupted run never leaves a partial output file.
+Registered in :mod:`isotrack.core.formats` as ``"npz"``.
 """
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from ..core import formats
 from ..core.errors import InputError
 from ..core.grid import Grid
+from ..core.levelset import SampledLevelSet
+from ..core.tracker import TrackResult
+from ._common import atomic_write, get_array, open_npz
 
 __all__ = ["load_sequence", "save_sequence", "save_trajectories", "load_trajectories",
-           "load_seeds", "load_motion", "apply_motion", "atomic_write", "output_parent"]
-
-
-def output_parent(path, *, directory=False) -> Path:
-    """The existing folder an output ``path`` will be written in; InputError if there is none.
-
-    With ``directory``, ``path`` itself must be a folder if it exists.
-    """
-    path = Path(path)
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise InputError(f"{path}: directory {parent} does not exist")
-    if directory and path.exists() and not path.is_dir():
-        raise InputError(f"{path}: exists and is not a directory")
-    return parent
-
-
-class atomic_write:
-    """Context manager yielding a temporary path that replaces ``path`` on success."""
-
-    def __init__(self, path, suffix=""):
-        self.path = Path(path)
-        self.suffix = suffix or self.path.suffix
-
-    def __enter__(self) -> Path:
-        parent = output_parent(self.path)
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=self.suffix, dir=parent)
-        os.close(fd)
-        self.tmp = Path(tmp)
-        return self.tmp
-
-    def __exit__(self, exc_type, exc, tb):
-        if exc_type is None:
-            umask = os.umask(0)
-            os.umask(umask)
-            if self.tmp.is_file():  # mkstemp makes 0600 files; give the usual permissions
-                os.chmod(self.tmp, 0o666 & ~umask)
-            os.replace(self.tmp, self.path)
-        else:
-            self.tmp.unlink(missing_ok=True)
-        return False
-
-
-def _open_npz(path):
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such file")
-    try:
-        fh = open(path, "rb")
-    except OSError as e:
-        raise InputError(f"{path}: cannot open ({e.strerror})") from None
-    try:  # numpy leaks the file it opened when the zip is bad: give it ours
-        npz = np.load(fh, allow_pickle=False)
-    except Exception as e:  # zipfile and numpy's format reader raise many kinds
-        fh.close()
-        raise InputError(f"{path}: not an npz file ({_short(e)})") from None
-    if not isinstance(npz, np.lib.npyio.NpzFile):
-        fh.close()
-        raise InputError(f"{path}: not an npz file (it holds a single array)")
-    npz.fid = fh  # closed with the NpzFile
-    return npz
-
-
-def _short(e: Exception) -> str:
-    """``Type: message`` on one line, at most 200 characters."""
-    return f"{type(e).__name__}: {' '.join(str(e).split())[:200]}"
-
-
-def _get(npz, path, name, *, ndim=None, required=True):
-    if name not in npz.files:
-        if required:
-            have = ", ".join(npz.files) or "none"
-            raise InputError(f"{path}: missing array '{name}' (arrays present: {have})")
-        return None
-    try:
-        arr = npz[name]
-    except Exception as e:  # object arrays (pickle), bad CRC, truncated or bad headers, ...
-        raise InputError(f"{path}: array '{name}' cannot be read ({_short(e)})") from None
-    if not isinstance(arr, np.ndarray):  # a zip member that is not in .npy format
-        raise InputError(f"{path}: array '{name}' cannot be read (not in .npy format)")
-    if arr.dtype.kind not in "fiub":
-        raise InputError(f"{path}: array '{name}' must be numeric, got dtype {arr.dtype}")
-    if ndim is not None and arr.ndim != ndim:
-        raise InputError(f"{path}: array '{name}' must have {ndim} dimension(s), "
-                         f"got shape {arr.shape}")
-    return arr
+           "load_seeds", "sequence_grid", "check_motion"]
 
 
 def load_sequence(path):
     """Read a sequence ``.npz`` (values, times, origin, spacing[, dt, grad]) as SampledLevelSet.
 
-    A path ending in ``.zarr`` is opened lazily as a Zarr store (:mod:`isotrack.io.zarrstore`).
+    Any registered format (a ``.zarr`` store too) is read by
+    :func:`isotrack.io.load_sequence`, which dispatches on the suffix.
     """
-    from ..core.levelset import SampledLevelSet
-
-    if str(path).rstrip("/\\").lower().endswith(".zarr"):
-        from .zarrstore import load_zarr
-
-        return load_zarr(path)
-
-    with _open_npz(path) as npz:
-        values = _get(npz, path, "values")
-        times = _get(npz, path, "times", ndim=1)
-        origin = _get(npz, path, "origin", ndim=1)
-        spacing = _get(npz, path, "spacing")
-        dt = _get(npz, path, "dt", required=False)
-        grad = _get(npz, path, "grad", required=False)
-        image = _get(npz, path, "image_convention", required=False)
+    with open_npz(path) as npz:
+        values = get_array(npz, path, "values")
+        times = get_array(npz, path, "times", ndim=1)
+        origin = get_array(npz, path, "origin", ndim=1)
+        spacing = get_array(npz, path, "spacing")
+        dt = get_array(npz, path, "dt", required=False)
+        grad = get_array(npz, path, "grad", required=False)
+        motion = get_array(npz, path, "motion_affine", ndim=3, required=False)
+        image = get_array(npz, path, "image_convention", required=False)
     grid = sequence_grid(path, values.shape, times, origin, spacing)
     try:
         ls = SampledLevelSet(values.astype(float), times.astype(float), grid,
@@ -135,8 +44,26 @@ def load_sequence(path):
         raise InputError(f"{path}: {e}") from None
     # (format, absolute path): lets other processes re-open the file (isotrack.core.parallel)
     ls.source = ("npz", str(Path(path).resolve()))
+    if motion is not None:
+        ls.exact_motion = check_motion(motion, ls, f"{path}: array 'motion_affine'")
     ls.image_convention = bool(image is not None and image.size == 1 and image.item())
     return ls
+
+
+def check_motion(motion, ls, where="motion_affine") -> np.ndarray:
+    """``motion`` as float ``(T, d, d + 1)`` affine maps for the frames of ``ls``, checked.
+
+    Raises InputError naming ``where`` when the shape does not fit the
+    sequence or an entry is NaN or Inf.
+    """
+    motion = np.asarray(motion, dtype=float)
+    T, d = ls.n_frames, ls.dim
+    if motion.shape != (T, d, d + 1):
+        raise InputError(f"{where} must have shape ({T}, {d}, {d + 1}) (one affine map per "
+                         f"frame), got {motion.shape}")
+    if not np.all(np.isfinite(motion)):
+        raise InputError(f"{where} contains NaN or Inf")
+    return motion
 
 
 def sequence_grid(path, values_shape, times, origin, spacing) -> Grid:
@@ -179,73 +106,25 @@ def sequence_grid(path, values_shape, times, origin, spacing) -> Grid:
     return Grid.from_spacing(shape[1:], origin, spacing)
 
 
-def save_sequence(path, ls, *, motion=None) -> None:
-    """Write a SampledLevelSet as a sequence ``.npz`` (or ``.zarr`` store), atomically.
+def save_sequence(path, ls) -> None:
+    """Write a SampledLevelSet as a sequence ``.npz``, atomically.
 
-    ``motion``, optional, is the exact motion of the surface where it is
-    known: ``(T, d, d + 1)`` affine maps, one per frame, taking a point ``X``
-    of the first frame's surface to ``motion[k, :, :d] @ X + motion[k, :, d]``
-    at ``times[k]``; stored as the array ``motion_affine`` (see :func:`load_motion`).
+    Beside the frames: ``motion_affine`` where ``ls.exact_motion`` is set
+    (the exact motion, ``(T, d, d + 1)`` affine maps) and ``image_convention``
+    where ``ls.image_convention`` is (pixels of an image, drawn rows down).
     """
-    if motion is not None:
-        motion = _check_motion(np.asarray(motion, dtype=float), ls.n_frames, ls.dim,
-                               "motion_affine")
-    if str(path).rstrip("/\\").lower().endswith(".zarr"):
-        from .zarrstore import save_zarr
-
-        return save_zarr(path, ls, extra=None if motion is None else
-                         {"motion_affine": motion})
     arrays = dict(values=np.stack([ls.frame(k) for k in range(ls.n_frames)]), times=ls.times,
                   origin=ls.grid.lower, spacing=ls.grid.spacing)
-    if ls._dt is not None:
-        arrays["dt"] = np.asarray(ls._dt)
-    if ls._grad is not None:
-        arrays["grad"] = np.asarray(ls._grad)
-    if motion is not None:
-        arrays["motion_affine"] = motion
-    if getattr(ls, "image_convention", False):  # pixels of an image: plots draw rows down
+    if ls.exact_dt is not None:
+        arrays["dt"] = np.asarray(ls.exact_dt)
+    if ls.exact_grad is not None:
+        arrays["grad"] = np.asarray(ls.exact_grad)
+    if getattr(ls, "exact_motion", None) is not None:
+        arrays["motion_affine"] = check_motion(ls.exact_motion, ls)
+    if getattr(ls, "image_convention", False):
         arrays["image_convention"] = np.array(1, dtype=np.uint8)
     with atomic_write(path, ".npz") as tmp:
         np.savez_compressed(tmp, **arrays)
-
-
-def _check_motion(motion, T, d, where):
-    if motion.shape != (T, d, d + 1):
-        raise InputError(f"{where} must have shape ({T}, {d}, {d + 1}) (one affine map per "
-                         f"frame), got {motion.shape}")
-    if not np.all(np.isfinite(motion)):
-        raise InputError(f"{where} contains NaN or Inf")
-    return motion
-
-
-def load_motion(path, ls):
-    """The exact motion stored with the sequence ``ls`` read from ``path``, or None.
-
-    The optional array ``motion_affine`` ``(T, d, d + 1)`` of a sequence
-    ``.npz`` or Zarr store (written by :func:`save_sequence`); row ``k`` maps
-    a point ``X`` of the first frame's surface to ``M @ X + c`` at
-    ``ls.times[k]`` with ``M, c = motion[k, :, :d], motion[k, :, d]``.
-    """
-    where = f"{path}: array 'motion_affine'"
-    if str(path).rstrip("/\\").lower().endswith(".zarr"):
-        from .zarrstore import _zarr
-
-        group = _zarr(path).open_group(str(path), mode="r")
-        if "motion_affine" not in group:
-            return None
-        m = np.asarray(group["motion_affine"][...])
-    else:
-        with _open_npz(path) as npz:
-            m = _get(npz, path, "motion_affine", required=False)
-        if m is None:
-            return None
-    return _check_motion(np.asarray(m, dtype=float), ls.n_frames, ls.dim, where)
-
-
-def apply_motion(motion, x0) -> np.ndarray:
-    """Positions ``(T, P, d)`` of points ``x0`` (P, d) under affine maps ``motion`` (T, d, d+1)."""
-    d = motion.shape[1]
-    return np.einsum("tij,pj->tpi", motion[:, :, :d], x0) + motion[:, None, :, d]
 
 
 def save_trajectories(path, result) -> None:
@@ -253,7 +132,7 @@ def save_trajectories(path, result) -> None:
     arrays = dict(positions=result.positions, alive=result.alive, times=result.times)
     if result.faces is not None:
         arrays["faces"] = np.asarray(result.faces)
-    if getattr(result, "exact_positions", None) is not None:
+    if result.exact_positions is not None:
         arrays["exact_positions"] = np.asarray(result.exact_positions, dtype=float)
     with atomic_write(path, ".npz") as tmp:
         np.savez_compressed(tmp, **arrays)
@@ -261,14 +140,13 @@ def save_trajectories(path, result) -> None:
 
 def load_trajectories(path):
     """Read a trajectories ``.npz`` back as a TrackResult."""
-    from ..core.tracker import TrackResult
 
-    with _open_npz(path) as npz:
-        pos = _get(npz, path, "positions", ndim=3)
-        alive = _get(npz, path, "alive", ndim=2).astype(bool)
-        times = _get(npz, path, "times", ndim=1)
-        faces = _get(npz, path, "faces", ndim=2, required=False)
-        exact = _get(npz, path, "exact_positions", ndim=3, required=False)
+    with open_npz(path) as npz:
+        pos = get_array(npz, path, "positions", ndim=3)
+        alive = get_array(npz, path, "alive", ndim=2).astype(bool)
+        times = get_array(npz, path, "times", ndim=1)
+        faces = get_array(npz, path, "faces", ndim=2, required=False)
+        exact = get_array(npz, path, "exact_positions", ndim=3, required=False)
     if exact is not None and exact.shape != pos.shape:
         raise InputError(f"{path}: array 'exact_positions' has shape {exact.shape}, but "
                          f"'positions' has {pos.shape}")
@@ -298,3 +176,9 @@ def load_seeds(path, dim: int) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise InputError(f"{path}: seeds contain NaN or Inf")
     return arr.astype(float)
+
+
+formats.register(formats.FileFormat(
+    "npz", (".npz",), "numpy .npz archive: the whole sequence in memory",
+    load_sequence=load_sequence, save_sequence=save_sequence,
+    load_trajectories=load_trajectories, save_trajectories=save_trajectories))

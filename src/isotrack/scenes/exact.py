@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["affine_motion"]
+__all__ = ["affine_motion", "apply_affine"]
 
 
 def affine_motion(scene, *, probes: int = 64, rtol: float = 1e-9):
@@ -59,3 +59,18 @@ def affine_motion(scene, *, probes: int = 64, rtol: float = 1e-9):
             return None
         maps[k] = sol.T
     return maps
+
+
+def apply_affine(motion, x0) -> np.ndarray:
+    """Positions ``(T, P, d)`` of points ``x0`` (P, d) under affine maps ``motion`` (T, d, d+1).
+
+    Examples
+    --------
+    >>> m = np.array([[[1.0, 0.0, 0.5], [0.0, 1.0, 0.0]]])
+    >>> apply_affine(m, np.array([[1.0, 2.0]])).tolist()
+    [[[1.5, 2.0]]]
+    """
+    motion = np.asarray(motion, dtype=float)
+    d = motion.shape[1]
+    return np.einsum("tij,pj->tpi", motion[:, :, :d], np.asarray(x0, float)) + \
+        motion[:, None, :, d]
