@@ -619,11 +619,7 @@ def _cmd_plot(args) -> int:
                 raise InputError(f"{args.sequence}: {e}") from None
         done.append((out, plot.plot_result(res, ls, out, frame=k, field=field, names=names)))
     if args.animate is not None:
-        show = None
-        if not args.quiet and sys.stderr.isatty():
-            def show(j, n):
-                print(f"\rdrawing frame {j + 1}/{n}", end="\n" if j + 1 == n else "",
-                      file=sys.stderr, flush=True)
+        show = _reporter(args.quiet, lambda j, n, el: f"drawing frame {j + 1}/{n}")
         done.append((args.animate, plot.animate(res, ls, args.animate, fps=args.fps,
                                                 names=names, progress=show)))
     if not args.quiet:

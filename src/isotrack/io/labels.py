@@ -86,11 +86,22 @@ def _read_tiff(path: Path) -> np.ndarray:
     except ImportError:
         raise InputError(f"{path}: TIFF label stacks need the tifffile package "
                          "(pip install 'isotrack[tiff]')") from None
+    import logging
+
+    log = logging.getLogger("tifffile")
+    level = log.level
+    log.setLevel(logging.CRITICAL)  # damaged files are reported below, in one line
     try:
-        arr = tifffile.imread(path)
+        with tifffile.TiffFile(path) as tif:
+            if len(tif.pages) == 0:
+                raise InputError(f"{path}: cannot read the TIFF stack (no image pages)")
+            arr = np.asarray(tif.asarray())
+    except InputError:
+        raise
     except Exception as e:  # tifffile raises many kinds on damaged files
         raise InputError(f"{path}: cannot read the TIFF stack ({short_error(e)})") from None
-    arr = np.asarray(arr)
+    finally:
+        log.setLevel(level)
     if arr.ndim == 2:
         arr = arr[None]
     if arr.ndim == 4 and 1 in arr.shape[1:2]:  # (T, 1, H, W): a singleton channel or plane
