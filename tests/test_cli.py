@@ -1,4 +1,4 @@
-"""The command line: round trip and one-line errors (DESIGN.md "Command line")."""
+"""The command line: round trip and one-line errors."""
 
 import subprocess
 import sys

@@ -1,4 +1,4 @@
-"""Coherent point drift beside isotrack on the same seeds (issue 5, item 5)."""
+"""Coherent point drift beside isotrack on the same seeds."""
 
 import sys
 

@@ -43,13 +43,13 @@ __all__ = ["run", "format_report", "paper_field", "QUICK", "FULL", "PEERS", "TAR
 
 #: ``--quick``: small grids, under 2 minutes on 2 cores.
 QUICK = dict(grids3d=(32, 40, 50), grids2d=(100,), frames=3, track_frames=3, workers=0)
-#: full mode: the grids and the 50-frame sequences of the targets of issue 4.
+#: full mode: the grids and the 50-frame sequences of the speed targets.
 FULL = dict(grids3d=(50, 75, 100, 150, 200), grids2d=(200,), frames=10, paper_frames=2,
             track_frames=50, workers=None)
 
 SCENES = {3: "ellipsoid-rotate", 2: "ellipse-rotate"}
 
-#: Targets (issue 4): (name, what is measured, limit).
+#: Speed targets: (name, what is measured, limit).
 TARGETS = (
     ("3D 75^3 default wall time per frame of the sequence (s)", "time3d75", 0.125),
     ("2D 200^2 default wall time per frame of the sequence (s)", "time2d200", 0.010),
@@ -453,7 +453,7 @@ def format_report(rep: dict) -> str:
             f"{k} {v:.2f}" for k, v in g.items() if v is not None))
     if rep["targets"]:
         lines.append("")
-        lines.append("targets (issue 4):")
+        lines.append("targets:")
         for tg in rep["targets"]:
             lines.append(f"  {'met    ' if tg['met'] else 'NOT MET'} {tg['target']}: "
                          f"{tg['value']:.4g} (limit {tg['limit']:g})")

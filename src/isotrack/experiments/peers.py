@@ -1,4 +1,4 @@
-"""Peers: what a user might pick instead of isotrack, on the same seeds (issue 5, item 5).
+"""Peers: what a user might pick instead of isotrack, on the same seeds.
 
 Coherent point drift (CPD; Myronenko and Song, "Point set registration:
 coherent point drift", IEEE TPAMI 2010) through the ``pycpd`` package
