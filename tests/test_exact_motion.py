@@ -98,13 +98,23 @@ def test_mesh_sequence_stores_its_motion_and_track_compares(tmp_path, capsys):
     for k, t in enumerate(res.times):
         np.testing.assert_allclose(res.exact_positions[k], phi(res.positions[0], t),
                                    atol=1e-12)
-    # bend is not affine: nothing stored, the user is told, track prints no error line
+    # bend is not affine: the exact positions of the mesh's vertices are stored instead
     assert main(["make-scene", "--mesh", str(obj), "--motion", "bend", "--grid", "16",
                  "--frames", "3", "--out", str(seq)]) == 0
-    assert "its exact motion is not affine and is not stored" in capsys.readouterr().out
-    assert load_sequence(seq).exact_motion is None
+    assert "with the exact positions of its vertices (the motion is not affine)" in \
+        capsys.readouterr().out
+    ls = load_sequence(seq)
+    assert ls.exact_motion is None and ls.exact_points[1].shape == (3, len(mesh.vertices), 3)
     assert main(["track", str(seq), "--seeds", str(obj), "--out", str(tr)]) == 0
-    assert "exact motion" not in capsys.readouterr().out
+    assert "error against the exact motion: mean " in capsys.readouterr().out
+    bend = mesh_scene(mesh, "bend", grid=8, frames=3)
+    exact = load_trajectories(tr).exact_positions
+    np.testing.assert_allclose(exact[-1], bend.vertices(1.0), atol=1e-12)
+    # other seeds: nothing to compare with, and the user is told why
+    assert main(["track", str(seq), "--seeds", "10", "--out", str(tr)]) == 0
+    n = len(mesh.welded_vertices)
+    assert f"knows the exact motion of {n} points, its mesh's vertices, only" in \
+        capsys.readouterr().out
     assert load_trajectories(tr).exact_positions is None
 
 
@@ -113,13 +123,22 @@ def test_motion_survives_zarr_and_bad_motion_is_one_line(tmp_path):
     sc = scenes.get("ellipse-rotate", grid=20, frames=3)
     ls = sc.levelset.sample(sc.grid, sc.times)
     ls.exact_motion = affine_motion(sc)
+    pts = sc.seeds(5)
+    ls.exact_points = (pts, np.stack([sc.truth(pts, t) for t in sc.times]))
     ls.save(tmp_path / "a.npz")
     convert(tmp_path / "a.npz", tmp_path / "a.zarr")
-    np.testing.assert_array_equal(load_sequence(tmp_path / "a.zarr").exact_motion,
-                                  ls.exact_motion)
+    back = load_sequence(tmp_path / "a.zarr")
+    np.testing.assert_array_equal(back.exact_motion, ls.exact_motion)
+    np.testing.assert_array_equal(back.exact_points[1], ls.exact_points[1])
     arrays = dict(np.load(tmp_path / "a.npz"))
     arrays["motion_affine"] = np.zeros((2, 2, 3))
     np.savez(tmp_path / "bad.npz", **arrays)
     with pytest.raises(InputError, match=r"bad\.npz: array 'motion_affine' must have shape "
                                          r"\(3, 2, 3\)"):
         load_sequence(tmp_path / "bad.npz")
+    arrays = dict(np.load(tmp_path / "a.npz"))
+    del arrays["motion_positions"]
+    np.savez(tmp_path / "half.npz", **arrays)
+    with pytest.raises(InputError, match=r"half\.npz: arrays 'motion_points' and "
+                                         r"'motion_positions' come together"):
+        load_sequence(tmp_path / "half.npz")

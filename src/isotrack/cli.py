@@ -344,7 +344,7 @@ def _cmd_track(args) -> int:
         raise InputError(f"{args.sequence}: {e}") from None
     except KeyboardInterrupt:
         raise _Interrupted(_interrupted_note(run, saved[0])) from None
-    exact = _exact_motion(args.sequence, ls, res)
+    exact = _exact_motion(seeds, ls, res)
     res.save(args.out)
     if args.napari_out is not None:
         from .io.napari import save_napari_tracks
@@ -375,15 +375,30 @@ def _cmd_track(args) -> int:
     return 0
 
 
-def _exact_motion(sequence, ls, res):
-    """Where the sequence stores its exact motion: fill ``res.exact_positions``, return the line."""
+def _exact_motion(seeds, ls, res):
+    """Where the sequence stores its exact motion: fill ``res.exact_positions``, return the line.
+
+    Affine maps (``ls.exact_motion``) apply to the tracked points of the
+    first frame, whatever the seeds; known positions of points
+    (``ls.exact_points``, a bent mesh's vertices) apply only where the seeds
+    are those points.
+    """
     from .scenes.exact import apply_affine
 
     motion = getattr(ls, "exact_motion", None)
-    if motion is None or len(res.times) != len(motion):
-        return None
+    points = getattr(ls, "exact_points", None)
     x0 = res.positions[0]
-    res.exact_positions = apply_affine(motion, x0)
+    if motion is not None and len(motion) == len(res.times):
+        res.exact_positions = apply_affine(motion, x0)
+    elif points is not None and len(points[1]) == len(res.times):
+        scale = float(np.max(np.abs(points[0]))) + 1.0
+        if points[0].shape != seeds.shape or not np.allclose(points[0], seeds, rtol=0,
+                                                             atol=1e-9 * scale):
+            return (f"(the sequence knows the exact motion of {len(points[0])} points, its "
+                    "mesh's vertices, only: track those to compare with it)")
+        res.exact_positions = points[1]
+    else:
+        return None
     ok = res.alive & np.isfinite(res.positions).all(axis=2)
     err = np.linalg.norm(res.positions - res.exact_positions, axis=2)[ok]
     size = float(np.linalg.norm(np.ptp(x0, axis=0))) if len(x0) > 1 else 0.0
@@ -468,6 +483,10 @@ def _make_scene_mesh(args) -> int:
     sc = mesh_scene(mesh, args.motion, grid=grid, frames=max(args.frames, 2), progress=show)
     wall = time.perf_counter() - t0
     sc.levelset.exact_motion, note = _scene_motion(sc)
+    if sc.levelset.exact_motion is None:  # bend: the exact positions of the vertices
+        X = mesh.welded_vertices
+        sc.levelset.exact_points = (X, np.stack([sc.vertices(t) for t in sc.times]))
+        note = ", with the exact positions of its vertices (the motion is not affine)"
     sc.levelset.save(args.out)
     g = sc.grid
     print(f"wrote {args.out}: {args.mesh} ({len(mesh.welded_vertices)} vertices, "

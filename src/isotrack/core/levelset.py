@@ -169,6 +169,10 @@ class SampledLevelSet(LevelSet):
         The exact motion where it is known (set by ``isotrack make-scene`` and
         stored with the sequence): frame ``k`` maps a point ``X`` of the first
         surface to ``exact_motion[k, :, :d] @ X + exact_motion[k, :, d]``.
+    exact_points : ((P, d), (T, P, d)) float arrays or None
+        Where the motion is known but not affine (a mesh bent by
+        ``make-scene --mesh ... --motion bend``): points of the first surface
+        (the mesh's vertices) and their exact positions in every frame.
     image_convention : bool
         The grid is the pixels of an image, ``x = (row, column)``: pictures
         draw rows down, as the image is shown.
@@ -204,6 +208,7 @@ class SampledLevelSet(LevelSet):
                              f"{tuple(values.shape) + (grid.dim,)}")
         self._values, self._dt, self._grad = values, dt, grad
         self.exact_motion = None
+        self.exact_points = None
         self.image_convention = False
         self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
         if isinstance(values, np.ndarray):

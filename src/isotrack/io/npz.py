@@ -17,7 +17,8 @@ from ..core.tracker import TrackResult
 from ._common import atomic_write, get_array, open_npz
 
 __all__ = ["load_sequence", "save_sequence", "save_trajectories", "load_trajectories",
-           "load_seeds", "sequence_grid", "check_motion"]
+           "load_seeds", "sequence_grid", "check_motion",
+           "check_points"]
 
 
 def load_sequence(path):
@@ -34,6 +35,8 @@ def load_sequence(path):
         dt = get_array(npz, path, "dt", required=False)
         grad = get_array(npz, path, "grad", required=False)
         motion = get_array(npz, path, "motion_affine", ndim=3, required=False)
+        mpoints = get_array(npz, path, "motion_points", ndim=2, required=False)
+        mpos = get_array(npz, path, "motion_positions", ndim=3, required=False)
         image = get_array(npz, path, "image_convention", required=False)
     grid = sequence_grid(path, values.shape, times, origin, spacing)
     try:
@@ -46,8 +49,33 @@ def load_sequence(path):
     ls.source = ("npz", str(Path(path).resolve()))
     if motion is not None:
         ls.exact_motion = check_motion(motion, ls, f"{path}: array 'motion_affine'")
+    if mpoints is not None or mpos is not None:
+        ls.exact_points = check_points(mpoints, mpos, ls, path)
     ls.image_convention = bool(image is not None and image.size == 1 and image.item())
     return ls
+
+
+def check_points(points, positions, ls, path="sequence"):
+    """``(points (P, d), positions (T, P, d))`` of a sequence's ``exact_points``, checked.
+
+    Raises InputError naming ``path`` when one is missing, the shapes do not
+    fit the sequence, or an entry is NaN or Inf.
+    """
+    if points is None or positions is None:
+        raise InputError(f"{path}: arrays 'motion_points' and 'motion_positions' come "
+                         "together (one is missing)")
+    points = np.asarray(points, dtype=float)
+    positions = np.asarray(positions, dtype=float)
+    T, d = ls.n_frames, ls.dim
+    P = len(points)
+    if points.shape != (P, d) or positions.shape != (T, P, d):
+        raise InputError(f"{path}: arrays 'motion_points' {points.shape} and "
+                         f"'motion_positions' {positions.shape} must have shapes (P, {d}) and "
+                         f"({T}, P, {d})")
+    if not (np.all(np.isfinite(points)) and np.all(np.isfinite(positions))):
+        raise InputError(f"{path}: arrays 'motion_points' or 'motion_positions' contain NaN "
+                         "or Inf")
+    return points, positions
 
 
 def check_motion(motion, ls, where="motion_affine") -> np.ndarray:
@@ -110,7 +138,8 @@ def save_sequence(path, ls) -> None:
     """Write a SampledLevelSet as a sequence ``.npz``, atomically.
 
     Beside the frames: ``motion_affine`` where ``ls.exact_motion`` is set
-    (the exact motion, ``(T, d, d + 1)`` affine maps) and ``image_convention``
+    (the exact motion, ``(T, d, d + 1)`` affine maps), ``motion_points`` and
+    ``motion_positions`` where ``ls.exact_points`` is, and ``image_convention``
     where ``ls.image_convention`` is (pixels of an image, drawn rows down).
     """
     arrays = dict(values=np.stack([ls.frame(k) for k in range(ls.n_frames)]), times=ls.times,
@@ -121,6 +150,8 @@ def save_sequence(path, ls) -> None:
         arrays["grad"] = np.asarray(ls.exact_grad)
     if getattr(ls, "exact_motion", None) is not None:
         arrays["motion_affine"] = check_motion(ls.exact_motion, ls)
+    if getattr(ls, "exact_points", None) is not None:
+        arrays["motion_points"], arrays["motion_positions"] = check_points(*ls.exact_points, ls)
     if getattr(ls, "image_convention", False):
         arrays["image_convention"] = np.array(1, dtype=np.uint8)
     with atomic_write(path, ".npz") as tmp:

@@ -24,7 +24,7 @@ from ..core import formats
 from ..core.errors import InputError
 from ..core.levelset import SampledLevelSet
 from ._common import output_parent, short_error
-from .npz import check_motion, sequence_grid
+from .npz import check_motion, check_points, sequence_grid
 
 __all__ = ["load_zarr", "save_zarr", "is_zarr_path"]
 
@@ -100,6 +100,10 @@ def load_zarr(path):
     motion = get("motion_affine", required=False, small=True)
     if motion is not None:
         ls.exact_motion = check_motion(motion, ls, f"{path}: array 'motion_affine'")
+    mpoints = get("motion_points", required=False, small=True)
+    mpos = get("motion_positions", required=False, small=True)
+    if mpoints is not None or mpos is not None:
+        ls.exact_points = check_points(mpoints, mpos, ls, path)
     image = get("image_convention", required=False, small=True)
     ls.image_convention = bool(image is not None and image.size == 1 and image.item())
     return ls
@@ -134,7 +138,8 @@ class _FloatFrames:
 def save_zarr(path, ls, *, compressor="default") -> None:
     """Write a sampled sequence as a Zarr store chunked by frame, atomically.
 
-    ``motion_affine`` and ``image_convention`` are stored as in the ``.npz``
+    ``motion_affine``, ``motion_points``, ``motion_positions`` and
+    ``image_convention`` are stored as in the ``.npz``
     format (:func:`isotrack.io.npz.save_sequence`) where ``ls`` has them.
 
     The store is written beside ``path`` under a temporary name and renamed
@@ -162,6 +167,10 @@ def save_zarr(path, ls, *, compressor="default") -> None:
                     arr[k] = np.asarray(src[k], dtype=float)
         if getattr(ls, "exact_motion", None) is not None:
             _put(group, "motion_affine", check_motion(ls.exact_motion, ls))
+        if getattr(ls, "exact_points", None) is not None:
+            points, positions = check_points(*ls.exact_points, ls)
+            _put(group, "motion_points", points)
+            _put(group, "motion_positions", positions)
         if getattr(ls, "image_convention", False):
             _put(group, "image_convention", np.ones(1))
         old = None

@@ -5,8 +5,11 @@ scenes, the mesh motions ``rotate``, ``translate``, ``shear``, ``dilate`` and
 ``squash``) is written down as ``(T, d, d + 1)`` maps ``[M_k | c_k]`` with
 ``truth(X, t_k) = X @ M_k.T + c_k`` for every point ``X`` of the first
 surface: any seeds, not only the ones tracked when the sequence was made.
-Motions that are not affine (the mesh motion ``bend``, the articulated
-``bar``, scenes whose truth is known at a few times only) are not stored.
+Motions that are not affine are not maps: for the mesh motion ``bend``,
+``make-scene`` stores the exact positions of the mesh's own vertices
+instead (the seeds ``track --seeds MESH`` uses: ``SampledLevelSet.exact_points``);
+the articulated ``bar`` and scenes whose truth is known at a few times only
+store nothing.
 """
 
 from __future__ import annotations
