@@ -696,8 +696,8 @@ def _unknown_option(parser, argv):
         if not tok.startswith("--"):
             continue
         name = tok.split("=", 1)[0]
-        if name in known or sum(o.startswith(name) for o in known) == 1:  # argparse prefixes
-            continue
+        if name in known or any(o.startswith(name) for o in known):  # argparse's prefixes
+            continue  # (an ambiguous prefix is argparse's to report)
         near = difflib.get_close_matches(name, known, n=1)
         hint = f" (did you mean {near[0]}?)" if near else ""
         return (f"isotrack {cmd}: error: unknown option {name}{hint}; "
