@@ -142,3 +142,13 @@ def test_motion_survives_zarr_and_bad_motion_is_one_line(tmp_path):
     with pytest.raises(InputError, match=r"half\.npz: arrays 'motion_points' and "
                                          r"'motion_positions' come together"):
         load_sequence(tmp_path / "half.npz")
+
+
+def test_demo_stores_the_exact_positions(tmp_path, capsys):
+    assert main(["demo", "ellipse-rotate", "--grid", "60", "--frames", "5", "--particles", "8",
+                 "--out", str(tmp_path)]) == 0
+    capsys.readouterr()
+    res = load_trajectories(tmp_path / "tracks.npz")
+    sc = scenes.get("ellipse-rotate", grid=60, frames=5)
+    truth = np.stack([sc.truth(res.positions[0], t) for t in sc.times])
+    np.testing.assert_allclose(res.exact_positions, truth, atol=1e-14)

@@ -571,6 +571,7 @@ def _cmd_demo(args) -> int:
         kind = "the exact rigid motion" if sc.rigid else "the reference motion"
         print(f"tracking error at the last frame vs {kind}: mean {err.mean():.2e}, "
               f"max {err.max():.2e} of the shape's diameter")
+    res.exact_positions = truth  # stored beside the positions where the motion is known
     res.save(out / "tracks.npz")
     title = f"{sc.name}: {res.positions.shape[1]} particles"
     how = "matplotlib"
