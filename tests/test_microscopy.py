@@ -33,6 +33,10 @@ def test_tiff_stack_reads_as_its_npz(cells, tmp_path):
     one = tmp_path / "one.tiff"
     tifffile.imwrite(one, cells[0].astype(np.uint16))  # a single image is one frame
     assert load_labels(one).shape == (1, 234, 234)
+    hyper = tmp_path / "hyper.tif"  # an ImageJ hyperstack T x Z x C x H x W with Z = C = 1
+    tifffile.imwrite(hyper, cells[:, None, None].astype(np.uint16), imagej=True,
+                     metadata={"axes": "TZCYX"})
+    np.testing.assert_array_equal(load_labels(hyper), cells)
 
 
 def test_tiff_stack_tracks_like_its_npz(cells, tmp_path, capsys):

@@ -102,10 +102,11 @@ def _read_tiff(path: Path) -> np.ndarray:
         raise InputError(f"{path}: cannot read the TIFF stack ({short_error(e)})") from None
     finally:
         log.setLevel(level)
+    if arr.ndim > 3:  # ImageJ hyperstacks (T, Z, C, H, W): drop singleton planes, channels
+        lead = [n for n in arr.shape[:-2] if n != 1] or [1]
+        arr = arr.reshape(tuple(lead) + arr.shape[-2:])
     if arr.ndim == 2:
         arr = arr[None]
-    if arr.ndim == 4 and 1 in arr.shape[1:2]:  # (T, 1, H, W): a singleton channel or plane
-        arr = arr[:, 0]
     return arr
 
 
