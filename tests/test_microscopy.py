@@ -100,8 +100,22 @@ def test_the_dividing_c2c12_cell_is_reported_not_swapped(cells, tmp_path, capsys
                  "larger", "--out", str(seq)]) == 0
     cap = capsys.readouterr()
     assert "ids per frame [4, 4, 1, 3, 9, 4, 7, 5, 5, 7]" in cap.out
-    assert cap.err.startswith("isotrack: warning: ") and "followed id 7 of frame 9 (203 px)" \
-        in cap.err
+    err = cap.err.splitlines()
+    assert len(err) == 2 and all(s.startswith("isotrack: warning: ") for s in err)
+    assert "followed id 7 of frame 9 (203 px)" in err[0]
+    # the segmentation's dropout before the division is pointed out too
+    assert "cell 4's area changes 487 -> 89 px between frames 7 and 8" in err[1]
+
+
+def test_area_jumps():
+    from isotrack.scenes.cells import area_jumps
+
+    lab = np.zeros((4, 20, 20), int)
+    lab[:, 2:12, 2:12] = 5
+    lab[2] = 0
+    lab[2, 2:6, 2:6] = 6  # 100 -> 16 -> 100 px: two jumps
+    assert area_jumps(lab, [5, 5, 6, 5]) == [(1, 100, 16), (2, 16, 100)]
+    assert area_jumps(lab, [5, 5, 6, 5], factor=10.0) == []
 
 
 def test_divisions_and_merges_of_two_discs():

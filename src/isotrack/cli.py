@@ -500,21 +500,21 @@ def _make_scene_mesh(args) -> int:
 
 def _make_scene_labels(args) -> int:
     from .io.labels import load_labels
-    from .scenes.cells import label_scene
+    from .scenes.cells import label_levelset
 
     if args.cell is None:
         raise InputError(f"{args.labels}: --labels needs --cell ID (a label id in frame "
                          f"{args.frame})")
     import warnings
 
-    from .scenes.cells import DivisionWarning
+    from .scenes.cells import DivisionWarning, area_jumps
 
     labels = load_labels(args.labels)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", DivisionWarning)
         try:
-            sc = label_scene(labels, args.cell, frame=args.frame, name=args.labels,
-                             through_divisions=args.through_divisions)
+            ls, ids = label_levelset(labels, args.cell, frame=args.frame, name=args.labels,
+                                     through_divisions=args.through_divisions)
         except InputError as e:
             if " divides between " in str(e) or " merges between " in str(e):
                 raise InputError(f"{e} (--through-divisions larger follows the larger "
@@ -524,9 +524,13 @@ def _make_scene_labels(args) -> int:
             for w in caught:
                 if issubclass(w.category, DivisionWarning):
                     print(f"isotrack: warning: {w.message}", file=sys.stderr)
-    sc.levelset.save(args.out)
-    print(f"wrote {args.out}: {sc.description}; {len(sc.times)} frames on a "
-          f"{sc.grid.shape} grid (pixel units)")
+    for k, a0, a1 in area_jumps(labels, ids):
+        print(f"isotrack: warning: {args.labels}: cell {args.cell}'s area changes {a0} -> {a1} "
+              f"px between frames {k} and {k + 1} (did the segmentation lose part of it?)",
+              file=sys.stderr)
+    ls.save(args.out)
+    print(f"wrote {args.out}: cell {args.cell} of frame {args.frame}, ids per frame "
+          f"{ids.tolist()}; {len(ls.times)} frames on a {ls.grid.shape} grid (pixel units)")
     print(f"track points on its outline: isotrack track {args.out} --seeds 100 "
           "--out tracks.npz")
     return 0

@@ -24,7 +24,8 @@ from ..core.levelset import SampledLevelSet
 from ..io.labels import check_labels
 from .registry import Scene
 
-__all__ = ["DIVISIONS", "DivisionWarning", "link_cell", "label_levelset", "label_scene"]
+__all__ = ["DIVISIONS", "DivisionWarning", "area_jumps", "link_cell", "label_levelset",
+           "label_scene"]
 
 
 DIVISIONS = ("stop", "larger")
@@ -145,6 +146,28 @@ def link_cell(labels, cell: int, *, frame: int = 0, name: str = "labels",
             masks[j], ids[j] = labels[j] == nxt, nxt
             k = j
     return masks, ids
+
+
+def area_jumps(labels, ids, *, factor: float = 3.0):
+    """Frames where a linked cell's area changes by more than ``factor``: ``[(k, a_k, a_k+1)]``.
+
+    A segmentation that loses most of a cell for a frame (or a cell leaving
+    the image) shows up as such a jump; the linking goes on, but the outline
+    tracked there is not the cell's.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> lab = np.zeros((3, 20, 20), int)
+    >>> lab[0, 2:12, 2:12] = 1; lab[1, 2:5, 2:5] = 1; lab[2, 2:12, 2:12] = 1
+    >>> area_jumps(lab, [1, 1, 1])
+    [(0, 100, 9), (1, 9, 100)]
+    """
+    ids = np.asarray(ids)
+    areas = np.array([int(np.count_nonzero(labels[k] == ids[k])) for k in range(len(ids))])
+    a0, a1 = np.maximum(areas[:-1], 1), np.maximum(areas[1:], 1)
+    jumps = (a1 > factor * a0) | (a0 > factor * a1)
+    return [(int(k), int(areas[k]), int(areas[k + 1])) for k in np.flatnonzero(jumps)]
 
 
 def label_levelset(labels, cell: int, *, frame: int = 0, times=None, margin: int = 6,
