@@ -161,7 +161,7 @@ def test_write_frames_ply_obj_and_xdmf(tmp_path):
     out = write_frames(tmp_path / "frames", m, pos, np.array([0.0, 0.5, 1.0]),
                        alive=np.ones((T, W), bool))
     assert [p.name for p in out] == ["frame_0000.ply", "frame_0001.ply", "frame_0002.ply",
-                                     "frame.xdmf"]
+                                     "frame.xdmf", "frame.h5"]
     f2 = load_mesh(tmp_path / "frames" / "frame_0002.ply")
     src, uv, faces = m.split
     np.testing.assert_allclose(f2.vertices, m.vertices[src] + [0.2, 0, 0], atol=1e-15)
@@ -173,9 +173,40 @@ def test_write_frames_ply_obj_and_xdmf(tmp_path):
         t, pdata, _ = r.read_data(2)
     assert t == 1.0 and set(pdata) == {"x0", "displacement", "uv", "alive"}
     np.testing.assert_allclose(points + pdata["displacement"], m.vertices[src] + [0.2, 0, 0])
-    grids = ET.parse(tmp_path / "frames" / "frame.xdmf").getroot().iter("Grid")
+    np.testing.assert_array_equal(cells[0].data, faces)
+    np.testing.assert_array_equal(pdata["uv"], uv)
+
+
+def test_xdmf_keeps_its_arrays_in_hdf5_and_inline_without_h5py(tmp_path, monkeypatch):
+    import importlib.util
+
+    import h5py
+
+    m = load_mesh(seam_cube_obj(tmp_path / "cube.obj"))
+    src, uv, faces = m.split
+    pos = np.stack([m.welded_vertices + [0, 0.1 * k, 0] for k in range(2)])
+    write_frames(tmp_path / "h", m, pos, np.arange(2.0), series=True)
+    xml = (tmp_path / "h" / "frame.xdmf").read_text()
+    items = [d for d in ET.fromstring(xml).iter("DataItem")]
+    assert items and all(d.get("Format") == "HDF" for d in items)
+    assert len(xml) < 6000  # pointers only: no numbers in the XML
+    with h5py.File(tmp_path / "h" / "frame.h5") as h5:
+        np.testing.assert_array_equal(h5["topology"][()], faces)
+        np.testing.assert_array_equal(h5["geometry/1"][()], m.vertices[src] + [0, 0.1, 0])
+        np.testing.assert_array_equal(h5["uv"][()], uv)
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "h5py" else real(name, *a))
+    write_frames(tmp_path / "x", m, pos, np.arange(2.0), series=True)
+    assert not (tmp_path / "x" / "frame.h5").exists()
+    grids = ET.parse(tmp_path / "x" / "frame.xdmf").getroot().iter("Grid")
     geo = [g.find("Geometry/DataItem").text for g in grids if g.get("GridType") == "Uniform"]
-    np.testing.assert_allclose(np.loadtxt(geo[2].splitlines()), m.vertices[src] + [0.2, 0, 0])
+    np.testing.assert_allclose(np.loadtxt(geo[1].splitlines()), m.vertices[src] + [0, 0.1, 0])
+
+
+def test_write_frames_obj_keeps_the_files_uv_indices(tmp_path):
+    m = load_mesh(seam_cube_obj(tmp_path / "cube.obj"))
+    pos = np.stack([m.welded_vertices + [0.1 * k, 0, 0] for k in range(3)])
     write_frames(tmp_path / "objs", m, pos, np.arange(3.0), fmt="obj", series=False)
     o = load_mesh(tmp_path / "objs" / "frame_0001.obj")
     np.testing.assert_array_equal(o.face_uv, m.face_uv)

@@ -71,6 +71,12 @@ class TrackResult:
     times : (T,) float
     faces : (F, 3) int or None
         Triangles of the seed mesh, where the seeds came from one.
+    uv : (U, 2) float or None
+        The seed mesh's texture coordinates, where it has them.
+    face_uv : (F, 3) int or None
+        Per-corner indices into ``uv`` (corner j of ``faces[f]`` has ``uv[face_uv[f, j]]``).
+    texture : str or None
+        The image file of the seed mesh's texture, where one was found.
     stats : dict
         Per-frame band sizes, timings (s), solver iterations and residuals.
     """
@@ -80,6 +86,9 @@ class TrackResult:
     times: np.ndarray
     faces: np.ndarray | None = None
     stats: dict = field(default_factory=dict)
+    uv: np.ndarray | None = None
+    face_uv: np.ndarray | None = None
+    texture: str | None = None
 
     def save(self, path) -> None:
         """Write the trajectories ``.npz`` format of DESIGN.md (atomically)."""

@@ -8,8 +8,10 @@ signed distance function needs one vertex per position, so :class:`Mesh`
 own vertex order, faces and texture coordinates for output, so a texture
 follows the tracked surface (:func:`write_frames`).
 
-The time series is XDMF 3 with inline data (no HDF5 library needed);
-meshio's XDMF reader and ParaView read it. OBJ files are read by a small
+The time series is XDMF 3 with its arrays in an HDF5 file beside it (h5py,
+the ``mesh`` extra; inline XML without h5py); meshio's XDMF reader and
+ParaView read it. One USD stage instead of per-frame files is
+:mod:`isotrack.io.usd`. OBJ files are read by a small
 parser of this module (vertices ``v``, texture coordinates ``vt`` and
 polygons ``f``, fan-triangulated), which keeps per-corner texture
 coordinates exactly; PLY, OFF and STL files are read with
@@ -32,9 +34,11 @@ from ..core.errors import InputError
 from .npz import output_parent
 
 __all__ = ["Mesh", "load_mesh", "weld", "save_ply", "save_obj", "write_frames",
-           "MESH_SUFFIXES"]
+           "MESH_SUFFIXES", "MESH_FORMATS", "find_texture"]
 
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
+#: Formats of :func:`write_frames`.
+MESH_FORMATS = ("ply", "obj", "usd")
 
 
 def weld(vertices) -> tuple[np.ndarray, np.ndarray]:
@@ -227,6 +231,45 @@ def load_mesh(path) -> Mesh:
     return mesh
 
 
+TEXTURE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def find_texture(mesh_path) -> Path | None:
+    """The texture image of a mesh file, or None: where artists' files keep it.
+
+    Looked for, in order: the ``map_Kd`` image of the material library an
+    OBJ names (``mtllib``); an image with the mesh's stem (``cow.obj`` ->
+    ``cow.png``); ``STEM_texture`` or ``STEM_diffuse``; and the same with the
+    stem cut at its first underscore (``spot_triangulated.obj`` ->
+    ``spot_texture.png``). Images are PNG or JPEG files beside the mesh.
+    """
+    path = Path(mesh_path)
+    folder = path.parent
+    if path.suffix.lower() == ".obj" and path.is_file():
+        with open(path, encoding="utf-8", errors="replace") as fh:
+            libs = [line.split(None, 1)[1].strip() for line in fh
+                    if line.startswith("mtllib ") and len(line.split(None, 1)) > 1]
+        for lib in libs:
+            mtl = folder / lib
+            if not mtl.is_file():
+                continue
+            for line in mtl.read_text(encoding="utf-8", errors="replace").splitlines():
+                parts = line.split()
+                if len(parts) > 1 and parts[0] == "map_Kd":
+                    img = folder / parts[-1]  # options such as -s come before the file
+                    if img.is_file():
+                        return img
+    stems = [path.stem]
+    if "_" in path.stem:
+        stems.append(path.stem.split("_", 1)[0])
+    for name in [s + tail for s in stems for tail in ("", "_texture", "_diffuse")]:
+        for suffix in TEXTURE_SUFFIXES:
+            img = folder / (name + suffix)
+            if img.is_file():
+                return img
+    return None
+
+
 def _obj_index(tok: str, n: int) -> int:
     i = int(tok)
     return i - 1 if i > 0 else n + i  # 1-based; negative counts back from the end
@@ -371,8 +414,8 @@ def _rows(a: np.ndarray) -> np.ndarray:
 
 
 def write_frames(directory, mesh: Mesh, positions, times, *, alive=None, fmt="ply",
-                 series=True, prefix="frame") -> list[Path]:
-    """Write the moving mesh: one PLY or OBJ per frame plus an XDMF time series.
+                 series=True, prefix="frame", texture=None, fps=None) -> list[Path]:
+    """Write the moving mesh: one PLY or OBJ per frame plus an XDMF time series, or one USD stage.
 
     Parameters
     ----------
@@ -385,13 +428,22 @@ def write_frames(directory, mesh: Mesh, positions, times, *, alive=None, fmt="pl
         Tracked positions of ``mesh.welded_vertices``.
     times : (T,) float array
     alive : (T, W) bool array, optional
-        Stored as point data ``alive`` in the time series.
-    fmt : {"ply", "obj"}
+        Stored as point data ``alive`` in the time series (and the USD primvar ``alive``).
+    fmt : {"ply", "obj", "usd"}
+        "usd": one stage ``frames.usd`` (:func:`isotrack.io.usd.write_usd`:
+        the welded mesh, points time-sampled per frame, face-varying ``st``,
+        ``alive``), and no per-frame files.
     series : bool
-        Also write ``{prefix}.xdmf``, an XDMF 3 time series that ParaView and
-        VisIt open (one triangle grid per frame, data inline), with point
+        PLY/OBJ: also write ``{prefix}.xdmf``, an XDMF 3 time series that
+        ParaView and VisIt open (one triangle grid per frame), with point
         data ``uv`` (where the mesh has texture coordinates), ``x0`` (initial
-        x, for colouring), ``displacement`` (from frame 0) and ``alive``.
+        x, for colouring), ``displacement`` (from frame 0) and ``alive``. Its
+        arrays are in ``{prefix}.h5`` (HDF5) where h5py is installed (the
+        ``mesh`` extra), else inline in the XML.
+    texture : path, optional
+        USD: an image bound to the mesh's ``st`` (copied into ``directory``).
+    fps : float, optional
+        USD: frames per second of the stage (default 24).
 
     Returns
     -------
@@ -404,26 +456,28 @@ def write_frames(directory, mesh: Mesh, positions, times, *, alive=None, fmt="pl
     if positions.ndim != 3 or positions.shape[1:] != (W, 3) or len(times) != len(positions):
         raise ValueError(f"positions must have shape (T, {W}, 3) with T = len(times), got "
                          f"{positions.shape}")
-    if fmt not in ("ply", "obj"):
-        raise ValueError(f"fmt must be 'ply' or 'obj', got {fmt!r}")
+    if fmt not in MESH_FORMATS:
+        raise ValueError(f"fmt must be one of {', '.join(MESH_FORMATS)}, got {fmt!r}")
     directory = Path(directory)
     parent = output_parent(directory, directory=True)
-    src, uv_split, faces_split = mesh.split
-    digits = max(4, len(str(len(times) - 1)))
     names = []
     tmpdir = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=parent))
     try:
-        for k in range(len(times)):  # one file per frame
-            full = positions[k][mesh.weld_index]  # (V, 3) in the file's order
-            name = f"{prefix}_{k:0{digits}d}.{fmt}"
-            if fmt == "ply":
-                save_ply(tmpdir / name, full[src], faces_split, uv_split)
-            else:
-                save_obj(tmpdir / name, full, mesh.faces, mesh.uv, mesh.face_uv)
-            names.append(name)
-        if series:
-            _write_xdmf(tmpdir / f"{prefix}.xdmf", mesh, positions, times, alive)
-            names.append(f"{prefix}.xdmf")
+        if fmt == "usd":
+            names += _write_usd_frames(tmpdir, mesh, positions, times, alive, texture, fps)
+        else:
+            src, uv_split, faces_split = mesh.split
+            digits = max(4, len(str(len(times) - 1)))
+            for k in range(len(times)):  # one file per frame
+                full = positions[k][mesh.weld_index]  # (V, 3) in the file's order
+                name = f"{prefix}_{k:0{digits}d}.{fmt}"
+                if fmt == "ply":
+                    save_ply(tmpdir / name, full[src], faces_split, uv_split)
+                else:
+                    save_obj(tmpdir / name, full, mesh.faces, mesh.uv, mesh.face_uv)
+                names.append(name)
+        if series and fmt != "usd":
+            names += _write_xdmf(tmpdir / f"{prefix}.xdmf", mesh, positions, times, alive)
         directory.mkdir(exist_ok=True)
         for name in names:  # each move is atomic
             os.replace(tmpdir / name, directory / name)
@@ -432,40 +486,86 @@ def write_frames(directory, mesh: Mesh, positions, times, *, alive=None, fmt="pl
     return [directory / n for n in names]
 
 
-def _write_xdmf(path, mesh: Mesh, positions, times, alive) -> None:
-    """An XDMF 3 temporal collection, one grid per frame, data inline (no HDF5 needed)."""
+def _write_usd_frames(tmpdir: Path, mesh: Mesh, positions, times, alive, texture, fps):
+    from .usd import FPS, write_usd
+
+    uv = mesh.uv if mesh.face_uv is not None else None
+    write_usd(tmpdir / "frames.usd", positions, times, faces=mesh.welded_faces, uv=uv,
+              face_uv=mesh.face_uv, alive=alive, texture=texture if uv is not None else None,
+              fps=FPS if fps is None else fps)
+    return ["frames.usd"] + ([Path(texture).name] if texture is not None and uv is not None
+                             else [])
+
+
+def _write_xdmf(path, mesh: Mesh, positions, times, alive) -> list[str]:
+    """An XDMF 3 temporal collection, one grid per frame; arrays in HDF5 (or inline).
+
+    With h5py the file beside ``path`` with suffix ``.h5`` holds ``topology``
+    (F, 3), ``x0`` (N, 1), ``uv`` (N, 2) once and ``geometry/K``,
+    ``displacement/K``, ``alive/K`` per frame K; the XML only points at them.
+    Returns the names of the files written.
+    """
+    import importlib.util
+
+    from .npz import atomic_write
+
+    path = Path(path)
     src, uv_split, faces_split = mesh.split
     wsrc = mesh.weld_index[src]  # output vertex -> tracked point
     N, F = len(wsrc), len(faces_split)
-    x0 = positions[0][wsrc, 0]
-    topo = _xml_array(faces_split, "%d")
+    x0 = positions[0][wsrc, 0][:, None]
+    hdf = importlib.util.find_spec("h5py") is not None
+    h5name = path.with_suffix(".h5").name
+    arrays = {}  # HDF5 dataset -> array
+
+    def item(name, a, kind):
+        a = np.asarray(a)
+        dims = " ".join(str(n) for n in a.shape)
+        num = 'NumberType="Int"' if kind == "int" else 'NumberType="Float" Precision="8"'
+        if hdf:
+            arrays[name] = a
+            return [f'<DataItem Dimensions="{dims}" {num} Format="HDF">{h5name}:/{name}'
+                    "</DataItem>"]
+        return [f'<DataItem Dimensions="{dims}" {num} Format="XML">',
+                _xml_array(a, "%d" if kind == "int" else "%.17g"), "</DataItem>"]
+
+    topo = item("topology", faces_split.astype(np.int64), "int")
+    shared = {"x0": item("x0", x0, "float")}
+    if uv_split is not None:
+        shared["uv"] = item("uv", uv_split, "float")
     parts = ['<?xml version="1.0"?>', '<Xdmf Version="3.0">', "<Domain>",
              '<Grid Name="isotrack" GridType="Collection" CollectionType="Temporal">']
     for k, t in enumerate(times):  # one grid per frame: the mesh moves
-        attrs = [("x0", x0[:, None]), ("displacement", positions[k][wsrc] - positions[0][wsrc])]
+        attrs = [("x0", 1, shared["x0"]),
+                 ("displacement", 3, item(f"displacement/{k}",
+                                          positions[k][wsrc] - positions[0][wsrc], "float"))]
         if uv_split is not None:
-            attrs.append(("uv", uv_split))
+            attrs.append(("uv", 2, shared["uv"]))
         if alive is not None:
-            attrs.append(("alive", np.asarray(alive[k], dtype=float)[wsrc][:, None]))
+            attrs.append(("alive", 1, item(f"alive/{k}",
+                                           np.asarray(alive[k], dtype=float)[wsrc][:, None],
+                                           "float")))
         parts += [f'<Grid Name="frame_{k}" GridType="Uniform">', f'<Time Value="{float(t)!r}"/>',
-                  f'<Topology TopologyType="Triangle" NumberOfElements="{F}">',
-                  f'<DataItem Dimensions="{F} 3" NumberType="Int" Format="XML">',
-                  topo, "</DataItem>", "</Topology>", '<Geometry GeometryType="XYZ">',
-                  f'<DataItem Dimensions="{N} 3" NumberType="Float" Precision="8" '
-                  'Format="XML">', _xml_array(positions[k][wsrc], "%.17g"), "</DataItem>",
-                  "</Geometry>"]
-        for name, a in attrs:
-            kind = "Scalar" if a.shape[1] == 1 else "Vector"
-            parts += [f'<Attribute Name="{name}" AttributeType="{kind}" Center="Node">',
-                      f'<DataItem Dimensions="{N} {a.shape[1]}" NumberType="Float" '
-                      'Precision="8" Format="XML">', _xml_array(a, "%.17g"), "</DataItem>",
+                  f'<Topology TopologyType="Triangle" NumberOfElements="{F}">', *topo,
+                  "</Topology>", '<Geometry GeometryType="XYZ">',
+                  *item(f"geometry/{k}", positions[k][wsrc], "float"), "</Geometry>"]
+        for name, width, data in attrs:
+            kind = "Scalar" if width == 1 else "Vector"
+            parts += [f'<Attribute Name="{name}" AttributeType="{kind}" Center="Node">', *data,
                       "</Attribute>"]
         parts.append("</Grid>")
     parts += ["</Grid>", "</Domain>", "</Xdmf>"]
-    from .npz import atomic_write
+    names = [path.name]
+    if hdf:
+        import h5py
 
+        with atomic_write(path.with_suffix(".h5"), ".h5") as tmp, h5py.File(tmp, "w") as h5:
+            for name, a in arrays.items():
+                h5.create_dataset(name, data=a)
+        names.append(h5name)
     with atomic_write(path, ".xdmf") as tmp:
         Path(tmp).write_text("\n".join(parts) + "\n", encoding="ascii")
+    return names
 
 
 def _xml_array(a, fmt) -> str:

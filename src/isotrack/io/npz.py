@@ -194,10 +194,20 @@ def save_sequence(path, ls) -> None:
 
 
 def save_trajectories(path, result) -> None:
-    """Write positions, alive, times[, faces] (atomically)."""
+    """Write positions, alive, times[, faces, uv, face_uv, texture] (atomically).
+
+    ``uv`` (U, 2) and ``face_uv`` (F, 3) are the seed mesh's texture
+    coordinates and their per-corner indices, ``texture`` (a string) the
+    path of its image: what a textured picture or page of the result needs.
+    """
     arrays = dict(positions=result.positions, alive=result.alive, times=result.times)
     if result.faces is not None:
         arrays["faces"] = np.asarray(result.faces)
+        if getattr(result, "uv", None) is not None and result.face_uv is not None:
+            arrays["uv"] = np.asarray(result.uv, dtype=float)
+            arrays["face_uv"] = np.asarray(result.face_uv)
+        if getattr(result, "texture", None):
+            arrays["texture"] = np.array(str(result.texture))
     with atomic_write(path, ".npz") as tmp:
         np.savez_compressed(tmp, **arrays)
 
@@ -211,7 +221,17 @@ def load_trajectories(path):
         alive = _get(npz, path, "alive", ndim=2).astype(bool)
         times = _get(npz, path, "times", ndim=1)
         faces = _get(npz, path, "faces", ndim=2, required=False)
-    return TrackResult(pos, alive, times, faces=faces)
+        uv = _get(npz, path, "uv", ndim=2, required=False)
+        face_uv = _get(npz, path, "face_uv", ndim=2, required=False)
+        texture = str(npz["texture"]) if "texture" in npz.files else None
+    if faces is not None and (faces.min(initial=0) < 0 or faces.max(initial=0) >= pos.shape[1]):
+        raise InputError(f"{path}: array 'faces' refers to points beyond the {pos.shape[1]} "
+                         "tracked")
+    if face_uv is not None and (uv is None or faces is None or face_uv.shape != faces.shape
+                                or face_uv.min(initial=0) < 0
+                                or face_uv.max(initial=0) >= len(uv)):
+        raise InputError(f"{path}: arrays 'uv' and 'face_uv' do not match 'faces'")
+    return TrackResult(pos, alive, times, faces=faces, uv=uv, face_uv=face_uv, texture=texture)
 
 
 def load_seeds(path, dim: int) -> np.ndarray:
