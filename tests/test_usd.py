@@ -1,4 +1,4 @@
-"""USD out: one stage with time-sampled points, the mesh's faces and UVs, read back with usd-core."""
+"""USD out: one stage, time-sampled points, the mesh's faces and UVs, read back with usd-core."""
 
 from __future__ import annotations
 

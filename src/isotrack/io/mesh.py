@@ -512,7 +512,7 @@ def _write_xdmf(path, mesh: Mesh, positions, times, alive) -> list[str]:
     path = Path(path)
     src, uv_split, faces_split = mesh.split
     wsrc = mesh.weld_index[src]  # output vertex -> tracked point
-    N, F = len(wsrc), len(faces_split)
+    F = len(faces_split)
     x0 = positions[0][wsrc, 0][:, None]
     hdf = importlib.util.find_spec("h5py") is not None
     h5name = path.with_suffix(".h5").name
