@@ -242,6 +242,14 @@ def _picture3d(ctx, res, sc, name, title) -> None:
     ctx.save(fig, name, "matplotlib 3D")
 
 
+def _picture_textured(ctx, res, texture, name, title) -> None:
+    """The textured mesh at t = 0 and at the end (:func:`isotrack.viz.plot.plot_textured`)."""
+    from ..viz.plot import plot_textured
+
+    used = plot_textured(res, ctx.out / name, texture=texture, title=title)
+    ctx.figures.append(f"{name} ({used})")
+
+
 # ------------------------------------------------------------ experiments
 def _exp_rigid(ctx) -> list[Row]:
     """Fig. 5 and 6: rigid motions are recovered exactly; Stam & Schmidt errs on rotation."""
@@ -390,10 +398,13 @@ def _exp_spot(ctx) -> list[Row]:
                              f"{make:.0f} s; FD derivatives; no [SS11] comparison (as in the "
                              "paper)"))
         ctx.say(f"  spot-{motion}: ours {ours:.2e}")
-    for motion in ("rotate", "squash"):
+    texture = files("isotrack") / "data" / "spot_texture.png"
+    for motion in ("rotate", "squash"):  # Fig. 8: the texture follows the tracked vertices
         sc, res = results[motion]
-        _picture3d(ctx, res, sc, f"fig08_spot_{motion}.png",
-                   f"Fig. 8: Spot's vertices tracked under '{motion}'")
+        res.faces, res.uv, res.face_uv = mesh.welded_faces, mesh.uv, mesh.face_uv
+        _picture_textured(ctx, res, texture, f"fig08_spot_{motion}.png",
+                          f"Fig. 8: Spot's texture carried by its tracked vertices under "
+                          f"'{motion}'")
     ctx.notes["spot"] = (
         "Paper: 'tracks the rotating model accurately and produces reasonable tracking results "
         "for dilation and shearing'; the squash shows artifacts where the grid cannot resolve "

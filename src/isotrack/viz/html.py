@@ -67,13 +67,6 @@ def texture_data_uri(path) -> str:
     return f"data:{mime};base64," + base64.b64encode(head).decode("ascii")
 
 
-def _split_corners(faces, face_uv):
-    """Corners with one (point, uv) pair each: ``(source (N,), uv_index (N,), faces (F, 3))``."""
-    corners = np.stack([np.asarray(faces).ravel(), np.asarray(face_uv).ravel()], axis=1)
-    uniq, inv = np.unique(corners, axis=0, return_inverse=True)
-    return uniq[:, 0], uniq[:, 1], inv.reshape(-1, 3)
-
-
 def _level_sets(levelset, grid, times, dim, max_triangles):
     """Per frame: 2D contour segments ``(n, 2, 2)``, 3D surface ``(verts, faces)``; or None."""
     if levelset is None:
@@ -157,7 +150,9 @@ def page_data(result, *, levelset=None, grid=None, texture=None, max_trails=None
         texture = texture if texture is not None else getattr(result, "texture", None)
         mesh = dict(textured=False)
         if uv is not None and face_uv is not None and texture is not None:
-            src, uvi, split = _split_corners(faces, face_uv)
+            from .render3d import split_corners
+
+            src, uvi, split = split_corners(faces, face_uv)
             mesh.update(textured=True, texture=texture_data_uri(texture),
                         uv=_b64(np.asarray(uv)[uvi], "<f4"))
         else:

@@ -3,6 +3,12 @@
 - 2D (matplotlib): the zero level sets of the first, chosen and last frames,
   the arrows of the frame's AKVF, the paths so far and the particles
   coloured by their initial x coordinate (lost particles as grey crosses).
+- A tracked mesh with texture coordinates and an image (the trajectories'
+  ``uv``, ``face_uv`` and ``texture``, or ``texture=``): the mesh with its
+  texture at t = 0 and at the chosen frame, as the paper's Fig. 8, with the
+  paths of a few vertices lifted off the surface and a legend
+  (:func:`plot_textured`; pyvista, else matplotlib 3D with one texture
+  colour per triangle).
 - 3D (pyvista offscreen, :mod:`isotrack.viz.render3d`): the zero level set
   surface of the first and of the chosen frame with the particles on it,
   coloured by their initial x, as the paper's Fig. 7 (right) and Fig. 12.
@@ -20,8 +26,8 @@ import numpy as np
 
 from ..core.errors import InputError
 
-__all__ = ["plot_tracks", "plot_result", "animate", "check_inputs", "check_output",
-           "ffmpeg_available", "CMAP"]
+__all__ = ["plot_tracks", "plot_result", "plot_textured", "animate", "check_inputs",
+           "check_output", "ffmpeg_available", "texture_of", "CMAP"]
 
 #: Colour map of "initial x".
 CMAP = "turbo"
@@ -302,7 +308,8 @@ def _default_title(result, k):
 
 
 def plot_result(result, levelset, path, *, grid=None, frame=None, field=None, backend="auto",
-                max_paths=200, title=None, names=("trajectories", "sequence")) -> str:
+                max_paths=200, title=None, names=("trajectories", "sequence"),
+                texture=None) -> str:
     """Write the picture of one frame of ``result`` on ``levelset`` to ``path`` (PNG).
 
     Parameters
@@ -328,6 +335,10 @@ def plot_result(result, levelset, path, *, grid=None, frame=None, field=None, ba
     title : str, optional
     names : (str, str)
         How errors name the trajectories and the sequence.
+    texture : str or Path, optional
+        An image for the tracked mesh's UVs: the picture is then
+        :func:`plot_textured`'s. Default: ``result.texture`` where that file
+        exists (the image found beside the seed mesh when it was tracked).
 
     Returns
     -------
@@ -346,6 +357,10 @@ def plot_result(result, levelset, path, *, grid=None, frame=None, field=None, ba
 
     k = check_inputs(result, levelset, frame=frame, grid=grid, names=names)
     path = check_output(path, "picture")
+    tex = texture_of(result, texture, name=names[0])
+    if tex is not None:
+        return plot_textured(result, path, texture=tex, frame=k, backend=backend,
+                             max_paths=min(max_paths, 40), title=title)
     grid = grid if grid is not None else levelset.grid
     used, note = _choose_backend(backend, result.positions.shape[2])
     title = title or _default_title(result, k)
@@ -368,6 +383,172 @@ def plot_result(result, levelset, path, *, grid=None, frame=None, field=None, ba
         ax = _draw_3d_mpl(fig, result, levelset, grid, k, max_paths=max_paths, norm=norm)
         fig.suptitle(title, fontsize=10)
         _colourbar(fig, fig.axes, norm)
+    with atomic_write(path, ".png") as tmp:
+        fig.savefig(tmp, format="png", dpi=100 if used == "pyvista" else 110)
+    return note or used
+
+
+def texture_of(result, texture=None, *, name="trajectories"):
+    """The texture image to draw ``result`` with, or None (no mesh, no UVs or no image).
+
+    ``texture`` given: it must exist and the result must be a mesh with UVs
+    (InputError otherwise). Not given: ``result.texture`` where that file exists.
+    """
+    from pathlib import Path
+
+    has_uv = (getattr(result, "faces", None) is not None
+              and getattr(result, "uv", None) is not None
+              and getattr(result, "face_uv", None) is not None)
+    if texture is not None:
+        texture = Path(texture)
+        if not texture.is_file():
+            raise InputError(f"{texture}: no such texture file")
+        if not has_uv:
+            raise InputError(f"{name}: a texture needs tracks of a mesh with texture "
+                             "coordinates (seeds from an OBJ with 'vt' lines, or a PLY with s, t)")
+        return texture
+    stored = getattr(result, "texture", None)
+    if has_uv and stored and Path(stored).is_file():
+        return Path(stored)
+    return None
+
+
+def _texture_colours(image, uv, face_uv):
+    """``(F, 4)`` RGBA: the texture at the centre of each triangle's corner UVs (nearest pixel)."""
+    img = np.asarray(image, dtype=float)
+    if img.max() > 1.0:
+        img = img / 255.0
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    h, w = img.shape[:2]
+    c = np.asarray(uv, dtype=float)[face_uv].mean(axis=1) % 1.0  # (F, 2), wrapped
+    col = np.clip(np.rint(c[:, 0] * (w - 1)), 0, w - 1).astype(int)
+    row = np.clip(np.rint((1 - c[:, 1]) * (h - 1)), 0, h - 1).astype(int)
+    rgb = img[row, col, :3]
+    return np.concatenate([rgb, np.ones((len(rgb), 1))], axis=1)
+
+
+_VIEWS = {"x": (0.0, 0.0), "y": (25.0, -60.0), "z": (25.0, -60.0)}
+
+
+def _draw_textured_mpl(fig, result, image, frames, *, paths, trail_colour, up="y"):
+    """Panels of the textured mesh at ``frames`` in matplotlib 3D (one colour per triangle)."""
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    from .render3d import lifted_paths, vertex_normals
+
+    pos, faces = result.positions, np.asarray(result.faces)
+    colours = _texture_colours(image, result.uv, result.face_uv)
+    perm = {"x": [1, 2, 0], "y": [2, 0, 1], "z": [0, 1, 2]}[up]  # shown axis order: up last
+    lo, hi = pos.reshape(-1, 3).min(axis=0)[perm], pos.reshape(-1, 3).max(axis=0)[perm]
+    diag = float(np.linalg.norm(hi - lo))
+    light = np.array([0.4, -0.6, 0.7]) / np.linalg.norm([0.4, -0.6, 0.7])
+    for col, k in enumerate(frames):
+        ax = fig.add_subplot(1, len(frames), col + 1, projection="3d")
+        ax.computed_zorder = False  # draw order = zorder: trails over the surface
+        p = pos[k][:, perm]
+        n = vertex_normals(p, faces)[faces].mean(axis=1)
+        shade = 0.45 + 0.55 * np.abs(n @ light)[:, None]
+        fc = colours.copy()
+        fc[:, :3] *= shade
+        ax.add_collection3d(Poly3DCollection(p[faces], facecolors=fc, edgecolors="none",
+                                             zorder=1))
+        lost = ~result.alive[k]
+        if lost.any():
+            ax.scatter(*p[lost].T, c="0.35", s=10, marker="x", zorder=3)
+        if col == len(frames) - 1 and len(paths) and k > 0:
+            segs = lifted_paths(result, paths, k, 0.01 * diag)[..., perm]
+            for s in segs:  # at most max_paths short lines
+                ax.plot(*s.T, color=trail_colour, lw=1.4, zorder=2)
+            ax.scatter(*segs[:, -1].T, color=trail_colour, s=8, zorder=2)
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_zlim(lo[2], hi[2])
+        ax.set_box_aspect(hi - lo + 1e-9)
+        ax.view_init(*_VIEWS[up])
+        ax.set_axis_off()
+    return fig.axes
+
+
+def plot_textured(result, path, *, texture, frame=None, backend="auto", max_paths=40,
+                  title=None, up="y") -> str:
+    """The tracked mesh with its texture at t = 0 and at ``frame``, trails on the second (PNG).
+
+    The paper's Fig. 8: the texture follows the surface because the mesh's
+    vertices are the tracked points. The trails are the paths of
+    ``max_paths`` evenly chosen vertices up to ``frame``, lifted off the
+    surface by 1% of the box diagonal so they show over it, with a legend.
+
+    Parameters
+    ----------
+    result : TrackResult
+        3D, with ``faces`` (F, 3), ``uv`` (U, 2) and ``face_uv`` (F, 3).
+    path : str or Path
+        A ``.png`` file, written atomically.
+    texture : str or Path
+        The image (PNG or JPEG) mapped through the UVs.
+    frame : int, optional
+        The second panel's frame (negative from the end); the last if None.
+    backend : {"auto", "pyvista", "matplotlib"}
+        "matplotlib" colours each triangle by the texture at its centre.
+    max_paths : int
+    title : str, optional
+    up : {"x", "y", "z"}
+        The axis drawn upwards (default y: OBJ files are Y-up).
+
+    Returns
+    -------
+    str
+        The backend used, as :func:`plot_result`.
+    """
+    import matplotlib.image as mpimg
+    from matplotlib.lines import Line2D
+
+    from ..io.npz import atomic_write
+
+    path = check_output(path, "picture")
+    T, P, d = result.positions.shape
+    if d != 3 or texture_of(result, texture) is None:
+        raise InputError("a textured picture needs 3D tracks of a mesh with texture "
+                         "coordinates and an image")
+    k = (T - 1 if frame is None else int(frame)) % T
+    used, note = _choose_backend(backend, 3)
+    try:
+        image = mpimg.imread(str(texture))
+    except Exception as e:  # Pillow's and PNG readers raise many kinds
+        raise InputError(f"{texture}: cannot read the texture image ({e})") from None
+    paths = np.linspace(0, P - 1, min(P, max_paths)).astype(int) if max_paths else []
+    trail = (0.9, 0.1, 0.45)
+    title = title or f"the texture follows {P} tracked vertices"
+    if note:
+        title = f"{title}\n({note})"
+    if used == "pyvista":
+        from .render3d import textured_image
+
+        img = textured_image(result, texture, (0, k), max_paths=len(paths), up=up,
+                             trail_colour=trail)
+        fig, _ = _image_figure(img, title)
+        fig.text(0.25, 0.04, f"t = {result.times[0]:.3g} (frame 0)", ha="center", fontsize=10)
+        fig.text(0.75, 0.04, f"t = {result.times[k]:.3g} (frame {k})", ha="center", fontsize=10)
+    else:
+        fig = _figure(11, 5.5)
+        axes = _draw_textured_mpl(fig, result, image, (0, k), paths=paths, trail_colour=trail,
+                                  up=up)
+        for ax, j in zip(axes, (0, k)):
+            ax.set_title(f"t = {result.times[j]:.3g} (frame {j})", fontsize=10)
+        fig.suptitle(title, fontsize=10)
+    handles = []
+    if len(paths) and k > 0:
+        handles.append(Line2D([], [], color=trail, lw=2.5, marker="o", ms=4,
+                              label=f"paths of {len(paths)} tracked vertices, frames 0-{k} "
+                                    "(dot: now)"))
+    lost = int((~result.alive[k]).sum())
+    if lost:
+        handles.append(Line2D([], [], color="0.35", ls="", marker="x",
+                              label=f"{lost} lost vertices (at their last position)"))
+    if handles:
+        fig.legend(handles=handles, loc="upper right", bbox_to_anchor=(0.99, 0.94), fontsize=9,
+                   frameon=True)
     with atomic_write(path, ".png") as tmp:
         fig.savefig(tmp, format="png", dpi=100 if used == "pyvista" else 110)
     return note or used

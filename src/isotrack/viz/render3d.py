@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["can_render", "why_not", "surface", "surface_triangles", "Renderer", "CMAP"]
+__all__ = ["can_render", "why_not", "surface", "surface_triangles", "Renderer", "CMAP",
+           "textured_image", "split_corners", "vertex_normals", "lifted_paths"]
 
 #: Colour map of "initial x" (shared with the matplotlib pictures).
 CMAP = "turbo"
@@ -195,3 +196,107 @@ class Renderer:
     def __exit__(self, *exc):
         self.close()
         return False
+
+
+# ------------------------------------------------------------ textured mesh (Fig. 8)
+def split_corners(faces, face_uv):
+    """Corners with one (point, uv) pair each: ``(source (N,), uv_index (N,), faces (F, 3))``.
+
+    A renderer keeps one texture coordinate per vertex, so a tracked point
+    with several (at a UV seam) becomes several output vertices.
+    """
+    corners = np.stack([np.asarray(faces).ravel(), np.asarray(face_uv).ravel()], axis=1)
+    uniq, inv = np.unique(corners, axis=0, return_inverse=True)
+    return uniq[:, 0], uniq[:, 1], inv.reshape(-1, 3)
+
+
+def vertex_normals(points, faces) -> np.ndarray:
+    """Unit area-weighted vertex normals ``(P, 3)`` of triangles ``faces`` on ``points`` (P, 3)."""
+    p = np.asarray(points, dtype=float)
+    f = np.asarray(faces, dtype=np.int64)
+    n = np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]])  # (F, 3), twice the area
+    out = np.zeros_like(p)
+    for j in range(3):
+        np.add.at(out, f[:, j], n)
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
+
+
+def lifted_paths(result, paths, k: int, lift: float) -> np.ndarray:
+    """``(n, k + 1, 3)``: the paths of points ``paths`` up to frame ``k``, off the surface.
+
+    Each position is moved by ``lift`` along the mesh's vertex normal at its
+    frame, so a trail on the visible side is drawn over the surface it lies
+    on rather than half inside it.
+    """
+    pos, faces = result.positions, result.faces
+    out = np.empty((len(paths), k + 1, 3))
+    for j in range(k + 1):  # one normal field per frame
+        out[:, j] = pos[j, paths] + lift * vertex_normals(pos[j], faces)[paths]
+    return out
+
+
+def textured_image(result, texture, frames, *, max_paths: int = 40, window_size=(1200, 600),
+                   up="y", trail_colour=(0.9, 0.1, 0.45)) -> np.ndarray:
+    """The tracked mesh with its texture at ``frames`` (one panel each), trails on the last.
+
+    Parameters
+    ----------
+    result : TrackResult
+        With ``faces`` (F, 3), ``uv`` (U, 2) and ``face_uv`` (F, 3).
+    texture : str or Path
+        The image mapped through the UVs.
+    frames : sequence of int
+        One panel per frame, side by side, with linked cameras.
+    max_paths : int
+        Trails drawn on the last panel (evenly chosen vertices), lifted off
+        the surface by 1% of the box diagonal and drawn as tubes.
+    window_size : (int, int)
+    up : {"x", "y", "z"}
+        The axis shown upwards (OBJ files are Y-up).
+    trail_colour : RGB
+
+    Returns
+    -------
+    (H, W, 3) uint8
+    """
+    pv = _pv()
+    pos, alive = result.positions, result.alive
+    src, uvi, split = split_corners(result.faces, result.face_uv)
+    cells = np.hstack([np.full((len(split), 1), 3), split]).ravel()
+    tex = pv.read_texture(str(texture))
+    lo, hi = pos.reshape(-1, 3).min(axis=0), pos.reshape(-1, 3).max(axis=0)
+    diag = float(np.linalg.norm(hi - lo))
+    P = pos.shape[1]
+    paths = np.linspace(0, P - 1, min(P, max_paths)).astype(int) if max_paths else []
+    p = pv.Plotter(shape=(1, len(frames)), off_screen=True, window_size=tuple(window_size),
+                   border=False)
+    try:
+        p.set_background("white")
+        for col, k in enumerate(frames):
+            p.subplot(0, col)
+            surf = pv.PolyData(pos[k][src], faces=cells)
+            surf.active_texture_coordinates = np.asarray(result.uv, dtype=float)[uvi]
+            p.add_mesh(surf, texture=tex, smooth_shading=True, ambient=0.25, diffuse=0.8)
+            lost = ~alive[k]
+            if lost.any():
+                p.add_mesh(pv.PolyData(pos[k][lost]), color=(0.35, 0.35, 0.35), point_size=8,
+                           render_points_as_spheres=True)
+            if col == len(frames) - 1 and len(paths) and k > 0:
+                segs = lifted_paths(result, paths, k, 0.01 * diag)
+                n = len(paths)
+                lines = np.hstack([np.full((n, 1), k + 1),
+                                   np.arange(n * (k + 1)).reshape(n, k + 1)]).ravel()
+                p.add_mesh(pv.PolyData(segs.reshape(-1, 3), lines=lines), color=trail_colour,
+                           line_width=3, render_lines_as_tubes=True)
+                p.add_mesh(pv.PolyData(segs[:, -1]), color=trail_colour, point_size=9,
+                           render_points_as_spheres=True)
+        p.link_views()
+        p.subplot(0, 0)
+        centre = (lo + hi) / 2
+        view = {"x": ((1, 0, 0), (0.9, 1.1, -1.5)), "y": ((0, 1, 0), (1.6, 0.6, -0.8)),
+                "z": ((0, 0, 1), (1.1, -1.5, 0.9))}[up]
+        p.camera_position = [tuple(centre + np.asarray(view[1]) * diag), tuple(centre), view[0]]
+        p.reset_camera(bounds=(lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]))
+        return np.asarray(p.screenshot(return_img=True))
+    finally:
+        p.close()

@@ -23,7 +23,7 @@ scene.background = new THREE.Color(0xffffff);
 const camera = new THREE.PerspectiveCamera(35, window.innerWidth / window.innerHeight,
                                            diag * 1e-3, diag * 100);
 // 3D: seen from the front right and above, the axis D.up upwards; 2D: from above
-const VIEW = { x: [[1, 0, 0], [0.9, 1.1, -1.5]], y: [[0, 1, 0], [1.1, 0.9, 1.5]],
+const VIEW = { x: [[1, 0, 0], [0.9, 1.1, -1.5]], y: [[0, 1, 0], [1.6, 0.6, -0.8]],
                z: [[0, 0, 1], [1.1, -1.5, 0.9]] }[D.up];
 if (D.dim === 3) { camera.up.set(...VIEW[0]);
   camera.position.copy(centre).add(new THREE.Vector3(...VIEW[1]).multiplyScalar(diag)); }
