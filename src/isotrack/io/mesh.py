@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.errors import InputError
-from .npz import output_parent
+from ._common import atomic_write, output_parent
 
 __all__ = ["Mesh", "load_mesh", "weld", "save_ply", "save_obj", "write_frames",
            "MESH_SUFFIXES", "MESH_FORMATS", "find_texture"]
@@ -354,8 +354,6 @@ def save_ply(path, vertices, faces, uv=None) -> None:
         Per-vertex texture coordinates (``s``, ``t``: read by Blender, MeshLab,
         ParaView and trimesh).
     """
-    from .npz import atomic_write
-
     V = np.asarray(vertices, dtype="<f8")
     F = np.asarray(faces)
     props = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
@@ -384,8 +382,6 @@ def save_obj(path, vertices, faces, uv=None, face_uv=None) -> None:
     ``uv`` (U, 2) with ``face_uv`` (F, 3) indices; ``face_uv`` defaults to
     ``faces`` (per-vertex texture coordinates).
     """
-    from .npz import atomic_write
-
     V = np.asarray(vertices, dtype=float)
     F = np.asarray(faces, dtype=np.int64) + 1
     lines = ["# written by isotrack"]
@@ -506,8 +502,6 @@ def _write_xdmf(path, mesh: Mesh, positions, times, alive) -> list[str]:
     Returns the names of the files written.
     """
     import importlib.util
-
-    from .npz import atomic_write
 
     path = Path(path)
     src, uv_split, faces_split = mesh.split

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.errors import InputError
-from .npz import atomic_write
+from ._common import atomic_write
 
 __all__ = ["write_usd", "read_usd", "usd_available"]
 

@@ -203,7 +203,7 @@ def write_html(result, path, *, levelset=None, grid=None, texture=None, title=No
     >>> write_html(res, "view.html", levelset=sc.levelset)  # doctest: +SKIP
     PosixPath('view.html')
     """
-    from ..io.npz import atomic_write
+    from ..io import atomic_write
 
     path = Path(path)
     if path.suffix.lower() not in (".html", ".htm"):
