@@ -17,6 +17,19 @@ from isotrack.io.usd import read_usd, write_usd  # noqa: E402
 DATA = files("isotrack") / "data"
 
 
+def _seam_cube_obj(path):
+    """A unit cube OBJ as exporters write it: 4 vertices and 4 UVs of its own per quad face."""
+    corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    lines = []
+    for i, q in enumerate(quads):
+        lines += ["v {} {} {}".format(*corners[v]) for v in q]
+        lines += ["vt 0 0", "vt 1 0", "vt 1 1", "vt 0 1"]
+        lines.append("f " + " ".join(f"{4 * i + j}/{4 * i + j}" for j in range(1, 5)))
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
 def _spin(points, T):
     """Exact rigid motion: a turn by 0.3 rad per frame about z through the centroid."""
     c = points.mean(axis=0)
@@ -81,3 +94,67 @@ def test_usd_errors_name_the_input(tmp_path):
     with pytest.raises(InputError, match="does not exist"):
         write_usd(tmp_path / "no" / "p.usd", pos, np.arange(2.0))
     assert list(tmp_path.iterdir()) == []
+
+
+# -------------------------------------------------------------------- CLI
+def test_cli_track_mesh_format_usd_then_plot_page_and_textured_picture(tmp_path, capsys):
+    """A user's textured mesh, end to end: make-scene, track --mesh-format usd, plot."""
+    import shutil
+
+    from isotrack.cli import main
+
+    mesh = _seam_cube_obj(tmp_path / "cube.obj")
+    shutil.copy(DATA / "spot_texture.png", tmp_path / "cube.png")  # found by its stem
+    seq = tmp_path / "seq.npz"
+    assert main(["make-scene", "--mesh", str(mesh), "--motion", "translate", "--grid", "24",
+                 "--frames", "4", "--out", str(seq)]) == 0
+    out = tmp_path / "tracks.npz"
+    capsys.readouterr()
+    assert main(["track", str(seq), "--seeds", str(mesh), "--out", str(out),
+                 "--mesh-out", str(tmp_path / "usd"), "--mesh-format", "usd"]) == 0
+    said = capsys.readouterr().out
+    assert "frames.usd" in said and "cube.png" in said
+    res = np.load(out)
+    assert res["texture"].item() == str((tmp_path / "cube.png").resolve())
+    r = read_usd(tmp_path / "usd" / "frames.usd")
+    np.testing.assert_allclose(r["positions"], res["positions"], atol=1e-6)
+    np.testing.assert_array_equal(r["faces"], res["faces"])
+    m = load_mesh(mesh)
+    np.testing.assert_allclose(r["uv"][r["face_uv"]], m.uv[m.face_uv])
+    assert r["texture"] == "./cube.png" and (tmp_path / "usd" / "cube.png").is_file()
+    # the page and the Fig. 8 picture find the texture through the trajectories
+    assert main(["plot", str(out), "--sequence", str(seq), "--out",
+                 str(tmp_path / "view.html")]) == 0
+    assert "three.js page, textured" in capsys.readouterr().out
+    assert "data:image/png;base64," in (tmp_path / "view.html").read_text()
+    assert main(["plot", str(out), "--sequence", str(seq), "--out", str(tmp_path / "f.png"),
+                 "--texture", str(DATA / "spot_texture.png"), "--quiet"]) == 0
+    assert (tmp_path / "f.png").is_file()
+
+
+def test_cli_usd_points_and_errors(tmp_path, capsys):
+    from isotrack.cli import main
+
+    seq = tmp_path / "seq.npz"
+    assert main(["make-scene", "ellipse-rotate", "--grid", "40", "--frames", "3", "--out",
+                 str(seq)]) == 0
+    out = tmp_path / "t.npz"
+    assert main(["track", str(seq), "--seeds", "12", "--out", str(out), "--mesh-out",
+                 str(tmp_path / "pts"), "--mesh-format", "usd", "--quiet"]) == 0
+    r = read_usd(tmp_path / "pts" / "frames.usd")
+    assert r["kind"] == "Points"
+    np.testing.assert_allclose(r["positions"][..., :2], np.load(out)["positions"], atol=1e-6)
+    capsys.readouterr()
+    # a texture for tracks that are not a mesh; a missing texture file
+    assert main(["plot", str(out), "--sequence", str(seq), "--out", str(tmp_path / "v.html"),
+                 "--texture", str(DATA / "spot_texture.png")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "a texture needs tracks of a mesh" in err and "\n" not in err
+    assert main(["plot", str(out), "--sequence", str(seq), "--out", str(tmp_path / "v.html"),
+                 "--texture", str(tmp_path / "none.png")]) == 2
+    assert "none.png: no such texture file" in capsys.readouterr().err
+    assert not (tmp_path / "v.html").exists()
+    # the particles' page, with the level sets drawn
+    assert main(["plot", str(out), "--sequence", str(seq), "--out", str(tmp_path / "v.html"),
+                 "--quiet"]) == 0
+    assert '"kind":"lines"' in (tmp_path / "v.html").read_text()

@@ -82,8 +82,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--mesh-out", default=None, metavar="DIR",
                    help="with mesh seeds: write the moving mesh to DIR, one file per frame "
                         "with the mesh's own faces and UVs plus an XDMF time series")
-    t.add_argument("--mesh-format", default="ply", choices=("ply", "obj"),
-                   help="file format of --mesh-out frames (default ply)")
+    t.add_argument("--mesh-format", default="ply", choices=("ply", "obj", "usd"),
+                   help="file format of --mesh-out (default ply): ply or obj, one file per "
+                        "frame plus frame.xdmf; usd, one stage DIR/frames.usd (needs "
+                        "isotrack[usd]; seeds that are not a mesh go out as points)")
     t.add_argument("--resume", action="store_true",
                    help="continue the interrupted run whose frames are in OUT's .partial.npz")
     t.add_argument("--solver", default=None, choices=("auto", "deflated", "pcg", "cg"),
@@ -147,12 +149,18 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--no-baselines", action="store_true", help="skip the baseline methods")
     b.add_argument("--no-peers", action="store_true", help="skip the peers (other tools)")
 
-    pl = sub.add_parser("plot", help="draw trajectories on their sequence: a PNG of one frame "
-                        "and/or a GIF or MP4 of all frames")
+    pl = sub.add_parser("plot", help="draw trajectories on their sequence: a PNG of one frame, "
+                        "a GIF or MP4 of all frames, or a page that plays them in a browser")
     pl.add_argument("trajectories", help="trajectories .npz written by `isotrack track`")
     pl.add_argument("--sequence", required=True, help="the sequence they were tracked on")
-    pl.add_argument("--out", default=None, metavar="PNG",
-                    help="picture to write (default: TRAJECTORIES with .png, unless --animate)")
+    pl.add_argument("--out", default=None, metavar="PNG|HTML",
+                    help="picture to write (default: TRAJECTORIES with .png, unless --animate); "
+                         "a .html file is one offline page that plays all frames (play/pause, "
+                         "time slider, orbit and zoom)")
+    pl.add_argument("--texture", default=None, metavar="IMAGE",
+                    help="PNG/JPEG for a tracked mesh's UVs (default: the image found beside "
+                         "the seed mesh when it was tracked): the textured mesh at t = 0 and at "
+                         "the frame, or textured in the page")
     pl.add_argument("--frame", type=int, default=None, metavar="K",
                     help="the frame drawn (default the last; negative counts from the end)")
     pl.add_argument("--animate", default=None, metavar="OUT.gif|OUT.mp4",
@@ -277,29 +285,60 @@ def _cmd_track(args) -> int:
     except InputError as e:
         run.discard()  # a user error would recur on resuming: keep nothing
         raise InputError(f"{args.sequence}: {e}") from None
-    res.save(args.out)
-    if mesh is not None and args.mesh_out:
-        from .io.mesh import write_frames
+    if mesh is not None:  # what a textured picture, page or stage of the result needs
+        from .io.mesh import find_texture
 
-        write_frames(args.mesh_out, mesh, res.positions, res.times, alive=res.alive,
-                     fmt=args.mesh_format)
+        texture = find_texture(args.seeds)
+        res.uv, res.face_uv = mesh.uv, mesh.face_uv
+        res.texture = str(texture.resolve()) if texture is not None else None
+    res.save(args.out)
+    written = ""
+    if args.mesh_out:
+        written = _write_mesh_out(args, mesh, res)
     run.discard()
     if not args.quiet:
         print(res.summary())
-        print(f"wrote {args.out}" + (f" and {len(res.times)} {args.mesh_format.upper()} "
-                                     f"frames + frame.xdmf in {args.mesh_out}"
-                                     if mesh is not None and args.mesh_out else ""))
+        print(f"wrote {args.out}" + (f" and {written}" if written else ""))
     return 0
+
+
+def _write_mesh_out(args, mesh, res) -> str:
+    """Write ``--mesh-out``; return what was written, for the closing line."""
+    from .io.mesh import write_frames
+
+    if args.mesh_format == "usd" and mesh is None:  # particles: a UsdGeom.Points stage
+        from .io import output_parent
+        from .io.usd import write_usd
+
+        d = Path(args.mesh_out)
+        output_parent(d, directory=True)
+        d.mkdir(exist_ok=True)
+        write_usd(d / "frames.usd", res.positions, res.times, alive=res.alive)
+        return f"{d / 'frames.usd'} (points)"
+    files = write_frames(args.mesh_out, mesh, res.positions, res.times, alive=res.alive,
+                         fmt=args.mesh_format, texture=res.texture)
+    if args.mesh_format == "usd":
+        return " and ".join(str(f) for f in files)
+    return (f"{len(res.times)} {args.mesh_format.upper()} frames + "
+            f"{' + '.join(f.name for f in files[len(res.times):])} in {args.mesh_out}")
 
 
 def _track_seeds(args, ls):
     """``(mesh or None, seeds (P, d), faces or None)`` from ``--seeds``; checks --mesh-out."""
     from .io.mesh import MESH_SUFFIXES, load_mesh
 
+    if args.mesh_out and args.mesh_format == "usd":
+        from .io.usd import usd_available
+
+        if not usd_available():
+            raise InputError(f"--mesh-out {args.mesh_out}: --mesh-format usd needs usd-core "
+                             "(pip install 'isotrack[usd]')")
     if Path(args.seeds).suffix.lower() not in MESH_SUFFIXES:
-        if args.mesh_out:
+        if args.mesh_out and args.mesh_format != "usd":
             raise InputError(f"--mesh-out {args.mesh_out}: needs --seeds to be a mesh file "
-                             f"({', '.join(MESH_SUFFIXES)}), got {args.seeds}")
+                             f"({', '.join(MESH_SUFFIXES)}), got {args.seeds} (or write the "
+                             "points with --mesh-format usd)")
+        _check_mesh_out(args.mesh_out)
         return None, _seeds_arg(args.seeds, ls, args.sequence), None
     mesh = load_mesh(args.seeds)
     if ls.dim != 3:
@@ -313,13 +352,17 @@ def _track_seeds(args, ls):
                          f"of {args.sequence} (first: vertex {k} at "
                          f"{np.round(seeds[k], 6).tolist()}; the grid spans "
                          f"{ls.grid.lower.tolist()} to {ls.grid.upper.tolist()})")
-    if args.mesh_out:
-        d = Path(args.mesh_out)
+    _check_mesh_out(args.mesh_out)
+    return mesh, seeds, mesh.welded_faces
+
+
+def _check_mesh_out(mesh_out):
+    if mesh_out:
+        d = Path(mesh_out)
         parent = d.parent if str(d.parent) else Path(".")
         if not parent.is_dir() or (d.exists() and not d.is_dir()):
             raise InputError(f"--mesh-out {d}: " + ("is not a directory" if d.exists() else
                                                     f"directory {parent} does not exist"))
-    return mesh, seeds, mesh.welded_faces
 
 
 def _check_sequence_out(out):
@@ -461,11 +504,18 @@ def _cmd_plot(args) -> int:
     out = args.out
     if out is None and args.animate is None:
         out = str(Path(args.trajectories).with_suffix(".png"))
-    for path, kind in ((out, "picture"), (args.animate, "animation")):
+    page = out is not None and Path(out).suffix.lower() in (".html", ".htm")
+    for path, kind in ((None if page else out, "picture"), (args.animate, "animation")):
         if path is not None:  # every check before any work or write
             plot.check_output(path, kind)
+    texture = plot.texture_of(res, args.texture, name=args.trajectories)
     done = []
-    if out is not None:
+    if page:
+        from .viz.html import write_html
+
+        write_html(res, out, levelset=ls, texture=texture, fps=args.fps)
+        done.append((out, "three.js page" + (", textured" if texture else "")))
+    elif out is not None:
         field = None
         if ls.dim == 2 and not args.no_field:
             from .core.tracker import Tracker
@@ -474,7 +524,8 @@ def _cmd_plot(args) -> int:
                 field = Tracker(ls).field(float(res.times[k]))
             except InputError as e:
                 raise InputError(f"{args.sequence}: {e}") from None
-        done.append((out, plot.plot_result(res, ls, out, frame=k, field=field, names=names)))
+        done.append((out, plot.plot_result(res, ls, out, frame=k, field=field, names=names,
+                                           texture=texture)))
     if args.animate is not None:
         show = None
         if not args.quiet and sys.stderr.isatty():
