@@ -158,3 +158,17 @@ def test_cli_usd_points_and_errors(tmp_path, capsys):
     assert main(["plot", str(out), "--sequence", str(seq), "--out", str(tmp_path / "v.html"),
                  "--quiet"]) == 0
     assert '"kind":"lines"' in (tmp_path / "v.html").read_text()
+
+
+def test_stage_passes_usd_cores_validators(tmp_path):
+    try:
+        from pxr import Usd, UsdValidation
+    except ImportError:
+        pytest.skip("this usd-core has no UsdValidation (added in OpenUSD 24.11)")
+    m = load_mesh(DATA / "spot_triangulated.obj")
+    write_frames(tmp_path / "f", m, _spin(m.welded_vertices, 3), np.arange(3.0), fmt="usd",
+                 texture=DATA / "spot_texture.png")
+    ctx = UsdValidation.ValidationContext(
+        UsdValidation.ValidationRegistry().GetOrLoadAllValidators())
+    errors = ctx.Validate(Usd.Stage.Open(str(tmp_path / "f" / "frames.usd")))
+    assert [e.GetMessage() for e in errors] == []

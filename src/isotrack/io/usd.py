@@ -195,7 +195,7 @@ def _bind_texture(stage, geom, texture: Path, Sdf, UsdShade) -> None:
     surf.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(0.8)
     reader = UsdShade.Shader.Define(stage, "/Tracks/Looks/Texture/st")
     reader.CreateIdAttr("UsdPrimvarReader_float2")
-    reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("st")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
     tex = UsdShade.Shader.Define(stage, "/Tracks/Looks/Texture/Image")
     tex.CreateIdAttr("UsdUVTexture")
     tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(f"./{texture.name}")

@@ -26,7 +26,7 @@ const camera = new THREE.PerspectiveCamera(35, window.innerWidth / window.innerH
 const VIEW = { x: [[1, 0, 0], [0.9, 1.1, -1.5]], y: [[0, 1, 0], [1.6, 0.6, -0.8]],
                z: [[0, 0, 1], [1.1, -1.5, 0.9]] }[D.up];
 if (D.dim === 3) { camera.up.set(...VIEW[0]);
-  camera.position.copy(centre).add(new THREE.Vector3(...VIEW[1]).multiplyScalar(diag)); }
+  camera.position.copy(centre).add(new THREE.Vector3(...VIEW[1]).multiplyScalar(0.75 * diag)); }
 else camera.position.copy(centre).add(new THREE.Vector3(0, 0, 2.2 * diag));
 const controls = new THREE.OrbitControls(camera, renderer.domElement);
 controls.target.copy(centre); controls.update();
