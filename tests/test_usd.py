@@ -51,7 +51,7 @@ def test_spot_stage_has_one_sample_per_frame_the_faces_and_the_uvs(tmp_path):
                        fmt="usd", texture=DATA / "spot_texture.png", fps=12)
     assert [p.name for p in out] == ["frames.usd", "spot_texture.png"]
     r = read_usd(tmp_path / "frames" / "frames.usd")
-    assert r["kind"] == "Mesh"
+    assert r["kind"] == "Mesh" and r["up_axis"] == "Y"
     np.testing.assert_array_equal(r["time_codes"], np.arange(T))
     assert r["fps"] == 12
     np.testing.assert_allclose(r["times"], np.linspace(0, 2, T))
@@ -75,6 +75,7 @@ def test_points_stage_for_seeds_that_are_not_a_mesh_2d_in_the_plane(tmp_path):
     path = write_usd(tmp_path / "p.usda", pos, np.arange(4.0))
     r = read_usd(path)
     assert r["kind"] == "Points" and r["faces"] is None and r["uv"] is None
+    assert r["up_axis"] == "Z"
     np.testing.assert_allclose(r["positions"][..., :2], pos, atol=1e-7)
     np.testing.assert_array_equal(r["positions"][..., 2], 0.0)
     assert r["alive"].all()
@@ -93,6 +94,8 @@ def test_usd_errors_name_the_input(tmp_path):
         write_usd(tmp_path / "p.usd", pos, np.arange(2.0), faces=[[0, 1, 3]])
     with pytest.raises(InputError, match="does not exist"):
         write_usd(tmp_path / "no" / "p.usd", pos, np.arange(2.0))
+    with pytest.raises(InputError, match="up_axis must be"):
+        write_usd(tmp_path / "p.usd", pos, np.arange(2.0), up_axis="X")
     assert list(tmp_path.iterdir()) == []
 
 

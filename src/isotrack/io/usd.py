@@ -19,8 +19,9 @@ time-sampled points. :func:`write_usd` writes one:
   to the mesh, so the texture follows the tracked surface on import.
 
 Frame ``k`` is time code ``k``; ``startTimeCode``/``endTimeCode`` and the
-frame rate (``timeCodesPerSecond`` = ``framesPerSecond``) are set, the
-stage is Z-up with one metre per domain unit, and the tracked time ``t_k``
+frame rate (``timeCodesPerSecond`` = ``framesPerSecond``) are set; a mesh's
+stage is Y-up (the convention of the OBJ and PLY files meshes come in),
+points' Z-up, with one metre per domain unit; and the tracked time ``t_k``
 of each frame is the time-sampled attribute ``userProperties:isotrack:time``.
 
 usd-core (``pip install 'isotrack[usd]'``) is imported only here.
@@ -59,7 +60,7 @@ def _pxr():
 
 
 def write_usd(path, positions, times, *, faces=None, uv=None, face_uv=None, alive=None,
-              texture=None, fps: float = FPS, width=None) -> Path:
+              texture=None, fps: float = FPS, width=None, up_axis=None) -> Path:
     """Write tracked positions as one USD stage, one time sample per frame (atomically).
 
     Parameters
@@ -85,6 +86,8 @@ def write_usd(path, positions, times, *, faces=None, uv=None, face_uv=None, aliv
         Frames per second of the stage (frame k is time code k).
     width : float, optional
         Points only: the points' diameter (default 1/100 of the box diagonal).
+    up_axis : {"Y", "Z"}, optional
+        The stage's up axis; default "Y" with ``faces`` (OBJ/PLY convention), else "Z".
 
     Returns
     -------
@@ -123,6 +126,9 @@ def write_usd(path, positions, times, *, faces=None, uv=None, face_uv=None, aliv
             face_uv = faces if face_uv is None else np.asarray(face_uv, dtype=np.int64)
             if face_uv.shape != faces.shape or face_uv.min() < 0 or face_uv.max() >= len(uv):
                 raise ValueError(f"face_uv must be {faces.shape} indices into {len(uv)} UVs")
+    up_axis = ("Y" if faces is not None else "Z") if up_axis is None else up_axis
+    if up_axis not in ("Y", "Z"):
+        raise InputError(f"up_axis must be 'Y' or 'Z', got {up_axis!r}")
     if texture is not None:
         texture = Path(texture)
         if not texture.is_file():
@@ -135,7 +141,7 @@ def write_usd(path, positions, times, *, faces=None, uv=None, face_uv=None, aliv
     with atomic_write(path, path.suffix.lower()) as tmp:
         os.unlink(tmp)  # usd-core creates the file itself
         stage = Usd.Stage.CreateNew(str(tmp))
-        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y if up_axis == "Y" else UsdGeom.Tokens.z)
         UsdGeom.SetStageMetersPerUnit(stage, 1.0)
         stage.SetStartTimeCode(0)
         stage.SetEndTimeCode(T - 1)
@@ -219,7 +225,7 @@ def read_usd(path) -> dict:
         ``time_codes`` (T,), ``fps``, ``alive`` (T, P) bool, ``faces`` (F, 3)
         or None, ``uv`` (U, 2) or None, ``face_uv`` (F, 3) or None,
         ``interpolation`` of st, ``texture`` (asset path) or None, ``kind``
-        ("Mesh" or "Points").
+        ("Mesh" or "Points"), ``up_axis``.
     """
     Gf, Sdf, Usd, UsdGeom, UsdShade, Vt = _pxr()
     stage = Usd.Stage.Open(str(path))
@@ -239,7 +245,8 @@ def read_usd(path) -> dict:
                                for c in codes]),
                times=np.array([stage.GetDefaultPrim().GetAttribute(
                    "userProperties:isotrack:time").Get(c) for c in codes]),
-               faces=None, uv=None, face_uv=None, interpolation=None, texture=None)
+               faces=None, uv=None, face_uv=None, interpolation=None, texture=None,
+               up_axis=str(UsdGeom.GetStageUpAxis(stage)))
     if kind == "Mesh":
         out["faces"] = np.asarray(geom.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3)
         st = pv.GetPrimvar("st")
