@@ -168,7 +168,8 @@ def write_usd(path, positions, times, *, faces=None, uv=None, face_uv=None, aliv
         else:
             geom = UsdGeom.Points.Define(stage, "/Tracks/Points")
             if width is None:
-                lo, hi = pos.reshape(-1, 3).min(axis=0), pos.reshape(-1, 3).max(axis=0)
+                flat = pos.reshape(-1, 3)
+                lo, hi = np.nanmin(flat, axis=0), np.nanmax(flat, axis=0)
                 width = 0.01 * max(float(np.linalg.norm(hi - lo)), 1e-12)
             geom.CreateWidthsAttr(Vt.FloatArray([float(width)]))
             geom.SetWidthsInterpolation(UsdGeom.Tokens.constant)
@@ -178,7 +179,8 @@ def write_usd(path, positions, times, *, faces=None, uv=None, face_uv=None, aliv
         for k in range(T):  # one time sample per frame (USD's API takes one at a time)
             p = pos[k]
             points.Set(Vt.Vec3fArray.FromNumpy(p.astype(np.float32)), k)
-            extent.Set(Vt.Vec3fArray.FromNumpy(np.stack([p.min(axis=0), p.max(axis=0)])
+            extent.Set(Vt.Vec3fArray.FromNumpy(np.stack([np.nanmin(p, axis=0),
+                                                         np.nanmax(p, axis=0)])
                                                 .astype(np.float32)), k)
             al.Set(Vt.BoolArray.FromNumpy(alive[k]), k)
             tattr.Set(float(times[k]), k)

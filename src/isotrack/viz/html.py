@@ -127,7 +127,8 @@ def page_data(result, *, levelset=None, grid=None, texture=None, max_trails=None
     if d == 2:
         pos = np.concatenate([pos, np.zeros((T, P, 1))], axis=2)
     alive = np.asarray(result.alive, dtype=bool)
-    lo, hi = pos.reshape(-1, 3).min(axis=0), pos.reshape(-1, 3).max(axis=0)
+    flat = pos.reshape(-1, 3)
+    lo, hi = np.nanmin(flat, axis=0), np.nanmax(flat, axis=0)  # NaN: deleted particles
     x0 = pos[0, :, 0]
     faces = getattr(result, "faces", None)
     if max_trails is None:
