@@ -51,7 +51,11 @@ def test_spot_stage_has_one_sample_per_frame_the_faces_and_the_uvs(tmp_path):
                        fmt="usd", texture=DATA / "spot_texture.png", fps=12)
     assert [p.name for p in out] == ["frames.usd", "spot_texture.png"]
     r = read_usd(tmp_path / "frames" / "frames.usd")
-    assert r["kind"] == "Mesh" and r["up_axis"] == "Y"
+    assert r["kind"] == "Mesh" and r["up_axis"] == "Z"
+    # the mesh's Y-up coordinates are turned upright on the Z-up stage: (x, y, z) -> (x, -z, y)
+    p = pos[2]
+    world = np.c_[p, np.ones(len(p))] @ r["to_world"]  # row vectors, as USD
+    np.testing.assert_allclose(world[:, :3], np.c_[p[:, 0], -p[:, 2], p[:, 1]], atol=1e-12)
     np.testing.assert_array_equal(r["time_codes"], np.arange(T))
     assert r["fps"] == 12
     np.testing.assert_allclose(r["times"], np.linspace(0, 2, T))
@@ -76,6 +80,7 @@ def test_points_stage_for_seeds_that_are_not_a_mesh_2d_in_the_plane(tmp_path):
     r = read_usd(path)
     assert r["kind"] == "Points" and r["faces"] is None and r["uv"] is None
     assert r["up_axis"] == "Z"
+    np.testing.assert_array_equal(r["to_world"], np.eye(4))
     np.testing.assert_allclose(r["positions"][..., :2], pos, atol=1e-7)
     np.testing.assert_array_equal(r["positions"][..., 2], 0.0)
     assert r["alive"].all()

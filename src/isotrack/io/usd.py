@@ -19,10 +19,13 @@ time-sampled points. :func:`write_usd` writes one:
   to the mesh, so the texture follows the tracked surface on import.
 
 Frame ``k`` is time code ``k``; ``startTimeCode``/``endTimeCode`` and the
-frame rate (``timeCodesPerSecond`` = ``framesPerSecond``) are set; a mesh's
-stage is Y-up (the convention of the OBJ and PLY files meshes come in),
-points' Z-up, with one metre per domain unit; and the tracked time ``t_k``
-of each frame is the time-sampled attribute ``userProperties:isotrack:time``.
+frame rate (``timeCodesPerSecond`` = ``framesPerSecond``) are set. The
+stage is Z-up with one metre per domain unit; the points keep the input's
+coordinates, and where those are Y-up (a mesh: the convention of OBJ and
+PLY files) ``/Tracks`` turns them upright by +90 degrees about x,
+``(x, y, z) -> (x, -z, y)``, as Blender's OBJ importer does. The tracked
+time ``t_k`` of each frame is the time-sampled attribute
+``userProperties:isotrack:time``.
 
 usd-core (``pip install 'isotrack[usd]'``) is imported only here.
 """
@@ -87,7 +90,9 @@ def write_usd(path, positions, times, *, faces=None, uv=None, face_uv=None, aliv
     width : float, optional
         Points only: the points' diameter (default 1/100 of the box diagonal).
     up_axis : {"Y", "Z"}, optional
-        The stage's up axis; default "Y" with ``faces`` (OBJ/PLY convention), else "Z".
+        The axis of ``positions`` that points up; default "Y" with ``faces``
+        (the OBJ/PLY convention), else "Z". "Y": ``/Tracks`` has
+        ``xformOp:rotateX`` = 90 so the stage (Z-up) shows it upright.
 
     Returns
     -------
@@ -141,7 +146,7 @@ def write_usd(path, positions, times, *, faces=None, uv=None, face_uv=None, aliv
     with atomic_write(path, path.suffix.lower()) as tmp:
         os.unlink(tmp)  # usd-core creates the file itself
         stage = Usd.Stage.CreateNew(str(tmp))
-        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y if up_axis == "Y" else UsdGeom.Tokens.z)
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
         UsdGeom.SetStageMetersPerUnit(stage, 1.0)
         stage.SetStartTimeCode(0)
         stage.SetEndTimeCode(T - 1)
@@ -149,6 +154,8 @@ def write_usd(path, positions, times, *, faces=None, uv=None, face_uv=None, aliv
         stage.SetFramesPerSecond(float(fps))
         root = UsdGeom.Xform.Define(stage, "/Tracks")
         stage.SetDefaultPrim(root.GetPrim())
+        if up_axis == "Y":  # Y-up coordinates on a Z-up stage: (x, y, z) -> (x, -z, y)
+            root.AddRotateXOp().Set(90.0)
         tattr = root.GetPrim().CreateAttribute("userProperties:isotrack:time",
                                                Sdf.ValueTypeNames.Double)
         if faces is not None:
@@ -227,7 +234,8 @@ def read_usd(path) -> dict:
         ``time_codes`` (T,), ``fps``, ``alive`` (T, P) bool, ``faces`` (F, 3)
         or None, ``uv`` (U, 2) or None, ``face_uv`` (F, 3) or None,
         ``interpolation`` of st, ``texture`` (asset path) or None, ``kind``
-        ("Mesh" or "Points"), ``up_axis``.
+        ("Mesh" or "Points"), ``up_axis`` (the stage's), ``to_world`` (4, 4):
+        the transform of the points into the stage (USD's row-vector convention).
     """
     Gf, Sdf, Usd, UsdGeom, UsdShade, Vt = _pxr()
     stage = Usd.Stage.Open(str(path))
@@ -248,7 +256,8 @@ def read_usd(path) -> dict:
                times=np.array([stage.GetDefaultPrim().GetAttribute(
                    "userProperties:isotrack:time").Get(c) for c in codes]),
                faces=None, uv=None, face_uv=None, interpolation=None, texture=None,
-               up_axis=str(UsdGeom.GetStageUpAxis(stage)))
+               up_axis=str(UsdGeom.GetStageUpAxis(stage)),
+               to_world=np.array(geom.ComputeLocalToWorldTransform(Usd.TimeCode.Default())))
     if kind == "Mesh":
         out["faces"] = np.asarray(geom.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3)
         st = pv.GetPrimvar("st")
