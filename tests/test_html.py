@@ -143,3 +143,21 @@ def test_particle_page_with_level_set_lines_renders_and_changes(tmp_path):
     a, b = _scene_region(first), _scene_region(last)
     assert _coloured_fraction(a) > 0.005 and _coloured_fraction(b) > 0.005
     assert np.abs(a.astype(int) - b).mean() > 0.5
+
+
+def test_3d_particle_page_carries_each_frames_surface(tmp_path):
+    pytest.importorskip("pyvista", reason="the 3D level sets come from VTK's contour (pyvista)")
+    from isotrack import scenes
+    from isotrack.core.tracker import Tracker
+
+    sc = scenes.get("ellipsoid-rotate", grid=20, frames=3)
+    res = Tracker(sc.levelset, sc.grid).track(sc.seeds(30), sc.times)
+    d = page_data(res, levelset=sc.levelset, grid=sc.grid)
+    L = d["level_sets"]
+    assert L["kind"] == "surface" and len(L["n_faces"]) == 3 and min(L["n_faces"]) > 100
+    assert d["up"] == "z" and d["mesh"] is None and d["n_trails"] == 30
+    # too many triangles for one page: the surfaces are left out, the particles stay
+    assert page_data(res, levelset=sc.levelset, grid=sc.grid,
+                     max_surface_triangles=10)["level_sets"] is None
+    text = write_html(res, tmp_path / "e.html", levelset=sc.levelset).read_text()
+    assert "OrbitControls" in text and 'id="play"' in text and 'id="slider"' in text
