@@ -81,7 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "side, and at least two grid cells)")
     t.add_argument("--mesh-out", default=None, metavar="DIR",
                    help="with mesh seeds: write the moving mesh to DIR, one file per frame "
-                        "with the mesh's own faces and UVs plus an XDMF time series")
+                        "with the mesh's own faces and UVs plus an XDMF time series (arrays in "
+                        "frame.h5), or one USD stage (--mesh-format usd)")
     t.add_argument("--mesh-format", default="ply", choices=("ply", "obj", "usd"),
                    help="file format of --mesh-out (default ply): ply or obj, one file per "
                         "frame plus frame.xdmf; usd, one stage DIR/frames.usd (needs "
