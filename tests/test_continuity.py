@@ -214,10 +214,13 @@ def test_bar_spin_before_the_bend_is_recovered_from_later_frames():
 
 # ------------------------------------------------- what must not change
 @pytest.mark.parametrize("name", ["ellipse-rotate-translate", "ellipsoid-screw"])
-def test_determined_frames_are_untouched(name):
-    """No weak direction: the fields are the per-frame solves, float for float."""
+@pytest.mark.parametrize("weak_rtol", [0.1, 0.5])
+def test_determined_frames_are_untouched(name, weak_rtol):
+    """No weak direction: the fields are the per-frame solves, float for float. With
+    weak_rtol = 0.5 the ellipsoid's least visible rotation (s ~ 0.18) would be weak, but
+    the field is rigid (DETERMINED), so it is not."""
     sc = scenes.get(name, grid=60 if name.startswith("ellipse") else 30, frames=6)
-    on = list(Tracker(sc.levelset, sc.grid).fields(sc.times))
+    on = list(Tracker(sc.levelset, sc.grid, weak_rtol=weak_rtol).fields(sc.times))
     off = list(Tracker(sc.levelset, sc.grid, temporal_symmetry=False).fields(sc.times))
     for f, g in zip(on, off):
         assert not f.modes.has_weak
