@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from isotrack import Tracker, scenes
 from isotrack.core.killing import (
@@ -70,3 +71,100 @@ def test_unknown_solver():
     band, Z, A, b = _system("ellipse-shear", 60)
     with pytest.raises(ValueError, match="solver must be one of"):
         solve(A, b, solver="lu")
+
+
+# ------------------------------------------------ the coarse space, step by step
+def test_aggregation_groups_vertices_by_coarse_cell():
+    from isotrack.core.solvers import aggregate
+
+    band, Z, A, b = _system("ellipsoid-shear", 30)
+    agg, na = aggregate(band, size=4)
+    multi = np.stack(np.unravel_index(band.vertices, band.grid.shape), axis=1) // 4
+    assert agg.shape == (band.n_vertices,) and set(np.unique(agg)) == set(range(na))
+    # one aggregate per coarse cell, and no two coarse cells share one
+    keys = {tuple(m): a for m, a in zip(multi.tolist(), agg.tolist())}
+    assert len(set(keys.values())) == na == len(keys)
+
+
+def test_candidates_are_the_projected_killing_fields_of_each_aggregate():
+    from isotrack.core.solvers import aggregate, killing_candidates
+
+    band, Z, A, b = _system("ellipse-shear", 60)
+    size = 5
+    agg, na = aggregate(band, size=size)
+    cand = killing_candidates(band, Z, agg, na, size=size)
+    a = int(np.bincount(agg).argmax())  # a full aggregate
+    sel = agg == a
+    x = band.points[sel]
+    c = x.mean(axis=0)
+    R = killing_fields((x - c) / (size * band.grid.spacing.max()), center=np.zeros(2))
+    np.testing.assert_allclose(cand[sel], np.einsum("nda,ndr->nar", Z[sel], R), atol=1e-14)
+
+
+def test_fit_candidates_spans_them_with_orthonormal_columns(rng):
+    from isotrack.core.solvers import fit_candidates
+
+    agg = np.repeat(np.arange(4), 6)  # 4 aggregates of 6 vertices, q = 2, r = 3
+    cand = rng.standard_normal((24, 2, 3))
+    cand[18:, :, 2] = cand[18:, :, 0]  # the last aggregate's third candidate is dependent
+    P = fit_candidates(agg, cand, 4)
+    assert P.shape == (48, 4 * 3 - 1)
+    np.testing.assert_allclose((P.T @ P).toarray(), np.eye(P.shape[1]), atol=1e-12)
+    for k in range(3):  # each candidate, aggregate by aggregate, is in the range of P
+        for a in range(4):
+            v = np.zeros((24, 2))
+            v[agg == a] = cand[agg == a, :, k]
+            v = v.ravel()
+            assert np.linalg.norm(v - P @ (P.T @ v)) < 1e-12 * np.linalg.norm(v)
+
+
+# ------------------------------------------- solver= a LinearOperator or a callable
+def test_linear_operator_preconditions_the_same_cg_loop():
+    from scipy.sparse.linalg import LinearOperator
+
+    band, Z, A, b = _system("ellipse-shear", 80)
+    inv = 1.0 / A.diagonal()
+    M = LinearOperator(A.shape, matvec=lambda r: inv * r.ravel())
+    x, info = solve(A, b, solver=M, rtol=1e-10)
+    y, info_pcg = solve(A, b, solver="pcg", block=1, rtol=1e-10)
+    assert info.method == "preconditioned" and info.converged
+    assert info.iterations == info_pcg.iterations  # the same iteration, through M
+    assert np.linalg.norm(x - y) <= 1e-8 * np.linalg.norm(y)
+
+
+def test_callable_solver_replaces_the_solve_and_keeps_the_least_norm_answer():
+    from scipy.sparse.linalg import spsolve
+
+    band, Z, A, b = _system("ellipse-shear", 60)
+    calls = []
+
+    def direct(M, rhs, *, rtol):
+        calls.append(rtol)
+        return spsolve((M + 1e-12 * abs(M).max() * sp.eye(M.shape[0])).tocsc(), rhs)
+
+    x, info = solve(A, b, solver=direct, rtol=1e-8)
+    assert calls == [1e-8] and info.method == "direct" and info.converged
+    y, _ = solve(A, b, coarse=aggregate_killing_basis(band, Z, size=6), rtol=1e-12)
+    assert np.linalg.norm(x - y) <= 1e-6 * np.linalg.norm(y)
+    # the null space of a symmetric shape is projected out of the callable's answer
+    U = np.linalg.qr(np.random.default_rng(1).standard_normal((len(b), 2)))[0]
+    x, _ = solve(A, b, solver=lambda M, rhs, rtol: x + U @ [1.0, 2.0], null_space=U)
+    assert np.abs(U.T @ x).max() < 1e-12 * np.linalg.norm(x)
+
+
+def test_tracker_takes_a_callable_solver():
+    from scipy.sparse.linalg import cg
+
+    sc = scenes.get("ellipse-shear", grid=60, frames=3)
+
+    def scipy_cg(A, b, *, rtol):
+        x, _ = cg(A, b, rtol=rtol, maxiter=5000)
+        return x
+
+    f = Tracker(sc.levelset, sc.grid, solver=scipy_cg).field(0.3)
+    g = Tracker(sc.levelset, sc.grid).field(0.3)
+    assert f.info.method == "scipy_cg" and f.info.converged
+    assert np.linalg.norm(f.vertex_values - g.vertex_values) <= 1e-6 * np.linalg.norm(
+        g.vertex_values)
+    with pytest.raises(ValueError, match="a LinearOperator or a callable"):
+        Tracker(sc.levelset, sc.grid, solver=3)

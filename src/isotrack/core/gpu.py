@@ -19,17 +19,19 @@ What runs on the device (``Tracker(backend="cupy")`` uses :func:`solve_xp`):
   assembles on the host and ships the CSR matrix (14 MB at 75^3). Which is
   faster on a given GPU is still to be measured;
 - the whole two-level preconditioned conjugate gradients of
-  :func:`isotrack.core.solvers.solve` (``solver="auto"``): block-Jacobi smoothing,
-  the Galerkin coarse matrix ``P^T A P`` and its dense Cholesky factorisation
-  (the coarse space has a few thousand unknowns, which a GPU factorises in
-  milliseconds), the triangular solves of every coarse correction, and the
-  projection onto the complement of a known null space (:func:`solve_xp`).
+  :func:`isotrack.core.solvers.solve` (``solver="auto"``), the very code the
+  host runs, given the device's modules (``modules=array_modules("cupy")``):
+  block-Jacobi smoothing, the Galerkin coarse matrix ``P^T A P`` and its
+  dense Cholesky factorisation (the coarse space has a few thousand
+  unknowns, which a GPU factorises in milliseconds), the triangular solves of
+  every coarse correction, and the projection onto the complement of a
+  known null space. :func:`solve_xp` is that call.
 
 What stays on the host: the level-set values, fast marching and the narrow
 band (:mod:`isotrack.core.band`), the assembly, the tangent frames and the
-normal part, the aggregation basis ``P``
-(:func:`isotrack.core.killing.aggregate_killing_basis`) and the null space
-(``Tracker._slow_modes``); they are transferred once per frame.
+normal part, the coarse space ``P``
+(:func:`isotrack.core.solvers.killing_coarse_space`) and the null space
+(:func:`isotrack.core.solvers.slow_modes`); they are transferred once per frame.
 
 The results equal the CPU path (:func:`isotrack.core.killing.reduced_system` and
 :func:`isotrack.core.solvers.solve`) to 1e-6 relative; the tests assert 1e-14 for
@@ -42,7 +44,6 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import InputError
-from .solvers import SolveInfo, pcg_iterations
 
 __all__ = ["array_modules", "reduced_system_xp", "solve_xp", "to_host"]
 
@@ -94,11 +95,9 @@ def _one_line(e: BaseException) -> str:
 
 def to_host(a) -> np.ndarray:
     """A device array as a host numpy array (numpy arrays pass through)."""
-    return a.get() if hasattr(a, "get") and not isinstance(a, np.ndarray) else np.asarray(a)
+    from .solvers import _host
 
-
-def _backend_name(xp) -> str:
-    return xp.__name__.split(".")[0]
+    return _host(a)
 
 
 def reduced_system_xp(blocks, nbr, present, Z, w, xp, xsp):
@@ -123,169 +122,40 @@ def reduced_system_xp(blocks, nbr, present, Z, w, xp, xsp):
                           dev(Z, np.float64), dev(w, np.float64), xp=xp, xsp=xsp)
 
 
-def _device_csr(M, xp, xsp):
-    """``M`` (host scipy or device sparse) as a CSR matrix of ``xsp``."""
-    if xsp.issparse(M):
-        return M.tocsr()
-    import scipy.sparse as sp
-
-    if not sp.issparse(M):
-        raise TypeError(f"expected a sparse matrix, got {type(M).__name__}")
-    M = sp.csr_matrix(M)
-    idx = np.int32 if max(M.nnz, *M.shape) < np.iinfo(np.int32).max else np.int64
-    return xsp.csr_matrix((xp.asarray(M.data, dtype=np.float64),
-                           xp.asarray(M.indices.astype(idx, copy=False)),
-                           xp.asarray(M.indptr.astype(idx, copy=False))), shape=M.shape)
-
-
-def _block_jacobi_xp(A, q: int, xp):
-    """:func:`.solvers.block_jacobi` in ``xp``: ``r -> M r``, M the q x q block inverse.
-
-    The block entries are read from the diagonals of A (``A.diagonal(k)``),
-    which both scipy and cupyx provide; q = 2 uses the closed-form inverse.
-    """
-    n = A.shape[0] // q
-    if q == 1:
-        inv = 1.0 / A.diagonal()
-        return lambda r: inv * r
-    if q == 2:
-        diag = A.diagonal()
-        a, c = diag[0::2], diag[1::2]
-        b = A.diagonal(1)[0::2]
-        det = a * c - b * b
-        ia, ib, ic = c / det, -b / det, a / det
-
-        def apply(r):
-            r0, r1 = r[0::2], r[1::2]
-            return xp.stack([ia * r0 + ib * r1, ib * r0 + ic * r1], axis=1).ravel()
-
-        return apply
-    # general q: entry (s, t) of block m is diagonal(t - s)[m q + min(s, t)]
-    diags = {k: A.diagonal(k) for k in range(-q + 1, q)}
-    start = xp.arange(n) * q
-    blocks = xp.stack([xp.stack([diags[t - s][start + min(s, t)] for t in range(q)], axis=1)
-                       for s in range(q)], axis=1)  # (n, q, q)
-    inv = xp.linalg.inv(blocks)
-    return lambda r: xp.einsum("nst,nt->ns", inv, r.reshape(n, q)).ravel()
-
-
-def _dense_coarse_solver(Ac, xp, xla, reg=1e-14):
-    """``r -> Ac^-1 r`` by a dense Cholesky of the regularised Galerkin matrix on the device.
-
-    Regularised like :class:`isotrack.core.solvers.TwoLevel` (``reg`` of the
-    largest diagonal entry: 1e-10 where A has a null space, so coarse null
-    modes of a symmetric shape stay harmless, round-off level otherwise).
-    Should the factorisation still fail (it does not for a PSD matrix), an
-    eigen-decomposition pseudo-inverse takes its place.
-    """
-    m = Ac.shape[0]
-    if m == 0:
-        return lambda r: xp.zeros(0)
-    Ac = 0.5 * (Ac + Ac.T)  # the sparse triple product is symmetric only up to rounding
-    reg = reg * max(float(xp.abs(xp.diagonal(Ac)).max()), 1e-300)
-    i = xp.arange(m)
-    Ac[i, i] += reg
-    try:
-        L = xp.linalg.cholesky(Ac)  # CuPy does not raise: it returns NaN
-        ok = bool(xp.isfinite(L).all())
-    except np.linalg.LinAlgError:
-        ok = False
-    if ok:
-        def solve(r):
-            y = xla.solve_triangular(L, r, lower=True, check_finite=False)
-            return xla.solve_triangular(L, y, lower=True, trans="T", check_finite=False)
-
-        return solve
-    lam, V = xp.linalg.eigh(Ac)
-    keep = lam > 1e-12 * max(float(lam.max()), 1e-300)
-    inv = xp.where(keep, 1.0 / xp.where(keep, lam, 1.0), 0.0)
-    return lambda r: V @ (inv * (V.T @ r))
-
-
 def solve_xp(A, b, *, P, null_space, block, rtol, maxiter=None, xp, xsp, xla):
-    """Two-level preconditioned CG of ``solvers.solve(solver="auto")`` on the device.
+    """The two-level CG of :func:`isotrack.core.solvers.solve` with the modules ``xp, xsp, xla``.
+
+    ``solve(A, b, solver="auto" if P is not None else "pcg", coarse=P, ...,
+    modules=(xp, xsp, xla))``: the same preconditioner, CG loop and
+    null-space projection as on the host, its coarse matrix factorised by a
+    dense Cholesky on a device.
 
     Parameters
     ----------
     A : (n, n) ``xsp`` CSR matrix (a host scipy matrix is transferred)
-        Symmetric positive semi-definite.
     b : (n,) ``xp`` or host array
-    P : (n, m) host scipy CSR matrix, or None
-        Prolongation of the two-level preconditioner
-        (:func:`isotrack.core.killing.aggregate_killing_basis`); transferred. None
-        leaves block-Jacobi PCG (method ``"pcg-<backend>"``).
+    P : (n, m) host scipy CSR matrix, or None (block-Jacobi PCG)
     null_space : (n, k) host array with orthonormal columns, or None
-        Known (near-)null space: the system is solved on its orthogonal
-        complement, the least-norm solution for an exact null space.
     block : int
-        Smoother block size: 2 in 3D (the closed-form 2 x 2 block-Jacobi
-        inverse), 1 in 2D.
+        Smoother block size (2 in 3D, 1 in 2D).
     rtol : float
-        Stop when ``||b - A x|| <= rtol ||b||`` (on the complement).
     maxiter : int, optional
-        Default ``max(1000, 2 n)``.
-
-    The preconditioner is one V(1,1) cycle of :class:`isotrack.core.solvers.TwoLevel`
-    (damped block Jacobi with weight 0.7 around the Galerkin coarse correction
-    ``P (P^T A P)^-1 P^T``, the coarse matrix factorised by a dense Cholesky),
-    and the iteration starts from the coarse solution, as in
-    :func:`isotrack.core.solvers.solve`.
 
     Returns
     -------
     x : (n,) host numpy array
     info : SolveInfo
-        Method ``"auto-<backend>"``, iterations, the true final relative
-        residual, and ``converged = residual <= 10 rtol``.
+        Method ``"auto-<module>"`` (or ``"pcg-<module>"``).
     """
-    name = _backend_name(xp)
-    omega = 0.7
-    A = _device_csr(A, xp, xsp)
-    n = A.shape[0]
-    maxiter = max(1000, 2 * n) if maxiter is None else int(maxiter)
-    U = None
-    if null_space is not None and null_space.shape[1]:
-        U = xp.asarray(np.ascontiguousarray(null_space), dtype=np.float64)
+    from .solvers import solve
 
-    def perp(v):  # the orthogonal complement of the (near-)null space
-        return v if U is None else v - U @ (U.T @ v)
+    return solve(A, b, solver="auto" if P is not None else "pcg", coarse=P,
+                 null_space=null_space, block=int(block), rtol=rtol, maxiter=maxiter,
+                 modules=(xp, xsp, xla))
 
-    def matvec(v):  # perp A perp, symmetric on the complement
-        return perp(A @ v)
 
-    def dot(u, v) -> float:
-        return float(xp.dot(u, v))
+def _block_jacobi_xp(A, q: int, xp):
+    """:func:`isotrack.core.solvers.block_jacobi` with the array module ``xp``."""
+    from .solvers import block_jacobi
 
-    b = perp(xp.asarray(b, dtype=np.float64))
-    bnorm = float(xp.linalg.norm(b))
-    method = ("auto-" if P is not None else "pcg-") + name
-    if bnorm == 0.0:
-        return np.zeros(n), SolveInfo(method, 0, 0.0, True)
-    smooth = _block_jacobi_xp(A, int(block), xp)
-    if P is not None:
-        Pd = _device_csr(P, xp, xsp)
-        PT = Pd.T.tocsr()
-        coarse_solve = _dense_coarse_solver((PT @ (A @ Pd)).toarray(), xp, xla,
-                                            reg=1e-14 if U is None else 1e-10)
-
-        def coarse(r):  # the Galerkin coarse correction P (P^T A P)^-1 P^T r
-            return Pd @ coarse_solve(PT @ r)
-
-        def precond(r):  # one V(1,1) cycle, then onto the complement
-            x = omega * smooth(r)
-            x = x + coarse(r - A @ x)
-            return perp(x + omega * smooth(r - A @ x))
-
-        x = perp(coarse(b))
-    else:
-        def precond(r):
-            return perp(smooth(r))
-
-        x = xp.zeros(n)
-
-    x, it = pcg_iterations(matvec, precond, b, x, bnorm=bnorm, rtol=rtol, maxiter=maxiter,
-                           dot=dot)
-    x = perp(x)
-    # the true residual, not the recursively updated one
-    res = float(xp.linalg.norm(b - matvec(x))) / bnorm
-    return to_host(x), SolveInfo(method, it, res, res <= 10 * rtol)
+    return block_jacobi(A, q, xp=xp)

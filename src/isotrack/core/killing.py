@@ -309,12 +309,8 @@ def killing_frame_part(frames: np.ndarray, y: np.ndarray) -> np.ndarray:
 def aggregate_killing_basis(band: Band, Z: np.ndarray, *, size: int = 4):
     """Coarse space of the two-level solver: Killing fields on aggregates.
 
-    The band vertices are grouped into aggregates by the cells of a grid
-    ``size`` times coarser; on each aggregate the affine Killing fields
-    (``killing_fields`` about the aggregate's centroid) projected onto the
-    tangent frames ``Z`` span the coarse functions. They are orthonormalised
-    per aggregate (batched eigen-decomposition of the r x r Gram matrices),
-    dropping dependent ones (small aggregates at the band's edge).
+    :func:`isotrack.core.solvers.killing_coarse_space` (aggregation,
+    candidates, fit) with aggregates of ``size`` grid cells per side.
 
     Returns
     -------
@@ -322,35 +318,9 @@ def aggregate_killing_basis(band: Band, Z: np.ndarray, *, size: int = 4):
         The prolongation; its range contains every projected global Killing
         field, so rigid motions are solved by the coarse correction alone.
     """
-    from ._kernels import aggregate_centroids, aggregate_gram, aggregate_keys, aggregate_values
+    from .solvers.coarse import killing_coarse_space
 
-    grid = band.grid
-    q = Z.shape[2]  # d - 1 tangent frames, or d for full fields (Z = identity)
-    nv = band.n_vertices
-    key, used = aggregate_keys(band.vertices, grid.shape, size)
-    na = int(used.sum())
-    agg = (np.cumsum(used) - 1)[key]  # aggregates numbered in increasing key, as np.unique
-    x = band.points  # cached on the band: the symmetry test uses the same array
-    cent = aggregate_centroids(agg, x, na)
-    ZR = killing_frame_part(Z, (x - cent[agg]) / (size * grid.spacing.max()))  # (nv, q, r)
-    r = ZR.shape[2]
-    lam, U = np.linalg.eigh(aggregate_gram(agg, ZR, na))  # ascending
-    # drop only fields dependent to round-off: a 1e-8 cut also dropped nearly dependent
-    # ones in small edge aggregates and lost up to 4.5e-7 of a rigid motion (400^2 ellipse)
-    keep = lam > 1e-12 * lam[:, -1:]
-    scale = np.where(keep, 1.0 / np.sqrt(np.where(keep, lam, 1.0)), 0.0)
-    C = U * scale[:, None, :]  # (na, r, r): columns orthonormalise the aggregate's fields
-    vals = aggregate_values(agg, ZR, C)  # (nv, q, r)
-    col_id = (np.cumsum(keep.ravel()) - 1).reshape(na, r)  # kept (aggregate, k) -> column
-    m = int(keep.sum())
-    # CSR straight away: row (i, s) holds the kept columns of i's aggregate, increasing
-    mask = np.broadcast_to(keep[agg][:, None, :], (nv, q, r))
-    cols = np.broadcast_to(col_id[agg][:, None, :], (nv, q, r))[mask]
-    indptr = np.zeros(nv * q + 1, dtype=np.int64)
-    np.cumsum(np.repeat(keep.sum(axis=1)[agg], q), out=indptr[1:])
-    P = sp.csr_matrix((vals[mask], cols.astype(np.int32), indptr), shape=(nv * q, m))
-    P.has_sorted_indices = True
-    return P
+    return killing_coarse_space(band, Z, size=size)
 
 
 def lumped_mass(band: Band) -> np.ndarray:

@@ -6,7 +6,7 @@ Per frame (independent of every other frame):
 2. tangent frames Z, normal part w, the reduced system straight from the band's
    stencil (``killing.band_system``);
 3. conjugate gradients preconditioned by a two-level method on aggregated
-   Killing fields (``solvers.py``; on a GPU ``gpu.py``) -> :class:`VelocityField`.
+   Killing fields (``solvers/``; on a GPU with CuPy's modules) -> :class:`VelocityField`.
 
 Frames can be solved several at once (threads, processes, a dask cluster:
 ``parallel.py``); the floats are the same.
@@ -29,9 +29,7 @@ from .errors import InputError
 from .field import VelocityField
 from .integrate import antisymmetric_part, exponential_step, project_to_surface
 from .killing import (
-    aggregate_killing_basis,
     band_system,
-    killing_frame_part,
     lumped_mass,
     normal_component,
     soft_constraint_system,
@@ -39,25 +37,14 @@ from .killing import (
     tangent_basis,
 )
 from .levelset import _check_times
-from .solvers import SOLVERS, solve
+from .solvers import aggregate_size as aggregate_size  # kept importable here
+from .solvers import check_solver, killing_coarse_space, solve
+from .solvers import slow_modes as _slow_modes
 
 __all__ = ["Tracker", "TrackResult"]
 
 METHODS = ("akvf", "stam-schmidt", "normal")
 ON_LOST = ("keep", "delete", "spring")
-# Two-level solver: aggregates of AGGREGATE[d] cells per side while the band has at most
-# AGGREGATE_UP_TO[d] vertices; beyond that they grow so that the coarse system (and its
-# sparse LU) stays the same size, trading a few more iterations for linear growth.
-AGGREGATE = {2: 8, 3: 5}
-AGGREGATE_UP_TO = {2: 60_000, 3: 25_000}
-
-
-def aggregate_size(n_vertices: int, dim: int) -> int:
-    """Aggregate size (grid cells per side) of the two-level solver for a band."""
-    grow = (max(n_vertices, 1) / AGGREGATE_UP_TO[dim]) ** (1.0 / dim)
-    return max(AGGREGATE[dim], int(round(AGGREGATE[dim] * grow)))
-
-
 @dataclass
 class TrackResult:
     """Trajectories of tracked particles.
@@ -125,8 +112,10 @@ class Tracker:
         Radius cut out around critical points of F, in domain units; default ``eps / 4``.
     crit_rtol : float
         A vertex is critical where ``|grad F| <= crit_rtol * median |grad F|``.
-    solver : {"auto", "deflated", "pcg", "cg"}
-        Linear solver (see :mod:`isotrack.core.solvers`); "cg" is the paper's plain CG.
+    solver : {"auto", "deflated", "pcg", "cg"}, LinearOperator or callable
+        Linear solver (see :mod:`isotrack.core.solvers`); "cg" is the paper's
+        plain CG. A callable ``solver(A, b, rtol=rtol)`` returning ``x`` or
+        ``(x, SolveInfo)`` replaces the solve of every frame.
     rtol : float, optional
         Relative residual at which the solve stops. Default: tied to the
         accuracy of the data, 1e-10 where grad F and dF/dt are exact
@@ -184,8 +173,7 @@ class Tracker:
                 raise ValueError("an analytic level set needs a grid: Tracker(ls, grid)")
         if grid.dim != ls.dim:
             raise ValueError(f"the grid is {grid.dim}D but the level set is {ls.dim}D")
-        if solver not in SOLVERS:
-            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+        check_solver(solver)
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         if on_lost not in ON_LOST:
@@ -193,7 +181,7 @@ class Tracker:
         if backend not in ("numpy", "cupy"):
             raise ValueError(f"backend must be 'numpy' or 'cupy', got {backend!r}")
         if backend == "cupy":
-            if solver not in ("auto", "pcg"):
+            if not (isinstance(solver, str) and solver in ("auto", "pcg")):
                 raise ValueError(f"backend='cupy' solves with solver 'auto' or 'pcg', "
                                  f"not {solver!r}")
             from .gpu import array_modules
@@ -252,18 +240,15 @@ class Tracker:
         q = frames.shape[2]
         D, null = _slow_modes(band.points, normals, frames, nbr, present, self.symmetry_rtol,
                               deflation=self.solver == "deflated")
-        P = (aggregate_killing_basis(band, frames, size=aggregate_size(band.n_vertices, d))
-             if self.solver == "auto" else None)
+        P = killing_coarse_space(band, frames) if self.solver == "auto" else None
         t2 = _time.perf_counter()
-        if self.backend == "cupy":  # the solve on the GPU (isotrack.core.gpu)
-            from .gpu import array_modules, solve_xp
+        modules = None
+        if self.backend == "cupy":  # the same solve on the GPU (isotrack.core.gpu)
+            from .gpu import array_modules
 
-            xp, xsp, xla = array_modules("cupy")
-            a, info = solve_xp(A, rhs, P=P, null_space=null, block=q, rtol=self.rtol,
-                               xp=xp, xsp=xsp, xla=xla)
-        else:
-            a, info = solve(A, rhs, solver=self.solver, rtol=self.rtol, block=q,
-                            deflation=D, coarse=P, null_space=null)
+            modules = array_modules("cupy")
+        a, info = solve(A, rhs, solver=self.solver, rtol=self.rtol, block=q,
+                        deflation=D, coarse=P, null_space=null, modules=modules)
         V = np.einsum("nda,na->nd", frames, a.reshape(-1, q))
         if self.normal_smoothing is None:
             V += w
@@ -395,53 +380,3 @@ class Tracker:
             raise InputError("the run to resume has other frame times than this sequence")
         return n - 1
 
-
-def _slow_modes(points, normals, Z, nbr, present, symmetry_rtol, *, deflation=True):
-    """Deflation space and exact null space of the reduced system.
-
-    Per connected component of the band, the Killing fields projected onto the
-    tangent frames, ``Z^T R``, are the slowest modes of ``Z^T K Z``; those
-    Killing fields that are tangent to the level sets at every vertex
-    (``n . R c = 0``, a rotational symmetry: Theorem 3) are its null space.
-
-    Returns ``(D, null)``: ``(n, k)`` deflation vectors (None unless
-    ``deflation``) and ``(n, j)`` orthonormal null-space vectors in reduced
-    coordinates.
-    """
-    from ._kernels import components
-
-    nv, d = points.shape
-    q = Z.shape[2]  # d - 1 tangent frames (or d: identity frames, full fields)
-    n_comp, label = components(nbr, present)
-    y = points - points.mean(axis=0)  # the Killing fields about the centroid
-    ZR = killing_frame_part(Z, y)  # tangential part, reduced coordinates (nv, q, r)
-    NR = killing_frame_part(normals[:, :, None], y)[:, 0, :]  # normal part (nv, r)
-    r = ZR.shape[2]
-    cols, nulls = [], []
-    for c in range(n_comp):  # components are few; each step is vectorised
-        sel = slice(None) if n_comp == 1 else label == c  # one component: views, no copies
-        if deflation:
-            block = np.zeros((nv, q, r))
-            block[sel] = ZR[sel]
-            cols.append(block.reshape(-1, r))
-        # Killing fields with vanishing normal part on this component: the singular
-        # values and right vectors of Ncomp = NR / (sqrt(n) scale), from its r x r Gram
-        # matrix (the threshold symmetry_rtol, 1e-3, is far above the round-off it squares)
-        Zc, Nc = ZR[sel].reshape(-1, r), NR[sel]
-        n_c = len(Nc)
-        scale = np.maximum(np.sqrt((Zc * Zc).sum(axis=0) / n_c), 1e-300)
-        lam, V = np.linalg.eigh((Nc.T @ Nc) / (n_c * np.outer(scale, scale)))
-        s, vt = np.sqrt(np.maximum(lam[::-1], 0.0)), V[:, ::-1].T
-        s_full = np.zeros(r)
-        s_full[: len(s)] = s
-        null_c = vt[s_full < symmetry_rtol * max(1.0, s_full.max())]
-        for cvec in null_c:
-            u = np.zeros((nv, q))
-            u[sel] = ZR[sel] @ (cvec / scale)
-            nulls.append(u.ravel())
-    D = np.concatenate(cols, axis=1) if deflation else None
-    if nulls:
-        null, _ = np.linalg.qr(np.stack(nulls, axis=1))
-    else:
-        null = np.zeros((nv * q, 0))
-    return D, null

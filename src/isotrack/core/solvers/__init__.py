@@ -1,0 +1,203 @@
+"""Linear solvers for the reduced Killing system (eq. 12), on the host or a GPU.
+
+The system is symmetric positive semi-definite. Its null space is non-trivial
+only for shapes with a rotational symmetry represented by a symmetric F
+(Theorem 3); the right-hand side is always in the range, so conjugate
+gradients converge, and the least-norm solution is obtained by solving on the
+orthogonal complement of the known null space.
+
+One package, one of each part, whatever the array module:
+
+- :mod:`.krylov`: the conjugate-gradient loop (:func:`pcg_iterations`) and
+  :class:`SolveInfo`;
+- :mod:`.twolevel`: block-Jacobi smoothing and the two-level preconditioner
+  :class:`TwoLevel`;
+- :mod:`.coarse`: its coarse space in pyamg's steps: aggregation,
+  candidates (the Killing fields of each aggregate), fit;
+- :mod:`.nullspace`: the null space and slow modes (:func:`slow_modes`) and
+  the projection onto the complement (:class:`Complement`).
+
+Named solvers (``solver=`` of :func:`solve` and :class:`~isotrack.Tracker`):
+
+- ``"cg"``: the paper's plain conjugate gradients, no preconditioner.
+- ``"pcg"``: conjugate gradients with a block-Jacobi preconditioner.
+- ``"deflated"``: block-Jacobi CG deflated by the global Killing fields
+  projected onto the tangent frames, the slowest modes of the reduced system
+  (Saad, Yeung, Erhel & Guyomarc'h 2000).
+- ``"auto"`` (default): CG preconditioned by the two-level method, started
+  from the coarse solution. The coarse space contains every rigid motion, so
+  a rigid frame is solved by the first coarse correction; the iteration count
+  stays nearly flat under refinement where plain CG grows like 1/h.
+
+``solver=`` also takes a :class:`scipy.sparse.linalg.LinearOperator`, used as
+the preconditioner of the same CG loop, or any other callable
+``solver(A, b, rtol=rtol)`` returning ``x`` or ``(x, SolveInfo)``, which
+replaces the solve (the null space is still projected out of its answer).
+
+Non-convergence is not silent: :class:`SolveInfo` says so and the tracker
+counts it in its summary.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .coarse import (
+    aggregate,
+    aggregate_size,
+    fit_candidates,
+    killing_candidates,
+    killing_coarse_space,
+)
+from .krylov import SolveInfo, host_dot, pcg_iterations
+from .nullspace import Complement, slow_modes
+from .twolevel import TwoLevel, block_jacobi, to_csr
+
+__all__ = ["SolveInfo", "solve", "SOLVERS", "TwoLevel", "pcg_iterations", "block_jacobi",
+           "Complement", "slow_modes", "aggregate_size", "aggregate", "killing_candidates",
+           "fit_candidates", "killing_coarse_space", "check_solver"]
+
+SOLVERS = ("auto", "deflated", "pcg", "cg")
+
+
+def _is_linear_operator(obj) -> bool:
+    from scipy.sparse.linalg import LinearOperator
+
+    return isinstance(obj, LinearOperator)
+
+
+def check_solver(solver):
+    """``solver`` if it is a named solver, a LinearOperator or a callable; else ValueError."""
+    if isinstance(solver, str):
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, a LinearOperator or a "
+                             f"callable, got {solver!r}")
+        return solver
+    if callable(solver) or _is_linear_operator(solver):
+        return solver
+    raise ValueError(f"solver must be one of {SOLVERS}, a LinearOperator or a callable, "
+                     f"got {type(solver).__name__}")
+
+
+def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=None,
+          coarse=None, null_space=None, x0=None, modules=None):
+    """Solve the symmetric positive semi-definite system ``A x = b``.
+
+    Parameters
+    ----------
+    A : (n, n) sparse matrix
+        Host scipy (transferred where ``modules`` is a device's) or of ``modules``.
+    b : (n,) float array
+    solver : {"auto", "deflated", "pcg", "cg"}, LinearOperator or callable
+        See the module docstring.
+    rtol : float
+        Stop when ``||b - A x|| <= rtol ||b||`` (on the complement of the null space).
+    maxiter : int, optional
+        Default ``max(1000, 2 n)``.
+    block : int
+        Size of the diagonal blocks of the block-Jacobi smoother.
+    deflation : (n, k) float array, optional
+        Slow modes to deflate (``"deflated"``).
+    coarse : (n, m) sparse matrix, optional
+        Prolongation of the two-level preconditioner (``"auto"``,
+        :func:`killing_coarse_space`); without it ``"auto"`` falls back to ``"deflated"``.
+    null_space : (n, k) float array with orthonormal columns, optional
+        Known (near-)null space: the system is solved on its orthogonal
+        complement, which for an exact null space is the least-norm solution.
+    x0 : (n,) float array, optional
+        Initial guess (default: the coarse solution for ``"auto"``, else zero).
+    modules : (xp, xsp, xla), optional
+        Array module, sparse module and dense linear algebra to solve with
+        (:func:`isotrack.core.gpu.array_modules`: CuPy's for a GPU); default
+        the host's. Given, the method is named ``"<solver>-<module>"``.
+
+    Returns
+    -------
+    x : (n,) host float array
+    info : SolveInfo
+    """
+    solver = check_solver(solver)
+    if modules is None:
+        import scipy.sparse as xsp
+
+        xp, xla, suffix, dot = np, None, "", host_dot
+    else:
+        xp, xsp, xla = modules
+        suffix = "-" + xp.__name__.split(".")[0]
+
+        def dot(u, v) -> float:
+            return float(xp.dot(u, v))
+
+    A = to_csr(A, xp, xsp) if (xp is not np or not xsp.issparse(A)) else A
+    n = A.shape[0]
+    if np.shape(b) != (n,):
+        raise ValueError(f"b must have shape ({n},) for A of shape {A.shape}, got {np.shape(b)}")
+    maxiter = max(1000, 2 * n) if maxiter is None else int(maxiter)
+    perp = Complement(null_space, xp=xp)
+
+    def matvec(v):  # perp A perp, symmetric on the complement
+        return perp(A @ v)
+
+    def finish(x, it, method):
+        x = perp(x)
+        res = float(xp.linalg.norm(b - matvec(x))) / bnorm  # the true residual
+        return _host(x), SolveInfo(method + suffix, it, res, res <= 10 * rtol)
+
+    b = perp(xp.asarray(b, dtype=np.float64))
+    bnorm = float(xp.linalg.norm(b))
+    name = solver if isinstance(solver, str) else (
+        "preconditioned" if _is_linear_operator(solver) else getattr(solver, "__name__",
+                                                                        "callable"))
+    if bnorm == 0.0:
+        return np.zeros(n), SolveInfo(name + suffix, 0, 0.0, True)
+    if callable(solver) and not _is_linear_operator(solver):  # the caller's own solve
+        out = solver(A, b, rtol=rtol)
+        x, info = out if isinstance(out, tuple) else (out, None)
+        x, mine = finish(xp.asarray(x, dtype=np.float64), 0, name)
+        return x, (info if info is not None else mine)
+    x = xp.zeros(n) if x0 is None else perp(xp.array(x0, dtype=np.float64))
+    if solver == "auto" and coarse is None:
+        solver = name = "deflated"
+    project = None
+    if solver == "cg":
+        def precond(r):
+            return r
+    elif _is_linear_operator(solver):
+        def precond(r):
+            return perp(xp.asarray(solver.matvec(r)).ravel())
+    elif solver == "auto":
+        two = TwoLevel(A, coarse, block=block, reg=1e-14 if perp.trivial else 1e-10,
+                       xp=xp, xsp=xsp, xla=xla)
+
+        def precond(r):
+            return perp(two(r))
+
+        if x0 is None:
+            x = perp(two.coarse(b))
+    else:
+        smooth = block_jacobi(A, block, xp=xp)
+
+        def precond(r):
+            return perp(smooth(r))
+
+    if solver == "deflated" and deflation is not None and deflation.shape[1]:
+        D = xp.asarray(deflation, dtype=np.float64)
+        D = D if perp.trivial else D - perp.U @ (perp.U.T @ D)
+        AD = A @ D if perp.trivial else perp(A @ D)
+        w_, U_ = xp.linalg.eigh(D.T @ AD)
+        keep = w_ > 1e-12 * max(float(w_.max()), 1e-300)  # columns of D in null(A) drop out
+        Einv = (U_[:, keep] / w_[keep]) @ U_[:, keep].T
+
+        def project(v):  # v - D E^+ (AD)^T v : A-orthogonal to span(D)
+            return v - D @ (Einv @ (AD.T @ v))
+
+        x = x + D @ (Einv @ (D.T @ (b - matvec(x))))
+
+    x, it = pcg_iterations(matvec, precond, b, x, bnorm=bnorm, rtol=rtol, maxiter=maxiter,
+                           dot=dot, project=project)
+    return finish(x, it, name)
+
+
+def _host(a) -> np.ndarray:
+    """A device array as a host numpy array (numpy arrays pass through)."""
+    return a.get() if hasattr(a, "get") and not isinstance(a, np.ndarray) else np.asarray(a)

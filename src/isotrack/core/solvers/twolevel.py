@@ -1,0 +1,165 @@
+"""The two-level preconditioner, written once over an array module ``xp``.
+
+numpy with :mod:`scipy.sparse` on the host, CuPy with :mod:`cupyx.scipy.sparse`
+on a GPU (:func:`isotrack.core.gpu.array_modules`); only the factorisation of
+the small coarse matrix differs: a sparse LU on the host, a dense Cholesky on
+a device (a few thousand unknowns, milliseconds there).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["TwoLevel", "block_jacobi", "to_csr"]
+
+
+def to_csr(M, xp, xsp):
+    """``M`` (host scipy or ``xsp`` sparse) as a CSR matrix of ``xsp``."""
+    if xsp.issparse(M):
+        return M.tocsr()
+    import scipy.sparse as sp
+
+    if not sp.issparse(M):
+        raise TypeError(f"expected a sparse matrix, got {type(M).__name__}")
+    M = sp.csr_matrix(M)
+    idx = np.int32 if max(M.nnz, *M.shape) < np.iinfo(np.int32).max else np.int64
+    return xsp.csr_matrix((xp.asarray(M.data, dtype=np.float64),
+                           xp.asarray(M.indices.astype(idx, copy=False)),
+                           xp.asarray(M.indptr.astype(idx, copy=False))), shape=M.shape)
+
+
+def block_jacobi(A, q: int, *, xp=np):
+    """Inverse of the q x q diagonal blocks of A, as a function ``r -> M r``.
+
+    The block entries are read from the diagonals of A (``A.diagonal(k)``,
+    which scipy and cupyx both provide); q = 2 uses the closed-form inverse.
+
+    Parameters
+    ----------
+    A : (n, n) sparse matrix of the array module ``xp``, n a multiple of q
+    q : int
+    """
+    n = A.shape[0] // q
+    if q == 1:
+        inv = 1.0 / A.diagonal()
+        return lambda r: inv * r
+    if q == 2:
+        diag = A.diagonal()
+        a, c = diag[0::2], diag[1::2]
+        b = A.diagonal(1)[0::2]  # A[2j, 2j+1]
+        det = a * c - b * b
+        ia, ib, ic = c / det, -b / det, a / det  # closed-form 2 x 2 inverse, vectorised
+
+        def apply(r):
+            r0, r1 = r[0::2], r[1::2]
+            out = xp.empty_like(r)
+            out[0::2] = ia * r0 + ib * r1
+            out[1::2] = ib * r0 + ic * r1
+            return out
+
+        return apply
+    # general q: entry (s, t) of block m is diagonal(t - s)[m q + min(s, t)]
+    diags = {k: A.diagonal(k) for k in range(-q + 1, q)}
+    start = xp.arange(n) * q
+    blocks = xp.stack([xp.stack([diags[t - s][start + min(s, t)] for t in range(q)], axis=1)
+                       for s in range(q)], axis=1)  # (n, q, q)
+    inv = xp.linalg.inv(blocks)
+    return lambda r: xp.einsum("nst,nt->ns", inv, r.reshape(n, q)).ravel()
+
+
+def _host_coarse_solver(Ac, reg):
+    """``r -> (Ac + shift)^-1 r`` by a sparse LU of the Galerkin matrix (host)."""
+    from scipy.sparse.linalg import splu
+
+    Ac = Ac.tocsc()
+    diag = Ac.diagonal()
+    Ac.setdiag(diag + reg * max(float(abs(diag).max(initial=0.0)), 1e-300))
+    if Ac.shape[0] == 0:
+        return lambda r: np.zeros(0)
+    # Ac + reg I is symmetric positive definite: symmetric mode without pivoting
+    # (a Cholesky in LU's clothes) keeps the ordering's sparsity, 3x faster than pivoting
+    lu = splu(Ac, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+              options=dict(SymmetricMode=True))
+    return lu.solve
+
+
+def _dense_coarse_solver(Ac, xp, xla, reg):
+    """``r -> Ac^-1 r`` by a dense Cholesky of the regularised Galerkin matrix (device).
+
+    Should the factorisation fail (it does not for a PSD matrix), an
+    eigen-decomposition pseudo-inverse takes its place.
+    """
+    m = Ac.shape[0]
+    if m == 0:
+        return lambda r: xp.zeros(0)
+    Ac = 0.5 * (Ac + Ac.T)  # the sparse triple product is symmetric only up to rounding
+    reg = reg * max(float(xp.abs(xp.diagonal(Ac)).max()), 1e-300)
+    i = xp.arange(m)
+    Ac[i, i] += reg
+    try:
+        L = xp.linalg.cholesky(Ac)  # CuPy does not raise: it returns NaN
+        ok = bool(xp.isfinite(L).all())
+    except np.linalg.LinAlgError:
+        ok = False
+    if ok:
+        def solve(r):
+            y = xla.solve_triangular(L, r, lower=True, check_finite=False)
+            return xla.solve_triangular(L, y, lower=True, trans="T", check_finite=False)
+
+        return solve
+    lam, V = xp.linalg.eigh(Ac)
+    keep = lam > 1e-12 * max(float(lam.max()), 1e-300)
+    inv = xp.where(keep, 1.0 / xp.where(keep, lam, 1.0), 0.0)
+    return lambda r: V @ (inv * (V.T @ r))
+
+
+class TwoLevel:
+    """Symmetric two-level preconditioner (one V(1,1) cycle) for PSD ``A``, in any ``xp``.
+
+    Smoother: damped block-Jacobi with weight ``omega``; coarse correction:
+    the Galerkin matrix ``P^T A P`` factorised once (regularised by ``reg``
+    times its largest diagonal entry). Where A has a null space (a symmetric
+    shape, Theorem 3) the caller passes ``reg=1e-10`` so that the coarse null
+    modes stay harmless; otherwise ``P^T A P`` is positive definite and
+    ``reg`` only guards against round-off: a larger shift would cost the
+    exact coarse solve of a rigid motion (a shift of 1e-10 left a 1.5e-7
+    residual on the 50^3 ellipsoid, 10 extra iterations).
+
+    Parameters
+    ----------
+    A : (n, n) sparse matrix of ``xsp``
+    P : (n, m) sparse matrix (host scipy, transferred, or of ``xsp``)
+    block : int
+        Size of the smoother's diagonal blocks.
+    omega : float
+        Smoother damping.
+    reg : float
+        Relative diagonal shift of the coarse matrix.
+    xp, xsp, xla : modules
+        The array module and its sparse and dense linear algebra; default the host's.
+    """
+
+    def __init__(self, A, P, *, block=1, omega=0.7, reg=1e-14, xp=np, xsp=None, xla=None):
+        if xsp is None:
+            import scipy.sparse as xsp
+        self.xp, self.A, self.omega = xp, A, float(omega)
+        self.P = P if xsp.issparse(P) else to_csr(P, xp, xsp)
+        self.PT = self.P.T.tocsr()  # restriction, once (a transposed view makes each product slow)
+        self.smooth = block_jacobi(A, block, xp=xp)
+        Ac = self.PT @ (A @ self.P)
+        if xp is np:
+            self._coarse_solve = _host_coarse_solver(Ac, reg)
+        else:
+            if xla is None:
+                raise ValueError("TwoLevel on a device needs its dense linear algebra (xla)")
+            self._coarse_solve = _dense_coarse_solver(Ac.toarray(), xp, xla, reg)
+
+    def coarse(self, r):
+        """The Galerkin coarse correction ``P (P^T A P)^-1 P^T r``."""
+        return self.P @ self._coarse_solve(self.PT @ r)
+
+    def __call__(self, r):
+        A, w = self.A, self.omega
+        x = w * self.smooth(r)
+        x = x + self.coarse(r - A @ x)
+        return x + w * self.smooth(r - A @ x)
