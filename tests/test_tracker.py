@@ -277,17 +277,18 @@ def test_round_noisy_shape_gets_no_spurious_spin():
 
 
 def test_default_tolerance_follows_the_data_and_costs_no_accuracy():
-    """1e-10 with exact derivatives; 1e-6 with finite differences, within 1e-6 of a tight solve."""
+    """1e-10 with exact derivatives; 1e-4 with finite differences, within 1e-4 of a tight solve
+    and far inside the finite differences' own error."""
     sc = scenes.get("ellipsoid-rotate", grid=30, frames=11)
     assert Tracker(sc.levelset, sc.grid, eps=0.1).rtol == 1e-10
     seq = sc.levelset.sample(sc.grid, sc.times)  # values only: derivatives by differences
     assert not seq.exact_derivatives
     tr = Tracker(seq, eps=0.1)
-    assert tr.rtol == 1e-6
+    assert tr.rtol == 1e-4
     f = tr.field(0.5)
     g = Tracker(seq, eps=0.1, rtol=1e-13).field(0.5)
     V, W = f.vertex_values, g.vertex_values
-    assert np.linalg.norm(V - W) <= 1e-6 * np.linalg.norm(W)
+    assert np.linalg.norm(V - W) <= 1e-4 * np.linalg.norm(W)
     exact = sc.velocity(f.points, 0.5)  # the finite differences' error is far larger
     assert np.linalg.norm(W - exact) > 100 * np.linalg.norm(V - W)
     with pytest.raises(ValueError, match="rtol must be in"):

@@ -119,11 +119,13 @@ class Tracker:
     rtol : float, optional
         Relative residual at which the solve stops. Default: tied to the
         accuracy of the data, 1e-10 where grad F and dF/dt are exact
-        (``ls.exact_derivatives``), 1e-6 where they are finite differences:
-        there the field's discretisation error (2.8e-3 on the rotating
-        ellipsoid sampled at 75^3) dwarfs the solver's, 1e-6 moves the field
-        by 7e-8 of its norm from a 1e-13 solve and the tracks by nothing
-        visible (4.760e-3 either way), in half the iterations (27 -> 13).
+        (``ls.exact_derivatives``), 1e-4 where they are finite differences:
+        there the field's discretisation error (3.2e-3 of the largest speed
+        on the rotating ellipsoid sampled at 75^3, 3.1e-3 on the ellipse at
+        200^2) dwarfs the solver's: 1e-4 moves the field by 1.7e-5 of its
+        norm from a 1e-12 solve (6e-7 in 2D), leaves the field error as it
+        is and the 2D tracks within 1e-6 of the size (4.951e-3 against
+        4.950e-3 at 1e-6), in half the iterations (13 -> 6 at 75^3).
     method : {"akvf", "stam-schmidt", "normal"}
         Velocity model: the AKVF (the paper), or a baseline for comparison
         (:mod:`isotrack.core.baselines`) evaluated at the same band vertices and
@@ -190,7 +192,7 @@ class Tracker:
         self.ls, self.grid = ls, grid
         self.eps, self.eps_bar, self.crit_rtol = float(eps), eps_bar, float(crit_rtol)
         if rtol is None:
-            rtol = 1e-10 if ls.exact_derivatives else 1e-6
+            rtol = 1e-10 if ls.exact_derivatives else 1e-4
         if not (np.isfinite(rtol) and 0 < rtol < 1):
             raise ValueError(f"rtol must be in (0, 1), got {rtol}")
         self.solver, self.rtol = solver, float(rtol)
