@@ -127,9 +127,9 @@ def load_sequence(path):
         grad = _get(npz, path, "grad", required=False)
     grid = sequence_grid(path, values.shape, times, origin, spacing)
     try:
-        ls = SampledLevelSet(values.astype(float), times.astype(float), grid,
-                             dt=None if dt is None else dt.astype(float),
-                             grad=None if grad is None else grad.astype(float))
+        ls = SampledLevelSet(values.astype(float, copy=False), times.astype(float), grid,
+                             dt=None if dt is None else dt.astype(float, copy=False),
+                             grad=None if grad is None else grad.astype(float, copy=False))
     except InputError as e:
         raise InputError(f"{path}: {e}") from None
     # (format, absolute path): lets other processes re-open the file (isotrack.core.parallel)
@@ -190,7 +190,9 @@ def save_sequence(path, ls) -> None:
     if ls._grad is not None:
         arrays["grad"] = np.asarray(ls._grad)
     with atomic_write(path, ".npz") as tmp:
-        np.savez_compressed(tmp, **arrays)
+        # uncompressed: zlib gains 7% on smooth float fields (75^3, 51 frames: 172 -> 160 MB)
+        # and costs every run 1.2 s of decompression, a sixth of a whole track at 75^3
+        np.savez(tmp, **arrays)
 
 
 def save_trajectories(path, result) -> None:
