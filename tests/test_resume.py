@@ -115,3 +115,22 @@ def test_a_killed_process_resumes_to_the_same_result(tmp_path):
     a, b = np.load(tmp_path / "full.npz"), np.load(tmp_path / "t.npz")
     np.testing.assert_array_equal(a["positions"], b["positions"])
     np.testing.assert_array_equal(a["alive"], b["alive"])
+
+
+def test_checkpoint_rewrites_are_throttled_and_flushed_on_ctrl_c(tmp_path, sequence,
+                                                                 monkeypatch):
+    import isotrack.cli as cli
+
+    writes = []
+    real = cli._Checkpoint._write
+    monkeypatch.setattr(cli._Checkpoint, "EVERY_S", 1e9)  # never by time: only the flush
+    monkeypatch.setattr(cli._Checkpoint, "_write",
+                        lambda self, k, *a: (writes.append(k), real(self, k, *a)))
+    out = tmp_path / "t.npz"
+    with monkeypatch.context() as m:
+        interrupt_after(m, 4, [])
+        assert main(["track", str(sequence), "--seeds", "20", "--quiet",
+                     "--out", str(out)]) == 130
+    assert writes == [4]  # one rewrite, at the interruption, with every finished frame
+    with np.load(tmp_path / "t.partial.npz") as p:
+        assert p["positions"].shape == (5, 20, 3)

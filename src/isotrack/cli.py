@@ -89,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--solver", default="auto", choices=("auto", "deflated", "pcg", "cg"))
     t.add_argument("--rtol", type=_positive_float, default=None,
                    help="relative residual of the linear solves (default 1e-10 when the "
-                        "sequence stores grad and dt, else 1e-6: finite differences in the "
+                        "sequence stores grad and dt, else 1e-4: finite differences in the "
                         "data are far less accurate than that)")
     t.add_argument("--backend", default="numpy", choices=("numpy", "cupy"),
                    help="where the linear solve runs: this CPU or an NVIDIA GPU (needs CuPy)")
@@ -279,6 +279,9 @@ def _cmd_track(args) -> int:
     except InputError as e:
         run.discard()  # a user error would recur on resuming: keep nothing
         raise InputError(f"{args.sequence}: {e}") from None
+    except KeyboardInterrupt:
+        run.flush()  # every finished frame on disk before stopping
+        raise
     res.save(args.out)
     if mesh is not None and args.mesh_out:
         from .io.mesh import write_frames
@@ -325,12 +328,18 @@ def _track_seeds(args, ls):
 
 
 class _Checkpoint:
-    """The frames of a run as it goes: ``OUT.partial.npz``, rewritten atomically each frame.
+    """The frames of a run as it goes: ``OUT.partial.npz``, rewritten atomically as it goes.
 
-    ``write`` is the tracker's ``on_frame``; with ``resume`` an existing
-    checkpoint of the same seeds and settings becomes ``partial`` (the run
-    goes on from its last frame and ends exactly as an uninterrupted run).
+    ``write`` is the tracker's ``on_frame``: it rewrites the file at most once
+    every :attr:`EVERY_S` seconds (each rewrite is two fsyncs, 9 ms a frame at
+    75^3 when done every frame), and ``flush`` writes what is pending (on
+    Ctrl-C); a killed process loses at most that much work. With ``resume``
+    an existing checkpoint of the same seeds and settings becomes
+    ``partial`` (the run goes on from its last frame and ends exactly as an
+    uninterrupted run).
     """
+
+    EVERY_S = 1.0
 
     def __init__(self, out, seeds, times, settings, *, resume):
         import json
@@ -346,6 +355,7 @@ class _Checkpoint:
         self.times = np.asarray(times, dtype=float)
         self.settings = json.dumps(settings, sort_keys=True)
         self.partial = self._load() if resume else None
+        self._pending, self._last = None, time.perf_counter()
 
     def _load(self):
         from .core.tracker import TrackResult
@@ -371,6 +381,18 @@ class _Checkpoint:
         return TrackResult(pos.astype(float), alive.astype(bool), times.astype(float))
 
     def write(self, k, positions, alive):
+        self._pending = (k, positions, alive)
+        if time.perf_counter() - self._last >= self.EVERY_S:
+            self.flush()
+
+    def flush(self):
+        if self._pending is None:
+            return
+        k, positions, alive = self._pending
+        self._write(k, positions, alive)
+        self._pending, self._last = None, time.perf_counter()
+
+    def _write(self, k, positions, alive):
         import os
 
         from .io.npz import atomic_write
