@@ -139,10 +139,6 @@ def test_normal_component_has_the_square():
 @pytest.mark.parametrize("compiled", [True, False])
 def test_band_system_equals_stored_block_path(band, compiled):
     """The fused kernel (blocks formed per vertex, never stored) gives the same system."""
-    from isotrack.core._kernels import HAVE_NUMBA
-
-    if compiled and not HAVE_NUMBA:
-        pytest.skip("numba is not installed")
     normals = band.grad / np.linalg.norm(band.grad, axis=1, keepdims=True)
     Z = tangent_basis(normals)
     w = normal_component(band.grad, band.dt)

@@ -1,24 +1,24 @@
-"""Compiled kernels (numba) for the per-frame hot path, with numpy references beside them.
+"""Compiled kernels (numba) of the per-frame hot path, each beside its numpy reference.
 
-numba is optional: :data:`HAVE_NUMBA` says whether it is installed; callers
-fall back to the plain numpy path (and tests assert that both agree).
+One convention for every kernel ``name``:
+
+- ``name(...)``: the public wrapper, which allocates the outputs and runs the
+  compiled loop (numba is a required dependency; there is no fallback);
+- ``name_reference(...)``: the same inputs and outputs in plain, vectorised
+  numpy, written to be obviously right rather than fast;
+- :data:`KERNELS` lists the pairs; ``tests/test_kernels.py`` runs each pair on
+  the same inputs and asserts they agree (exactly for integers and masks, to
+  round-off for floats).
 """
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
-try:  # numba is an optional accelerator
-    import numba
-
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover - exercised where numba is absent
-    HAVE_NUMBA = False
-
-__all__ = ["HAVE_NUMBA", "band_stencil", "band_reduced_csr", "components",
-           "aggregate_gram", "aggregate_values", "frame_part", "aggregate_keys",
-           "aggregate_centroids"]
-
+__all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "components", "aggregate_gram",
+           "aggregate_values", "frame_part", "aggregate_keys", "aggregate_centroids",
+           "block_diagonal"]
 
 def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, present):
     """Slot incidence, stencil neighbours and their presence per band vertex (killing.py).
@@ -140,8 +140,7 @@ def _band_reduced_kernel(D, Q, NO, N1):
     return _BAND_REDUCED[key]
 
 
-if HAVE_NUMBA:
-    _band_stencil_jit = numba.njit(cache=True, nogil=True)(_band_stencil_py)
+_band_stencil_jit = numba.njit(cache=True, nogil=True)(_band_stencil_py)
 
 
 def band_stencil(mask, verts, local, shape, O, offsets, flat, C):
@@ -207,8 +206,7 @@ def _components_py(nbr, present, label):
     return n
 
 
-if HAVE_NUMBA:
-    _components_jit = numba.njit(cache=True, nogil=True)(_components_py)
+_components_jit = numba.njit(cache=True, nogil=True)(_components_py)
 
 
 def components(nbr, present):
@@ -218,16 +216,7 @@ def components(nbr, present):
     ``connected_components`` numbers them.
     """
     label = np.empty(len(nbr), dtype=np.int64)
-    fn = _components_jit if HAVE_NUMBA else None
-    if fn is None:  # pragma: no cover - without numba
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
-
-        rows = np.repeat(np.arange(len(nbr)), nbr.shape[1])[present.ravel()]
-        graph = coo_matrix((np.ones(len(rows)), (rows, nbr[present])),
-                           shape=(len(nbr), len(nbr)))
-        return connected_components(graph, directed=False)
-    n = fn(np.ascontiguousarray(nbr), np.ascontiguousarray(present), label)
+    n = _components_jit(np.ascontiguousarray(nbr), np.ascontiguousarray(present), label)
     return n, label
 
 
@@ -256,20 +245,13 @@ def _aggregate_values_py(agg, ZR, C, out):
                 out[i, s, k] = acc
 
 
-if HAVE_NUMBA:
-    _aggregate_gram_jit = numba.njit(cache=True, nogil=True)(_aggregate_gram_py)
-    _aggregate_values_jit = numba.njit(cache=True, nogil=True)(_aggregate_values_py)
+_aggregate_gram_jit = numba.njit(cache=True, nogil=True)(_aggregate_gram_py)
+_aggregate_values_jit = numba.njit(cache=True, nogil=True)(_aggregate_values_py)
 
 
 def aggregate_gram(agg, ZR, na):
     """Gram matrices ``(na, r, r)`` of the coarse functions per aggregate, no (nv, r, r) array."""
     ZR = np.ascontiguousarray(ZR)
-    if not HAVE_NUMBA:  # pragma: no cover - without numba
-        import scipy.sparse as sp
-
-        nv, _, r = ZR.shape
-        member = sp.csr_matrix((np.ones(nv), agg, np.arange(nv + 1)), shape=(nv, na)).T
-        return (member @ np.einsum("nsk,nsm->nkm", ZR, ZR).reshape(nv, r * r)).reshape(na, r, r)
     G = np.zeros((na, ZR.shape[2], ZR.shape[2]))
     _aggregate_gram_jit(np.ascontiguousarray(agg, dtype=np.int64), ZR, G)
     return G
@@ -277,8 +259,6 @@ def aggregate_gram(agg, ZR, na):
 
 def aggregate_values(agg, ZR, C):
     """``ZR[i] @ C[agg[i]]`` for every vertex i, ``(nv, q, r)``."""
-    if not HAVE_NUMBA:  # pragma: no cover - without numba
-        return np.matmul(ZR, C[agg])
     out = np.empty(ZR.shape)
     _aggregate_values_jit(np.ascontiguousarray(agg, dtype=np.int64), np.ascontiguousarray(ZR),
                           np.ascontiguousarray(C), out)
@@ -330,10 +310,9 @@ def _aggregate_centroids_py(agg, x, cent, count):
             cent[a, k] /= count[a]
 
 
-if HAVE_NUMBA:
-    _aggregate_centroids_jit = numba.njit(cache=True, nogil=True)(_aggregate_centroids_py)
-    _frame_part_jit = numba.njit(cache=True, nogil=True)(_frame_part_py)
-    _aggregate_keys_jit = numba.njit(cache=True, nogil=True)(_aggregate_keys_py)
+_aggregate_centroids_jit = numba.njit(cache=True, nogil=True)(_aggregate_centroids_py)
+_frame_part_jit = numba.njit(cache=True, nogil=True)(_frame_part_py)
+_aggregate_keys_jit = numba.njit(cache=True, nogil=True)(_aggregate_keys_py)
 
 
 def frame_part(frames, y):
@@ -351,11 +330,6 @@ def aggregate_keys(vertices, shape, size):
     shape = np.asarray(shape, dtype=np.int64)
     coarse_shape = shape // size + 1
     used = np.zeros(int(np.prod(coarse_shape)), dtype=np.bool_)
-    if not HAVE_NUMBA:  # pragma: no cover - without numba
-        multi = np.stack(np.unravel_index(vertices, tuple(shape)), axis=1) // size
-        key = np.ravel_multi_index(tuple(multi.T), tuple(coarse_shape))
-        used[key] = True
-        return key, used
     key = np.empty(len(vertices), dtype=np.int64)
     _aggregate_keys_jit(np.ascontiguousarray(vertices, dtype=np.int64), shape, int(size),
                         coarse_shape, key, used)
@@ -365,9 +339,158 @@ def aggregate_keys(vertices, shape, size):
 def aggregate_centroids(agg, x, na):
     """Centroid ``(na, d)`` of the points ``x`` of each aggregate."""
     cent = np.zeros((na, x.shape[1]))
-    if not HAVE_NUMBA:  # pragma: no cover - without numba
-        np.add.at(cent, agg, x)
-        return cent / np.bincount(agg, minlength=na)[:, None]
     _aggregate_centroids_jit(np.ascontiguousarray(agg, dtype=np.int64), np.ascontiguousarray(x),
                              cent, np.zeros(na))
     return cent
+
+
+# ------------------------------------------------------------ block diagonal
+def _block_diagonal_py(indptr, indices, data, q, out):
+    """``out[m, s, t] = A[m q + s, m q + t]`` from the CSR arrays of A (sorted or not)."""
+    nb = out.shape[0]
+    for m in range(nb):
+        for s in range(q):
+            row = m * q + s
+            for k in range(indptr[row], indptr[row + 1]):
+                t = indices[k] - m * q
+                if 0 <= t < q:
+                    out[m, s, t] += data[k]
+
+
+_block_diagonal_jit = numba.njit(cache=True, nogil=True)(_block_diagonal_py)
+
+
+def block_diagonal(A, q: int) -> np.ndarray:
+    """The q x q diagonal blocks ``(n / q, q, q)`` of the CSR matrix ``A`` (n, n), one pass.
+
+    Where scipy's ``A.diagonal(k)`` walks every row once per diagonal (5 ms a
+    diagonal at 75^3), this reads each row once for all of them.
+    """
+    n = A.shape[0]
+    out = np.zeros((n // q, q, q))
+    _block_diagonal_jit(A.indptr, A.indices, A.data, int(q), out)
+    return out
+
+
+# ------------------------------------------------------------ numpy references
+def band_stencil_reference(mask, verts, local, shape, O, offsets, flat, C):
+    """:func:`band_stencil` in numpy: one vectorised pass per simplex slot and offset."""
+    shape = np.asarray(shape, dtype=np.int64)
+    S, n1, d = O.shape
+    multi = np.stack(np.unravel_index(verts, tuple(shape)), axis=1)  # (nv, d)
+    cshape = shape - 1
+    inc = np.zeros((len(verts), S * n1), dtype=bool)
+    for p in range(S):
+        for a in range(n1):
+            c = multi - O[p, a]
+            ok = np.all((c >= 0) & (c < cshape), axis=1)
+            cell = np.ravel_multi_index(tuple(np.clip(c, 0, cshape - 1).T), tuple(cshape))
+            inc[:, p * n1 + a] = ok & mask[cell, p]
+    tgt = multi[:, None, :] + offsets[None, :, :]
+    inside = np.all((tgt >= 0) & (tgt < shape), axis=2)
+    nbr = np.where(inside, local[np.where(inside, verts[:, None] + flat, 0)], -1)
+    present = ((inc.astype(float) @ C) > 0.5) & (nbr >= 0)
+    return inc, nbr.astype(np.int32), present
+
+
+def band_reduced_csr_reference(inc, Wo, Wb, nbr, present, Z, w):
+    """:func:`band_reduced_csr` in numpy: the stencil blocks stored, then eq. 12 by einsum."""
+    nv, d, q = Z.shape
+    n_off = nbr.shape[1]
+    ns, n1 = Wo.shape
+    W = np.zeros((ns, n_off, d, d))  # W[s, o]: the local blocks slot s adds at offset o
+    for b in range(n1):
+        np.add.at(W, (np.arange(ns), Wo[:, b]), Wb[:, b])
+    blocks = (inc.astype(float) @ W.reshape(ns, -1)).reshape(nv, n_off, d, d)
+    j = np.maximum(nbr, 0)
+    R = np.einsum("nka,nokl,nolb->noab", Z, blocks, Z[j])  # Z_i^T K_ij Z_j
+    Kw = np.where(present[:, :, None], np.einsum("nokl,nol->nok", blocks, w[j]), 0.0).sum(1)
+    rhs = -np.einsum("nka,nk->na", Z, Kw).ravel()
+    # CSR rows (i, s): the present offsets o in order, each with t = 0..q-1
+    mask = np.broadcast_to(present[:, None, :, None], (nv, q, n_off, q))
+    data = R.transpose(0, 2, 1, 3)[mask]
+    indices = np.broadcast_to((nbr[:, None, :, None] * q + np.arange(q)), mask.shape)[mask]
+    indptr = np.zeros(nv * q + 1, dtype=np.int64)
+    np.cumsum(np.repeat(present.sum(axis=1) * q, q), out=indptr[1:])
+    return data, indices.astype(np.int32), indptr, rhs
+
+
+def components_reference(nbr, present):
+    """:func:`components` by scipy's connected components (numbered by smallest vertex)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    nv = len(nbr)
+    rows = np.repeat(np.arange(nv), nbr.shape[1])[present.ravel()]
+    graph = coo_matrix((np.ones(len(rows)), (rows, nbr[present])), shape=(nv, nv))
+    return connected_components(graph, directed=False)
+
+
+def aggregate_gram_reference(agg, ZR, na):
+    """:func:`aggregate_gram` by a membership matrix times the per-vertex Gram matrices."""
+    import scipy.sparse as sp
+
+    nv, _, r = ZR.shape
+    member = sp.csr_matrix((np.ones(nv), agg, np.arange(nv + 1)), shape=(nv, na)).T
+    return (member @ np.einsum("nsk,nsm->nkm", ZR, ZR).reshape(nv, r * r)).reshape(na, r, r)
+
+
+def aggregate_values_reference(agg, ZR, C):
+    """:func:`aggregate_values` as a batched matrix product."""
+    return np.matmul(ZR, C[agg])
+
+
+def frame_part_reference(frames, y):
+    """:func:`frame_part` in numpy: translations are the frames, rotations ``y x t_a``."""
+    f = np.asarray(frames, dtype=float).transpose(0, 2, 1)  # (n, q, d)
+    y = np.asarray(y, dtype=float)
+    if y.shape[1] == 2:
+        rot = (-y[:, 1, None] * f[:, :, 0] + y[:, 0, None] * f[:, :, 1])[:, :, None]
+    else:
+        y0, y1, y2 = (y[:, k, None] for k in range(3))
+        rot = np.stack([y1 * f[:, :, 2] - y2 * f[:, :, 1], y2 * f[:, :, 0] - y0 * f[:, :, 2],
+                        y0 * f[:, :, 1] - y1 * f[:, :, 0]], axis=2)
+    return np.concatenate([f, rot], axis=2)
+
+
+def aggregate_keys_reference(vertices, shape, size):
+    """:func:`aggregate_keys` by unravel, integer division and ravel."""
+    shape = np.asarray(shape, dtype=np.int64)
+    coarse_shape = shape // size + 1
+    multi = np.stack(np.unravel_index(vertices, tuple(shape)), axis=1) // size
+    key = np.ravel_multi_index(tuple(multi.T), tuple(coarse_shape))
+    used = np.zeros(int(np.prod(coarse_shape)), dtype=bool)
+    used[key] = True
+    return key, used
+
+
+def aggregate_centroids_reference(agg, x, na):
+    """:func:`aggregate_centroids` by ``np.add.at`` and a count."""
+    cent = np.zeros((na, x.shape[1]))
+    np.add.at(cent, agg, x)
+    return cent / np.bincount(agg, minlength=na)[:, None]
+
+
+def block_diagonal_reference(A, q: int) -> np.ndarray:
+    """:func:`block_diagonal` from the diagonals of A: entry (s, t) is ``diagonal(t - s)``."""
+    n = A.shape[0] // q
+    start = np.arange(n) * q
+    out = np.empty((n, q, q))
+    for s in range(q):
+        for t in range(q):
+            out[:, s, t] = A.diagonal(t - s)[start + min(s, t)]
+    return out
+
+
+#: Every kernel beside its numpy reference: ``name -> (compiled, reference)``.
+KERNELS = {
+    "band_stencil": (band_stencil, band_stencil_reference),
+    "band_reduced_csr": (band_reduced_csr, band_reduced_csr_reference),
+    "components": (components, components_reference),
+    "aggregate_gram": (aggregate_gram, aggregate_gram_reference),
+    "aggregate_values": (aggregate_values, aggregate_values_reference),
+    "frame_part": (frame_part, frame_part_reference),
+    "aggregate_keys": (aggregate_keys, aggregate_keys_reference),
+    "aggregate_centroids": (aggregate_centroids, aggregate_centroids_reference),
+    "block_diagonal": (block_diagonal, block_diagonal_reference),
+}

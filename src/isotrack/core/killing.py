@@ -229,7 +229,7 @@ def band_system(band: Band, Z: np.ndarray, w: np.ndarray, *, compiled=None):
     (to round-off: the blocks are summed in another order), with the stencil
     blocks ``inc @ W`` formed per vertex inside the compiled kernel, so the
     (nv, n_off, d, d) array of blocks never exists (1 KB per band vertex in 3D).
-    ``compiled=False`` (or numba absent) takes the numpy path.
+    ``compiled=False`` takes the numpy path (the stored blocks).
 
     Returns
     -------
@@ -238,11 +238,9 @@ def band_system(band: Band, Z: np.ndarray, w: np.ndarray, *, compiled=None):
     nbr, present : (nv, n_off)
         As from :func:`stencil_blocks` (the band's vertex graph).
     """
-    from ._kernels import HAVE_NUMBA, band_reduced_csr, band_stencil
+    from ._kernels import band_reduced_csr, band_stencil
 
-    if compiled is None:
-        compiled = HAVE_NUMBA
-    if not compiled:
+    if compiled is False:
         blocks, nbr, present = stencil_blocks(band)
         A, rhs = reduced_system(blocks, nbr, present, Z, w)
         return A, rhs, nbr, present
@@ -291,19 +289,9 @@ def killing_frame_part(frames: np.ndarray, y: np.ndarray) -> np.ndarray:
     (3D) gives ``t_a . (e_k x y) = (y x t_a)_k``, the 2D rotation
     ``-y_1 t_0 + y_0 t_1``. ``frames`` is ``(n, d, q)``: q tangents (or normals) per point.
     """
-    from ._kernels import HAVE_NUMBA, frame_part
+    from ._kernels import frame_part
 
-    if HAVE_NUMBA:
-        return frame_part(frames, y)
-    f = np.asarray(frames, dtype=float).transpose(0, 2, 1)  # (n, q, d)
-    y = np.asarray(y, dtype=float)
-    if y.shape[1] == 2:
-        rot = (-y[:, 1, None] * f[:, :, 0] + y[:, 0, None] * f[:, :, 1])[:, :, None]
-    else:
-        y0, y1, y2 = (y[:, k, None] for k in range(3))
-        rot = np.stack([y1 * f[:, :, 2] - y2 * f[:, :, 1], y2 * f[:, :, 0] - y0 * f[:, :, 2],
-                        y0 * f[:, :, 1] - y1 * f[:, :, 0]], axis=2)
-    return np.concatenate([f, rot], axis=2)
+    return frame_part(frames, y)
 
 
 def aggregate_killing_basis(band: Band, Z: np.ndarray, *, size: int = 4):

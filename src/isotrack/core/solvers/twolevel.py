@@ -44,9 +44,15 @@ def block_jacobi(A, q: int, *, xp=np):
         inv = 1.0 / A.diagonal()
         return lambda r: inv * r
     if q == 2:
-        diag = A.diagonal()
-        a, c = diag[0::2], diag[1::2]
-        b = A.diagonal(1)[0::2]  # A[2j, 2j+1]
+        if xp is np:  # one pass over the rows for the three entries (scipy: one per diagonal)
+            from .._kernels import block_diagonal
+
+            blocks = block_diagonal(A.tocsr(), 2)
+            a, b, c = blocks[:, 0, 0], blocks[:, 0, 1], blocks[:, 1, 1]
+        else:
+            diag = A.diagonal()
+            a, c = diag[0::2], diag[1::2]
+            b = A.diagonal(1)[0::2]  # A[2j, 2j+1]
         det = a * c - b * b
         ia, ib, ic = c / det, -b / det, a / det  # closed-form 2 x 2 inverse, vectorised
 

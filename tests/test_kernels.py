@@ -1,0 +1,132 @@
+"""Every compiled kernel of core/_kernels.py against its numpy reference, on the same inputs."""
+
+from __future__ import annotations
+
+from functools import cache
+
+import numpy as np
+import pytest
+
+from isotrack import Tracker, scenes
+from isotrack.core import _kernels as K
+from isotrack.core.killing import _stencil, _stencil_slots, normal_component, tangent_basis
+
+
+@cache
+def _band(name, grid):
+    sc = scenes.get(name, grid=grid, frames=3)
+    band = Tracker(sc.levelset, sc.grid).band(0.3)
+    normals = band.grad / np.linalg.norm(band.grad, axis=1, keepdims=True)
+    return band, tangent_basis(normals), normal_component(band.grad, band.dt)
+
+
+def _stencil_args(band):
+    g = band.grid
+    offsets, flat, _, C = _stencil(g)
+    return (band.simplex_mask, band.vertices, band.local, np.asarray(g.shape), g.simplex_offsets,
+            offsets, flat, C)
+
+
+def _reduced_args(band, Z, w):
+    inc, nbr, present = K.band_stencil(*_stencil_args(band))
+    Wo, Wb = _stencil_slots(band.grid)
+    return inc, Wo, Wb, nbr, present, Z, w
+
+
+def _two_bands():
+    """Two separate shapes: a band of two components (components' labels)."""
+    from isotrack.core.band import narrow_band
+    from isotrack.core.grid import Grid
+
+    g = Grid((60, 60), (0.0, 0.0), (1.0, 1.0))
+    X, Y = g.meshgrid()
+    F = np.minimum(np.hypot(X - 0.25, Y - 0.3) - 0.15, np.hypot(X - 0.7, Y - 0.65) - 0.2)
+    pts = g.points()
+
+    def data(idx):
+        x = pts[idx]
+        return F.reshape(-1)[idx], np.ones_like(x), np.zeros(len(idx))
+
+    return narrow_band(g, F, data, eps=0.05)
+
+
+def _cases(name, rng):
+    """Inputs of kernel ``name`` on 2D and 3D bands (and random ones where that is enough)."""
+    bands = [_band("ellipse-shear", 60), _band("ellipsoid-shear", 26)]
+    if name == "band_stencil":
+        return [_stencil_args(b) for b, _, _ in bands]
+    if name == "band_reduced_csr":
+        return [_reduced_args(*b) for b in bands]
+    if name == "components":
+        out = []
+        for band in [b for b, _, _ in bands] + [_two_bands()]:
+            _, nbr, present = K.band_stencil(*_stencil_args(band))
+            out.append((nbr, present))
+        return out
+    if name in ("aggregate_gram", "aggregate_values", "aggregate_centroids"):
+        out = []
+        for nv, q, r, na in ((500, 1, 3, 37), (400, 2, 6, 20)):
+            agg = rng.permutation(np.arange(nv) % na)
+            ZR = rng.standard_normal((nv, q, r))
+            if name == "aggregate_gram":
+                out.append((agg, ZR, na))
+            elif name == "aggregate_values":
+                out.append((agg, ZR, rng.standard_normal((na, r, r))))
+            else:
+                out.append((agg, rng.standard_normal((nv, q + 1)), na))
+        return out
+    if name == "frame_part":
+        return [(Z, rng.standard_normal((len(Z), Z.shape[1]))) for _, Z, _ in bands]
+    if name == "aggregate_keys":
+        return [(b.vertices, b.grid.shape, size) for (b, _, _), size in zip(bands, (8, 5))]
+    if name == "block_diagonal":
+        out = []
+        for (b, Z, w), q in zip(bands, (1, 2)):
+            data, indices, indptr, _ = K.band_reduced_csr(*_reduced_args(b, Z, w))
+            import scipy.sparse as sp
+
+            A = sp.csr_matrix((data, indices, indptr), shape=(len(indptr) - 1,) * 2)
+            out.append((A, q))
+            if q == 2:
+                out.append((A, 1))
+        A = sp.random(90, 90, density=0.2, random_state=np.random.default_rng(3), format="csr")
+        out.append((A + A.T, 3))  # unsorted, general blocks
+        return out
+    raise AssertionError(f"no test inputs for kernel {name!r}")
+
+
+def _agree(got, want, where):
+    if isinstance(want, tuple):
+        assert isinstance(got, tuple) and len(got) == len(want), where
+        for k, (g, w) in enumerate(zip(got, want)):
+            _agree(g, w, f"{where}[{k}]")
+        return
+    got, want = np.asarray(got), np.asarray(want)
+    assert got.shape == want.shape, (where, got.shape, want.shape)
+    if want.dtype.kind in "biu":
+        np.testing.assert_array_equal(got, want, err_msg=where)
+    else:
+        scale = max(float(np.abs(want).max(initial=0.0)), 1e-300)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-13 * scale, err_msg=where)
+
+
+@pytest.mark.parametrize("name", sorted(K.KERNELS))
+def test_kernel_equals_its_numpy_reference(name, rng):
+    compiled, reference = K.KERNELS[name]
+    cases = _cases(name, rng)
+    assert cases
+    for k, args in enumerate(cases):
+        _agree(compiled(*args), reference(*args), f"{name} case {k}")
+
+
+def test_every_kernel_has_a_reference():
+    public = [n for n in K.__all__ if n != "KERNELS"]
+    assert sorted(public) == sorted(K.KERNELS)
+    for name, (compiled, reference) in K.KERNELS.items():
+        assert compiled.__name__ == name and reference.__name__ == name + "_reference"
+
+
+def test_components_finds_two_shapes():
+    _, nbr, present = K.band_stencil(*_stencil_args(_two_bands()))
+    n, label = K.components(nbr, present)
+    assert n == 2 and label[0] == 0 and set(label.tolist()) == {0, 1}
