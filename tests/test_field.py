@@ -52,3 +52,18 @@ def test_affine_field_is_extended_exactly(field, rng):
     np.testing.assert_allclose(V, x @ A.T + b, atol=1e-11)
     np.testing.assert_allclose(J, np.broadcast_to(A, J.shape), atol=1e-11)
     assert np.isnan(f(x[~f.contains(x)])).all()  # off the band without extend: undefined
+
+
+def test_evaluation_at_a_given_grid_location_is_the_same(rng):
+    from isotrack import Tracker, scenes
+
+    sc = scenes.get("ellipse-shear", grid=60, frames=3)
+    tr = Tracker(sc.levelset, sc.grid)
+    f, g = tr.field(0.3), tr.field(0.6)  # two bands on one grid
+    x = f.points[rng.choice(f.band.n_vertices, 300)] + rng.normal(0, 0.02, (300, 2))
+    loc = sc.grid.locate(x)
+    for fld in (f, g):
+        np.testing.assert_array_equal(fld.contains(x, located=loc), fld.contains(x))
+        for a, b in zip(fld.evaluate(x, extend=True, located=loc), fld.evaluate(x, extend=True)):
+            np.testing.assert_array_equal(a, b)
+    assert not g.contains(x).all()  # some points lie off the second band: extension exercised

@@ -83,3 +83,17 @@ def test_sampled_validation():
         SampledLevelSet(v, [0.0, 1.0], g, dt=np.zeros((2, 4)))
     with pytest.raises(InputError, match="'grad' has shape"):
         SampledLevelSet(v, [0.0, 1.0], g, grad=np.zeros((2, 4, 4)))
+
+
+def test_value_and_gradient_are_values_and_gradient_from_one_stencil(rng):
+    from isotrack import scenes
+
+    sc = scenes.get("ellipsoid-rotate", grid=20, frames=5)
+    seq = sc.levelset.sample(sc.grid, sc.times)
+    x = rng.uniform(sc.grid.lower, sc.grid.upper, size=(200, 3))
+    for t in (sc.times[1], 0.5 * (sc.times[1] + sc.times[2])):  # a frame, between two
+        F, g = seq.value_and_gradient(x, t)
+        np.testing.assert_array_equal(F, seq.values(x, t))  # the same floats
+        np.testing.assert_array_equal(g, seq.gradient(x, t))
+    F, g = sc.levelset.value_and_gradient(x, 0.3)  # analytic: the two calls
+    np.testing.assert_array_equal(g, sc.levelset.gradient(x, 0.3))

@@ -60,31 +60,40 @@ class VelocityField:
     def points(self) -> np.ndarray:
         return self.band.points
 
-    def _locate(self, x):
+    def _locate(self, x, located=None):
         x = np.asarray(x, dtype=float)
         if x.ndim != 2 or x.shape[1] != self.dim:
             raise ValueError(f"points must have shape (n, {self.dim}), got {x.shape}")
-        cells, types, bary, inside = self.grid.locate(x)
+        cells, types, bary, inside = self.grid.locate(x) if located is None else located
         in_band = inside & self.band.simplex_mask[cells, types]
-        verts = self.band.local[self.grid.simplex_vertices(cells, types)]
-        return x, types, bary, in_band, verts
+        return x, cells, types, bary, in_band
 
-    def contains(self, x) -> np.ndarray:
-        """Whether each point ``(n, d)`` lies on a band simplex."""
-        return self._locate(x)[3]
+    def contains(self, x, *, located=None) -> np.ndarray:
+        """Whether each point ``(n, d)`` lies on a band simplex.
 
-    def __call__(self, x, *, extend: bool = False) -> np.ndarray:
+        ``located``: ``grid.locate(x)``, where the caller has it already (the
+        location on the grid is the same for every frame's field; only the
+        band differs).
+        """
+        return self._locate(x, located)[4]
+
+    def __call__(self, x, *, extend: bool = False, located=None) -> np.ndarray:
         """Velocities at points ``x`` ``(n, d) -> (n, d)``; NaN off the band unless ``extend``."""
-        return self.evaluate(x, extend=extend, jacobian=False)[0]
+        return self.evaluate(x, extend=extend, jacobian=False, located=located)[0]
 
     def jacobian(self, x, *, extend: bool = False) -> np.ndarray:
         """DV at points ``x`` ``(n, d) -> (n, d, d)``, ``[n, k, l] = dV_k / dx_l``."""
         return self.evaluate(x, extend=extend, values=False)[1]
 
-    def evaluate(self, x, *, extend: bool = False, values: bool = True, jacobian: bool = True):
-        """``(V, DV)`` at points ``x`` with one point location (either may be None if not asked)."""
-        x, types, bary, in_band, verts = self._locate(x)
-        vb = self.vertex_values[verts[in_band]]  # (k, d+1, d)
+    def evaluate(self, x, *, extend: bool = False, values: bool = True, jacobian: bool = True,
+                 located=None):
+        """``(V, DV)`` at points ``x`` with one point location (either may be None if not asked).
+
+        ``located``: ``grid.locate(x)`` if already known (see :meth:`contains`).
+        """
+        x, cells, types, bary, in_band = self._locate(x, located)
+        verts = self.band.local[self.grid.simplex_vertices(cells[in_band], types[in_band])]
+        vb = self.vertex_values[verts]  # (k, d+1, d)
         off = None if (not extend or in_band.all()) else ~in_band
         if off is not None:  # first order from the nearest band vertex
             idx = self.nearest_vertex(x[off])

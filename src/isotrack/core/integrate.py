@@ -101,9 +101,9 @@ def project_to_surface(ls, x, t: float, *, iterations: int = 1):
     (zero where the gradient vanishes; those points are left in place).
     """
     x = np.array(x, dtype=float)
+    both = getattr(ls, "value_and_gradient", None)  # one stencil where ls has it
     for _ in range(iterations):
-        F = ls.values(x, t)
-        g = ls.gradient(x, t)
+        F, g = both(x, t) if both is not None else (ls.values(x, t), ls.gradient(x, t))
         g2 = np.einsum("nd,nd->n", g, g)
         ok = g2 > 0
         step = np.zeros_like(F)

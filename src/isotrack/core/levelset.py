@@ -54,6 +54,11 @@ class LevelSet:
     def time_derivative(self, x, t: float) -> np.ndarray:
         raise NotImplementedError
 
+    def value_and_gradient(self, x, t: float):
+        """``(F, grad F)`` at points ``x`` (n, d): (n,), (n, d), as :meth:`values` and
+        :meth:`gradient` give them (one interpolation stencil for both where sampled)."""
+        return self.values(x, t), self.gradient(x, t)
+
 
 # --------------------------------------------------------------------- analytic
 class AnalyticLevelSet(LevelSet):
@@ -319,6 +324,16 @@ class SampledLevelSet(LevelSet):
             g = self._frame_gradient_at(k, idx.reshape(-1)).reshape(idx.shape + (self.dim,))
             out += w * np.einsum("nc,ncd->nd", wts, g)
         return out
+
+    def value_and_gradient(self, x, t):
+        idx, wts = _multilinear_stencil(self.grid, x)  # once for both
+        F = sum(w * (self.frame(k).reshape(-1)[idx] * wts).sum(axis=1)
+                for k, w in self._bracket(t))
+        out = np.zeros((len(idx), self.dim))
+        for k, w in self._bracket(t):
+            g = self._frame_gradient_at(k, idx.reshape(-1)).reshape(idx.shape + (self.dim,))
+            out += w * np.einsum("nc,ncd->nd", wts, g)
+        return F, out
 
     def time_derivative(self, x, t):
         idx, wts = _multilinear_stencil(self.grid, x)

@@ -342,7 +342,10 @@ class Tracker:
         cur = next(stream)
         record(cur)
         for m in range(start, T):
-            ok &= cur.contains(x)
+            # one location on the grid per particle and step: it serves this frame's band
+            # test and both fields' evaluations (the grid is the same, only the band differs)
+            located = self.grid.locate(x)
+            ok &= cur.contains(x, located=located)
             pos[m], alive[m] = x, ok
             if self.on_lost == "delete":
                 pos[m, ~ok] = np.nan
@@ -356,9 +359,11 @@ class Tracker:
             nxt = next(stream)
             record(nxt)
             p = x[ok]
-            V, J = cur.evaluate(p)
+            at_p = tuple(a[ok] for a in located)
+            V, J = cur.evaluate(p, located=at_p)
             A = antisymmetric_part(J)
-            Vdot = (nxt(p, extend=True) - V) / dt  # forward difference (exact for affine-in-t V)
+            # forward difference (exact for affine-in-t V)
+            Vdot = (nxt(p, extend=True, located=at_p) - V) / dt
             xn, gn = project_to_surface(self.ls, exponential_step(p, V, Vdot, A, dt), times[m + 1])
             good = np.isfinite(xn).all(axis=1) & self.grid.contains(xn) & (gn > 0)
             idx = np.flatnonzero(ok)
