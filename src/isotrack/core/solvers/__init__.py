@@ -138,13 +138,16 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
     def matvec(v):  # perp A perp, symmetric on the complement
         return perp(A @ v)
 
+    def norm(v) -> float:  # through dot: numpy's norm calls BLAS, whose threads contend
+        return float(np.sqrt(dot(v, v)))
+
     def finish(x, it, method):
         x = perp(x)
-        res = float(xp.linalg.norm(b - matvec(x))) / bnorm  # the true residual
+        res = norm(b - matvec(x)) / bnorm  # the true residual
         return _host(x), SolveInfo(method + suffix, it, res, res <= 10 * rtol)
 
     b = perp(xp.asarray(b, dtype=np.float64))
-    bnorm = float(xp.linalg.norm(b))
+    bnorm = norm(b)
     name = solver if isinstance(solver, str) else (
         "preconditioned" if _is_linear_operator(solver) else getattr(solver, "__name__",
                                                                         "callable"))
