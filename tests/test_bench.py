@@ -108,8 +108,8 @@ def test_coarse_grid_rejected():
 
 
 def test_cli_json(capsys):
-    assert main(["bench", "--json", "--grid", "0", "--grid-2d", "30", "--frames", "2",
-                 "--no-peers"]) == 0
+    assert main(["bench", "--json", "--user-runs", "none", "--grid", "0", "--grid-2d", "30",
+                 "--frames", "2", "--no-peers"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["mode"] == "full" and rep["cases"][0]["grid"] == 30
     assert rep["cases"][0]["ratio"] > 0
@@ -117,8 +117,8 @@ def test_cli_json(capsys):
 
 def test_cli_table_and_out(capsys, tmp_path):
     out = tmp_path / "bench.json"
-    assert main(["bench", "--grid", "0", "--grid-2d", "30", "--frames", "1", "--out",
-                 str(out), "--no-peers", "--no-baselines"]) == 0
+    assert main(["bench", "--user-runs", "none", "--grid", "0", "--grid-2d", "30", "--frames",
+                 "1", "--out", str(out), "--no-peers", "--no-baselines"]) == 0
     text = capsys.readouterr().out
     assert "speed ratio paper/default" in text and "paper-cg" in text
     assert "stam-schmidt" not in text
@@ -126,13 +126,17 @@ def test_cli_table_and_out(capsys, tmp_path):
 
 
 def test_cli_errors(capsys):
-    assert main(["bench", "--grid", "12", "--grid-2d", "0"]) == 2
+    assert main(["bench", "--user-runs", "none", "--grid", "12", "--grid-2d", "0"]) == 2
     assert "bench grid 12 is too coarse" in capsys.readouterr().err
-    assert main(["bench", "--grid", "0", "--grid-2d", "30", "--scene-2d", "nope"]) == 2
+    assert main(["bench", "--user-runs", "none", "--grid", "0", "--grid-2d", "30",
+                 "--scene-2d", "nope"]) == 2
     assert "unknown scene 'nope'" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["bench", "--grid", "a,b"])
     assert "must be grid sizes" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["bench", "--user-runs", "ellipse-rotate:40:x:3"])
+    assert "expected SCENE:GRID:FRAMES:SEEDS" in capsys.readouterr().err
 
 
 def test_sequence_on_two_processes_gives_the_same_floats(monkeypatch):
@@ -151,3 +155,23 @@ def test_sequence_on_two_processes_gives_the_same_floats(monkeypatch):
     assert "processes (same floats)" in text and "threads (same floats)" in text
     with pytest.raises(InputError, match="workers"):
         bench.run(grids3d=(), grids2d=(40,), frames=1, workers=-1)
+
+
+def test_user_run_reports_the_whole_command_and_its_split():
+    u = bench.user_run("ellipse-rotate", 40, 21, 12, paper_frames=1)
+    assert (u["dim"], u["grid"], u["frames"], u["seeds"]) == (2, 40, 21, 12)
+    assert u["wall_s"] > 0 and u["wall_s_per_frame"] == pytest.approx(u["wall_s"] / 21)
+    assert set(u["split"]) == {"band", "assembly", "solve", "stepping"}
+    assert all(v > 0 for v in u["split"].values())
+    # the fresh process reads the file, starts up and writes: more than the frames alone
+    assert u["wall_s_per_frame"] > u["split"]["solve"]
+    # values only: finite differences in time over 21 frames (3.2e-2 of the size)
+    assert u["alive"] == 1.0 and u["error"] < 0.1
+    assert u["paper"]["frames"] == 1 and u["paper"]["iterations"] > u["iterations"]
+    rep = {"mode": "custom", "eps": 3 / 64, "frames": 21, "rtol": 1e-4,
+           "machine": {"cpus": 2, "numpy": np.__version__}, "cases": [], "growth": {},
+           "targets": bench._targets([], {}, [u]), "peers": {}, "wall_s": 1.0,
+           "user_runs": [u]}
+    text = bench.format_report(rep)
+    assert "runs as a user makes them" in text and "ellipse-rotate 40^2" in text
+    assert "issue" not in text.lower()

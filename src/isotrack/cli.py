@@ -144,6 +144,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default=None, help="also write the JSON report to this file")
     b.add_argument("--no-baselines", action="store_true", help="skip the baseline methods")
     b.add_argument("--no-peers", action="store_true", help="skip the peers (other tools)")
+    b.add_argument("--user-runs", type=_user_runs, default=None,
+                   metavar="SCENE:GRID:FRAMES:SEEDS[,...]|none",
+                   help="runs as a user makes them (values-only sequence, then `isotrack "
+                        "track` in a fresh process); default the targets' in full mode, "
+                        "small ones in quick mode; none: skip them")
 
     pl = sub.add_parser("plot", help="draw trajectories on their sequence: a PNG of one frame "
                         "and/or a GIF or MP4 of all frames")
@@ -270,10 +275,9 @@ def _cmd_track(args) -> int:
                      backend=args.backend)
         scheduler = args.scheduler or args.workers
         if scheduler is None:
-            from .core.parallel import cpu_count
+            from .core.parallel import default_scheduler
 
-            n = args.threads or (cpu_count() if ls.dim == 3 else 1)
-            scheduler = f"threads:{n}" if n > 1 else None
+            scheduler = default_scheduler(ls.dim, args.threads)
         res = tr.track(seeds, faces=faces, progress=_progress(args.quiet), scheduler=scheduler,
                        on_frame=run.write, resume=run.partial)
     except InputError as e:
@@ -513,6 +517,19 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _user_runs(value):
+    """``none`` or ``SCENE:GRID:FRAMES:SEEDS[,...]`` for bench --user-runs."""
+    if value.strip().lower() == "none":
+        return ()
+    runs = []
+    for item in value.split(","):
+        parts = item.strip().split(":")
+        if len(parts) != 4 or not all(p.isdigit() and int(p) > 0 for p in parts[1:]):
+            raise argparse.ArgumentTypeError(f"expected SCENE:GRID:FRAMES:SEEDS, got {item!r}")
+        runs.append((parts[0], int(parts[1]), int(parts[2]), int(parts[3])))
+    return tuple(runs)
+
+
 def _cmd_bench(args) -> int:
     import json
 
@@ -521,7 +538,7 @@ def _cmd_bench(args) -> int:
     cfg = dict(bench.QUICK if args.quick else bench.FULL)
     for key, val in (("grids3d", args.grid), ("grids2d", args.grid_2d), ("frames", args.frames),
                      ("paper_frames", args.paper_frames), ("track_frames", args.track_frames),
-                     ("workers", args.workers)):
+                     ("workers", args.workers), ("user_runs", args.user_runs)):
         if val is not None:
             cfg[key] = val
     quiet = args.json or not sys.stderr.isatty()

@@ -48,7 +48,8 @@ import numpy as np
 from .. import __version__
 from .errors import InputError
 
-__all__ = ["field_stream", "parse_scheduler", "OPENERS", "pack_field", "unpack_field"]
+__all__ = ["field_stream", "parse_scheduler", "default_scheduler", "OPENERS", "pack_field",
+           "unpack_field"]
 
 
 def _open_npz(path):
@@ -68,6 +69,16 @@ CONNECT_TIMEOUT = "20s"
 
 
 # ------------------------------------------------------------ scheduler spec
+def default_scheduler(dim: int, threads: int | None = None):
+    """The scheduler ``isotrack track`` uses by default: threads in 3D, none in 2D.
+
+    ``threads``: how many (default one per CPU in 3D, 1 in 2D); 1 gives None
+    (frames in this thread, one after the other).
+    """
+    n = threads or (cpu_count() if dim == 3 else 1)
+    return f"threads:{n}" if n > 1 else None
+
+
 def parse_scheduler(scheduler):
     """Normalise a scheduler spec: ``("processes", n)`` or ``("dask", address_or_client)``.
 

@@ -59,7 +59,8 @@ class TrackResult:
     faces : (F, 3) int or None
         Triangles of the seed mesh, where the seeds came from one.
     stats : dict
-        Per-frame band sizes, timings (s), solver iterations and residuals.
+        Per-frame band sizes, timings (s: ``band``, ``assembly``, ``solve`` of each
+        field, ``stepping`` of each step of the particles), solver iterations and residuals.
     """
 
     positions: np.ndarray
@@ -86,9 +87,9 @@ class TrackResult:
         if s.get("timings"):
             t = {k: np.mean(v) for k, v in s["timings"].items()}
             total = sum(t.values())
-            lines.append("time per frame: {:.3f} s (band {:.3f}, assembly {:.3f}, solve {:.3f})"
-                         .format(total, t.get("band", 0), t.get("assembly", 0),
-                                 t.get("solve", 0)))
+            lines.append("time per frame: {:.3f} s (band {:.3f}, assembly {:.3f}, solve {:.3f}, "
+                         "stepping {:.3f})".format(total, t.get("band", 0), t.get("assembly", 0),
+                                                   t.get("solve", 0), t.get("stepping", 0)))
         if s.get("iterations"):
             it = np.asarray(s["iterations"])
             lines.append(f"solver iterations per frame: {it.mean():.0f} (max {it.max()})")
@@ -315,7 +316,7 @@ class Tracker:
         ok = np.isfinite(x).all(axis=1) & self.grid.contains(x) & (gnorm > 0)
         x = np.where(ok[:, None], x, seeds)
         stats = {"band_vertices": [], "iterations": [], "residuals": [], "not_converged": 0,
-                 "timings": {"band": [], "assembly": [], "solve": []}}
+                 "timings": {"band": [], "assembly": [], "solve": [], "stepping": []}}
 
         def record(f):
             stats["band_vertices"].append(f.band.n_vertices)
@@ -358,6 +359,7 @@ class Tracker:
             dt = times[m + 1] - times[m]
             nxt = next(stream)
             record(nxt)
+            t_step = _time.perf_counter()
             p = x[ok]
             at_p = tuple(a[ok] for a in located)
             V, J = cur.evaluate(p, located=at_p)
@@ -372,6 +374,7 @@ class Tracker:
             ok[idx[~good]] = False
             if spring is not None:
                 x, ok = spring.apply(x, ok, self.ls, times[m + 1], nxt)
+            stats["timings"]["stepping"].append(_time.perf_counter() - t_step)
             cur = nxt
         return TrackResult(pos, alive, times, faces=faces, stats=stats)
 

@@ -41,18 +41,31 @@ from ..core.parallel import cpu_count
 
 __all__ = ["run", "format_report", "paper_field", "QUICK", "FULL", "PEERS", "TARGETS"]
 
+#: The runs as a user makes them: ``(scene, grid, frames, seeds)``. Each scene is written
+#: as a values-only sequence (``isotrack make-scene``), then tracked by ``isotrack track``
+#: in a fresh process with every default: wall time of the whole run / frames, start-up
+#: and reading the file included.
+USER_QUICK = (("ellipse-rotate", 100, 11, 100), ("ellipsoid-rotate", 40, 11, 100))
+USER_FULL = (("ellipse-rotate", 200, 51, 300), ("ellipsoid-rotate", 75, 51, 500),
+             ("ellipsoid-shear", 75, 51, 500))
+
 #: ``--quick``: small grids, under 2 minutes on 2 cores.
-QUICK = dict(grids3d=(32, 40, 50), grids2d=(100,), frames=3, track_frames=3, workers=0)
-#: full mode: the grids and the 50-frame sequences of the targets of issue 4.
+QUICK = dict(grids3d=(32, 40, 50), grids2d=(100,), frames=3, track_frames=3, workers=0,
+             user_runs=USER_QUICK)
+#: full mode: the grids and the 50-frame sequences of the targets.
 FULL = dict(grids3d=(50, 75, 100, 150, 200), grids2d=(200,), frames=10, paper_frames=2,
-            track_frames=50, workers=None)
+            track_frames=50, workers=None, user_runs=USER_FULL)
 
 SCENES = {3: "ellipsoid-rotate", 2: "ellipse-rotate"}
 
-#: Targets (issue 4): (name, what is measured, limit).
+#: Targets: (name, what is measured, limit).
 TARGETS = (
-    ("3D 75^3 default wall time per frame of the sequence (s)", "time3d75", 0.125),
-    ("2D 200^2 default wall time per frame of the sequence (s)", "time2d200", 0.010),
+    ("3D 75^3 user run (values only, 51 frames, 500 seeds): wall time per frame (s)",
+     "user_ellipsoid-rotate_75", 0.06),
+    ("2D 200^2 user run (values only, 51 frames, 300 seeds): wall time per frame (s)",
+     "user_ellipse-rotate_200", 0.005),
+    ("3D 75^3 user run, shearing frames against rigid ones (ratio of wall times)",
+     "shear_ratio", 1.5),
     ("3D 150^3 default wall time per frame of the sequence (s)", "time3d150", 1.5),
     ("growth exponent of default time vs band vertices (3D)", "growth", 1.1),
     ("peak memory of default per band vertex (bytes)", "bytes_per_vertex", 2048.0),
@@ -264,6 +277,106 @@ def _track_runs(sc, scene, n, eps, seeds, track_frames, workers, q, progress, ba
         q["track_workers"] = n_workers
 
 
+def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend="numpy",
+             workdir=None, progress=None) -> dict:
+    """One run as a user makes it: ``make-scene`` (values only), then ``isotrack track``.
+
+    Parameters
+    ----------
+    scene : str
+        A built-in scene (:mod:`isotrack.scenes`).
+    grid, frames, seeds : int
+        Vertices per axis, frames of the sequence, seeds spread over the first surface.
+    eps : float
+        Band half-width (domain units) of the split and the paper runs (the
+        command line's default, 3/64 of the box, on the unit box of the scenes).
+    paper_frames : int
+        Frames of the paper configuration (:func:`paper_field`) on the same sequence.
+    backend : {"numpy", "cupy"}
+    workdir : path, optional
+        Where the sequence and the tracks are written (default a temporary folder).
+
+    Returns
+    -------
+    dict
+        ``wall_s`` and ``wall_s_per_frame``: the ``isotrack track`` process,
+        start-up, reading and writing included; ``split``: per-frame means (s) of
+        ``band``, ``assembly``, ``solve`` and ``stepping`` from the same run in
+        this process (in 3D frames run in threads, so these overlap and add up
+        to more than the wall time), with its ``in_process_s_per_frame`` and
+        ``iterations``; ``error``: the largest distance of a track's end from
+        the true position, in units of the scene's size; ``paper``: the paper
+        configuration's per-frame timings and iterations on the first frames.
+    """
+    import os
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    from .. import scenes
+    from ..core.parallel import default_scheduler
+    from ..core.seeding import surface_points
+    from ..core.tracker import Tracker
+    from ..io.npz import load_sequence
+
+    with tempfile.TemporaryDirectory() as tmp:
+        where = Path(workdir or tmp)
+        seq, out = where / f"{scene}-{grid}.npz", where / f"{scene}-{grid}-tracks.npz"
+        sc = scenes.get(scene, grid=grid, frames=frames)
+        ls = sc.levelset  # what make-scene writes: values only
+        ls = ls.sample(sc.grid, sc.times) if hasattr(ls, "sample") else ls
+        ls.save(seq)
+        del ls
+        env = dict(os.environ)  # the same isotrack in the child, wherever it was imported from
+        pkg_root = str(Path(__file__).resolve().parents[2])
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (pkg_root, env.get("PYTHONPATH")) if p)
+        cmd = [sys.executable, "-m", "isotrack", "track", str(seq), "--seeds", str(seeds),
+               "--out", str(out), "--quiet", "--backend", backend]
+        if progress is not None:
+            progress(f"{scene} {grid}: isotrack track ({frames} frames)")
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            raise RuntimeError(f"isotrack track failed: {proc.stderr.strip()[-500:]}")
+        ls = load_sequence(seq)
+        tracker = Tracker(ls, eps=eps * float(np.max(ls.grid.upper - ls.grid.lower)),
+                          backend=backend)
+        x0 = surface_points(ls, ls.grid, ls.times[0], seeds)
+        if progress is not None:
+            progress(f"{scene} {grid}: the split, in this process")
+        t0 = time.perf_counter()
+        res = tracker.track(x0, scheduler=default_scheduler(ls.dim))
+        inproc = (time.perf_counter() - t0) / frames
+        split = {k: float(np.mean(v)) for k, v in res.stats["timings"].items() if v}
+        truth = sc.truth(res.positions[0], ls.times[-1])
+        alive = res.alive[-1]
+        error = None
+        if truth is not None and alive.any():
+            error = float(np.linalg.norm(res.positions[-1][alive] - truth[alive], axis=1).max()
+                          / sc.size)
+        paper = []
+        for t in ls.times[: max(int(paper_frames), 0)]:
+            if progress is not None:
+                progress(f"{scene} {grid}: paper configuration")
+            f = paper_field(tracker, t)
+            paper.append(dict(timings={k: float(v) for k, v in f.timings.items()},
+                              iterations=int(f.info.iterations)))
+    out = {"scene": scene, "dim": sc.dim, "grid": int(grid), "frames": int(frames),
+           "seeds": int(seeds), "wall_s": wall, "wall_s_per_frame": wall / frames,
+           "split": split, "in_process_s_per_frame": inproc,
+           "iterations": float(np.mean(res.stats["iterations"])),
+           "band_vertices": float(np.mean(res.stats["band_vertices"])),
+           "alive": float(alive.mean()), "error": error, "paper": None}
+    if paper:
+        mean = {k: float(np.mean([p["timings"][k] for p in paper])) for k in paper[0]["timings"]}
+        out["paper"] = {"frames": len(paper), "mean": mean,
+                        "time_per_frame": float(sum(mean.values())),
+                        "iterations": float(np.mean([p["iterations"] for p in paper]))}
+    return out
+
+
 def _summarise(r):
     fr = r["frames"]
     r["mean"] = {k: float(np.mean([f["timings"][k] for f in fr])) for k in fr[0]["timings"]}
@@ -288,7 +401,7 @@ def _growth(cases, name) -> float | None:
 def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["frames"],
         paper_frames=None, eps=3 / 64, scene3d=SCENES[3], scene2d=SCENES[2], baselines=True,
         peers=True, seeds=100, track_frames=None, workers=0, backend="numpy", progress=None,
-        mode="custom") -> dict:
+        mode="custom", user_runs=(), user_paper_frames=1) -> dict:
     """Run the benchmark; returns the report as a JSON-ready dict.
 
     Parameters
@@ -315,6 +428,11 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
         Frames of that run (default ``frames``), over the same time span.
     backend : {"numpy", "cupy"}
         The default configuration's backend (``"cupy"``: the solve on a GPU).
+    user_runs : sequence of (scene, grid, frames, seeds)
+        Runs as a user makes them (:func:`user_run`): values-only sequences
+        through ``isotrack track`` in a fresh process (:data:`USER_FULL`).
+    user_paper_frames : int
+        Frames of the paper configuration beside each user run.
     workers : int or None
         Also run that sequence on ``workers`` threads and on as many processes,
         as a user with that many cores would (None: one per CPU when there are
@@ -360,6 +478,8 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
                                track_frames=track_frames, workers=workers,
                                backend=backend, progress=progress))
     growth = {name: _growth(cases, name) for name in ("default", "paper-cg")}
+    users = [user_run(sc_, int(n), int(fr), int(sd), eps=eps, paper_frames=user_paper_frames,
+                      backend=backend, progress=progress) for sc_, n, fr, sd in user_runs]
     return {
         "mode": mode,
         "backend": backend,
@@ -370,7 +490,8 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
                     "numpy": np.__version__, "platform": platform.platform()},
         "cases": cases,
         "growth": growth,
-        "targets": _targets(cases, growth),
+        "user_runs": users,
+        "targets": _targets(cases, growth, users),
         "peers": {f"{c['scene']} {c['grid']}": c["peers"] for c in cases if c.get("peers")},
         "wall_s": time.perf_counter() - t0,
     }
@@ -385,8 +506,14 @@ def _default_rtol() -> float:
     return Tracker(sc.levelset, sc.grid).rtol
 
 
-def _targets(cases, growth) -> list:
+def _targets(cases, growth, users=()) -> list:
     found = {}
+    for u in users:
+        found[f"user_{u['scene']}_{u['grid']}"] = u["wall_s_per_frame"]
+    rigid = {u["grid"]: u["wall_s_per_frame"] for u in users if u["scene"] == "ellipsoid-rotate"}
+    for u in users:
+        if u["scene"] == "ellipsoid-shear" and u["grid"] == 75 and 75 in rigid:
+            found["shear_ratio"] = u["wall_s_per_frame"] / rigid[75]
     for c in cases:
         r = c["runs"]["default"]
         # as a user runs it: the whole sequence's wall time per frame, serial or on all
@@ -446,6 +573,28 @@ def format_report(rep: dict) -> str:
                 extra += f" (error {d['track_error']:.1e} of the size)"
         lines.append(f"{'':22s} speed ratio paper/default {c['ratio']:.1f}x; default vs paper "
                      f"field {c['default_vs_paper']:.1e} relative{extra}")
+    if rep.get("user_runs"):
+        lines.append("")
+        lines.append("runs as a user makes them: a values-only sequence (make-scene), then "
+                     "`isotrack track` with every default in a fresh process")
+        lines.append("  wall = that process / frames (start-up and file reading included); "
+                     "split = per-frame means of the same run in this process")
+        lines.append(f"  {'case':24s} {'wall':>7s} {'band':>7s} {'assem':>7s} {'solve':>7s} "
+                     f"{'step':>7s} {'iters':>6s} {'error':>8s}   paper config per frame")
+        for u in rep["user_runs"]:
+            sp_ = u["split"]
+            label = f"{u['scene']} {u['grid']}^{u['dim']}"
+            paper = "-"
+            if u["paper"]:
+                pm = u["paper"]["mean"]
+                paper = (f"{u['paper']['time_per_frame']:.3f} s (band {pm['band']:.3f}, "
+                         f"assembly {pm['assembly']:.3f}, solve {pm['solve']:.3f}; "
+                         f"{u['paper']['iterations']:.0f} CG iterations; "
+                         f"{u['paper']['time_per_frame'] / u['wall_s_per_frame']:.0f}x)")
+            lines.append(f"  {label:24s} {u['wall_s_per_frame']:7.4f} {sp_.get('band', 0):7.4f} "
+                         f"{sp_.get('assembly', 0):7.4f} {sp_.get('solve', 0):7.4f} "
+                         f"{sp_.get('stepping', 0):7.4f} {u['iterations']:6.1f} "
+                         f"{_num(u['error'], '8.1e')}   {paper}")
     g = rep["growth"]
     if any(v is not None for v in g.values()):
         lines.append("")
@@ -453,7 +602,7 @@ def format_report(rep: dict) -> str:
             f"{k} {v:.2f}" for k, v in g.items() if v is not None))
     if rep["targets"]:
         lines.append("")
-        lines.append("targets (issue 4):")
+        lines.append("targets:")
         for tg in rep["targets"]:
             lines.append(f"  {'met    ' if tg['met'] else 'NOT MET'} {tg['target']}: "
                          f"{tg['value']:.4g} (limit {tg['limit']:g})")
