@@ -16,7 +16,6 @@ from isotrack.core.errors import InputError
 from isotrack.core.gpu import _block_jacobi_xp, array_modules, reduced_system_xp, solve_xp
 from isotrack.core.grid import Grid
 from isotrack.core.killing import (
-    aggregate_killing_basis,
     lumped_mass,
     normal_component,
     reduced_system,
@@ -25,7 +24,7 @@ from isotrack.core.killing import (
     tangent_basis,
 )
 from isotrack.core.levelset import AnalyticLevelSet
-from isotrack.core.solvers import block_jacobi, solve
+from isotrack.core.solvers import block_jacobi, killing_coarse_space, solve
 from isotrack.core.tracker import Tracker, _slow_modes, aggregate_size
 
 NP = array_modules("numpy")
@@ -69,7 +68,7 @@ def _frame(name, grid):
     w = normal_component(band.grad, band.dt)
     blocks, nbr, present = stencil_blocks(band)
     _, null = _slow_modes(band.points, normals, Z, nbr, present, 1e-3, deflation=False)
-    P = aggregate_killing_basis(band, Z, size=aggregate_size(band.n_vertices, g.dim))
+    P = killing_coarse_space(band, Z, size=aggregate_size(band.n_vertices, g.dim))
     return band, (blocks, nbr, present, Z, w), P, null
 
 

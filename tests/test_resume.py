@@ -119,12 +119,12 @@ def test_a_killed_process_resumes_to_the_same_result(tmp_path):
 
 def test_checkpoint_rewrites_are_throttled_and_flushed_on_ctrl_c(tmp_path, sequence,
                                                                  monkeypatch):
-    import isotrack.cli as cli
+    from isotrack.io.checkpoint import RunCheckpoint
 
     writes = []
-    real = cli._Checkpoint._write
-    monkeypatch.setattr(cli._Checkpoint, "EVERY_S", 1e9)  # never by time: only the flush
-    monkeypatch.setattr(cli._Checkpoint, "_write",
+    real = RunCheckpoint._write
+    monkeypatch.setattr(RunCheckpoint, "EVERY_S", 1e9)  # never by time: only the flush
+    monkeypatch.setattr(RunCheckpoint, "_write",
                         lambda self, k, *a: (writes.append(k), real(self, k, *a)))
     out = tmp_path / "t.npz"
     with monkeypatch.context() as m:

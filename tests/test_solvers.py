@@ -6,14 +6,13 @@ import scipy.sparse as sp
 
 from isotrack import Tracker, scenes
 from isotrack.core.killing import (
-    aggregate_killing_basis,
     killing_fields,
     normal_component,
     reduced_system,
     stencil_blocks,
     tangent_basis,
 )
-from isotrack.core.solvers import solve
+from isotrack.core.solvers import killing_coarse_space, solve
 
 
 def _system(name, grid):
@@ -32,7 +31,7 @@ def test_coarse_space_is_orthonormal_and_holds_every_rigid_motion(name, grid, si
     """Every rigid motion, to round-off: at 400^2 a 1e-8 cut of nearly dependent fields in
     small edge aggregates left 4.5e-7 of the rotation outside (15-25 more iterations)."""
     band, Z, A, b = _system(name, grid)
-    P = aggregate_killing_basis(band, Z, size=size)
+    P = killing_coarse_space(band, Z, size=size)
     G = (P.T @ P).toarray()
     np.testing.assert_allclose(G, np.eye(G.shape[0]), atol=1e-8)
     R = killing_fields(band.points)
@@ -47,7 +46,7 @@ def test_two_level_iterations_stay_flat_under_refinement():
     its = {"auto": [], "pcg": []}
     for grid in (100, 200):
         band, Z, A, b = _system("ellipse-shear", grid)
-        P = aggregate_killing_basis(band, Z, size=6)
+        P = killing_coarse_space(band, Z, size=6)
         for s in its:
             _, info = solve(A, b, solver=s, block=1, coarse=P, rtol=1e-10)
             assert info.converged
@@ -144,7 +143,7 @@ def test_callable_solver_replaces_the_solve_and_keeps_the_least_norm_answer():
 
     x, info = solve(A, b, solver=direct, rtol=1e-8)
     assert calls == [1e-8] and info.method == "direct" and info.converged
-    y, _ = solve(A, b, coarse=aggregate_killing_basis(band, Z, size=6), rtol=1e-12)
+    y, _ = solve(A, b, coarse=killing_coarse_space(band, Z, size=6), rtol=1e-12)
     assert np.linalg.norm(x - y) <= 1e-6 * np.linalg.norm(y)
     # the null space of a symmetric shape is projected out of the callable's answer
     U = np.linalg.qr(np.random.default_rng(1).standard_normal((len(b), 2)))[0]

@@ -1,4 +1,4 @@
-"""The ``isotrack`` command line: a thin layer over the public API (DESIGN.md).
+"""The ``isotrack`` command line: a thin layer over the public API (docs/cli.md).
 
 Every command exits 0 on success; bad input exits 2 with one line naming
 the input and what is wrong, without a traceback and without writing output.
@@ -78,26 +78,31 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="trajectories .npz to write")
     t.add_argument("--eps", type=_positive_float, default=None,
                    help="band half-width in domain units (default 3/64 of the box's longest "
-                        "side: 3/64 in the unit box)")
+                        "side, and at least two grid cells)")
     t.add_argument("--mesh-out", default=None, metavar="DIR",
                    help="with mesh seeds: write the moving mesh to DIR, one file per frame "
-                        "with the mesh's own faces and UVs plus an XDMF time series")
-    t.add_argument("--mesh-format", default="ply", choices=("ply", "obj"),
-                   help="file format of --mesh-out frames (default ply)")
+                        "with the mesh's own faces and UVs plus an XDMF time series (arrays in "
+                        "frame.h5), or one USD stage (--mesh-format usd)")
+    t.add_argument("--mesh-format", default="ply", choices=("ply", "obj", "usd"),
+                   help="file format of --mesh-out (default ply): ply or obj, one file per "
+                        "frame plus frame.xdmf; usd, one stage DIR/frames.usd (needs "
+                        "isotrack[usd]; seeds that are not a mesh go out as points)")
     t.add_argument("--resume", action="store_true",
                    help="continue the interrupted run whose frames are in OUT's .partial.npz")
-    t.add_argument("--solver", default="auto", choices=("auto", "deflated", "pcg", "cg"))
+    t.add_argument("--solver", default=None, choices=("auto", "deflated", "pcg", "cg"),
+                   help="linear solver: auto (two-level preconditioned CG, the default), "
+                        "deflated, pcg (block Jacobi) or cg (the paper's plain CG)")
     t.add_argument("--rtol", type=_positive_float, default=None,
                    help="relative residual of the linear solves (default 1e-10 when the "
                         "sequence stores grad and dt, else 1e-4: finite differences in the "
                         "data are far less accurate than that)")
-    t.add_argument("--backend", default="numpy", choices=("numpy", "cupy"),
+    t.add_argument("--backend", default=None, choices=("numpy", "cupy"),
                    help="where the linear solve runs: this CPU or an NVIDIA GPU (needs CuPy)")
     t.add_argument("--normal-smoothing", type=_positive_float, default=None, metavar="L",
                    help="treat the normal speed as a least-squares fit smoothed over length L "
                         "(domain units) instead of exact: for re-distanced or segmented "
                         "sequences whose time derivative is noisy")
-    t.add_argument("--symmetry-rtol", type=_positive_float, default=1e-3, metavar="R",
+    t.add_argument("--symmetry-rtol", type=_positive_float, default=None, metavar="R",
                    help="treat Killing fields whose normal part is below R of their tangential "
                         "part as symmetries (no spin along them); e.g. 0.05 for near-round "
                         "re-distanced shapes (default 1e-3)")
@@ -150,12 +155,18 @@ def build_parser() -> argparse.ArgumentParser:
                         "track` in a fresh process); default the targets' in full mode, "
                         "small ones in quick mode; none: skip them")
 
-    pl = sub.add_parser("plot", help="draw trajectories on their sequence: a PNG of one frame "
-                        "and/or a GIF or MP4 of all frames")
+    pl = sub.add_parser("plot", help="draw trajectories on their sequence: a PNG of one frame, "
+                        "a GIF or MP4 of all frames, or a page that plays them in a browser")
     pl.add_argument("trajectories", help="trajectories .npz written by `isotrack track`")
     pl.add_argument("--sequence", required=True, help="the sequence they were tracked on")
-    pl.add_argument("--out", default=None, metavar="PNG",
-                    help="picture to write (default: TRAJECTORIES with .png, unless --animate)")
+    pl.add_argument("--out", default=None, metavar="PNG|HTML",
+                    help="picture to write (default: TRAJECTORIES with .png, unless --animate); "
+                         "a .html file is one offline page that plays all frames (play/pause, "
+                         "time slider, orbit and zoom)")
+    pl.add_argument("--texture", default=None, metavar="IMAGE",
+                    help="PNG/JPEG for a tracked mesh's UVs (default: the image found beside "
+                         "the seed mesh when it was tracked): the textured mesh at t = 0 and at "
+                         "the frame, or textured in the page")
     pl.add_argument("--frame", type=int, default=None, metavar="K",
                     help="the frame drawn (default the last; negative counts from the end)")
     pl.add_argument("--animate", default=None, metavar="OUT.gif|OUT.mp4",
@@ -231,7 +242,7 @@ def _cmd_make_scene(args) -> int:
 def _seeds_arg(value, ls, seq_path):
     """Seeds from a file, or a number of seeds spread over the first surface of ``ls``."""
     from .core.seeding import surface_points
-    from .io.npz import load_seeds
+    from .io import load_seeds
 
     if value.isdigit():
         try:
@@ -258,26 +269,23 @@ def _progress(quiet):
 
 def _cmd_track(args) -> int:
     from .core.tracker import Tracker
-    from .io.npz import load_sequence
+    from .io import load_sequence
+    from .io.checkpoint import RunCheckpoint
 
     ls = load_sequence(args.sequence)
     mesh, seeds, faces = _track_seeds(args, ls)
-    eps = args.eps if args.eps is not None else 3 / 64 * float(np.max(ls.grid.upper -
-                                                                       ls.grid.lower))
-    run = _Checkpoint(args.out, seeds, ls.times,
-                      dict(eps=eps, solver=args.solver, rtol=args.rtol,
-                           normal_smoothing=args.normal_smoothing,
-                           symmetry_rtol=args.symmetry_rtol, backend=args.backend),
-                      resume=args.resume)
+    # the library owns the defaults: pass on only what the user set
+    options = {k: v for k, v in dict(eps=args.eps, solver=args.solver, rtol=args.rtol,
+                                     normal_smoothing=args.normal_smoothing,
+                                     symmetry_rtol=args.symmetry_rtol,
+                                     backend=args.backend).items() if v is not None}
+    run = RunCheckpoint(args.out, seeds, ls.times, options, resume=args.resume)
+    if args.threads is not None:
+        scheduler = f"threads:{args.threads}" if args.threads > 1 else None
+    else:
+        scheduler = args.scheduler or args.workers or "auto"
     try:
-        tr = Tracker(ls, eps=eps, solver=args.solver, rtol=args.rtol,
-                     normal_smoothing=args.normal_smoothing, symmetry_rtol=args.symmetry_rtol,
-                     backend=args.backend)
-        scheduler = args.scheduler or args.workers
-        if scheduler is None:
-            from .core.parallel import default_scheduler
-
-            scheduler = default_scheduler(ls.dim, args.threads)
+        tr = Tracker(ls, **options)
         res = tr.track(seeds, faces=faces, progress=_progress(args.quiet), scheduler=scheduler,
                        on_frame=run.write, resume=run.partial)
     except InputError as e:
@@ -286,29 +294,60 @@ def _cmd_track(args) -> int:
     except KeyboardInterrupt:
         run.flush()  # every finished frame on disk before stopping
         raise
-    res.save(args.out)
-    if mesh is not None and args.mesh_out:
-        from .io.mesh import write_frames
+    if mesh is not None:  # what a textured picture, page or stage of the result needs
+        from .io.mesh import find_texture
 
-        write_frames(args.mesh_out, mesh, res.positions, res.times, alive=res.alive,
-                     fmt=args.mesh_format)
+        texture = find_texture(args.seeds)
+        res.uv, res.face_uv = mesh.uv, mesh.face_uv
+        res.texture = str(texture.resolve()) if texture is not None else None
+    res.save(args.out)
+    written = ""
+    if args.mesh_out:
+        written = _write_mesh_out(args, mesh, res)
     run.discard()
     if not args.quiet:
         print(res.summary())
-        print(f"wrote {args.out}" + (f" and {len(res.times)} {args.mesh_format.upper()} "
-                                     f"frames + frame.xdmf in {args.mesh_out}"
-                                     if mesh is not None and args.mesh_out else ""))
+        print(f"wrote {args.out}" + (f" and {written}" if written else ""))
     return 0
+
+
+def _write_mesh_out(args, mesh, res) -> str:
+    """Write ``--mesh-out``; return what was written, for the closing line."""
+    from .io.mesh import write_frames
+
+    if args.mesh_format == "usd" and mesh is None:  # particles: a UsdGeom.Points stage
+        from .io import output_parent
+        from .io.usd import write_usd
+
+        d = Path(args.mesh_out)
+        output_parent(d, directory=True)
+        d.mkdir(exist_ok=True)
+        write_usd(d / "frames.usd", res.positions, res.times, alive=res.alive)
+        return f"{d / 'frames.usd'} (points)"
+    files = write_frames(args.mesh_out, mesh, res.positions, res.times, alive=res.alive,
+                         fmt=args.mesh_format, texture=res.texture)
+    if args.mesh_format == "usd":
+        return " and ".join(str(f) for f in files)
+    return (f"{len(res.times)} {args.mesh_format.upper()} frames + "
+            f"{' + '.join(f.name for f in files[len(res.times):])} in {args.mesh_out}")
 
 
 def _track_seeds(args, ls):
     """``(mesh or None, seeds (P, d), faces or None)`` from ``--seeds``; checks --mesh-out."""
     from .io.mesh import MESH_SUFFIXES, load_mesh
 
+    if args.mesh_out and args.mesh_format == "usd":
+        from .io.usd import usd_available
+
+        if not usd_available():
+            raise InputError(f"--mesh-out {args.mesh_out}: --mesh-format usd needs usd-core "
+                             "(pip install 'isotrack[usd]')")
     if Path(args.seeds).suffix.lower() not in MESH_SUFFIXES:
-        if args.mesh_out:
+        if args.mesh_out and args.mesh_format != "usd":
             raise InputError(f"--mesh-out {args.mesh_out}: needs --seeds to be a mesh file "
-                             f"({', '.join(MESH_SUFFIXES)}), got {args.seeds}")
+                             f"({', '.join(MESH_SUFFIXES)}), got {args.seeds} (or write the "
+                             "points with --mesh-format usd)")
+        _check_mesh_out(args.mesh_out)
         return None, _seeds_arg(args.seeds, ls, args.sequence), None
     mesh = load_mesh(args.seeds)
     if ls.dim != 3:
@@ -322,107 +361,23 @@ def _track_seeds(args, ls):
                          f"of {args.sequence} (first: vertex {k} at "
                          f"{np.round(seeds[k], 6).tolist()}; the grid spans "
                          f"{ls.grid.lower.tolist()} to {ls.grid.upper.tolist()})")
-    if args.mesh_out:
-        d = Path(args.mesh_out)
+    _check_mesh_out(args.mesh_out)
+    return mesh, seeds, mesh.welded_faces
+
+
+def _check_mesh_out(mesh_out):
+    if mesh_out:
+        d = Path(mesh_out)
         parent = d.parent if str(d.parent) else Path(".")
         if not parent.is_dir() or (d.exists() and not d.is_dir()):
             raise InputError(f"--mesh-out {d}: " + ("is not a directory" if d.exists() else
                                                     f"directory {parent} does not exist"))
-    return mesh, seeds, mesh.welded_faces
-
-
-class _Checkpoint:
-    """The frames of a run as it goes: ``OUT.partial.npz``, rewritten atomically as it goes.
-
-    ``write`` is the tracker's ``on_frame``: it rewrites the file at most once
-    every :attr:`EVERY_S` seconds (each rewrite is two fsyncs, 9 ms a frame at
-    75^3 when done every frame), and ``flush`` writes what is pending (on
-    Ctrl-C); a killed process loses at most that much work. With ``resume``
-    an existing checkpoint of the same seeds and settings becomes
-    ``partial`` (the run goes on from its last frame and ends exactly as an
-    uninterrupted run).
-    """
-
-    EVERY_S = 1.0
-
-    def __init__(self, out, seeds, times, settings, *, resume):
-        import json
-
-        out = Path(out)
-        if out.suffix != ".npz":
-            raise InputError(f"{out}: trajectories are written as an .npz file")
-        parent = out.parent if str(out.parent) else Path(".")
-        if not parent.is_dir():
-            raise InputError(f"{out}: directory {parent} does not exist")
-        self.path = out.with_name(out.stem + ".partial.npz")
-        self.seeds = np.asarray(seeds, dtype=float)
-        self.times = np.asarray(times, dtype=float)
-        self.settings = json.dumps(settings, sort_keys=True)
-        self.partial = self._load() if resume else None
-        self._pending, self._last = None, time.perf_counter()
-
-    def _load(self):
-        from .core.tracker import TrackResult
-        from .io.npz import _get, _open_npz
-
-        if not self.path.is_file():
-            raise InputError(f"{self.path}: no interrupted run to resume (run without --resume)")
-        with _open_npz(self.path) as npz:
-            pos = _get(npz, self.path, "positions", ndim=3)
-            alive = _get(npz, self.path, "alive", ndim=2)
-            times = _get(npz, self.path, "times", ndim=1)
-            seeds = _get(npz, self.path, "seeds", ndim=2)
-            settings = str(npz["settings"]) if "settings" in npz.files else ""
-        if seeds.shape != self.seeds.shape or not np.array_equal(seeds, self.seeds):
-            raise InputError(f"{self.path}: the interrupted run tracked other seeds; run "
-                             "without --resume to start again")
-        if settings != self.settings:
-            raise InputError(f"{self.path}: the interrupted run used other settings "
-                             f"({settings}, now {self.settings}); run without --resume")
-        if len(times) != len(pos) or alive.shape != pos.shape[:2]:
-            raise InputError(f"{self.path}: arrays 'positions', 'alive' and 'times' disagree "
-                             "in shape")
-        return TrackResult(pos.astype(float), alive.astype(bool), times.astype(float))
-
-    def write(self, k, positions, alive):
-        self._pending = (k, positions, alive)
-        if time.perf_counter() - self._last >= self.EVERY_S:
-            self.flush()
-
-    def flush(self):
-        if self._pending is None:
-            return
-        k, positions, alive = self._pending
-        self._write(k, positions, alive)
-        self._pending, self._last = None, time.perf_counter()
-
-    def _write(self, k, positions, alive):
-        import os
-
-        from .io.npz import atomic_write
-
-        with atomic_write(self.path, ".npz") as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, positions=positions, alive=alive, times=self.times[: k + 1],
-                         seeds=self.seeds, settings=np.array(self.settings))
-                fh.flush()
-                os.fsync(fh.fileno())  # durable before the rename makes it current
-        try:
-            fd = os.open(self.path.parent if str(self.path.parent) else ".", os.O_RDONLY)
-            try:
-                os.fsync(fd)  # and the rename itself
-            finally:
-                os.close(fd)
-        except OSError:  # directories cannot be opened or synced on some systems
-            pass
-
-    def discard(self):
-        self.path.unlink(missing_ok=True)
 
 
 def _check_sequence_out(out):
-    if Path(out).suffix != ".npz" and not str(out).rstrip("/").endswith(".zarr"):
-        raise InputError(f"{out}: a sequence is written as an .npz file or a .zarr store")
+    from .core.formats import lookup
+
+    lookup(out, "save_sequence")  # InputError naming the suffixes that can be written
 
 
 def _make_scene_mesh(args) -> int:
@@ -451,7 +406,8 @@ def _make_scene_mesh(args) -> int:
 
 
 def _make_scene_labels(args) -> int:
-    from .io.labels import label_scene, load_labels
+    from .io.labels import load_labels
+    from .scenes.cells import label_scene
 
     if args.cell is None:
         raise InputError(f"{args.labels}: --labels needs --cell ID (a label id in frame "
@@ -467,7 +423,7 @@ def _make_scene_labels(args) -> int:
 
 
 def _cmd_convert(args) -> int:
-    from .io.zarrstore import convert
+    from .io import convert
 
     convert(args.input, args.output)
     print(f"wrote {args.output}")
@@ -489,9 +445,9 @@ def _cmd_demo(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"scene {sc.name}: {sc.description}")
-    print(f"grid {sc.grid.shape}, {len(sc.times)} frames, {args.particles} particles, "
-          f"eps = 3/64")
     tr = Tracker(sc.levelset, sc.grid)
+    print(f"grid {sc.grid.shape}, {len(sc.times)} frames, {args.particles} particles, "
+          f"eps = {tr.eps:.4g}")
     t0 = time.perf_counter()
     res = tr.track(sc.seeds(args.particles), sc.times, progress=_progress(False))
     wall = time.perf_counter() - t0
@@ -551,7 +507,7 @@ def _cmd_bench(args) -> int:
         print(file=sys.stderr)
     text = json.dumps(rep, indent=1, allow_nan=False)
     if args.out:
-        from .io.npz import atomic_write
+        from .io import atomic_write
 
         with atomic_write(args.out, ".json") as tmp:
             tmp.write_text(text + "\n")
@@ -560,7 +516,7 @@ def _cmd_bench(args) -> int:
 
 
 def _cmd_plot(args) -> int:
-    from .io.npz import load_sequence, load_trajectories
+    from .io import load_sequence, load_trajectories
     from .viz import plot
 
     res = load_trajectories(args.trajectories)
@@ -570,21 +526,28 @@ def _cmd_plot(args) -> int:
     out = args.out
     if out is None and args.animate is None:
         out = str(Path(args.trajectories).with_suffix(".png"))
-    for path, kind in ((out, "picture"), (args.animate, "animation")):
+    page = out is not None and Path(out).suffix.lower() in (".html", ".htm")
+    for path, kind in ((None if page else out, "picture"), (args.animate, "animation")):
         if path is not None:  # every check before any work or write
             plot.check_output(path, kind)
+    texture = plot.texture_of(res, args.texture, name=args.trajectories)
     done = []
-    if out is not None:
+    if page:
+        from .viz.html import write_html
+
+        write_html(res, out, levelset=ls, texture=texture, fps=args.fps)
+        done.append((out, "three.js page" + (", textured" if texture else "")))
+    elif out is not None:
         field = None
         if ls.dim == 2 and not args.no_field:
             from .core.tracker import Tracker
 
-            eps = 3 / 64 * float(np.max(ls.grid.upper - ls.grid.lower))
             try:
-                field = Tracker(ls, eps=eps).field(float(res.times[k]))
+                field = Tracker(ls).field(float(res.times[k]))
             except InputError as e:
                 raise InputError(f"{args.sequence}: {e}") from None
-        done.append((out, plot.plot_result(res, ls, out, frame=k, field=field, names=names)))
+        done.append((out, plot.plot_result(res, ls, out, frame=k, field=field, names=names,
+                                           texture=texture)))
     if args.animate is not None:
         show = None
         if not args.quiet and sys.stderr.isatty():

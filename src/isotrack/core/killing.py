@@ -49,7 +49,6 @@ __all__ = [
     "band_system",
     "killing_fields",
     "killing_frame_part",
-    "aggregate_killing_basis",
     "lumped_mass",
     "soft_constraint_system",
 ]
@@ -292,23 +291,6 @@ def killing_frame_part(frames: np.ndarray, y: np.ndarray) -> np.ndarray:
     from ._kernels import frame_part
 
     return frame_part(frames, y)
-
-
-def aggregate_killing_basis(band: Band, Z: np.ndarray, *, size: int = 4):
-    """Coarse space of the two-level solver: Killing fields on aggregates.
-
-    :func:`isotrack.core.solvers.killing_coarse_space` (aggregation,
-    candidates, fit) with aggregates of ``size`` grid cells per side.
-
-    Returns
-    -------
-    P : (nv (d-1), m) sparse CSR matrix, orthonormal columns
-        The prolongation; its range contains every projected global Killing
-        field, so rigid motions are solved by the coarse correction alone.
-    """
-    from .solvers.coarse import killing_coarse_space
-
-    return killing_coarse_space(band, Z, size=size)
 
 
 def lumped_mass(band: Band) -> np.ndarray:

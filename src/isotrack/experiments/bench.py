@@ -52,13 +52,13 @@ USER_FULL = (("ellipse-rotate", 200, 51, 300), ("ellipsoid-rotate", 75, 51, 500)
 #: ``--quick``: small grids, under 2 minutes on 2 cores.
 QUICK = dict(grids3d=(32, 40, 50), grids2d=(100,), frames=3, track_frames=3, workers=0,
              user_runs=USER_QUICK)
-#: full mode: the grids and the 50-frame sequences of the targets.
+#: full mode: the grids and the 50-frame sequences of the speed targets.
 FULL = dict(grids3d=(50, 75, 100, 150, 200), grids2d=(200,), frames=10, paper_frames=2,
             track_frames=50, workers=None, user_runs=USER_FULL)
 
 SCENES = {3: "ellipsoid-rotate", 2: "ellipse-rotate"}
 
-#: Targets: (name, what is measured, limit).
+#: Speed targets: (name, what is measured, limit).
 TARGETS = (
     ("3D 75^3 user run (values only, 51 frames, 500 seeds): wall time per frame (s)",
      "user_ellipsoid-rotate_75", 0.06),
