@@ -92,6 +92,18 @@ def _cases(name, rng):
         A = sp.random(90, 90, density=0.2, random_state=np.random.default_rng(3), format="csr")
         out.append((A + A.T, 3))  # unsorted, general blocks
         return out
+    if name == "aggregate_galerkin":
+        import scipy.sparse as sp
+
+        from isotrack.core.solvers import aggregate, killing_candidates
+
+        out = []
+        for (b, Z, w), size in zip(bands, (6, 4)):
+            data, indices, indptr, _ = K.band_reduced_csr(*_reduced_args(b, Z, w))
+            A = sp.csr_matrix((data, indices, indptr), shape=(len(indptr) - 1,) * 2)
+            agg, na = aggregate(b, size=size)
+            out.append((A, agg, killing_candidates(b, Z, agg, na, size=size), na))
+        return out
     raise AssertionError(f"no test inputs for kernel {name!r}")
 
 

@@ -167,3 +167,24 @@ def test_tracker_takes_a_callable_solver():
         g.vertex_values)
     with pytest.raises(ValueError, match="a LinearOperator or a callable"):
         Tracker(sc.levelset, sc.grid, solver=3)
+
+
+def test_compiled_galerkin_product_equals_the_sparse_products(monkeypatch):
+    from isotrack.core.solvers import coarse, galerkin_product
+
+    monkeypatch.setattr(coarse, "COMPILED_GALERKIN_FROM", 0)  # the small systems too
+
+    for name, grid in (("ellipse-shear", 80), ("ellipsoid-shear", 26)):
+        band, Z, A, b = _system(name, grid)
+        P = killing_coarse_space(band, Z)
+        assert P.aggregation is not None  # the compiled path is taken
+        want = (P.T @ (A @ P)).toarray()
+        got = galerkin_product(A, P)
+        assert got.shape == want.shape and got.nnz < want.size / 4  # sparse, not dense
+        assert np.abs(got.toarray() - want).max() <= 1e-12 * np.abs(want).max()
+        plain = P.copy()  # no aggregation attached: the two sparse products themselves
+        assert getattr(plain, "aggregation", None) is None
+        np.testing.assert_array_equal(galerkin_product(A, plain).toarray(), want)
+        scrambled = A.tocoo().tocsr()[np.arange(A.shape[0])[::-1]][:, ::-1]  # not block layout
+        assert np.abs(galerkin_product(scrambled, P).toarray()
+                      - (P.T @ (scrambled @ P)).toarray()).max() <= 1e-12 * np.abs(want).max()

@@ -18,7 +18,7 @@ import numpy as np
 
 __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "components", "aggregate_gram",
            "aggregate_values", "frame_part", "aggregate_keys", "aggregate_centroids",
-           "block_diagonal"]
+           "block_diagonal", "aggregate_galerkin"]
 
 def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, present):
     """Slot incidence, stencil neighbours and their presence per band vertex (killing.py).
@@ -372,6 +372,136 @@ def block_diagonal(A, q: int) -> np.ndarray:
     return out
 
 
+# --------------------------------------------------------- Galerkin product
+def _make_aggregate_galerkin(Q: int, R: int):
+    """The kernel below for q = Q and r = R, closure constants that numba unrolls."""
+
+    def aggregate_galerkin_kernel(indptr, indices, data, agg, mem_ptr, members, vals, bcol, nb,
+                                  blocks):
+        """``P^T A P`` by aggregate blocks, for A in q x q block-CSR layout (see the wrapper).
+
+        Aggregate a couples to ``nb[a]`` aggregates ``bcol[a, :nb[a]]`` (in the order
+        met) with the r x r blocks ``blocks[a, k]``. Per vertex i, ``T_b = sum_j
+        A_ij P_j`` over its neighbours j in aggregate b first, then ``P_i^T T_b``:
+        r q (q + r) products per q x q block of A. Returns False (and stops) if A
+        is not in block layout or an aggregate meets more than ``bcol.shape[1]``.
+        """
+        na, maxb = bcol.shape
+        q, r = Q, R
+        mark = np.full(na, -1, dtype=np.int64)
+        slot = np.zeros(na, dtype=np.int64)
+        T = np.zeros((maxb, q, r))
+        seen = np.full(maxb, -1, dtype=np.int64)
+        touched = np.empty(maxb, dtype=np.int64)
+        for a in range(na):
+            cnt = 0
+            for mi in range(mem_ptr[a], mem_ptr[a + 1]):
+                i = members[mi]
+                r0 = indptr[i * q]
+                width = indptr[i * q + 1] - r0
+                for s in range(1, q):  # block layout: every row of vertex i has i's columns
+                    if indptr[i * q + s + 1] - indptr[i * q + s] != width:
+                        return False
+                nt = 0
+                for k in range(r0, r0 + width, q):
+                    j = indices[k] // q
+                    b = agg[j]
+                    if mark[b] != a:
+                        if cnt == maxb:
+                            return False
+                        mark[b] = a
+                        slot[b] = cnt
+                        bcol[a, cnt] = b
+                        cnt += 1
+                    sl = slot[b]
+                    if seen[sl] != i:  # the first block of aggregate b at vertex i
+                        seen[sl] = i
+                        touched[nt] = sl
+                        nt += 1
+                    off = k - r0
+                    for s in range(q):
+                        base = indptr[i * q + s] + off
+                        for t in range(q):
+                            c = indices[base + t]
+                            if c // q != j:  # not q consecutive entries of one neighbour
+                                return False
+                            v = data[base + t]
+                            tc = c - j * q
+                            for m in range(r):
+                                T[sl, s, m] += v * vals[j, tc, m]
+                for u in range(nt):
+                    sl = touched[u]
+                    for k1 in range(r):
+                        for m in range(r):
+                            acc = 0.0
+                            for s in range(q):
+                                acc += vals[i, s, k1] * T[sl, s, m]
+                            blocks[a, sl, k1, m] += acc
+                    for s in range(q):
+                        for m in range(r):
+                            T[sl, s, m] = 0.0
+            nb[a] = cnt
+        return True
+
+    aggregate_galerkin_kernel.__qualname__ = f"aggregate_galerkin_q{Q}_r{R}"
+    return aggregate_galerkin_kernel
+
+
+_GALERKIN: dict = {}
+
+
+def _galerkin_kernel(Q, R):
+    if (Q, R) not in _GALERKIN:
+        _GALERKIN[Q, R] = numba.njit(cache=True, nogil=True)(_make_aggregate_galerkin(Q, R))
+    return _GALERKIN[Q, R]
+
+
+def aggregate_galerkin(A, agg, vals, na):
+    """The Galerkin blocks of ``P^T A P`` for an aggregation prolongation, compiled.
+
+    Parameters
+    ----------
+    A : (nv q, nv q) scipy CSR matrix, unknown ``i*q + s``, in block layout: the q
+        rows of vertex i hold the same columns, q consecutive ones per neighbour
+        (what :func:`band_reduced_csr` and :func:`isotrack.core.killing.blocks_to_csr`
+        write), and neighbours at most one aggregate apart on each axis (stencil
+        offsets of one cell: at most 3^d aggregates meet).
+    agg : (nv,) int array
+        Aggregate of each vertex.
+    vals : (nv, q, r) float array
+        P's rows at each vertex over its aggregate's r columns (zero where dropped).
+    na : int
+        Number of aggregates.
+
+    Returns
+    -------
+    (arow, bcol, blocks) or None
+        Aggregate a = ``arow[k]`` couples to ``bcol[k]`` by the r x r block
+        ``blocks[k] = P_a^T A P_b`` (k in increasing a, then increasing b); None
+        where A is not in that layout.
+    """
+    agg = np.ascontiguousarray(agg, dtype=np.int64)
+    members = np.argsort(agg, kind="stable")
+    mem_ptr = np.zeros(na + 1, dtype=np.int64)
+    np.cumsum(np.bincount(agg, minlength=na), out=mem_ptr[1:])
+    nv, q, r = vals.shape
+    maxb = 3 ** (2 if q == 1 else 3)  # a 2D band has q = 1, a 3D one q = 2 (or 3: full fields)
+    bcol = np.full((na, maxb), -1, dtype=np.int64)
+    nb = np.zeros(na, dtype=np.int64)
+    blocks = np.zeros((na, maxb, r, r))
+    kernel = _galerkin_kernel(int(q), int(r))
+    if not kernel(A.indptr, A.indices, A.data, agg, mem_ptr, members,
+                  np.ascontiguousarray(vals), bcol, nb, blocks):
+        return None
+    valid = np.arange(maxb)[None, :] < nb[:, None]
+    order = np.argsort(np.where(valid, bcol, na), axis=1, kind="stable")  # increasing b
+    bcol = np.take_along_axis(bcol, order, axis=1)
+    blocks = np.take_along_axis(blocks, order[:, :, None, None], axis=1)
+    valid = np.take_along_axis(valid, order, axis=1)
+    arow = np.broadcast_to(np.arange(na)[:, None], valid.shape)[valid]
+    return arow, bcol[valid], blocks[valid]
+
+
 # ------------------------------------------------------------ numpy references
 def band_stencil_reference(mask, verts, local, shape, O, offsets, flat, C):
     """:func:`band_stencil` in numpy: one vectorised pass per simplex slot and offset."""
@@ -482,6 +612,24 @@ def block_diagonal_reference(A, q: int) -> np.ndarray:
     return out
 
 
+def aggregate_galerkin_reference(A, agg, vals, na):
+    """:func:`aggregate_galerkin` by scipy's products with the full prolongation."""
+    import scipy.sparse as sp
+
+    nv, q, r = vals.shape
+    rows = np.repeat(np.arange(nv * q), r)
+    cols = (agg[:, None, None] * r + np.arange(r)[None, None, :]).repeat(q, 1).ravel()
+    P = sp.csr_matrix((vals.ravel(), (rows, cols)), shape=(nv * q, na * r))
+    dense = (P.T @ (A @ P)).toarray().reshape(na, r, na, r)
+    # the aggregates coupled by A's vertex graph (rows i q .. i q + q - 1 are contiguous)
+    graph = sp.csr_matrix((np.ones(A.nnz), A.indices // q, A.indptr[::q]), shape=(nv, nv))
+    member = sp.csr_matrix((np.ones(nv), (agg, np.arange(nv))), shape=(na, nv))
+    coupled = (member @ graph @ member.T).tocoo()
+    order = np.lexsort((coupled.col, coupled.row))
+    arow, bcol = coupled.row[order].astype(np.int64), coupled.col[order].astype(np.int64)
+    return arow, bcol, dense[arow, :, bcol, :]
+
+
 #: Every kernel beside its numpy reference: ``name -> (compiled, reference)``.
 KERNELS = {
     "band_stencil": (band_stencil, band_stencil_reference),
@@ -493,4 +641,5 @@ KERNELS = {
     "aggregate_keys": (aggregate_keys, aggregate_keys_reference),
     "aggregate_centroids": (aggregate_centroids, aggregate_centroids_reference),
     "block_diagonal": (block_diagonal, block_diagonal_reference),
+    "aggregate_galerkin": (aggregate_galerkin, aggregate_galerkin_reference),
 }

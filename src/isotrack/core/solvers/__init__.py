@@ -13,7 +13,8 @@ One package, one of each part, whatever the array module:
 - :mod:`.twolevel`: block-Jacobi smoothing and the two-level preconditioner
   :class:`TwoLevel`;
 - :mod:`.coarse`: its coarse space in pyamg's steps: aggregation,
-  candidates (the Killing fields of each aggregate), fit;
+  candidates (the Killing fields of each aggregate), fit; and the Galerkin
+  product ``P^T A P``;
 - :mod:`.nullspace`: the null space and slow modes (:func:`slow_modes`) and
   the projection onto the complement (:class:`Complement`).
 
@@ -46,6 +47,7 @@ from .coarse import (
     aggregate,
     aggregate_size,
     fit_candidates,
+    galerkin_product,
     killing_candidates,
     killing_coarse_space,
 )
@@ -55,7 +57,7 @@ from .twolevel import TwoLevel, block_jacobi, to_csr
 
 __all__ = ["SolveInfo", "solve", "SOLVERS", "TwoLevel", "pcg_iterations", "block_jacobi",
            "Complement", "slow_modes", "aggregate_size", "aggregate", "killing_candidates",
-           "fit_candidates", "killing_coarse_space", "check_solver"]
+           "fit_candidates", "killing_coarse_space", "galerkin_product", "check_solver"]
 
 SOLVERS = ("auto", "deflated", "pcg", "cg")
 

@@ -11,7 +11,8 @@
 
 :func:`killing_coarse_space` runs the three. The range of P holds every
 rigid motion projected onto the frames, to round-off, so a rigid frame is
-solved by the first coarse correction.
+solved by the first coarse correction. :func:`galerkin_product` forms the
+coarse matrix ``P^T A P`` aggregate by aggregate.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 
 __all__ = ["AGGREGATE", "AGGREGATE_UP_TO", "aggregate_size", "aggregate", "killing_candidates",
-           "fit_candidates", "killing_coarse_space"]
+           "fit_candidates", "killing_coarse_space", "galerkin_product", "Aggregation"]
 
 # Aggregates of AGGREGATE[d] cells per side while the band has at most AGGREGATE_UP_TO[d]
 # vertices; beyond that they grow so that the coarse system (and its sparse LU) stays the
@@ -98,7 +99,76 @@ def fit_candidates(agg, candidates, n_aggregates: int):
     np.cumsum(np.repeat(keep.sum(axis=1)[agg], q), out=indptr[1:])
     P = sp.csr_matrix((vals[mask], cols.astype(np.int32), indptr), shape=(nv * q, m))
     P.has_sorted_indices = True
+    # how P was built, for the compiled Galerkin product (galerkin_product)
+    P.aggregation = Aggregation(agg, vals, keep, col_id)
     return P
+
+
+#: Non-zeros of A from which :func:`galerkin_product` takes the compiled aggregate product.
+COMPILED_GALERKIN_FROM = 100_000
+
+
+class Aggregation:
+    """How a prolongation of :func:`fit_candidates` was built, for :func:`galerkin_product`.
+
+    ``agg`` (nv,): aggregate of each vertex; ``vals`` (nv, q, r): the rows of P
+    at each vertex over its aggregate's r candidates (zero where dropped);
+    ``keep`` (na, r): the candidates kept; ``col_id`` (na, r): their columns in P.
+    """
+
+    def __init__(self, agg, vals, keep, col_id):
+        self.agg, self.vals, self.keep, self.col_id = agg, vals, keep, col_id
+
+
+def galerkin_product(A, P):
+    """The coarse matrix ``P^T A P``, ``(m, m)`` scipy CSR.
+
+    For a prolongation of :func:`fit_candidates` and A in the block layout of
+    the reduced system, the compiled aggregate product
+    (:func:`isotrack.core._kernels.aggregate_galerkin`: 13.9 ms at 75^3 where
+    scipy's two general products take 24.4 ms); otherwise, and for systems of
+    fewer than :data:`COMPILED_GALERKIN_FROM` non-zeros (200^2: 0.84 ms
+    against scipy's 0.65), those two products.
+    """
+    ag = getattr(P, "aggregation", None)
+    if ag is not None and sp.issparse(A) and A.nnz >= COMPILED_GALERKIN_FROM:
+        from .._kernels import aggregate_galerkin
+
+        na, r = ag.keep.shape
+        out = aggregate_galerkin(A.tocsr(), ag.agg, ag.vals, na)
+        if out is not None:
+            return _blocks_to_csr(*out, ag.keep, ag.col_id, P.shape[1])
+    return P.T.tocsr() @ (A @ P)
+
+
+def _blocks_to_csr(arow, bcol, blocks, keep, col_id, m):
+    """CSR of the kept rows and columns of aggregate blocks sorted by (a, b), without a sort.
+
+    Row (a, k) holds, block after block of a, the kept columns of b: entry
+    (block, k, k') goes to ``indptr[row] + (kept columns of a's earlier
+    blocks) + (rank of k' among b's kept)``.
+    """
+    na = keep.shape[0]
+    nk = keep.sum(axis=1)  # kept columns per aggregate
+    nkb = nk[bcol]  # per block: kept columns of b
+    start = np.zeros(na + 1, dtype=np.int64)
+    np.cumsum(np.bincount(arow, minlength=na), out=start[1:])
+    csum = np.cumsum(nkb) - nkb  # exclusive prefix over all blocks
+    before = csum - csum[start[arow]]  # ... restarted at each aggregate
+    length = np.bincount(arow, weights=nkb, minlength=na).astype(np.int64)  # row length of a
+    indptr = np.zeros(m + 1, dtype=np.int64)
+    np.cumsum(np.repeat(length, nk), out=indptr[1:])
+    rank = np.cumsum(keep, axis=1) - 1  # (na, r): rank of each kept column of an aggregate
+    mask = keep[arow][:, :, None] & keep[bcol][:, None, :]  # (nb, r, r)
+    pos = (indptr[:-1][np.where(keep, col_id, 0)][arow][:, :, None] + before[:, None, None]
+           + rank[bcol][:, None, :])
+    data = np.empty(int(indptr[-1]))
+    indices = np.empty(int(indptr[-1]), dtype=np.int32)
+    data[pos[mask]] = blocks[mask]
+    indices[pos[mask]] = np.broadcast_to(col_id[bcol][:, None, :], mask.shape)[mask]
+    A = sp.csr_matrix((data, indices, indptr), shape=(m, m))
+    A.has_sorted_indices = True
+    return A
 
 
 def killing_coarse_space(band, frames, *, size: int | None = None):

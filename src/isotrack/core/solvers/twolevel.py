@@ -152,7 +152,12 @@ class TwoLevel:
         self.P = P if xsp.issparse(P) else to_csr(P, xp, xsp)
         self.PT = self.P.T.tocsr()  # restriction, once (a transposed view makes each product slow)
         self.smooth = block_jacobi(A, block, xp=xp)
-        Ac = self.PT @ (A @ self.P)
+        if xp is np:
+            from .coarse import galerkin_product
+
+            Ac = galerkin_product(A, P)  # compiled by aggregates for our own prolongations
+        else:
+            Ac = self.PT @ (A @ self.P)
         if xp is np:
             self._coarse_solve = _host_coarse_solver(Ac, reg)
         else:
