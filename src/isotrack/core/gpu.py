@@ -158,4 +158,4 @@ def _block_jacobi_xp(A, q: int, xp):
     """:func:`isotrack.core.solvers.block_jacobi` with the array module ``xp``."""
     from .solvers import block_jacobi
 
-    return block_jacobi(A, q, xp=xp)
+    return block_jacobi(A, q, xp=xp, compiled=False)  # the device's code, in any module

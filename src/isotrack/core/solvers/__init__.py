@@ -111,7 +111,8 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
     modules : (xp, xsp, xla), optional
         Array module, sparse module and dense linear algebra to solve with
         (:func:`isotrack.core.gpu.array_modules`: CuPy's for a GPU); default
-        the host's. Given, the method is named ``"<solver>-<module>"``.
+        the host's. Given, the device's code runs (the numpy modules run it on
+        the host) and the method is named ``"<solver>-<module>"``.
 
     Returns
     -------
@@ -172,7 +173,7 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
             return perp(xp.asarray(solver.matvec(r)).ravel())
     elif solver == "auto":
         two = TwoLevel(A, coarse, block=block, reg=1e-14 if perp.trivial else 1e-10,
-                       xp=xp, xsp=xsp, xla=xla)
+                       xp=xp, xsp=xsp, xla=xla, device=modules is not None)
 
         def precond(r):
             return perp(two(r))
@@ -180,7 +181,7 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
         if x0 is None:
             x = perp(two.coarse(b))
     else:
-        smooth = block_jacobi(A, block, xp=xp)
+        smooth = block_jacobi(A, block, xp=xp, compiled=modules is None)
 
         def precond(r):
             return perp(smooth(r))

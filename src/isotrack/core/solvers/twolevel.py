@@ -28,23 +28,29 @@ def to_csr(M, xp, xsp):
                            xp.asarray(M.indptr.astype(idx, copy=False))), shape=M.shape)
 
 
-def block_jacobi(A, q: int, *, xp=np):
+def block_jacobi(A, q: int, *, xp=np, compiled=None):
     """Inverse of the q x q diagonal blocks of A, as a function ``r -> M r``.
 
     The block entries are read from the diagonals of A (``A.diagonal(k)``,
-    which scipy and cupyx both provide); q = 2 uses the closed-form inverse.
+    which scipy and cupyx both provide), or for q = 2 on the host by one
+    compiled pass over the rows (:func:`isotrack.core._kernels.block_diagonal`);
+    q = 2 uses the closed-form inverse.
 
     Parameters
     ----------
     A : (n, n) sparse matrix of the array module ``xp``, n a multiple of q
     q : int
+    compiled : bool, optional
+        Read the 2 x 2 blocks with the compiled kernel; default on the host
+        only (False runs the device's code on host arrays).
     """
+    compiled = (xp is np) if compiled is None else bool(compiled)
     n = A.shape[0] // q
     if q == 1:
         inv = 1.0 / A.diagonal()
         return lambda r: inv * r
     if q == 2:
-        if xp is np:  # one pass over the rows for the three entries (scipy: one per diagonal)
+        if compiled:  # one pass over the rows for the three entries (scipy: one per diagonal)
             from .._kernels import block_diagonal
 
             blocks = block_diagonal(A.tocsr(), 2)
@@ -143,27 +149,31 @@ class TwoLevel:
         Relative diagonal shift of the coarse matrix.
     xp, xsp, xla : modules
         The array module and its sparse and dense linear algebra; default the host's.
+    device : bool, optional
+        The device's strategy: the Galerkin matrix by two sparse products and
+        a dense Cholesky; default for any module but numpy. ``device=True``
+        with the numpy modules runs that code on the host (the tests do).
     """
 
-    def __init__(self, A, P, *, block=1, omega=0.7, reg=1e-14, xp=np, xsp=None, xla=None):
+    def __init__(self, A, P, *, block=1, omega=0.7, reg=1e-14, xp=np, xsp=None, xla=None,
+                 device=None):
         if xsp is None:
             import scipy.sparse as xsp
+        device = (xp is not np) if device is None else bool(device)
         self.xp, self.A, self.omega = xp, A, float(omega)
         self.P = P if xsp.issparse(P) else to_csr(P, xp, xsp)
         self.PT = self.P.T.tocsr()  # restriction, once (a transposed view makes each product slow)
-        self.smooth = block_jacobi(A, block, xp=xp)
-        if xp is np:
+        self.smooth = block_jacobi(A, block, xp=xp, compiled=not device)
+        if device:
+            if xla is None:
+                raise ValueError("TwoLevel on a device needs its dense linear algebra (xla)")
+            self._coarse_solve = _dense_coarse_solver((self.PT @ (A @ self.P)).toarray(), xp,
+                                                      xla, reg)
+        else:
             from .coarse import galerkin_product
 
             Ac = galerkin_product(A, P)  # compiled by aggregates for our own prolongations
-        else:
-            Ac = self.PT @ (A @ self.P)
-        if xp is np:
             self._coarse_solve = _host_coarse_solver(Ac, reg)
-        else:
-            if xla is None:
-                raise ValueError("TwoLevel on a device needs its dense linear algebra (xla)")
-            self._coarse_solve = _dense_coarse_solver(Ac.toarray(), xp, xla, reg)
 
     def coarse(self, r):
         """The Galerkin coarse correction ``P (P^T A P)^-1 P^T r``."""
