@@ -168,6 +168,20 @@ class SampledLevelSet(LevelSet):
     grad : (T, n1, n2[, n3], d) float array, optional
         Exact gradients; centered differences in space if omitted.
 
+    Attributes
+    ----------
+    exact_motion : (T, d, d + 1) float array or None
+        The exact motion where it is known (set by ``isotrack make-scene`` and
+        stored with the sequence): frame ``k`` maps a point ``X`` of the first
+        surface to ``exact_motion[k, :, :d] @ X + exact_motion[k, :, d]``.
+    exact_points : ((P, d), (T, P, d)) float arrays or None
+        Where the motion is known but not affine (a mesh bent by
+        ``make-scene --mesh ... --motion bend``): points of the first surface
+        (the mesh's vertices) and their exact positions in every frame.
+    image_convention : bool
+        The grid is the pixels of an image, ``x = (row, column)``: pictures
+        draw rows down, as the image is shown.
+
     Examples
     --------
     >>> import numpy as np
@@ -198,6 +212,9 @@ class SampledLevelSet(LevelSet):
             raise InputError(f"array 'grad' has shape {tuple(grad.shape)}, expected "
                              f"{tuple(values.shape) + (grid.dim,)}")
         self._values, self._dt, self._grad = values, dt, grad
+        self.exact_motion = None
+        self.exact_points = None
+        self.image_convention = False
         self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
         if isinstance(values, np.ndarray):
             _check_finite(values, "values")

@@ -17,7 +17,8 @@ from ..core.tracker import TrackResult
 from ._common import atomic_write, get_array, open_npz
 
 __all__ = ["load_sequence", "save_sequence", "save_trajectories", "load_trajectories",
-           "load_seeds", "sequence_grid"]
+           "load_seeds", "sequence_grid", "check_motion",
+           "check_points"]
 
 
 def load_sequence(path):
@@ -33,6 +34,10 @@ def load_sequence(path):
         spacing = get_array(npz, path, "spacing")
         dt = get_array(npz, path, "dt", required=False)
         grad = get_array(npz, path, "grad", required=False)
+        motion = get_array(npz, path, "motion_affine", ndim=3, required=False)
+        mpoints = get_array(npz, path, "motion_points", ndim=2, required=False)
+        mpos = get_array(npz, path, "motion_positions", ndim=3, required=False)
+        image = get_array(npz, path, "image_convention", required=False)
     grid = sequence_grid(path, values.shape, times, origin, spacing)
     try:
         ls = SampledLevelSet(values.astype(float, copy=False), times.astype(float), grid,
@@ -42,7 +47,51 @@ def load_sequence(path):
         raise InputError(f"{path}: {e}") from None
     # (format, absolute path): lets other processes re-open the file (isotrack.core.parallel)
     ls.source = ("npz", str(Path(path).resolve()))
+    if motion is not None:
+        ls.exact_motion = check_motion(motion, ls, f"{path}: array 'motion_affine'")
+    if mpoints is not None or mpos is not None:
+        ls.exact_points = check_points(mpoints, mpos, ls, path)
+    ls.image_convention = bool(image is not None and image.size == 1 and image.item())
     return ls
+
+
+def check_points(points, positions, ls, path="sequence"):
+    """``(points (P, d), positions (T, P, d))`` of a sequence's ``exact_points``, checked.
+
+    Raises InputError naming ``path`` when one is missing, the shapes do not
+    fit the sequence, or an entry is NaN or Inf.
+    """
+    if points is None or positions is None:
+        raise InputError(f"{path}: arrays 'motion_points' and 'motion_positions' come "
+                         "together (one is missing)")
+    points = np.asarray(points, dtype=float)
+    positions = np.asarray(positions, dtype=float)
+    T, d = ls.n_frames, ls.dim
+    P = len(points)
+    if points.shape != (P, d) or positions.shape != (T, P, d):
+        raise InputError(f"{path}: arrays 'motion_points' {points.shape} and "
+                         f"'motion_positions' {positions.shape} must have shapes (P, {d}) and "
+                         f"({T}, P, {d})")
+    if not (np.all(np.isfinite(points)) and np.all(np.isfinite(positions))):
+        raise InputError(f"{path}: arrays 'motion_points' or 'motion_positions' contain NaN "
+                         "or Inf")
+    return points, positions
+
+
+def check_motion(motion, ls, where="motion_affine") -> np.ndarray:
+    """``motion`` as float ``(T, d, d + 1)`` affine maps for the frames of ``ls``, checked.
+
+    Raises InputError naming ``where`` when the shape does not fit the
+    sequence or an entry is NaN or Inf.
+    """
+    motion = np.asarray(motion, dtype=float)
+    T, d = ls.n_frames, ls.dim
+    if motion.shape != (T, d, d + 1):
+        raise InputError(f"{where} must have shape ({T}, {d}, {d + 1}) (one affine map per "
+                         f"frame), got {motion.shape}")
+    if not np.all(np.isfinite(motion)):
+        raise InputError(f"{where} contains NaN or Inf")
+    return motion
 
 
 def sequence_grid(path, values_shape, times, origin, spacing) -> Grid:
@@ -86,13 +135,25 @@ def sequence_grid(path, values_shape, times, origin, spacing) -> Grid:
 
 
 def save_sequence(path, ls) -> None:
-    """Write a SampledLevelSet as a sequence ``.npz``, atomically."""
+    """Write a SampledLevelSet as a sequence ``.npz``, atomically.
+
+    Beside the frames: ``motion_affine`` where ``ls.exact_motion`` is set
+    (the exact motion, ``(T, d, d + 1)`` affine maps), ``motion_points`` and
+    ``motion_positions`` where ``ls.exact_points`` is, and ``image_convention``
+    where ``ls.image_convention`` is (pixels of an image, drawn rows down).
+    """
     arrays = dict(values=np.stack([ls.frame(k) for k in range(ls.n_frames)]), times=ls.times,
                   origin=ls.grid.lower, spacing=ls.grid.spacing)
     if ls.exact_dt is not None:
         arrays["dt"] = np.asarray(ls.exact_dt)
     if ls.exact_grad is not None:
         arrays["grad"] = np.asarray(ls.exact_grad)
+    if getattr(ls, "exact_motion", None) is not None:
+        arrays["motion_affine"] = check_motion(ls.exact_motion, ls)
+    if getattr(ls, "exact_points", None) is not None:
+        arrays["motion_points"], arrays["motion_positions"] = check_points(*ls.exact_points, ls)
+    if getattr(ls, "image_convention", False):
+        arrays["image_convention"] = np.array(1, dtype=np.uint8)
     with atomic_write(path, ".npz") as tmp:
         # uncompressed: zlib gains 7% on smooth float fields (75^3, 51 frames: 172 -> 160 MB)
         # and costs every run 1.2 s of decompression, a sixth of a whole track at 75^3
@@ -100,7 +161,7 @@ def save_sequence(path, ls) -> None:
 
 
 def save_trajectories(path, result) -> None:
-    """Write positions, alive, times[, faces, uv, face_uv, texture] (atomically).
+    """Write positions, alive, times[, faces, uv, face_uv, texture][, exact_positions] (atomically).
 
     ``uv`` (U, 2) and ``face_uv`` (F, 3) are the seed mesh's texture
     coordinates and their per-corner indices, ``texture`` (a string) the
@@ -114,6 +175,8 @@ def save_trajectories(path, result) -> None:
             arrays["face_uv"] = np.asarray(result.face_uv)
         if getattr(result, "texture", None):
             arrays["texture"] = np.array(str(result.texture))
+    if getattr(result, "exact_positions", None) is not None:
+        arrays["exact_positions"] = np.asarray(result.exact_positions, dtype=float)
     with atomic_write(path, ".npz") as tmp:
         np.savez_compressed(tmp, **arrays)
 
@@ -129,6 +192,10 @@ def load_trajectories(path):
         uv = get_array(npz, path, "uv", ndim=2, required=False)
         face_uv = get_array(npz, path, "face_uv", ndim=2, required=False)
         texture = str(npz["texture"]) if "texture" in npz.files else None
+        exact = get_array(npz, path, "exact_positions", ndim=3, required=False)
+    if exact is not None and exact.shape != pos.shape:
+        raise InputError(f"{path}: array 'exact_positions' has shape {exact.shape}, but "
+                         f"'positions' has {pos.shape}")
     if faces is not None and (faces.min(initial=0) < 0 or faces.max(initial=0) >= pos.shape[1]):
         raise InputError(f"{path}: array 'faces' refers to points beyond the {pos.shape[1]} "
                          "tracked")
@@ -136,7 +203,8 @@ def load_trajectories(path):
                                 or face_uv.min(initial=0) < 0
                                 or face_uv.max(initial=0) >= len(uv)):
         raise InputError(f"{path}: arrays 'uv' and 'face_uv' do not match 'faces'")
-    return TrackResult(pos, alive, times, faces=faces, uv=uv, face_uv=face_uv, texture=texture)
+    return TrackResult(pos, alive, times, faces=faces, uv=uv, face_uv=face_uv, texture=texture,
+                       exact_positions=None if exact is None else exact.astype(float))
 
 
 def load_seeds(path, dim: int) -> np.ndarray:

@@ -2,9 +2,10 @@
 
 Ids are often per frame and not linked across frames, and cells divide.
 :func:`link_cell` follows one cell from a chosen frame forwards and
-backwards by greatest overlap (a dividing cell is followed into its larger
-part); :func:`label_levelset` turns its masks into a signed distance
-sequence (inside negative) by fast marching (scikit-fmm) on a cropped,
+backwards by greatest overlap; where it divides or merges it stops with an
+error naming the frames and ids, or follows the larger part with a
+warning (``through_divisions="larger"``); :func:`label_levelset` turns its
+masks into a signed distance sequence (inside negative) by fast marching (scikit-fmm) on a cropped,
 upsampled grid, so points on its outline can be tracked
 (:func:`label_scene`). Label files are read by :func:`isotrack.io.labels.load_labels`.
 
@@ -23,10 +24,43 @@ from ..core.levelset import SampledLevelSet
 from ..io.labels import check_labels
 from .registry import Scene
 
-__all__ = ["link_cell", "label_levelset", "label_scene"]
+__all__ = ["DIVISIONS", "DivisionWarning", "area_jumps", "link_cell", "label_levelset",
+           "label_scene"]
 
 
-def link_cell(labels, cell: int, *, frame: int = 0, name: str = "labels"):
+DIVISIONS = ("stop", "larger")
+
+
+class DivisionWarning(UserWarning):
+    """A linked cell divided or merged and was followed on (``through_divisions="larger"``)."""
+
+
+def _split(overlaps, own_area):
+    """Ids among ``overlaps`` ({id: pixels}) that share the overlap: two or more parts.
+
+    A part counts when it has at least half the largest part's pixels and a
+    tenth of ``own_area`` (the mask they overlap), so a neighbour touching the
+    cell's edge is not taken for a daughter.
+    """
+    if not overlaps:
+        return []
+    top = max(overlaps.values())
+    parts = [i for i, o in overlaps.items() if o >= 0.5 * top and o >= 0.1 * own_area]
+    return sorted(parts, key=lambda i: -overlaps[i])
+
+
+def _overlaps(labels_frame, mask):
+    under = labels_frame[mask]
+    under = under[under > 0]
+    if len(under) == 0:
+        return {}
+    counts = np.bincount(under)
+    ids = np.flatnonzero(counts)
+    return dict(zip(ids.tolist(), counts[ids].tolist()))
+
+
+def link_cell(labels, cell: int, *, frame: int = 0, name: str = "labels",
+              through_divisions: str = "stop"):
     """Follow the cell with id ``cell`` in ``frame`` through all frames by greatest overlap.
 
     Parameters
@@ -38,6 +72,13 @@ def link_cell(labels, cell: int, *, frame: int = 0, name: str = "labels"):
         The frame where ``cell`` names it.
     name : str
         Named in error messages (e.g. the file).
+    through_divisions : {"stop", "larger"}
+        What happens where the cell divides (its mask overlaps two or more
+        labels of the next frame about equally) or merges (another cell's
+        mask overlaps the label it goes to as much as its own does): "stop"
+        raises InputError naming the frames and the ids; "larger" follows the
+        larger part (the daughter with more pixels; through a merge, the
+        merged cell) and warns with a :class:`DivisionWarning`.
 
     Returns
     -------
@@ -52,6 +93,11 @@ def link_cell(labels, cell: int, *, frame: int = 0, name: str = "labels"):
     >>> link_cell(lab, 4)[1].tolist()
     [4, 7]
     """
+    import warnings
+
+    if through_divisions not in DIVISIONS:
+        raise InputError(f"through_divisions must be one of {', '.join(DIVISIONS)}, got "
+                         f"{through_divisions!r}")
     labels = check_labels(labels, f"{name}")
     T = len(labels)
     if not 0 <= frame < T:
@@ -64,22 +110,69 @@ def link_cell(labels, cell: int, *, frame: int = 0, name: str = "labels"):
     masks = np.zeros(labels.shape, dtype=bool)
     ids = np.zeros(T, dtype=np.int64)
     masks[frame], ids[frame] = labels[frame] == cell, cell
+    who = f"{name}: cell {cell} (of frame {frame})"
     for step in (1, -1):  # forwards, then backwards (a loop over frames)
         k = frame
         while 0 <= k + step < T:
-            under = labels[k + step][masks[k]]
-            under = under[under > 0]
-            if len(under) == 0:
-                raise InputError(f"{name}: cell {cell} (of frame {frame}) is lost at frame "
-                                 f"{k + step}: no label there overlaps it in frame {k}")
-            nxt = int(np.argmax(np.bincount(under)))
-            masks[k + step], ids[k + step] = labels[k + step] == nxt, nxt
-            k += step
+            j = k + step
+            over = _overlaps(labels[j], masks[k])
+            if not over:
+                raise InputError(f"{who} is lost at frame {j}: no label there overlaps it in "
+                                 f"frame {k}")
+            area = {i: int(np.count_nonzero(labels[j] == i)) for i in over}
+            parts = _split(over, int(masks[k].sum()))
+            # forwards, parts in frame j are daughters; backwards they are cells that merged
+            event = "divides" if step == 1 else "merges"
+            if len(parts) < 2:
+                nxt, parts = max(over, key=over.get), []
+            else:
+                nxt = max(parts, key=lambda i: area[i])  # the larger part
+            if not parts:  # the other way round: other labels of frame k in the one chosen
+                back = _overlaps(labels[k], labels[j] == nxt)
+                both = _split(back, int(area[nxt]))
+                if len(both) >= 2 and ids[k] in both:
+                    parts, event = both, "merges" if step == 1 else "divides"
+            if parts:
+                a, b = sorted((k, j))
+                where = j if (event == "divides") == (step == 1) else k
+                sizes = {i: int(np.count_nonzero(labels[where] == i)) for i in parts}
+                listed = " and ".join(f"{i} ({sizes[i]} px)" for i in sorted(parts))
+                text = (f"{who} {event} between frames {a} and {b}: ids {listed} of frame "
+                        f"{where}")
+                if through_divisions == "stop":
+                    raise InputError(text)
+                warnings.warn(DivisionWarning(f"{text}; followed id {nxt} of frame {j} "
+                                              f"({area[nxt]} px)"), stacklevel=2)
+            masks[j], ids[j] = labels[j] == nxt, nxt
+            k = j
     return masks, ids
 
 
+def area_jumps(labels, ids, *, factor: float = 3.0):
+    """Frames where a linked cell's area changes by more than ``factor``: ``[(k, a_k, a_k+1)]``.
+
+    A segmentation that loses most of a cell for a frame (or a cell leaving
+    the image) shows up as such a jump; the linking goes on, but the outline
+    tracked there is not the cell's.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> lab = np.zeros((3, 20, 20), int)
+    >>> lab[0, 2:12, 2:12] = 1; lab[1, 2:5, 2:5] = 1; lab[2, 2:12, 2:12] = 1
+    >>> area_jumps(lab, [1, 1, 1])
+    [(0, 100, 9), (1, 9, 100)]
+    """
+    ids = np.asarray(ids)
+    areas = np.array([int(np.count_nonzero(labels[k] == ids[k])) for k in range(len(ids))])
+    a0, a1 = np.maximum(areas[:-1], 1), np.maximum(areas[1:], 1)
+    jumps = (a1 > factor * a0) | (a0 > factor * a1)
+    return [(int(k), int(areas[k]), int(areas[k + 1])) for k in np.flatnonzero(jumps)]
+
+
 def label_levelset(labels, cell: int, *, frame: int = 0, times=None, margin: int = 6,
-                   upsample: int = 4, smooth: float = 1.0, name: str = "labels"):
+                   upsample: int = 4, smooth: float = 1.0, name: str = "labels",
+                   through_divisions: str = "stop"):
     """The signed distance sequence of one cell of a label time-lapse.
 
     Parameters
@@ -98,18 +191,22 @@ def label_levelset(labels, cell: int, *, frame: int = 0, times=None, margin: int
         before its boundary (the 0.5 level) is taken; 0 for none.
     name : str
         Named in error messages.
+    through_divisions : {"stop", "larger"}
+        At a division or merge: raise, or follow the larger part (see :func:`link_cell`).
 
     Returns
     -------
     ls : SampledLevelSet
-        In pixel units, on the grid of the crop; inside negative.
+        In pixel units, on the grid of the crop; inside negative;
+        ``ls.image_convention`` is True (plots draw rows down).
     ids : (T,) int
         The cell's id in each frame.
     """
     import skfmm
     from scipy import ndimage
 
-    masks, ids = link_cell(labels, cell, frame=frame, name=name)
+    masks, ids = link_cell(labels, cell, frame=frame, name=name,
+                           through_divisions=through_divisions)
     T, H, W = masks.shape
     if int(upsample) < 1 or margin < 0 or smooth < 0:
         raise InputError(f"upsample must be >= 1, margin and smooth >= 0 (got {upsample}, "
@@ -136,9 +233,11 @@ def label_levelset(labels, cell: int, *, frame: int = 0, times=None, margin: int
     times = np.arange(T, dtype=float) if times is None else np.asarray(times, dtype=float)
     grid = Grid.from_spacing(tuple(n), lo.astype(float), h)
     try:
-        return SampledLevelSet(values, times, grid), ids
+        ls = SampledLevelSet(values, times, grid)
     except InputError as e:
         raise InputError(f"{name}: {e}") from None
+    ls.image_convention = True  # pixels (row, column): drawn as the image is
+    return ls, ids
 
 
 def label_scene(labels, cell: int, *, frame: int = 0, name: str = "labels", **options):
