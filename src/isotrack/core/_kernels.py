@@ -380,8 +380,8 @@ def _make_aggregate_galerkin(Q: int, R: int):
                                   blocks):
         """``P^T A P`` by aggregate blocks, for A in q x q block-CSR layout (see the wrapper).
 
-        Aggregate a couples to ``nb[a]`` aggregates ``bcol[a, :nb[a]]`` (in the order
-        met) with the r x r blocks ``blocks[a, k]``. Per vertex i, ``T_b = sum_j
+        Aggregate a couples to ``nb[a]`` aggregates ``bcol[a, :nb[a]]`` (increasing)
+        with the r x r blocks ``blocks[a, k]``. Per vertex i, ``T_b = sum_j
         A_ij P_j`` over its neighbours j in aggregate b first, then ``P_i^T T_b``:
         r q (q + r) products per q x q block of A. Returns False (and stops) if A
         is not in block layout or an aggregate meets more than ``bcol.shape[1]``.
@@ -440,6 +440,18 @@ def _make_aggregate_galerkin(Q: int, R: int):
                     for s in range(q):
                         for m in range(r):
                             T[sl, s, m] = 0.0
+            for x in range(1, cnt):  # the few coupled aggregates in increasing order
+                y = x
+                while y > 0 and bcol[a, y - 1] > bcol[a, y]:
+                    tmp = bcol[a, y - 1]
+                    bcol[a, y - 1] = bcol[a, y]
+                    bcol[a, y] = tmp
+                    for k1 in range(r):
+                        for m in range(r):
+                            v = blocks[a, y - 1, k1, m]
+                            blocks[a, y - 1, k1, m] = blocks[a, y, k1, m]
+                            blocks[a, y, k1, m] = v
+                    y -= 1
             nb[a] = cnt
         return True
 
@@ -493,11 +505,7 @@ def aggregate_galerkin(A, agg, vals, na):
     if not kernel(A.indptr, A.indices, A.data, agg, mem_ptr, members,
                   np.ascontiguousarray(vals), bcol, nb, blocks):
         return None
-    valid = np.arange(maxb)[None, :] < nb[:, None]
-    order = np.argsort(np.where(valid, bcol, na), axis=1, kind="stable")  # increasing b
-    bcol = np.take_along_axis(bcol, order, axis=1)
-    blocks = np.take_along_axis(blocks, order[:, :, None, None], axis=1)
-    valid = np.take_along_axis(valid, order, axis=1)
+    valid = np.arange(maxb)[None, :] < nb[:, None]  # sorted by b within each a already
     arow = np.broadcast_to(np.arange(na)[:, None], valid.shape)[valid]
     return arow, bcol[valid], blocks[valid]
 

@@ -125,8 +125,8 @@ def galerkin_product(A, P):
 
     For a prolongation of :func:`fit_candidates` and A in the block layout of
     the reduced system, the compiled aggregate product
-    (:func:`isotrack.core._kernels.aggregate_galerkin`: 13.9 ms at 75^3 where
-    scipy's two general products take 24.4 ms); otherwise, and for systems of
+    (:func:`isotrack.core._kernels.aggregate_galerkin`: 10.9 ms at 75^3 where
+    scipy's two general products take 23.7 ms); otherwise, and for systems of
     fewer than :data:`COMPILED_GALERKIN_FROM` non-zeros (200^2: 0.84 ms
     against scipy's 0.65), those two products.
     """
