@@ -44,6 +44,8 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import InputError
+from .killing import reduced_system
+from .solvers import _host, block_jacobi, solve
 
 __all__ = ["array_modules", "reduced_system_xp", "solve_xp", "to_host"]
 
@@ -95,7 +97,6 @@ def _one_line(e: BaseException) -> str:
 
 def to_host(a) -> np.ndarray:
     """A device array as a host numpy array (numpy arrays pass through)."""
-    from .solvers import _host
 
     return _host(a)
 
@@ -113,7 +114,6 @@ def reduced_system_xp(blocks, nbr, present, Z, w, xp, xsp):
     A : (n, n) ``xsp.csr_matrix`` on the device
     rhs : (n,) ``xp`` array on the device
     """
-    from .killing import reduced_system
 
     def dev(a, dtype):
         return xp.asarray(np.ascontiguousarray(a), dtype=dtype)
@@ -147,7 +147,6 @@ def solve_xp(A, b, *, P, null_space, block, rtol, maxiter=None, xp, xsp, xla):
     info : SolveInfo
         Method ``"auto-<module>"`` (or ``"pcg-<module>"``).
     """
-    from .solvers import solve
 
     return solve(A, b, solver="auto" if P is not None else "pcg", coarse=P,
                  null_space=null_space, block=int(block), rtol=rtol, maxiter=maxiter,
@@ -156,6 +155,5 @@ def solve_xp(A, b, *, P, null_space, block, rtol, maxiter=None, xp, xsp, xla):
 
 def _block_jacobi_xp(A, q: int, xp):
     """:func:`isotrack.core.solvers.block_jacobi` with the array module ``xp``."""
-    from .solvers import block_jacobi
 
     return block_jacobi(A, q, xp=xp, compiled=False)  # the device's code, in any module

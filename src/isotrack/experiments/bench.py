@@ -31,13 +31,26 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import os
 import platform
+import subprocess
+import sys
+import tempfile
 import time
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 
-from ..core.parallel import cpu_count
+from .. import scenes
+from ..core.errors import InputError
+from ..core.field import VelocityField
+from ..core.killing import assemble_reference, normal_component, tangent_basis
+from ..core.parallel import cpu_count, default_scheduler
+from ..core.seeding import surface_points
+from ..core.solvers import solve
+from ..core.tracker import Tracker
+from ..io.npz import load_sequence
 
 __all__ = ["run", "format_report", "paper_field", "QUICK", "FULL", "PEERS", "TARGETS"]
 
@@ -120,9 +133,6 @@ def paper_field(tracker, t: float):
     """
     import scipy.sparse as sp
 
-    from ..core.field import VelocityField
-    from ..core.killing import assemble_reference, normal_component, tangent_basis
-    from ..core.solvers import solve
 
     t0 = time.perf_counter()
     band = tracker.band(t)
@@ -149,7 +159,6 @@ def paper_field(tracker, t: float):
 
 # ------------------------------------------------------------------ running
 def _configs(scene, eps, baselines, backend="numpy"):
-    from ..core.tracker import Tracker
 
     default = Tracker(scene.levelset, scene.grid, eps=eps, backend=backend)
     out = {"paper-cg": lambda t: paper_field(default, t), "default": default.field}
@@ -185,7 +194,6 @@ def _field_error(scene, f) -> float | None:
 
 def _case(scene, dim, n, frames, *, eps, paper_frames, baselines, peers, seeds, progress,
           track_frames=None, workers=0, backend="numpy"):
-    from .. import scenes
 
     sc = scenes.get(scene, grid=n, frames=max(frames, 2))
     if sc.dim != dim:
@@ -243,8 +251,6 @@ def _track_runs(sc, scene, n, eps, seeds, track_frames, workers, q, progress, ba
 
     Wall time per frame includes everything a user waits for (the pool's start-up too).
     """
-    from .. import scenes
-    from ..core.tracker import Tracker
 
     if track_frames != len(sc.times):
         sc = scenes.get(scene, grid=n, frames=max(int(track_frames), 2))
@@ -308,17 +314,7 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
         the true position, in units of the scene's size; ``paper``: the paper
         configuration's per-frame timings and iterations on the first frames.
     """
-    import os
-    import subprocess
-    import sys
-    import tempfile
-    from pathlib import Path
 
-    from .. import scenes
-    from ..core.parallel import default_scheduler
-    from ..core.seeding import surface_points
-    from ..core.tracker import Tracker
-    from ..io.npz import load_sequence
 
     with tempfile.TemporaryDirectory() as tmp:
         where = Path(workdir or tmp)
@@ -456,7 +452,6 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
     >>> rep["cases"][0]["ratio"] > 0                              # doctest: +SKIP
     True
     """
-    from ..core.errors import InputError
 
     if frames < 1:
         raise InputError(f"bench needs at least 1 frame, got {frames}")
@@ -499,8 +494,6 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
 
 def _default_rtol() -> float:
     """The default tolerance on the bench's scenes (analytic, exact derivatives)."""
-    from .. import scenes
-    from ..core.tracker import Tracker
 
     sc = scenes.get(SCENES[2], grid=8, frames=2)
     return Tracker(sc.levelset, sc.grid).rtol

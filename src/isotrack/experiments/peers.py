@@ -31,10 +31,14 @@ in the form of :data:`isotrack.experiments.bench.PEERS`.
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
 
+from .. import scenes
 from ..core.errors import InputError
+from ..core.seeding import surface_points
+from ..core.tracker import Tracker
 
 __all__ = ["track_cpd", "peer_report", "surface_cloud", "cpd_displacement", "BENCH_PEERS"]
 
@@ -43,7 +47,6 @@ MODES = ("rigid", "deformable")
 
 def _pycpd():
     """Import pycpd (lazily), hiding the SyntaxWarnings of its ``is not 2`` comparisons."""
-    import warnings
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", SyntaxWarning)
@@ -61,7 +64,6 @@ def surface_cloud(ls, grid, t: float, n: int, *, seed: int = 0) -> np.ndarray:
     Grid vertices next to a sign change, projected onto F = 0 and thinned to
     ``n`` by farthest-point sampling (:func:`isotrack.core.seeding.surface_points`).
     """
-    from ..core.seeding import surface_points
 
     return surface_points(ls, grid, t, n, seed=seed)
 
@@ -221,8 +223,6 @@ def peer_report(scene_name: str, grid: int | None = None, frames: int = 11, n_se
         the scene's diameter ``scene.size``; wall seconds per frame step.
         A method whose package is missing has ``{"skipped": reason}``.
     """
-    from .. import scenes
-    from ..core.tracker import Tracker
 
     sc = scenes.get(scene_name, grid=grid, frames=max(int(frames), 2))
     x0 = sc.seeds(int(n_seeds))

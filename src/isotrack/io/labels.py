@@ -9,12 +9,14 @@ sequence of one cell is made by :mod:`isotrack.scenes.cells`.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
 
 from ..core.errors import InputError
 from ._common import open_npz, short_error
+from .zarrstore import _zarr
 
 __all__ = ["LABEL_SUFFIXES", "load_labels", "check_labels"]
 
@@ -86,7 +88,6 @@ def _read_tiff(path: Path) -> np.ndarray:
     except ImportError:
         raise InputError(f"{path}: TIFF label stacks need the tifffile package "
                          "(pip install 'isotrack[tiff]')") from None
-    import logging
 
     log = logging.getLogger("tifffile")
     level = log.level
@@ -111,7 +112,6 @@ def _read_tiff(path: Path) -> np.ndarray:
 
 
 def _load_zarr_labels(path: Path, key: str | None) -> np.ndarray:
-    from .zarrstore import _zarr
 
     if not path.is_dir():
         raise InputError(f"{path}: no such Zarr store (a directory)")

@@ -21,6 +21,8 @@ trimesh (the ``mesh`` extra). Every failure is an
 
 from __future__ import annotations
 
+import importlib.util
+import io as _io
 import os
 import shutil
 import tempfile
@@ -32,6 +34,7 @@ import numpy as np
 
 from ..core.errors import InputError
 from ._common import atomic_write, output_parent
+from .usd import FPS, write_usd
 
 __all__ = ["Mesh", "load_mesh", "weld", "save_ply", "save_obj", "write_frames",
            "MESH_SUFFIXES", "MESH_FORMATS", "find_texture"]
@@ -500,7 +503,6 @@ def write_frames(directory, mesh: Mesh, positions, times, *, alive=None, fmt="pl
 
 
 def _write_usd_frames(tmpdir: Path, mesh: Mesh, positions, times, alive, texture, fps):
-    from .usd import FPS, write_usd
 
     uv = mesh.uv if mesh.face_uv is not None else None
     write_usd(tmpdir / "frames.usd", positions, times, faces=mesh.welded_faces, uv=uv,
@@ -518,7 +520,6 @@ def _write_xdmf(path, mesh: Mesh, positions, times, alive) -> list[str]:
     ``displacement/K``, ``alive/K`` per frame K; the XML only points at them.
     Returns the names of the files written.
     """
-    import importlib.util
 
     path = Path(path)
     src, uv_split, faces_split = mesh.split
@@ -580,7 +581,6 @@ def _write_xdmf(path, mesh: Mesh, positions, times, alive) -> list[str]:
 
 
 def _xml_array(a, fmt) -> str:
-    import io as _io
 
     buf = _io.StringIO()
     np.savetxt(buf, np.asarray(a), fmt=fmt)

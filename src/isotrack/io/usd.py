@@ -32,6 +32,7 @@ usd-core (``pip install 'isotrack[usd]'``) is imported only here.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import shutil
 from pathlib import Path
@@ -49,7 +50,6 @@ FPS = 24.0
 
 def usd_available() -> bool:
     """Whether usd-core (``pxr``) can be imported."""
-    import importlib.util
 
     return importlib.util.find_spec("pxr") is not None
 

@@ -33,6 +33,7 @@ from scipy.linalg import expm
 
 from ..core._util import row_norms
 from ..core.grid import Grid
+from ..core.integrate import project_to_surface
 from ..core.levelset import AnalyticLevelSet
 from .registry import Scene, register
 
@@ -284,7 +285,6 @@ def _blobs_merge(grid, frames):
     def seeds(k):
         # evenly by angle on each blob, starting at the facing poles: those on the
         # line between the centres are the ones stranded at the merge
-        from ..core.integrate import project_to_surface
 
         nl, nr = k - k // 2, k // 2
         phi = np.concatenate([2 * np.pi * np.arange(nl) / nl,

@@ -14,6 +14,7 @@ Coordinates are in pixels: ``x = (row, column)``, pixel centres at integers.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -93,7 +94,6 @@ def link_cell(labels, cell: int, *, frame: int = 0, name: str = "labels",
     >>> link_cell(lab, 4)[1].tolist()
     [4, 7]
     """
-    import warnings
 
     if through_divisions not in DIVISIONS:
         raise InputError(f"through_divisions must be one of {', '.join(DIVISIONS)}, got "

@@ -23,6 +23,7 @@ hides the trails. Nothing here is imported by the core.
 from __future__ import annotations
 
 import base64
+import importlib.util
 import json
 from importlib.resources import files
 from pathlib import Path
@@ -30,6 +31,9 @@ from pathlib import Path
 import numpy as np
 
 from ..core.errors import InputError
+from ..io import atomic_write
+from . import render3d
+from .plot import CMAP
 
 __all__ = ["write_html", "page_data", "texture_data_uri"]
 
@@ -44,7 +48,6 @@ def _turbo(values) -> np.ndarray:
     """``(n,)`` -> ``(n, 3)`` uint8 colours of the 'initial x' colour map."""
     import matplotlib
 
-    from .plot import CMAP
 
     v = np.asarray(values, dtype=float)
     lo, hi = float(v.min()), float(v.max())
@@ -84,11 +87,9 @@ def _level_sets(levelset, grid, times, dim, max_triangles):
             segs = [np.stack([ln[:-1], ln[1:]], axis=1) for ln in gen.lines(0.0) if len(ln) > 1]
             out.append(np.concatenate(segs) if segs else np.zeros((0, 2, 2)))
         return out
-    import importlib.util
 
     if importlib.util.find_spec("pyvista") is None:  # VTK's contour (no rendering needed)
         return None
-    from . import render3d
 
     total = 0
     for t in times:  # one surface per frame
@@ -204,7 +205,6 @@ def write_html(result, path, *, levelset=None, grid=None, texture=None, title=No
     >>> write_html(res, "view.html", levelset=sc.levelset)  # doctest: +SKIP
     PosixPath('view.html')
     """
-    from ..io import atomic_write
 
     path = Path(path)
     if path.suffix.lower() not in (".html", ".htm"):

@@ -22,9 +22,14 @@ first (:func:`check_inputs`), raising :class:`~isotrack.core.errors.InputError`.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from ..core.errors import InputError
+from ..io import atomic_write
+from . import render3d
+from .render3d import lifted_paths, vertex_normals
 
 __all__ = ["plot_tracks", "plot_result", "plot_textured", "animate", "check_inputs",
            "check_output", "ffmpeg_available", "texture_of", "CMAP"]
@@ -151,7 +156,6 @@ def check_output(path, kind: str = "picture"):
 
     ``kind`` is ``"picture"`` (.png) or ``"animation"`` (.gif or .mp4).
     """
-    from pathlib import Path
 
     path = Path(path)
     suffixes = (".png",) if kind == "picture" else (".gif", ".mp4")
@@ -313,7 +317,6 @@ def _choose_backend(backend, dim):
         raise InputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     if dim == 2 or backend == "matplotlib":
         return "matplotlib", ""
-    from . import render3d
 
     if render3d.can_render():
         return "pyvista", ""
@@ -378,7 +381,6 @@ def plot_result(result, levelset, path, *, grid=None, frame=None, field=None, ba
     >>> plot_result(res, sc.levelset, "frame.png", grid=sc.grid)  # doctest: +SKIP
     'matplotlib'
     """
-    from ..io import atomic_write
 
     k = check_inputs(result, levelset, frame=frame, grid=grid, names=names)
     path = check_output(path, "picture")
@@ -424,7 +426,6 @@ def texture_of(result, texture=None, *, name="trajectories"):
     ``texture`` given: it must exist and the result must be a mesh with UVs
     (InputError otherwise). Not given: ``result.texture`` where that file exists.
     """
-    from pathlib import Path
 
     has_uv = (getattr(result, "faces", None) is not None
               and getattr(result, "uv", None) is not None
@@ -465,7 +466,6 @@ def _draw_textured_mpl(fig, result, image, frames, *, paths, trail_colour, up="y
     """Panels of the textured mesh at ``frames`` in matplotlib 3D (one colour per triangle)."""
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    from .render3d import lifted_paths, vertex_normals
 
     pos, faces = result.positions, np.asarray(result.faces)
     colours = _texture_colours(image, result.uv, result.face_uv)
@@ -534,7 +534,6 @@ def plot_textured(result, path, *, texture, frame=None, backend="auto", max_path
     import matplotlib.image as mpimg
     from matplotlib.lines import Line2D
 
-    from ..io import atomic_write
 
     path = check_output(path, "picture")
     T, P, d = result.positions.shape
@@ -630,7 +629,6 @@ def animate(result, levelset, path, *, grid=None, backend="auto", fps: float = 1
     """
     import matplotlib.animation as manimation
 
-    from ..io import atomic_write
 
     check_inputs(result, levelset, frame=0, grid=grid, names=names)
     path = check_output(path, "animation")
