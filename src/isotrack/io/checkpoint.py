@@ -2,13 +2,16 @@
 
 ``OUT.partial.npz`` holds ``positions`` (k, P, d), ``alive`` (k, P), ``times``
 (k,), the ``seeds`` (P, d) and the run's ``settings`` (JSON); it is rewritten
-atomically and durably after every frame and removed when the run ends.
+atomically and durably as the run goes (at most once every
+:attr:`RunCheckpoint.EVERY_S` seconds, and on :meth:`RunCheckpoint.flush`)
+and removed when the run ends.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -21,12 +24,18 @@ __all__ = ["RunCheckpoint"]
 
 
 class RunCheckpoint:
-    """The frames of a run as it goes: ``OUT.partial.npz``, rewritten atomically each frame.
+    """The frames of a run as it goes: ``OUT.partial.npz``, rewritten atomically as it goes.
 
-    ``write`` is the tracker's ``on_frame``; with ``resume`` an existing
-    checkpoint of the same seeds and settings becomes ``partial`` (the run
-    goes on from its last frame and ends exactly as an uninterrupted run).
+    ``write`` is the tracker's ``on_frame``: it rewrites the file at most once
+    every :attr:`EVERY_S` seconds (each rewrite is two fsyncs, 9 ms a frame at
+    75^3 when done every frame), and ``flush`` writes what is pending (the
+    command line calls it on Ctrl-C); a killed process loses at most that
+    much work. With ``resume`` an existing checkpoint of the same seeds and
+    settings becomes ``partial`` (the run goes on from its last frame and
+    ends exactly as an uninterrupted run).
     """
+
+    EVERY_S = 1.0
 
     def __init__(self, out, seeds, times, settings, *, resume):
         out = Path(out)
@@ -40,6 +49,7 @@ class RunCheckpoint:
         self.times = np.asarray(times, dtype=float)
         self.settings = json.dumps(settings, sort_keys=True)
         self.partial = self._load() if resume else None
+        self._pending, self._last = None, time.perf_counter()
 
     def _load(self):
         if not self.path.is_file():
@@ -62,6 +72,19 @@ class RunCheckpoint:
         return TrackResult(pos.astype(float), alive.astype(bool), times.astype(float))
 
     def write(self, k, positions, alive):
+        self._pending = (k, positions, alive)
+        if time.perf_counter() - self._last >= self.EVERY_S:
+            self.flush()
+
+    def flush(self):
+        """Write the latest frames given to :meth:`write`, if not written yet."""
+        if self._pending is None:
+            return
+        k, positions, alive = self._pending
+        self._write(k, positions, alive)
+        self._pending, self._last = None, time.perf_counter()
+
+    def _write(self, k, positions, alive):
         with atomic_write(self.path, ".npz") as tmp:
             with open(tmp, "wb") as fh:
                 np.savez(fh, positions=positions, alive=alive, times=self.times[: k + 1],
