@@ -1,6 +1,12 @@
 """Spin kept through (nearly) symmetric frames: before (least norm) and after (continuity).
 
     python benchmarks/spin_through_symmetry.py [--repeat 3] [--only ellipse,spheroid,bar]
+    python benchmarks/spin_through_symmetry.py --cost
+
+``--cost``: what the continuity costs, per frame: ``Tracker.field`` with and
+without the per-frame summary, timed in pairs frame by frame (two passes over
+the frames; the median of the paired differences), and the second pass
+(:func:`isotrack.core.continuity.carry_stream` over the fields; median of three).
 
 For each spin scene, tracks seeds with ``temporal_symmetry=False`` (the
 paper's least-norm fields) and ``True`` and prints: the tracked points' total
@@ -62,11 +68,50 @@ def figures(sc, res, axis):
     return total, local, err
 
 
+COST = [("ellipse-spin-round", 128, 51), ("ellipsoid-spin-spheroid", 48, 26),
+        ("ellipse-rotate", 200, 21), ("ellipsoid-rotate", 75, 11), ("bar-spin", 60, 11)]
+
+
+def cost():
+    from isotrack.core.continuity import carry_stream
+
+    for name, grid, frames in COST:
+        sc = scenes.get(name, grid=grid, frames=frames)
+        on = Tracker(sc.levelset, sc.grid)
+        off = Tracker(sc.levelset, sc.grid, temporal_symmetry=False)
+        on.field(sc.times[0])
+        off.field(sc.times[0])
+        t_on, t_off, raw = [], [], []
+        for rep in range(2):
+            for t in sc.times:
+                a = time.perf_counter()
+                f = on.field(t)
+                b = time.perf_counter()
+                off.field(t)
+                t_on.append(b - a)
+                t_off.append(time.perf_counter() - b)
+                if rep == 0:
+                    raw.append(f)
+        passes = []
+        for _ in range(3):
+            a = time.perf_counter()
+            list(carry_stream(iter(raw), sc.grid))
+            passes.append(time.perf_counter() - a)
+        weak = sum(f.modes.has_weak for f in raw)
+        diff = np.median(np.array(t_on) - np.array(t_off))
+        print(f"{name} {grid} ({frames} frames, {weak} weak): field {np.median(t_off):.4f} s, "
+              f"summary +{diff * 1e3:.1f} ms, pass {np.median(passes) / frames * 1e3:.2f} ms "
+              "per frame", flush=True)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--only", default="ellipse,spheroid,bar,bar-0.3,sphere-spin")
+    ap.add_argument("--cost", action="store_true", help="time the continuity per frame")
     args = ap.parse_args(argv)
+    if args.cost:
+        return cost()
     print(f"{'case':12s} {'continuity':10s} {'rotation':>9s} {'at round':>9s} "
           f"{'max err':>8s} {'s/frame':>8s}")
     for key in args.only.split(","):
