@@ -1,0 +1,153 @@
+"""Accuracy on sampled data as users bring it: mesh SDFs, solver output, re-distanced frames.
+
+    python benchmarks/real_data.py [--quick] [--case NAME ...] [--json OUT]
+
+Cases (errors: mean final distance to the exactly moved point / the shape's size):
+
+- ``spot-<grid>-<frames>``: the signed distance of the Spot mesh under a rigid
+  rotation (1 rad about (1, 2, 3)), values only;
+- ``ellipse-mac``, ``zalesak-mac``, ``ellipsoid-mac``: an SDF advected by
+  MacCormack steps under a rigid rotation, as a fluid solver writes it;
+- the same with ``-fmm``: each frame re-distanced by fast marching (scikit-fmm).
+
+For the advected cases the *surface floor* is the mean distance from the
+exactly moved point to the sequence's own surface at the last time: no
+tracker can do better than the data's surface.
+"""
+
+import argparse
+import json
+import time
+from importlib.resources import files
+
+import numpy as np
+
+from isotrack import SampledLevelSet, Tracker
+from isotrack.io.mesh import load_mesh
+from isotrack.scenes.advected import advected_scene, surface_floor
+from isotrack.scenes.meshsdf import MeshDistance, sdf_grid
+from isotrack.scenes.motions import MeshScene, mesh_scene, motion_map
+
+PAPER_EPS = 3 / 64
+
+
+_SCENES = {}
+
+
+def spot(grid, frames):
+    """Spot's SDF under the rigid 'rotate' motion (kept for the next run in this process)."""
+    key = ("spot", grid, frames)
+    if key not in _SCENES:
+        mesh = load_mesh(files("isotrack") / "data" / "spot_triangulated.obj")
+        _SCENES[key] = mesh_scene(mesh, "rotate", grid=grid, frames=frames)
+    return _SCENES[key], None
+
+
+def advected(shape, grid, frames, redistance):
+    key = (shape, grid, frames, redistance)
+    if key not in _SCENES:
+        _SCENES[key] = advected_scene(shape, grid=grid, frames=frames, redistance=redistance)
+    return _SCENES[key]
+
+
+def run_case(sc, seeds, **options):
+    eps = PAPER_EPS * float((sc.grid.upper - sc.grid.lower).max())
+    tr = Tracker(sc.levelset, sc.grid, eps=eps, **options)
+    t0 = time.perf_counter()
+    res = tr.track(seeds, sc.times)
+    sec = time.perf_counter() - t0
+    err = np.linalg.norm(res.positions[-1] - sc.truth(res.positions[0], sc.times[-1]), axis=1)
+    per_frame = float(np.median([sum(v) for v in zip(*res.stats["timings"].values())]))
+    return {"mean": float(err.mean() / sc.size), "max": float(err.max() / sc.size),
+            "alive": float(res.alive[-1].mean()), "seconds": sec, "per_frame": per_frame}
+
+
+def field_rms(sc, t, **options):
+    """Relative RMS of the field at the mesh vertices at time t against the exact velocity."""
+    eps = PAPER_EPS * float((sc.grid.upper - sc.grid.lower).max())
+    f = Tracker(sc.levelset, sc.grid, eps=eps, **options).field(t)
+    h = 1e-6
+    x = sc.vertices(t)
+    v = (sc.vertices(t + h) - sc.vertices(t - h)) / (2 * h)
+    got = f(x, extend=True)
+    return float(np.sqrt(np.mean(np.sum((got - v) ** 2, 1)) / np.mean(np.sum(v**2, 1))))
+
+
+CASES = {}
+
+
+def case(name):
+    def add(fn):
+        CASES[name] = fn
+        return fn
+    return add
+
+
+def _spot_case(grid, frames):
+    def fn(opts):
+        sc, _ = spot(grid, frames)
+        return run_case(sc, sc.seeds(0), **opts)
+    return fn
+
+
+for _g, _f in ((64, 26), (64, 51), (64, 101), (80, 51), (96, 51)):
+    CASES[f"spot-{_g}-{_f}"] = _spot_case(_g, _f)
+
+
+def _adv_case(shape, grid, frames, redistance):
+    def fn(opts):
+        sc = advected(shape, grid, frames, redistance)
+        x0 = sc.seeds(200)
+        out = run_case(sc, x0, **opts)
+        out["floor"] = float(surface_floor(sc, x0, sc.times[-1]).mean() / sc.size)
+        return out
+    return fn
+
+
+for _s, _g in (("ellipse", 200), ("zalesak", 200), ("ellipsoid", 64)):
+    CASES[f"{_s}-mac"] = _adv_case(_s, _g, 26, False)
+    CASES[f"{_s}-fmm"] = _adv_case(_s, _g, 26, True)
+
+
+def spot_field(opts):
+    """Relative RMS of the field at t = 0.5 at Spot's vertices from frames t - dt, t, t + dt."""
+    mesh = load_mesh(files("isotrack") / "data" / "spot_triangulated.obj")
+    lo, hi = mesh.bounds
+    phi = motion_map("rotate", (lo + hi) / 2, mesh.extent)
+    sc, _ = spot(80, 2)
+    X, F = mesh.welded_vertices, mesh.welded_faces
+    out = {}
+    for dt in (0.05, 0.01, 0.005):
+        times = np.array([0.5 - dt, 0.5, 0.5 + dt])
+        vals = np.stack([sdf_grid(phi(X, t), F, sc.grid, setup=MeshDistance(phi(X, t), F))
+                         for t in times])
+        sc3 = MeshScene(name="spot", description="", levelset=SampledLevelSet(vals, times,
+                                                                            sc.grid),
+                        grid=sc.grid, times=times, size=sc.size, mesh=mesh, motion="rotate",
+                        _phi=phi)
+        out[f"dt={dt}"] = field_rms(sc3, 0.5, **opts)
+    return out
+
+
+CASES["spot-field"] = spot_field
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--case", nargs="*", default=None)
+    ap.add_argument("--options", default="{}", help="Tracker options as JSON")
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args()
+    opts = json.loads(a.options)
+    out = {}
+    for name in a.case or list(CASES):
+        t0 = time.perf_counter()
+        out[name] = CASES[name](opts)
+        print(name, json.dumps(out[name]), f"({time.perf_counter() - t0:.0f} s)", flush=True)
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump(out, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()

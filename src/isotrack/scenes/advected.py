@@ -1,0 +1,180 @@
+"""Level sets as a fluid solver writes them: an SDF advected by MacCormack steps (re-distanced).
+
+A signed distance function is carried by a rigid rotation with the
+semi-Lagrangian MacCormack scheme of Selle et al. (2008) - a forward
+semi-Lagrangian step, a backward one, half the round-trip error added back,
+clamped to the values of the interpolation stencil - on the grid, with as
+many steps between frames as the CFL number 0.5 asks for. Optionally every
+frame is re-distanced by fast marching (scikit-fmm), as a level-set solver's
+reinitialisation does. The exact motion of the initial surface is known, and
+the data's own surface differs from it by the scheme's error: the *surface
+floor* (:func:`surface_floor`) that no tracker can beat.
+
+Shapes (unit box, rotation by ``angle`` radians over t in [0, 1] about the
+box centre; in 3D about the axis (1, 2, 3)):
+
+- ``ellipse``: radii 0.25, 0.15 centred at (0.5, 0.55);
+- ``zalesak``: Zalesak's slotted disk, radius 0.15 at (0.5, 0.7), slot 0.05
+  wide reaching 0.1 above the disk's bottom (corners and a thin bridge);
+- ``ellipsoid``: radii 0.25, 0.18, 0.12 centred at (0.5, 0.5, 0.52).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..core.grid import Grid
+from ..core.levelset import SampledLevelSet
+from .registry import Scene
+
+__all__ = ["SHAPES", "advected_scene", "maccormack_step", "surface_floor"]
+
+SHAPES = ("ellipse", "zalesak", "ellipsoid")
+
+
+def _rotation(theta: float, dim: int) -> np.ndarray:
+    if dim == 2:
+        c, s = np.cos(theta), np.sin(theta)
+        return np.array([[c, -s], [s, c]])
+    a = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * (K @ K)
+
+
+def _initial(shape: str, x: np.ndarray) -> np.ndarray:
+    """A level-set function of ``shape`` at points ``x`` (n, d), negative inside."""
+    if shape == "ellipse":
+        y = (x - [0.5, 0.55]) / [0.25, 0.15]
+        return 0.15 * (np.linalg.norm(y, axis=1) - 1.0)
+    if shape == "ellipsoid":
+        y = (x - [0.5, 0.5, 0.52]) / [0.25, 0.18, 0.12]
+        return 0.12 * (np.linalg.norm(y, axis=1) - 1.0)
+    # Zalesak: disk minus slot, as max(disk, -slot) (exact distance after re-distancing)
+    disk = np.linalg.norm(x - [0.5, 0.7], axis=1) - 0.15
+    half = np.array([0.025, 0.125])
+    q = np.abs(x - [0.5, 0.625]) - half  # the slot: x in 0.475..0.525, y in 0.5..0.75
+    slot = np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0)
+    return np.maximum(disk, -slot)
+
+
+def _interp(values: np.ndarray, u: np.ndarray, *, clamp: bool):
+    """Multilinear interpolation of grid ``values`` at index coordinates ``u`` (n, d).
+
+    With ``clamp`` also the min and max of the 2^d stencil values (for the limiter).
+    """
+    d = values.ndim
+    shape = np.array(values.shape)
+    u = np.clip(u, 0, shape - 1)
+    i0 = np.minimum(np.floor(u).astype(np.int64), shape - 2)
+    f = u - i0
+    flat = values.reshape(-1)
+    strides = np.array([int(np.prod(shape[k + 1:])) for k in range(d)])
+    out = np.zeros(len(u))
+    lo = np.full(len(u), np.inf)
+    hi = np.full(len(u), -np.inf)
+    for corner in range(2**d):
+        bits = [(corner >> (d - 1 - k)) & 1 for k in range(d)]
+        w = np.ones(len(u))
+        for k in range(d):
+            w *= f[:, k] if bits[k] else 1.0 - f[:, k]
+        v = flat[(i0 + bits) @ strides]
+        out += w * v
+        if clamp:
+            lo, hi = np.minimum(lo, v), np.maximum(hi, v)
+    return out, lo, hi
+
+
+def maccormack_step(values: np.ndarray, grid: Grid, R: np.ndarray, centre) -> np.ndarray:
+    """One MacCormack step (Selle et al. 2008) of ``values`` under ``x -> R (x - c) + c``.
+
+    The semi-Lagrangian step reads the old values at the pre-image
+    ``R^T (x - c) + c`` of each vertex (exact characteristics of a rotation);
+    the backward step uses ``R``; the corrected value is clamped to the
+    forward step's stencil (the limiter that keeps the scheme stable).
+    """
+    x = grid.points()
+    c = np.asarray(centre, float)
+    back = (x - c) @ R + c  # R^T (x - c) + c, row-wise
+    fwd = (x - c) @ R.T + c
+
+    def to_u(p):  # grid index coordinates
+        return (p - grid.lower) / grid.spacing
+
+    flat = values.reshape(-1)
+    hat, lo, hi = _interp(values, to_u(back), clamp=True)
+    hat_back, _, _ = _interp(hat.reshape(values.shape), to_u(fwd), clamp=False)
+    new = hat + 0.5 * (flat - hat_back)
+    new = np.clip(new, lo, hi)
+    return new.reshape(values.shape)
+
+
+def advected_scene(shape: str, *, grid: int = 200, frames: int = 26, angle: float = 1.0,
+                   redistance: bool = False, cfl: float = 0.5) -> Scene:
+    """The sequence of an SDF of ``shape`` advected by a rigid rotation (see module docstring).
+
+    Parameters
+    ----------
+    shape : {"ellipse", "zalesak", "ellipsoid"}
+    grid : int
+        Vertices per axis of the unit box.
+    frames : int
+        Frames over t in [0, 1].
+    angle : float
+        Total rotation, radians.
+    redistance : bool
+        Re-distance every frame by fast marching (scikit-fmm).
+    cfl : float
+        Largest displacement per step, in cells.
+
+    Returns
+    -------
+    Scene
+        ``levelset`` a SampledLevelSet (values only), ``truth`` the exact rotation,
+        ``size`` the shape's diameter.
+    """
+    import skfmm
+
+    if shape not in SHAPES:
+        raise ValueError(f"shape must be one of {SHAPES}, got {shape!r}")
+    dim = 3 if shape == "ellipsoid" else 2
+    g = Grid((int(grid),) * dim, (0.0,) * dim, (1.0,) * dim)
+    centre = np.full(dim, 0.5)
+    times = np.linspace(0.0, 1.0, int(frames))
+    phi = skfmm.distance(_initial(shape, g.points()).reshape(g.shape), dx=g.spacing)
+    reach = np.sqrt(dim) * 0.5  # largest distance of a vertex from the centre
+    values = np.empty((len(times),) + g.shape)
+    values[0] = phi
+    for k in range(1, len(times)):
+        dth = angle * (times[k] - times[k - 1])
+        n_sub = max(1, int(np.ceil(abs(dth) * reach / (cfl * g.spacing.min()))))
+        R = _rotation(dth / n_sub, dim)
+        for _ in range(n_sub):
+            phi = maccormack_step(phi, g, R, centre)
+        if redistance:
+            phi = np.asarray(skfmm.distance(phi, dx=g.spacing))
+        values[k] = phi
+    ls = SampledLevelSet(values, times, g)
+    size = {"ellipse": 0.5, "zalesak": 0.3, "ellipsoid": 0.5}[shape]
+
+    def truth(x0, t):
+        return (x0 - centre) @ _rotation(angle * t, dim).T + centre
+
+    from ..core.seeding import surface_points
+
+    def seeds(n):
+        return surface_points(SampledLevelSet(values[:1], times[:1], g), g, 0.0, n)
+
+    kind = "re-distanced" if redistance else "advected"
+    return Scene(name=f"{shape}-{'fmm' if redistance else 'mac'}",
+                 description=f"{shape}: SDF {kind} by MacCormack steps under a rigid rotation",
+                 levelset=ls, grid=g, times=times, size=size, rigid=True, _truth=truth,
+                 _seeds=seeds)
+
+
+def surface_floor(sc: Scene, x0: np.ndarray, t: float) -> np.ndarray:
+    """Distance ``(n,)`` from the exactly moved points to the sequence's own surface at ``t``."""
+    from ..core.integrate import project_to_surface
+
+    x = sc.truth(x0, t)
+    p, _ = project_to_surface(sc.levelset, x, t, iterations=10)
+    return np.linalg.norm(p - x, axis=1)
