@@ -83,3 +83,29 @@ def test_sampled_validation():
         SampledLevelSet(v, [0.0, 1.0], g, dt=np.zeros((2, 4)))
     with pytest.raises(InputError, match="'grad' has shape"):
         SampledLevelSet(v, [0.0, 1.0], g, grad=np.zeros((2, 4, 4)))
+
+
+def _slab(n):
+    """Signed distance of the slab |y - 0.5| <= 0.2: a kink (medial axis) at y = 0.5."""
+    g = Grid((n, n), (0, 0), (1, 1))
+    X, Y = g.meshgrid()
+    return g, np.abs(Y - 0.5) - 0.2 + 0.0 * X, Y
+
+
+def test_fd_gradient_takes_the_smooth_side_at_a_kink():
+    g, v, Y = _slab(40)  # h = 1/39: the kink y = 0.5 lies between two rows of vertices
+    near = np.flatnonzero(np.abs(Y.ravel() - 0.5) < 1.5 / 39)  # their stencils straddle it
+    exact = np.sign(Y.ravel()[near] - 0.5)
+    central = fd_gradient_at(v, near, g, kinks=False)[:, 1]
+    onesided = fd_gradient_at(v, near, g)[:, 1]
+    assert np.abs(central - exact).max() > 0.4  # the centred stencil straddles the kink
+    np.testing.assert_allclose(onesided, exact, atol=1e-12)
+
+
+def test_fd_gradient_is_centred_on_smooth_data():
+    g = Grid((61, 61), (0, 0), (1, 1))
+    X, Y = g.meshgrid()
+    v = np.hypot(X - 0.5, Y - 0.45) - 0.3  # kink only at the centre
+    far = np.flatnonzero(np.hypot(X - 0.5, Y - 0.45).ravel() > 4 / 60)
+    np.testing.assert_array_equal(fd_gradient_at(v, far, g), fd_gradient_at(v, far, g,
+                                                                             kinks=False))

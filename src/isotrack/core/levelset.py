@@ -173,6 +173,10 @@ class SampledLevelSet(LevelSet):
     0.0
     """
 
+    #: Finite-difference gradients one-sided where the centred stencil straddles a kink
+    #: (:func:`fd_gradient_at`); False: centred everywhere, as before.
+    kink_gradients = True
+
     def __init__(self, values, times, grid: Grid, dt=None, grad=None, *, name="values"):
         self.grid = grid
         self.dim = grid.dim
@@ -276,7 +280,7 @@ class SampledLevelSet(LevelSet):
         if self._grad is not None:
             g = np.asarray(self._grad[k], dtype=float).reshape(-1, self.dim)
             return g[index]
-        return fd_gradient_at(self.frame(k), index, self.grid)
+        return fd_gradient_at(self.frame(k), index, self.grid, kinks=self.kink_gradients)
 
     def _frame_dt_at(self, k: int, index: np.ndarray) -> np.ndarray:
         if self._dt is not None:
@@ -345,21 +349,59 @@ def central_differences(f, x, t: float, h: float) -> np.ndarray:
     return np.stack(cols, axis=-1)
 
 
-def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid) -> np.ndarray:
-    """Centered-difference gradient of grid ``values`` at flat vertex ``index``, ``(n, d)``.
+#: Kink test of :func:`fd_gradient_at`: the centred second difference is a kink's when it
+#: exceeds KINK_SLOPE times the larger one-sided first difference (a smooth F with radius
+#: of curvature R gives h / R: only R below 4 cells counts) and KINK_RATIO times the
+#: smaller of the one-sided second differences.
+KINK_SLOPE = 0.25
+KINK_RATIO = 4.0
 
-    One-sided (first order) on the grid's faces.
+
+def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid, *,
+                   kinks: bool = True) -> np.ndarray:
+    """Finite-difference gradient of grid ``values`` at flat vertex ``index``, ``(n, d)``.
+
+    Centred differences, one-sided (first order) on the grid's faces. With
+    ``kinks`` (the default), along each axis where the centred stencil
+    straddles a kink of F (the medial axis of a distance function, where the
+    slope jumps; see ``KINK_SLOPE``, ``KINK_RATIO``), the second-order
+    one-sided difference from the smoother side instead,
+    ``(3 f_0 - 4 f_-1 + f_-2) / 2h`` or ``(-3 f_0 + 4 f_1 - f_2) / 2h``: the
+    centred difference there mixes the slopes of two sheets and is wrong by
+    up to |grad F|. Smooth data keep the centred difference everywhere.
     """
     flat = values.reshape(-1)
-    multi = np.unravel_index(np.asarray(index), grid.shape)
+    index = np.asarray(index)
+    multi = np.unravel_index(index, grid.shape)
     out = np.empty((len(index), grid.dim))
     for k in range(grid.dim):  # d slices, each vectorised over all vertices
         i = multi[k]
-        ip = np.minimum(i + 1, grid.shape[k] - 1)
+        n, s, h = grid.shape[k], grid.strides[k], grid.spacing[k]
+        ip = np.minimum(i + 1, n - 1)
         im = np.maximum(i - 1, 0)
-        s = grid.strides[k]
-        out[:, k] = (flat[index + (ip - i) * s] - flat[index + (im - i) * s]) / (
-            (ip - im) * grid.spacing[k])
+        f0 = flat[index]
+        fp, fm = flat[index + (ip - i) * s], flat[index + (im - i) * s]
+        out[:, k] = (fp - fm) / ((ip - im) * h)
+        if not kinks or n < 5:
+            continue
+        inner = (i >= 2) & (i <= n - 3)
+        j = np.flatnonzero(inner)
+        if len(j) == 0:
+            continue
+        b = index[j]
+        f0, fp, fm = f0[j], fp[j], fm[j]
+        fp2, fm2 = flat[b + 2 * s], flat[b - 2 * s]
+        dc = np.abs(fp - 2 * f0 + fm)
+        db = np.abs(f0 - 2 * fm + fm2)
+        df = np.abs(fp2 - 2 * fp + f0)
+        slope = np.maximum(np.abs(fp - f0), np.abs(f0 - fm))
+        kink = (dc > KINK_SLOPE * slope) & (dc > KINK_RATIO * np.minimum(db, df))
+        if not kink.any():
+            continue
+        back = (3 * f0 - 4 * fm + fm2) / (2 * h)
+        fwd = (-3 * f0 + 4 * fp - fp2) / (2 * h)
+        col = out[j, k]
+        out[j, k] = np.where(kink, np.where(db <= df, back, fwd), col)
     return out
 
 
