@@ -233,15 +233,17 @@ def _redistanced_ellipse_sequence(n=120, frames=21):
     return ls, seeds, truth
 
 
-def test_normal_smoothing_rescues_redistanced_sequences():
+def test_defaults_and_normal_smoothing_rescue_redistanced_sequences():
     ls, seeds, truth = _redistanced_ellipse_sequence()
     errs = {}
-    for ns in (None, 0.4):
-        r = Tracker(ls, normal_smoothing=ns).track(seeds)
+    for key, opts in (("hard", {"constraint": "hard"}), ("default", {}),
+                      ("smoothing", {"normal_smoothing": 0.4})):
+        r = Tracker(ls, **opts).track(seeds)
         assert r.alive.all()
-        errs[ns] = np.linalg.norm(r.positions[-1] - truth(r.positions[0], 1.0), axis=1).mean()
-    assert errs[None] > 0.05 * 0.5, errs  # the exact constraint follows the noise
-    assert errs[0.4] < 0.02 * 0.5, errs  # smoothed: under 2% of the diameter
+        errs[key] = np.linalg.norm(r.positions[-1] - truth(r.positions[0], 1.0), axis=1).mean()
+    assert errs["hard"] > 0.05 * 0.5, errs  # the paper's exact constraint follows the noise
+    assert errs["default"] < 0.02 * 0.5, errs  # robust by default: under 2% of the diameter
+    assert errs["smoothing"] < 0.02 * 0.5, errs  # the explicit smoothing as before
 
 
 @pytest.mark.parametrize("name", ["ellipse-rotate-translate", "ellipsoid-screw"])

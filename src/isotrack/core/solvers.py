@@ -93,9 +93,12 @@ def block_jacobi(A, q: int):
         inv = 1.0 / A.diagonal()
         return lambda r: inv * r
     if q != 2:  # general blocks: batched inverses
-        idx = np.arange(n * q).reshape(n, q)
-        blocks = np.stack([np.stack([np.asarray(A[idx[:, s], idx[:, t]]).ravel()
-                                     for t in range(q)], axis=1) for s in range(q)], axis=1)
+        # entry (s, t) of block j is A[jq + s, jq + t], on the (t - s)-th diagonal
+        diags = {k: A.diagonal(k) for k in range(1 - q, q)}
+        blocks = np.empty((n, q, q))
+        for s in range(q):
+            for t in range(q):
+                blocks[:, s, t] = diags[t - s][np.arange(n) * q + min(s, t)]
         inv = np.linalg.inv(blocks)
         return lambda r: np.einsum("nst,nt->ns", inv, r.reshape(n, q)).ravel()
     diag = A.diagonal()
@@ -164,7 +167,7 @@ class TwoLevel:
 
 
 def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=None,
-          coarse=None, null_space=None, x0=None):
+          coarse=None, null_space=None, x0=None, two_level=None):
     """Solve the symmetric positive semi-definite system ``A x = b``.
 
     Parameters
@@ -188,6 +191,9 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
         complement, which for an exact null space is the least-norm solution.
     x0 : (n,) float array, optional
         Initial guess.
+    two_level : TwoLevel, optional
+        A preconditioner built before (``"auto"``), e.g. for a nearby matrix
+        in a sequence of reweighted solves; default: built from ``A``.
 
     Returns
     -------
@@ -220,7 +226,8 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
     if solver == "cg":
         precond = project
     elif solver == "auto":
-        two_level = TwoLevel(A, coarse, block=block, reg=1e-14 if U is None else 1e-10)
+        if two_level is None:
+            two_level = TwoLevel(A, coarse, block=block, reg=1e-14 if U is None else 1e-10)
 
         def precond(r):
             return perp(two_level(r))

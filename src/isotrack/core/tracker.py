@@ -39,12 +39,18 @@ from .killing import (
     tangent_basis,
 )
 from .levelset import _check_times
-from .solvers import SOLVERS, solve
+from .solvers import SOLVERS, TwoLevel, solve
 
 __all__ = ["Tracker", "TrackResult"]
 
 METHODS = ("akvf", "stam-schmidt", "normal")
 ON_LOST = ("keep", "delete", "spring")
+CONSTRAINTS = ("auto", "hard", "robust")
+#: The robust normal constraint (sampled data): smoothing length in grid cells, and
+#: reweighting steps (isotrack.core.robust).
+ROBUST_CELLS = 8.0
+ROBUST_ITERATIONS = 3
+ROBUST_ROUGH_RTOL = 1e-2
 # Two-level solver: aggregates of AGGREGATE[d] cells per side while the band has at most
 # AGGREGATE_UP_TO[d] vertices; beyond that they grow so that the coarse system (and its
 # sparse LU) stays the same size, trading a few more iterations for linear growth.
@@ -177,7 +183,7 @@ class Tracker:
 
     def __init__(self, ls, grid=None, *, eps=3 / 64, eps_bar=None, crit_rtol=1e-2,
                  solver="auto", rtol=None, method="akvf", backend="numpy", on_lost="keep",
-                 normal_smoothing=None, symmetry_rtol=1e-3):
+                 normal_smoothing=None, symmetry_rtol=1e-3, constraint="auto"):
         if grid is None:
             grid = getattr(ls, "grid", None)
             if grid is None:
@@ -212,6 +218,9 @@ class Tracker:
             raise ValueError(f"normal_smoothing must be a positive length, got {normal_smoothing}")
         self.normal_smoothing = None if normal_smoothing is None else float(normal_smoothing)
         self.symmetry_rtol = float(symmetry_rtol)
+        if constraint not in CONSTRAINTS:
+            raise ValueError(f"constraint must be one of {CONSTRAINTS}, got {constraint!r}")
+        self.constraint = constraint
 
     # ------------------------------------------------------------- one frame
     def band(self, t: float):
@@ -239,6 +248,9 @@ class Tracker:
         normals = g / gnorm[:, None]
         Z = tangent_basis(normals)
         w = normal_component(g, band.dt)
+        robust = self._robust()
+        if robust is not None:  # sampled data: a reweighted penalty (isotrack.core.robust)
+            return self._robust_field(band, t, normals, gnorm, robust, t0, t1)
         if self.normal_smoothing is None:  # the paper: exact normal part, tangential unknowns
             A, rhs, nbr, present = band_system(band, Z, w)
             frames = Z
@@ -267,6 +279,64 @@ class Tracker:
         V = np.einsum("nda,na->nd", frames, a.reshape(-1, q))
         if self.normal_smoothing is None:
             V += w
+        t3 = _time.perf_counter()
+        return VelocityField(band, V, time=t, info=info,
+                             timings={"band": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2})
+
+    def _robust(self):
+        """``(length, iterations)`` of the robust normal constraint, or None for the hard one.
+
+        ``constraint="auto"``: robust on sampled data whose derivatives are finite
+        differences (``not ls.exact_derivatives`` and a grid of samples), with the
+        smoothing length ``ROBUST_CELLS`` cells; the paper's hard constraint on
+        analytic data and on data with exact derivatives. ``normal_smoothing``
+        given: that length, and no reweighting unless ``constraint="robust"``.
+        """
+        mode = self.constraint
+        if mode == "hard":
+            return None
+        sampled = getattr(self.ls, "grid", None) is not None and not self.ls.exact_derivatives
+        if mode == "auto" and self.normal_smoothing is not None:
+            return self.normal_smoothing, 0
+        if mode == "auto" and not sampled:
+            return None
+        length = (self.normal_smoothing if self.normal_smoothing is not None
+                  else ROBUST_CELLS * float(self.grid.spacing.max()))
+        return length, ROBUST_ITERATIONS
+
+    def _robust_field(self, band, t, normals, gnorm, robust, t0, t1):
+        """The field with the reweighted normal penalty (:func:`.robust.robust_solve`)."""
+        from .robust import robust_solve
+
+        length, iterations = robust
+        d = self.grid.dim
+        nv = band.n_vertices
+        frames = np.ascontiguousarray(np.broadcast_to(np.eye(d), (nv, d, d)))
+        K, _, nbr, present = band_system(band, frames, np.zeros((nv, d)))
+        D, null = _slow_modes(band.points, normals, frames, nbr, present, self.symmetry_rtol,
+                              deflation=self.solver == "deflated")
+        P = (aggregate_killing_basis(band, frames, size=aggregate_size(nv, d))
+             if self.solver == "auto" else None)
+        t2 = _time.perf_counter()
+
+        pre = []  # the two-level preconditioner of the first matrix serves every reweighting
+
+        def solve_one(A, rhs, x0, rtol):
+            rtol = self.rtol if rtol is None else max(rtol, self.rtol)
+            if self.backend == "cupy":
+                from .gpu import array_modules, solve_xp
+
+                xp, xsp, xla = array_modules("cupy")
+                return solve_xp(A, rhs, P=P, null_space=null, block=d, rtol=rtol,
+                                xp=xp, xsp=xsp, xla=xla)
+            if P is not None and not pre:
+                pre.append(TwoLevel(A, P, block=d, reg=1e-10 if null.shape[1] else 1e-14))
+            return solve(A, rhs, solver=self.solver, rtol=rtol, block=d, deflation=D,
+                         coarse=P, null_space=null, x0=x0, two_level=pre[0] if pre else None)
+
+        V, info, _ = robust_solve(K, normals, -band.dt / gnorm, lumped_mass(band),
+                                  4.0 / length**2, solve_one, iterations=iterations,
+                                  rough_rtol=ROBUST_ROUGH_RTOL)
         t3 = _time.perf_counter()
         return VelocityField(band, V, time=t, info=info,
                              timings={"band": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2})

@@ -1,0 +1,127 @@
+"""A robust normal constraint: iteratively reweighted least squares against the Killing energy.
+
+The paper imposes the normal part of the field, ``n . V = s`` with the data's
+normal speed ``s = -F_t / |grad F|`` (eq. 10), exactly at every band vertex.
+On sampled data (a mesh's signed distance, a solver's advected or
+re-distanced frames) a few vertices carry wrong normal speeds (a gradient
+across a kink of the distance function, a re-distancing that moved values
+off the surface) and many carry small noise; the hard constraint passes the
+error of each onto the tangential part of the whole field.
+
+Here the constraint is a penalty weighed per vertex (Holland & Welsch 1977):
+
+    min_V  V^T K V + mu sum_i m_i w_i (n_i . V_i - s_i)^2
+
+with ``m_i`` the lumped mass, ``mu = 4 / L^2`` (smoothing length ``L``) and
+weights ``w_i`` from Tukey's biweight of the residuals ``r_i = n_i . V_i - s_i``
+scaled by a robust spread (1.4826 times their median absolute value, never
+below ``NOISE_FLOOR`` of the RMS speed, so data exact to round-off keep weight
+one): ``w = (1 - (r / (c sigma))^2)^2`` for ``|r| < c sigma``, else 0, with
+``c = TUKEY_C``. The weights are updated ``iterations`` times, each solve
+warm-started from the last. A rigid motion satisfies every constraint and
+has zero Killing energy whatever the weights, so exact rigid data are still
+reproduced exactly; a rigid motion seen through a band where a tenth of the
+vertices are wrong comes out rigid, since those vertices' residuals are
+large and their weights fall to zero.
+
+:func:`penalty_matrix` is the block-diagonal penalty, :func:`tukey_weights`
+the weights; :func:`robust_weights_reference` is the plain loop kept beside
+the vectorised weights for the tests.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+__all__ = ["TUKEY_C", "NOISE_FLOOR", "penalty_matrix", "tukey_weights",
+           "robust_weights_reference", "robust_solve"]
+
+#: Tukey's constant, in robust standard deviations (4.685 gives 95 % efficiency under
+#: Gaussian noise; 3 rejects more readily the medial-axis vertices, whose errors are
+#: large but in a tenth of the band).
+TUKEY_C = 3.0
+#: The residuals' spread never counts as below this fraction of the RMS normal speed:
+#: residuals at round-off never lose weight.
+NOISE_FLOOR = 1e-3
+
+
+def penalty_matrix(normals: np.ndarray, weights: np.ndarray) -> sp.csr_matrix:
+    """Block-diagonal ``diag(weights_i n_i n_i^T)``, ``(nv d, nv d)``; unknown ``i*d + s``.
+
+    Parameters
+    ----------
+    normals : (nv, d) unit normals
+    weights : (nv,) non-negative weights (``mu m_i w_i``)
+    """
+    nv, d = normals.shape
+    blocks = weights[:, None, None] * np.einsum("nk,nl->nkl", normals, normals)
+    indptr = np.arange(0, nv * d * d + 1, d, dtype=np.int64)
+    cols = (np.arange(nv)[:, None, None] * d + np.arange(d)[None, None, :])
+    cols = np.broadcast_to(cols, (nv, d, d)).reshape(-1)
+    P = sp.csr_matrix((blocks.reshape(-1), cols, indptr), shape=(nv * d, nv * d))
+    P.has_sorted_indices = True
+    return P
+
+
+def tukey_weights(residual: np.ndarray, speed: np.ndarray) -> np.ndarray:
+    """Tukey biweights ``(nv,)`` of the normal residuals (see module docstring)."""
+    r = np.asarray(residual, dtype=float)
+    rms = np.sqrt(np.mean(np.asarray(speed, dtype=float) ** 2))
+    sigma = max(1.4826 * float(np.median(np.abs(r))), NOISE_FLOOR * rms, 1e-300)
+    u = r / (TUKEY_C * sigma)
+    return np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+
+
+def robust_weights_reference(residual, speed) -> np.ndarray:
+    """Plain-Python reference of :func:`tukey_weights` (one vertex at a time)."""
+    r = [float(v) for v in residual]
+    rms = (sum(float(s) ** 2 for s in speed) / len(r)) ** 0.5
+    med = sorted(abs(v) for v in r)
+    n = len(med)
+    m = med[n // 2] if n % 2 else 0.5 * (med[n // 2 - 1] + med[n // 2])
+    sigma = max(1.4826 * m, NOISE_FLOOR * rms, 1e-300)
+    out = []
+    for v in r:
+        u = v / (TUKEY_C * sigma)
+        out.append((1.0 - u * u) ** 2 if abs(u) < 1.0 else 0.0)
+    return np.array(out)
+
+
+def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_rtol=None):
+    """Minimise the weighted energy of the module docstring by iteratively reweighted solves.
+
+    Parameters
+    ----------
+    K : (nv d, nv d) sparse stiffness (unknown ``i*d + s``)
+    normals : (nv, d) unit normals
+    speed : (nv,) normal speeds ``s = -F_t / |grad F|``
+    mass : (nv,) lumped masses
+    mu : float
+        Penalty, ``4 / L^2`` for a smoothing length ``L``.
+    solve_one : callable ``(A, rhs, x0, rtol) -> (x, info)``; ``rtol`` None: the caller's
+    rough_rtol : float, optional
+        Tolerance of the solves before the last (the weights need only rough
+        residuals); default None, every solve at the caller's tolerance.
+    iterations : int
+        Reweighting steps after the first (unweighted) solve; 0 gives the plain
+        least-squares penalty.
+
+    Returns
+    -------
+    V : (nv, d) the field at the band vertices
+    info : the last solve's info
+    weights : (nv,) the final Tukey weights
+    """
+    nv, d = normals.shape
+    w = np.ones(nv)
+    x = None
+    for it in range(iterations + 1):
+        rhs = ((mu * mass * w * speed)[:, None] * normals).ravel()
+        A = (K + penalty_matrix(normals, mu * mass * w)).tocsr()
+        x, info = solve_one(A, rhs, x, None if it == iterations else rough_rtol)
+        if it == iterations:
+            break
+        V = x.reshape(nv, d)
+        w = tukey_weights(np.einsum("nd,nd->n", V, normals) - speed, speed)
+    return x.reshape(nv, d), info, w

@@ -1,0 +1,90 @@
+"""The robust normal constraint (isotrack.core.robust): exact on rigid data, deaf to outliers."""
+
+import numpy as np
+import pytest
+
+from isotrack import Grid, SampledLevelSet, Tracker
+from isotrack.core.robust import (
+    penalty_matrix,
+    robust_weights_reference,
+    tukey_weights,
+)
+
+
+def test_tukey_weights_match_the_reference(rng):
+    r = rng.normal(size=200)
+    r[:20] *= 50
+    s = rng.uniform(0.5, 1.0, size=200)
+    np.testing.assert_allclose(tukey_weights(r, s), robust_weights_reference(r, s), atol=1e-15)
+    w = tukey_weights(r, s)
+    assert (w[:20] < 0.5).mean() > 0.8 and (w[20:] > 0.3).mean() > 0.9
+
+
+def test_round_off_residuals_keep_full_weight():
+    r = np.array([1e-15, -3e-16, 2e-15, 0.0])
+    np.testing.assert_allclose(tukey_weights(r, np.ones(4)), 1.0, atol=1e-12)
+
+
+def test_penalty_matrix_is_the_block_diagonal_of_n_n_transposed(rng):
+    n = rng.normal(size=(5, 3))
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    w = rng.uniform(size=5)
+    dense = np.zeros((15, 15))
+    for i in range(5):
+        dense[3 * i: 3 * i + 3, 3 * i: 3 * i + 3] = w[i] * np.outer(n[i], n[i])
+    np.testing.assert_allclose(penalty_matrix(n, w).toarray(), dense, atol=1e-15)
+
+
+def _rotating_ellipse(n=80, frames=3):
+    """An ellipse turning at unit speed about (0.5, 0.5), with exact grad and dt."""
+    g = Grid((n, n), (0, 0), (1, 1))
+    X, Y = g.meshgrid()
+    times = np.linspace(0.0, 0.2, frames)
+    vals, grads, dts = [], [], []
+    for t in times:
+        c, s = np.cos(t), np.sin(t)
+        x, y = X - 0.5, Y - 0.5
+        xr, yr = c * x + s * y, -s * x + c * y  # body coordinates
+        F = (xr / 0.3) ** 2 + (yr / 0.2) ** 2 - 1
+        gx_b, gy_b = 2 * xr / 0.09, 2 * yr / 0.04
+        gx, gy = c * gx_b - s * gy_b, s * gx_b + c * gy_b
+        # dF/dt = -grad F . V with V = (-y, x)
+        vals.append(F)
+        grads.append(np.stack([gx, gy], -1))
+        dts.append(-(gx * -y + gy * x))
+    return g, times, np.stack(vals), np.stack(grads), np.stack(dts)
+
+
+def _field_error(f):
+    x = f.band.points
+    v = np.stack([-(x[:, 1] - 0.5), x[:, 0] - 0.5], 1)
+    return np.linalg.norm(f.vertex_values - v) / np.linalg.norm(v)
+
+
+def test_robust_constraint_is_exact_on_exact_rigid_data():
+    g, times, v, gr, dt = _rotating_ellipse()
+    ls = SampledLevelSet(v, times, g, grad=gr, dt=dt)
+    f = Tracker(ls, constraint="robust", rtol=1e-12).field(0.1)
+    assert _field_error(f) < 1e-8
+
+
+@pytest.mark.parametrize("constraint", ["hard", "robust"])
+def test_a_tenth_of_wrong_normal_speeds(constraint):
+    g, times, v, gr, dt = _rotating_ellipse()
+    rng = np.random.default_rng(3)
+    bad = dt.copy()
+    near = np.abs(v[1]) < 0.6  # about the band of the middle frame
+    hit = near & (rng.uniform(size=near.shape) < 0.1)
+    bad[1][hit] += rng.normal(scale=3.0, size=hit.sum())  # a tenth of the vertices wrong
+    ls = SampledLevelSet(v, times, g, grad=gr, dt=bad)
+    err = _field_error(Tracker(ls, constraint=constraint).field(0.1))
+    if constraint == "hard":
+        assert err > 0.05, err  # the paper's constraint spreads the outliers
+    else:
+        assert err < 2e-3, err  # the reweighted one drops them: still rigid
+
+
+def test_constraint_is_checked():
+    g, times, v, gr, dt = _rotating_ellipse()
+    with pytest.raises(ValueError, match="constraint must be one of"):
+        Tracker(SampledLevelSet(v, times, g), constraint="soft")
