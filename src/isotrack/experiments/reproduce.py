@@ -87,12 +87,14 @@ def settings(quick: bool) -> dict:
                     blob_frames=50, bar_grid=50, bar_frames=26, eps_grid=257, eps_frames=50,
                     fn_frames=25, square_frames=50, t1_space_frames=2, t1_time_grid=50,
                     t1_time_frames=3, bary_grid=100, bary_frames=26, mcf_grid=40,
-                    mcf_frames=26, topo_frames=51)
+                    mcf_frames=26, topo_frames=51, real_grid2=100, real_grid3=40,
+                    real_frames=26)
     return dict(grid2=200, grid3=75, frames2=50, frames3=50, particles2=60, particles3=400,
                 spot_grid=80, spot_frames=50, blob_grid=75, blob_frames=50, bar_grid=75,
                 bar_frames=50, eps_grid=257, eps_frames=50, fn_frames=25, square_frames=50,
                 t1_space_frames=10, t1_time_grid=75, t1_time_frames=None, bary_grid=200,
-                bary_frames=50, mcf_grid=75, mcf_frames=50, topo_frames=51)
+                bary_frames=50, mcf_grid=75, mcf_frames=50, topo_frames=51, real_grid2=200,
+                real_grid3=64, real_frames=51)
 
 
 # ------------------------------------------------------------------ context
@@ -845,6 +847,99 @@ def _exp_topology(ctx) -> list[Row]:
     return rows
 
 
+#: Tracker options of the pipeline before the robust defaults, for the real-data comparison:
+#: the paper's hard normal constraint and centred differences across kinks.
+BEFORE = {"constraint": "hard"}
+
+
+def _real_track(sc, seeds, before: bool):
+    """Track ``seeds`` with today's defaults, or as before them: ``(result, seconds)``."""
+    from ..core.tracker import Tracker
+
+    ls = sc.levelset
+    eps = PAPER_EPS * float((sc.grid.upper - sc.grid.lower).max())
+    kinks = getattr(ls, "kink_gradients", None)
+    if before and kinks is not None:
+        ls.kink_gradients = False  # an instance attribute over the class default
+    try:
+        tr = Tracker(ls, sc.grid, eps=eps, **(BEFORE if before else {}))
+        t0 = time.perf_counter()
+        res = tr.track(seeds, sc.times)
+        return res, time.perf_counter() - t0
+    finally:
+        if before and kinks is not None:
+            del ls.kink_gradients
+
+
+def _exp_real_data(ctx) -> list[Row]:
+    """Sampled data as users bring it: a mesh SDF, solver output, re-distanced frames."""
+    from importlib.resources import files
+
+    from ..io.mesh import load_mesh
+    from ..scenes.advected import advected_scene, surface_floor
+    from ..scenes.motions import mesh_scene
+
+    s = ctx.s
+    rows, detail, shown = [], ctx.details.setdefault("real-data", {}), {}
+    mesh = load_mesh(files("isotrack") / "data" / "spot_triangulated.obj")
+    cases = [("spot-rotate", lambda: mesh_scene(mesh, "rotate", grid=s["real_grid3"],
+                                                frames=s["real_frames"]))]
+    for shape in ("ellipse", "zalesak"):
+        for red in (False, True):
+            cases.append((f"{shape}-{'fmm' if red else 'mac'}",
+                          lambda shape=shape, red=red: advected_scene(
+                              shape, grid=s["real_grid2"], frames=s["real_frames"],
+                              redistance=red)))
+    for name, make in cases:
+        t0 = time.perf_counter()
+        sc = make()
+        made = time.perf_counter() - t0
+        seeds = sc.seeds(0 if name.startswith("spot") else s["particles2"] * 3)
+        out = {}
+        for before in (True, False):
+            res, sec = _real_track(sc, seeds, before)
+            err = np.linalg.norm(res.positions[-1] - sc.truth(res.positions[0],
+                                                             float(sc.times[-1])), axis=1)
+            out[before] = (float(err.mean() / sc.size), sec, res)
+        floor = None
+        if not name.startswith("spot"):
+            floor = float(surface_floor(sc, seeds, float(sc.times[-1])).mean() / sc.size)
+        (b, bsec, _), (a, asec, res) = out[True], out[False]
+        shown[name] = (sc, out)
+        detail[name] = {"before": b, "after": a, "floor": floor,
+                        "seconds_before": bsec, "seconds_after": asec}
+        target = "" if floor is None else (f"; surface floor {floor:.1e}, target "
+                                           f"2.5 floor + 2e-4 = {2.5 * floor + 2e-4:.1e}")
+        rows.append(Row("real-data", "-", name, "mean error at the last frame / size", None,
+                        a, None, _grid_label(sc.grid), len(sc.times), asec + bsec + made,
+                        note=f"before (hard constraint, centred differences): {b:.2e}"
+                             + target + f"; tracking {bsec:.1f} s before, {asec:.1f} s after"))
+        ctx.say(f"  {name}: before {b:.2e}, after {a:.2e}"
+                + ("" if floor is None else f", floor {floor:.1e}"))
+    fig = _figure(10, 5)
+    sc, out = shown["zalesak-fmm"]
+    truth = np.stack([sc.truth(out[False][2].positions[0], t) for t in sc.times])
+    for j, before in enumerate((True, False)):
+        e, _, res = out[before]
+        ax = fig.add_subplot(1, 2, j + 1)
+        _draw2d(ax, sc.levelset, sc.grid, res, truth=truth, title=(
+            f"{'before' if before else 'after'}: mean error {e:.1e}"))
+        _zoom(ax, res.positions[-1], pad=0.03)
+    fig.suptitle("Zalesak's disk, MacCormack-advected and re-distanced every frame", fontsize=10)
+    ctx.save(fig, "real_data_zalesak.png")
+    sc, out = shown["spot-rotate"]
+    _picture3d(ctx, out[False][2], sc, "real_data_spot.png",
+               "Spot's signed distance under a rigid rotation: vertices tracked")
+    ctx.notes["real-data"] = (
+        "Sampled level sets whose derivatives are finite differences: Spot's signed distance "
+        "under a rigid rotation, and SDFs advected by MacCormack steps (as a fluid solver "
+        "writes them), then also re-distanced every frame by fast marching. 'Before' is the "
+        "paper's hard normal constraint with centred differences; 'ours' today's defaults (a "
+        "reweighted normal penalty, one-sided differences at kinks). The surface floor is the "
+        "mean distance from the exactly moved point to the sequence's own surface.")
+    return rows
+
+
 #: key -> (title, function); the report follows this order (that of section 5).
 EXPERIMENTS = {
     "rigid": ("Rigid motions and Stam & Schmidt (5.1)", _exp_rigid),
@@ -860,6 +955,7 @@ EXPERIMENTS = {
     "barycenter": ("Wasserstein shape interpolation (5.5)", _exp_barycenter),
     "mcf": ("Mean curvature flow (5.5)", _exp_mcf),
     "topology": ("Changing topology (5.6)", _exp_topology),
+    "real-data": ("Real data: mesh SDFs, solver output, re-distanced frames", _exp_real_data),
 }
 
 
