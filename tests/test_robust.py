@@ -88,3 +88,59 @@ def test_constraint_is_checked():
     g, times, v, gr, dt = _rotating_ellipse()
     with pytest.raises(ValueError, match="constraint must be one of"):
         Tracker(SampledLevelSet(v, times, g), constraint="soft")
+
+
+def _final_error(sc, constraint, seeds, **opts):
+    eps = 3 / 64 * float((sc.grid.upper - sc.grid.lower).max())
+    r = Tracker(sc.levelset, sc.grid, eps=eps, constraint=constraint, **opts).track(seeds)
+    assert r.alive.all()
+    return np.linalg.norm(r.positions[-1] - sc.truth(r.positions[0], 1.0), axis=1).mean()
+
+
+@pytest.mark.parametrize("redistance", [False, True])
+def test_solver_output_is_tracked_to_the_surface_floor(redistance):
+    """Zalesak's disk advected by MacCormack steps (and re-distanced): the default ends
+    within 2.5 times the data's own surface error plus 2e-4 of the size; the paper's hard
+    constraint ends more than ten times farther."""
+    from isotrack.scenes.advected import advected_scene, surface_floor
+
+    sc = advected_scene("zalesak", grid=100, frames=11, redistance=redistance)
+    seeds = sc.seeds(100)
+    floor = surface_floor(sc, seeds, 1.0).mean()
+    assert 1e-3 * sc.size < floor < 0.02 * sc.size  # the scheme's own error, measured
+    auto = _final_error(sc, "auto", seeds)
+    hard = _final_error(sc, "hard", seeds)
+    assert auto <= 2.5 * floor + 2e-4 * sc.size, (auto / sc.size, floor / sc.size)
+    assert hard > 10 * auto, (hard / sc.size, auto / sc.size)
+
+
+def test_maccormack_step_moves_a_linear_function_exactly():
+    from isotrack.scenes.advected import _rotation, maccormack_step
+
+    g = Grid((30, 30), (0, 0), (1, 1))
+    x = g.points()
+    a = np.array([0.3, -0.7])
+    R = _rotation(0.02, 2)
+    new = maccormack_step((x @ a).reshape(g.shape), g, R, (0.5, 0.5))
+    pre = (x - 0.5) @ R + 0.5  # where each vertex came from
+    inner = np.all((pre > 0.05) & (pre < 0.95), axis=1)
+    np.testing.assert_allclose(new.ravel()[inner], (pre @ a)[inner], atol=1e-12)
+
+
+@pytest.mark.slow
+def test_mesh_sdf_under_rigid_rotation():
+    """Spot's signed distance at 40^3, 11 frames: 0.24% of the diagonal by default, 5.0%
+    with the paper's hard constraint and centred differences (measured)."""
+    from importlib.resources import files
+
+    from isotrack.io.mesh import load_mesh
+    from isotrack.scenes.motions import mesh_scene
+
+    mesh = load_mesh(files("isotrack") / "data" / "spot_triangulated.obj")
+    sc = mesh_scene(mesh, "rotate", grid=40, frames=11)
+    seeds = sc.seeds(0)[::10]
+    auto = _final_error(sc, "auto", seeds) / sc.size
+    assert auto < 0.005, auto
+    sc.levelset.kink_gradients = False
+    hard = _final_error(sc, "hard", seeds) / sc.size
+    assert hard > 0.02, hard

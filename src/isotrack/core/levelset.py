@@ -276,11 +276,12 @@ class SampledLevelSet(LevelSet):
         if grid != self.grid:
             raise ValueError(f"the sequence is sampled on {self.grid}, not on {grid}")
 
-    def _frame_gradient_at(self, k: int, index: np.ndarray) -> np.ndarray:
+    def _frame_gradient_at(self, k: int, index: np.ndarray, kinks=None) -> np.ndarray:
         if self._grad is not None:
             g = np.asarray(self._grad[k], dtype=float).reshape(-1, self.dim)
             return g[index]
-        return fd_gradient_at(self.frame(k), index, self.grid, kinks=self.kink_gradients)
+        kinks = self.kink_gradients if kinks is None else kinks
+        return fd_gradient_at(self.frame(k), index, self.grid, kinks=kinks)
 
     def _frame_dt_at(self, k: int, index: np.ndarray) -> np.ndarray:
         if self._dt is not None:
@@ -298,7 +299,9 @@ class SampledLevelSet(LevelSet):
         fp = self.frame(k + 1).reshape(-1)[index]
         return (h1**2 * fp - h2**2 * fm + (h2**2 - h1**2) * f0) / (h1 * h2 * (h1 + h2))
 
-    def vertex_data(self, grid, t, index):
+    def vertex_data(self, grid, t, index, *, kinks=None):
+        """``(F, grad F, dF/dt)`` at flat vertex ``index``; ``kinks`` overrides
+        :attr:`kink_gradients` for this call."""
         self._check_grid(grid)
         index = np.asarray(index)
         F = np.zeros(len(index))
@@ -306,7 +309,7 @@ class SampledLevelSet(LevelSet):
         D = np.zeros(len(index))
         for k, w in self._bracket(t):
             F += w * self.frame(k).reshape(-1)[index]
-            G += w * self._frame_gradient_at(k, index)
+            G += w * self._frame_gradient_at(k, index, kinks)
             D += w * self._frame_dt_at(k, index)
         return F, G, D
 
@@ -368,12 +371,15 @@ def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid, *,
     one-sided difference from the smoother side instead,
     ``(3 f_0 - 4 f_-1 + f_-2) / 2h`` or ``(-3 f_0 + 4 f_1 - f_2) / 2h``: the
     centred difference there mixes the slopes of two sheets and is wrong by
-    up to |grad F|. Smooth data keep the centred difference everywhere.
+    up to |grad F|. Where the one-sided gradient comes out shorter than the
+    centred one (next to a corner of the surface, kinked on every side), the
+    centred one stays. Smooth data keep the centred difference everywhere.
     """
     flat = values.reshape(-1)
     index = np.asarray(index)
     multi = np.unravel_index(index, grid.shape)
     out = np.empty((len(index), grid.dim))
+    central = out if not kinks else np.empty_like(out)
     for k in range(grid.dim):  # d slices, each vectorised over all vertices
         i = multi[k]
         n, s, h = grid.shape[k], grid.strides[k], grid.spacing[k]
@@ -381,7 +387,7 @@ def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid, *,
         im = np.maximum(i - 1, 0)
         f0 = flat[index]
         fp, fm = flat[index + (ip - i) * s], flat[index + (im - i) * s]
-        out[:, k] = (fp - fm) / ((ip - im) * h)
+        central[:, k] = out[:, k] = (fp - fm) / ((ip - im) * h)
         if not kinks or n < 5:
             continue
         inner = (i >= 2) & (i <= n - 3)
@@ -402,6 +408,11 @@ def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid, *,
         fwd = (-3 * f0 + 4 * fp - fp2) / (2 * h)
         col = out[j, k]
         out[j, k] = np.where(kink, np.where(db <= df, back, fwd), col)
+    if kinks:  # a stencil across a kink averages two sheets' slopes: it shortens the
+        # gradient; where the one-sided one comes out shorter (next to a corner of the
+        # surface, where every side is kinked) the centred one stays
+        shorter = np.einsum("nd,nd->n", out, out) < np.einsum("nd,nd->n", central, central)
+        out[shorter] = central[shorter]
     return out
 
 

@@ -35,7 +35,8 @@ import numpy as np
 import scipy.sparse as sp
 
 __all__ = ["TUKEY_C", "NOISE_FLOOR", "penalty_matrix", "tukey_weights",
-           "robust_weights_reference", "robust_solve"]
+           "robust_weights_reference", "robust_solve", "speed_noise", "DISCREPANCY",
+           "HARD_ABOVE"]
 
 #: Tukey's constant, in robust standard deviations (4.685 gives 95 % efficiency under
 #: Gaussian noise; 3 rejects more readily the medial-axis vertices, whose errors are
@@ -44,6 +45,13 @@ TUKEY_C = 3.0
 #: The residuals' spread never counts as below this fraction of the RMS normal speed:
 #: residuals at round-off never lose weight.
 NOISE_FLOOR = 1e-3
+#: Discrepancy principle: the smoothing length halves while the weighted RMS normal residual
+#: exceeds this multiple of the speeds' noise level.
+DISCREPANCY = 3.0
+#: Residuals above this multiple of the noise (or above DISCREPANCY after every halving):
+#: the data are clean and the motion far from rigid; the paper's exact constraint is right.
+HARD_ABOVE = 10.0
+_DEBUG = False  # print the discrepancy ratios (development)
 
 
 def penalty_matrix(normals: np.ndarray, weights: np.ndarray) -> sp.csr_matrix:
@@ -88,7 +96,28 @@ def robust_weights_reference(residual, speed) -> np.ndarray:
     return np.array(out)
 
 
-def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_rtol=None):
+def speed_noise(speed: np.ndarray, nbr: np.ndarray, present: np.ndarray) -> float:
+    """Robust noise level of the normal speeds: their spread about their neighbours' mean.
+
+    ``speed`` (nv,), ``nbr``/``present`` (nv, n_off) the band's vertex graph
+    (offset 0 included, skipped). A smooth speed differs from the mean of a
+    symmetric stencil by O(h^2); noise by its own size. Returns
+    ``1.4826 median |s_i - mean_j s_j| sqrt(k / (k + 1))``.
+    """
+    own = nbr == np.arange(len(speed))[:, None]
+    use = present & ~own
+    k = use.sum(axis=1)
+    ok = k > 0
+    total = np.where(use, speed[np.maximum(nbr, 0)], 0.0).sum(axis=1)
+    dev = speed[ok] - total[ok] / k[ok]
+    if not len(dev):
+        return 0.0
+    kk = k[ok]
+    return float(1.4826 * np.median(np.abs(dev) * np.sqrt(kk / (kk + 1.0))))
+
+
+def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_rtol=None,
+                 noise=None, halvings=4):
     """Minimise the weighted energy of the module docstring by iteratively reweighted solves.
 
     Parameters
@@ -103,25 +132,50 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
     rough_rtol : float, optional
         Tolerance of the solves before the last (the weights need only rough
         residuals); default None, every solve at the caller's tolerance.
+    noise : float, optional
+        Noise level of the speeds (:func:`speed_noise`). Given, the smoothing
+        length is halved (``mu`` times 4, at most ``halvings`` times) while
+        the weighted RMS residual exceeds ``DISCREPANCY`` times it: the field
+        follows what the data resolve beyond their noise (Morozov's
+        discrepancy principle), so smooth non-rigid motions keep their normal
+        speeds while noisy rigid ones are smoothed. Residuals above
+        ``HARD_ABOVE`` times the noise give up at once (None).
     iterations : int
         Reweighting steps after the first (unweighted) solve; 0 gives the plain
         least-squares penalty.
 
     Returns
     -------
-    V : (nv, d) the field at the band vertices
+    V : (nv, d) the field at the band vertices, or None where the residual stays
+        above ``HARD_ABOVE`` (or ``DISCREPANCY`` after every halving) times the
+        noise: clean data, for the exact constraint
     info : the last solve's info
     weights : (nv,) the final Tukey weights
     """
     nv, d = normals.shape
     w = np.ones(nv)
     x = None
-    for it in range(iterations + 1):
+    it, left = 0, int(halvings) if noise is not None else 0
+    while True:
         rhs = ((mu * mass * w * speed)[:, None] * normals).ravel()
         A = (K + penalty_matrix(normals, mu * mass * w)).tocsr()
-        x, info = solve_one(A, rhs, x, None if it == iterations else rough_rtol)
-        if it == iterations:
+        last = it >= iterations
+        x, info = solve_one(A, rhs, x, None if last else rough_rtol)
+        r = np.einsum("nd,nd->n", x.reshape(nv, d), normals) - speed
+        w = tukey_weights(r, speed)  # the next solve's weights
+        if left and noise is not None:
+            wm = w * mass  # the inliers' residual: outliers do not count against L
+            rho = np.sqrt(np.sum(wm * r * r) / max(np.sum(wm), 1e-300))
+            if _DEBUG:
+                print("discrepancy", rho / max(noise, 1e-300), mu)
+            if rho > HARD_ABOVE * noise or (rho > DISCREPANCY * noise and not left - 1):
+                return None, info, w  # clean data, resolved far beyond their noise: exact
+            if rho > DISCREPANCY * noise:  # smoothing more than the noise: shorten L
+                mu *= 4.0
+                left -= 1
+                it = min(it, iterations - 1) + 1  # at least one more (reweighted) solve
+                continue
+        if last:
             break
-        V = x.reshape(nv, d)
-        w = tukey_weights(np.einsum("nd,nd->n", V, normals) - speed, speed)
+        it += 1
     return x.reshape(nv, d), info, w

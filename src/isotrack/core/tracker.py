@@ -19,7 +19,7 @@ forward difference between frames and the projection onto F = 0
 from __future__ import annotations
 
 import time as _time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -48,7 +48,7 @@ ON_LOST = ("keep", "delete", "spring")
 CONSTRAINTS = ("auto", "hard", "robust")
 #: The robust normal constraint (sampled data): smoothing length in grid cells, and
 #: reweighting steps (isotrack.core.robust).
-ROBUST_CELLS = 8.0
+ROBUST_CELLS = 16.0
 ROBUST_ITERATIONS = 3
 ROBUST_ROUGH_RTOL = 1e-2
 # Two-level solver: aggregates of AGGREGATE[d] cells per side while the band has at most
@@ -146,14 +146,26 @@ class Tracker:
         (:mod:`isotrack.core.baselines`) evaluated at the same band vertices and
         integrated by the same integrator.
     normal_smoothing : float, optional
-        None (default): the normal part of the field is the data's,
-        ``-F_t grad F / |grad F|^2`` at every band vertex, as in the paper
-        (eq. 10). A length (domain units): the normal constraint becomes a
+        None (default): as ``constraint`` says (the paper's exact normal
+        part ``-F_t grad F / |grad F|^2`` at every band vertex, eq. 10, or
+        the robust penalty). A length (domain units): the normal constraint becomes a
         least-squares penalty weighed against the Killing energy, which
         smooths noise in the normal speeds over about that length
-        (:func:`isotrack.core.killing.soft_constraint_system`). Use it for
-        sequences of re-distanced frames (fast marching, segmentations),
-        whose finite-difference F_t is noisy; rigid motions stay exact.
+        (:func:`isotrack.core.killing.soft_constraint_system`); rigid
+        motions stay exact. Sampled data get a reweighted penalty by default
+        (``constraint``), which this length then replaces by a plain one.
+    constraint : {"auto", "hard", "robust"}
+        How the normal part is imposed. "hard": exactly at every band vertex
+        (the paper, eq. 10). "robust": as a penalty against the Killing energy
+        with smoothing length ``normal_smoothing`` (default ``ROBUST_CELLS``
+        grid cells), each vertex weighed by Tukey's biweight of its residual,
+        reweighted ``ROBUST_ITERATIONS`` times (:mod:`isotrack.core.robust`):
+        vertices whose data disagree with the rest (a gradient across a kink,
+        re-distancing noise) lose their say, and exact rigid data stay exact.
+        "auto" (default): "robust" for sampled sequences whose derivatives
+        are finite differences, "hard" for analytic level sets and data with
+        exact derivatives; with ``normal_smoothing`` given, the plain
+        penalty of that length (no reweighting).
     symmetry_rtol : float
         A Killing field whose normal part on a band component is below this
         fraction of its tangential part is treated as a symmetry of the shape
@@ -250,8 +262,20 @@ class Tracker:
         w = normal_component(g, band.dt)
         robust = self._robust()
         if robust is not None:  # sampled data: a reweighted penalty (isotrack.core.robust)
-            return self._robust_field(band, t, normals, gnorm, robust, t0, t1)
-        if self.normal_smoothing is None:  # the paper: exact normal part, tangential unknowns
+            out = self._robust_field(band, t, normals, gnorm, robust, t0, t1)
+            if out is not None:
+                return out
+            # clean data, resolved beyond their noise: the exact constraint, with centred
+            # differences (one-sided ones are rougher, which only the penalty forgives)
+            if getattr(self.ls, "kink_gradients", False):
+                _, G, _ = self.ls.vertex_data(self.grid, t, band.vertices, kinks=False)
+                band = replace(band, grad=G)
+                g, gnorm = G, row_norms(G)
+                normals = g / gnorm[:, None]
+                Z = tangent_basis(normals)
+                w = normal_component(g, band.dt)
+        hard = robust is not None or self.normal_smoothing is None
+        if hard:  # the paper: exact normal part, tangential unknowns
             A, rhs, nbr, present = band_system(band, Z, w)
             frames = Z
         else:  # normal part as a penalty: all d components unknown
@@ -277,7 +301,7 @@ class Tracker:
             a, info = solve(A, rhs, solver=self.solver, rtol=self.rtol, block=q,
                             deflation=D, coarse=P, null_space=null)
         V = np.einsum("nda,na->nd", frames, a.reshape(-1, q))
-        if self.normal_smoothing is None:
+        if hard:
             V += w
         t3 = _time.perf_counter()
         return VelocityField(band, V, time=t, info=info,
@@ -306,7 +330,7 @@ class Tracker:
 
     def _robust_field(self, band, t, normals, gnorm, robust, t0, t1):
         """The field with the reweighted normal penalty (:func:`.robust.robust_solve`)."""
-        from .robust import robust_solve
+        from .robust import robust_solve, speed_noise
 
         length, iterations = robust
         d = self.grid.dim
@@ -334,9 +358,13 @@ class Tracker:
             return solve(A, rhs, solver=self.solver, rtol=rtol, block=d, deflation=D,
                          coarse=P, null_space=null, x0=x0, two_level=pre[0] if pre else None)
 
-        V, info, _ = robust_solve(K, normals, -band.dt / gnorm, lumped_mass(band),
-                                  4.0 / length**2, solve_one, iterations=iterations,
+        speed = -band.dt / gnorm
+        noise = speed_noise(speed, nbr, present) if iterations else None
+        V, info, _ = robust_solve(K, normals, speed, lumped_mass(band), 4.0 / length**2,
+                                  solve_one, iterations=iterations, noise=noise,
                                   rough_rtol=ROBUST_ROUGH_RTOL)
+        if V is None:
+            return None
         t3 = _time.perf_counter()
         return VelocityField(band, V, time=t, info=info,
                              timings={"band": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2})
