@@ -19,7 +19,7 @@ forward difference between frames and the projection onto F = 0
 from __future__ import annotations
 
 import time as _time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -235,10 +235,16 @@ class Tracker:
         self.constraint = constraint
 
     # ------------------------------------------------------------- one frame
-    def band(self, t: float):
-        """The narrow band at time ``t`` (with F, grad F, dF/dt at its vertices)."""
+    def band(self, t: float, *, kinks=None):
+        """The narrow band at time ``t`` (with F, grad F, dF/dt at its vertices).
+
+        ``kinks``: for sampled sequences, whether gradients go one-sided at kinks
+        (default: the sequence's ``kink_gradients``).
+        """
         values = self.ls.grid_values(self.grid, t)
-        return narrow_band(self.grid, values, lambda idx: self.ls.vertex_data(self.grid, t, idx),
+        opts = {} if kinks is None else {"kinks": kinks}
+        return narrow_band(self.grid, values,
+                           lambda idx: self.ls.vertex_data(self.grid, t, idx, **opts),
                            eps=self.eps, eps_bar=self.eps_bar, crit_rtol=self.crit_rtol)
 
     def field(self, t: float) -> VelocityField:
@@ -267,10 +273,11 @@ class Tracker:
                 return out
             # clean data, resolved beyond their noise: the exact constraint, with centred
             # differences (one-sided ones are rougher, which only the penalty forgives)
+            # (and the critical points that go with them)
             if getattr(self.ls, "kink_gradients", False):
-                _, G, _ = self.ls.vertex_data(self.grid, t, band.vertices, kinks=False)
-                band = replace(band, grad=G)
-                g, gnorm = G, row_norms(G)
+                band = self.band(t, kinks=False)
+                g = band.grad
+                gnorm = row_norms(g)
                 normals = g / gnorm[:, None]
                 Z = tangent_basis(normals)
                 w = normal_component(g, band.dt)
