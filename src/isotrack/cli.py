@@ -1,4 +1,4 @@
-"""The ``isotrack`` command line: a thin layer over the public API (DESIGN.md).
+"""The ``isotrack`` command line: a thin layer over the public API (docs/cli.md).
 
 Every command exits 0 on success; bad input exits 2 with one line naming
 the input and what is wrong, without a traceback and without writing output.
@@ -7,6 +7,7 @@ the input and what is wrong, without a traceback and without writing output.
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -33,17 +34,23 @@ def _positive_float(s):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     p = argparse.ArgumentParser(prog="isotrack", description="Track points on moving implicit "
                                 "surfaces with approximate Killing vector fields.")
-    sub = p.add_subparsers(dest="command", required=True)
+    p.add_argument("--version", action="version", version=f"isotrack {__version__}",
+                   help="print the version and exit")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     d = sub.add_parser("demo", help="the main job on a built-in scene: track, plot, summarise")
     d.add_argument("scene", nargs="?", default=DEMO_SCENE, help=f"default {DEMO_SCENE}")
     d.add_argument("--out", default="demo-out", help="output directory (default demo-out)")
     d.add_argument("--grid", type=_positive_int, default=None,
                    help="vertices per axis (default 50 in 3D, 200 in 2D)")
-    d.add_argument("--frames", type=_positive_int, default=51)
-    d.add_argument("--particles", type=_positive_int, default=300)
+    d.add_argument("--frames", type=_positive_int, default=51,
+                   help="frames over t in [0, 1] (default 51)")
+    d.add_argument("--particles", type=_positive_int, default=300,
+                   help="particles spread over the first surface (default 300)")
 
     sub.add_parser("scenes", help="list the built-in scenes")
 
@@ -57,8 +64,12 @@ def build_parser() -> argparse.ArgumentParser:
                    choices=("rotate", "translate", "shear", "dilate", "squash", "bend"),
                    help="the motion of --mesh over t in [0, 1] (default rotate, 1 radian)")
     m.add_argument("--labels", default=None, metavar="FILE",
-                   help="a label time-lapse (T, H, W) .npz ('labels') or .npy: one cell's "
-                        "signed distance")
+                   help="a label time-lapse (T, H, W): a multi-page .tif/.tiff stack, a .zarr "
+                        "array, .npz ('labels') or .npy; one cell's signed distance")
+    m.add_argument("--through-divisions", default="stop", choices=("stop", "larger"),
+                   help="with --labels, where the cell divides or merges: stop with an error "
+                        "naming the frames and ids (default), or follow the larger part "
+                        "with a warning")
     m.add_argument("--cell", type=_positive_int, default=None, metavar="ID",
                    help="the cell's label id in --frame (with --labels)")
     m.add_argument("--frame", type=int, default=0, help="the frame --cell refers to (default 0)")
@@ -78,26 +89,38 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="trajectories .npz to write")
     t.add_argument("--eps", type=_positive_float, default=None,
                    help="band half-width in domain units (default 3/64 of the box's longest "
-                        "side: 3/64 in the unit box)")
+                        "side, and at least two grid cells)")
     t.add_argument("--mesh-out", default=None, metavar="DIR",
                    help="with mesh seeds: write the moving mesh to DIR, one file per frame "
-                        "with the mesh's own faces and UVs plus an XDMF time series")
-    t.add_argument("--mesh-format", default="ply", choices=("ply", "obj"),
-                   help="file format of --mesh-out frames (default ply)")
+                        "with the mesh's own faces and UVs plus an XDMF time series (arrays in "
+                        "frame.h5), or one USD stage (--mesh-format usd)")
+    t.add_argument("--mesh-format", default="ply", choices=("ply", "obj", "usd"),
+                   help="file format of --mesh-out (default ply): ply or obj, one file per "
+                        "frame plus frame.xdmf; usd, one stage DIR/frames.usd (needs "
+                        "isotrack[usd]; seeds that are not a mesh go out as points)")
+    t.add_argument("--napari-out", default=None, metavar="CSV",
+                   help="also write the tracks as a CSV table napari's Tracks layer reads "
+                        "(track_id, t, [z,] y, x; t is the frame index)")
+    t.add_argument("--max-seed-distance", type=_positive_float, default=None, metavar="D",
+                   help="refuse seeds farther than D (domain units) from the first surface "
+                        "instead of projecting them onto it (default: project all, with a "
+                        "warning for those more than a grid cell away)")
     t.add_argument("--resume", action="store_true",
                    help="continue the interrupted run whose frames are in OUT's .partial.npz")
-    t.add_argument("--solver", default="auto", choices=("auto", "deflated", "pcg", "cg"))
+    t.add_argument("--solver", default=None, choices=("auto", "deflated", "pcg", "cg"),
+                   help="linear solver: auto (two-level preconditioned CG, the default), "
+                        "deflated, pcg (block Jacobi) or cg (the paper's plain CG)")
     t.add_argument("--rtol", type=_positive_float, default=None,
                    help="relative residual of the linear solves (default 1e-10 when the "
                         "sequence stores grad and dt, else 1e-6: finite differences in the "
                         "data are far less accurate than that)")
-    t.add_argument("--backend", default="numpy", choices=("numpy", "cupy"),
+    t.add_argument("--backend", default=None, choices=("numpy", "cupy"),
                    help="where the linear solve runs: this CPU or an NVIDIA GPU (needs CuPy)")
     t.add_argument("--normal-smoothing", type=_positive_float, default=None, metavar="L",
                    help="treat the normal speed as a least-squares fit smoothed over length L "
                         "(domain units) instead of exact: for re-distanced or segmented "
                         "sequences whose time derivative is noisy")
-    t.add_argument("--symmetry-rtol", type=_positive_float, default=1e-3, metavar="R",
+    t.add_argument("--symmetry-rtol", type=_positive_float, default=None, metavar="R",
                    help="treat Killing fields whose normal part is below R of their tangential "
                         "part as symmetries (no spin along them); e.g. 0.05 for near-round "
                         "re-distanced shapes (default 1e-3)")
@@ -145,12 +168,18 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--no-baselines", action="store_true", help="skip the baseline methods")
     b.add_argument("--no-peers", action="store_true", help="skip the peers (other tools)")
 
-    pl = sub.add_parser("plot", help="draw trajectories on their sequence: a PNG of one frame "
-                        "and/or a GIF or MP4 of all frames")
+    pl = sub.add_parser("plot", help="draw trajectories on their sequence: a PNG of one frame, "
+                        "a GIF or MP4 of all frames, or a page that plays them in a browser")
     pl.add_argument("trajectories", help="trajectories .npz written by `isotrack track`")
     pl.add_argument("--sequence", required=True, help="the sequence they were tracked on")
-    pl.add_argument("--out", default=None, metavar="PNG",
-                    help="picture to write (default: TRAJECTORIES with .png, unless --animate)")
+    pl.add_argument("--out", default=None, metavar="PNG|HTML",
+                    help="picture to write (default: TRAJECTORIES with .png, unless --animate); "
+                         "a .html file is one offline page that plays all frames (play/pause, "
+                         "time slider, orbit and zoom)")
+    pl.add_argument("--texture", default=None, metavar="IMAGE",
+                    help="PNG/JPEG for a tracked mesh's UVs (default: the image found beside "
+                         "the seed mesh when it was tracked): the textured mesh at t = 0 and at "
+                         "the frame, or textured in the page")
     pl.add_argument("--frame", type=int, default=None, metavar="K",
                     help="the frame drawn (default the last; negative counts from the end)")
     pl.add_argument("--animate", default=None, metavar="OUT.gif|OUT.mp4",
@@ -218,15 +247,33 @@ def _cmd_make_scene(args) -> int:
         seq = sc.levelset.sample(sc.grid, sc.times, exact_derivatives=args.exact_derivatives)
     else:  # scenes that are sampled already (e.g. square-rotate, barycenter, mcf)
         seq = sc.levelset
+    seq.exact_motion, note = _scene_motion(sc)
     seq.save(args.out)
-    print(f"wrote {args.out}: {sc.name}, {len(sc.times)} frames on a {sc.grid.shape} grid")
+    print(f"wrote {args.out}: {sc.name}, {len(sc.times)} frames on a {sc.grid.shape} grid"
+          f"{note}")
     return 0
+
+
+def _scene_motion(sc):
+    """``(affine maps or None, note for the 'wrote' line)`` of a scene's exact motion."""
+    from .scenes.exact import affine_motion
+
+    x = sc.seeds(4)
+    known = [sc.truth(x, t) is not None for t in sc.times]
+    if not any(known):
+        return None, ""
+    if not all(known):
+        return None, " (its exact motion is known at some frames only and is not stored)"
+    motion = affine_motion(sc)
+    if motion is None:
+        return None, " (its exact motion is not affine and is not stored)"
+    return motion, ", with its exact motion"
 
 
 def _seeds_arg(value, ls, seq_path):
     """Seeds from a file, or a number of seeds spread over the first surface of ``ls``."""
     from .core.seeding import surface_points
-    from .io.npz import load_seeds
+    from .io import load_seeds
 
     if value.isdigit():
         try:
@@ -236,72 +283,190 @@ def _seeds_arg(value, ls, seq_path):
     return load_seeds(value, ls.dim)
 
 
-def _progress(quiet):
-    if quiet or not sys.stderr.isatty():
-        return None
-    start = time.perf_counter()
+#: Seconds between progress lines where stderr is not a terminal (a log file, a pipe).
+PROGRESS_EVERY = 5.0
 
-    def show(k, n, alive):
-        el = time.perf_counter() - start
-        print(f"\rframe {k + 1}/{n}  {el / (k + 1):.2f} s/frame  alive {alive}", end="",
-              file=sys.stderr, flush=True)
-        if k + 1 == n:
-            print(file=sys.stderr)
+
+def _reporter(quiet, text):
+    """``show(k, n, *extra)``: progress on stderr, or None when ``quiet``.
+
+    On a terminal one line is rewritten in place; elsewhere (a log, a pipe)
+    a line is printed at most every :data:`PROGRESS_EVERY` seconds, so a
+    long run shows it is alive without flooding the log. ``text(k, n,
+    elapsed, *extra)`` makes the line.
+    """
+    if quiet:
+        return None
+    tty = sys.stderr.isatty()
+    start = time.perf_counter()
+    last = [start]
+
+    def show(k, n, *extra):
+        now = time.perf_counter()
+        line = text(k, n, now - start, *extra)
+        if tty:
+            print(f"\r{line}", end="\n" if k + 1 == n else "", file=sys.stderr, flush=True)
+        elif now - last[0] >= PROGRESS_EVERY:
+            last[0] = now
+            print(line, file=sys.stderr, flush=True)
 
     return show
 
 
+def _progress(quiet):
+    return _reporter(quiet, lambda k, n, el, alive: f"frame {k + 1}/{n}  "
+                     f"{el / (k + 1):.2f} s/frame  alive {alive}")
+
+
 def _cmd_track(args) -> int:
     from .core.tracker import Tracker
-    from .io.npz import load_sequence
+    from .io import load_sequence
+    from .io.checkpoint import RunCheckpoint
 
     ls = load_sequence(args.sequence)
     mesh, seeds, faces = _track_seeds(args, ls)
-    eps = args.eps if args.eps is not None else 3 / 64 * float(np.max(ls.grid.upper -
-                                                                       ls.grid.lower))
-    run = _Checkpoint(args.out, seeds, ls.times,
-                      dict(eps=eps, solver=args.solver, rtol=args.rtol,
-                           normal_smoothing=args.normal_smoothing,
-                           symmetry_rtol=args.symmetry_rtol, backend=args.backend),
-                      resume=args.resume)
-    try:
-        tr = Tracker(ls, eps=eps, solver=args.solver, rtol=args.rtol,
-                     normal_smoothing=args.normal_smoothing, symmetry_rtol=args.symmetry_rtol,
-                     backend=args.backend)
-        scheduler = args.scheduler or args.workers
-        if scheduler is None:
-            from .core.parallel import cpu_count
+    # the library owns the defaults: pass on only what the user set
+    options = {k: v for k, v in dict(eps=args.eps, solver=args.solver, rtol=args.rtol,
+                                     normal_smoothing=args.normal_smoothing,
+                                     symmetry_rtol=args.symmetry_rtol,
+                                     backend=args.backend).items() if v is not None}
+    run = RunCheckpoint(args.out, seeds, ls.times, options, resume=args.resume)
+    if args.threads is not None:
+        scheduler = f"threads:{args.threads}" if args.threads > 1 else None
+    else:
+        scheduler = args.scheduler or args.workers or "auto"
+    if args.napari_out is not None:
+        _check_out_file(args.napari_out, ".csv", "--napari-out")
+    saved = [0 if run.partial is None else len(run.partial.times)]
 
-            n = args.threads or (cpu_count() if ls.dim == 3 else 1)
-            scheduler = f"threads:{n}" if n > 1 else None
+    def on_frame(k, positions, alive):
+        run.write(k, positions, alive)
+        saved[0] = k + 1
+
+    try:
+        tr = Tracker(ls, **options)
         res = tr.track(seeds, faces=faces, progress=_progress(args.quiet), scheduler=scheduler,
-                       on_frame=run.write, resume=run.partial)
+                       on_frame=on_frame, resume=run.partial,
+                       max_seed_distance=args.max_seed_distance)
     except InputError as e:
         run.discard()  # a user error would recur on resuming: keep nothing
         raise InputError(f"{args.sequence}: {e}") from None
-    res.save(args.out)
-    if mesh is not None and args.mesh_out:
-        from .io.mesh import write_frames
+    except KeyboardInterrupt:
+        raise _Interrupted(_interrupted_note(run, saved[0])) from None
+    exact = _exact_motion(seeds, ls, res)
+    if mesh is not None:  # what a textured picture, page or stage of the result needs
+        from .io.mesh import find_texture
 
-        write_frames(args.mesh_out, mesh, res.positions, res.times, alive=res.alive,
-                     fmt=args.mesh_format)
+        texture = find_texture(args.seeds)
+        res.uv, res.face_uv = mesh.uv, mesh.face_uv
+        res.texture = str(texture.resolve()) if texture is not None else None
+    res.save(args.out)
+    if args.napari_out is not None:
+        from .io.napari import save_napari_tracks
+
+        rows = save_napari_tracks(args.napari_out, res)
+    written = ""
+    if args.mesh_out:
+        written = _write_mesh_out(args, mesh, res)
     run.discard()
-    if not args.quiet:
+    if args.quiet:
+        from .core.tracker import seed_warning
+
+        warn = seed_warning(res)
+        if warn:
+            print(f"isotrack: warning: {warn}", file=sys.stderr)
+    else:
         print(res.summary())
-        print(f"wrote {args.out}" + (f" and {len(res.times)} {args.mesh_format.upper()} "
-                                     f"frames + frame.xdmf in {args.mesh_out}"
-                                     if mesh is not None and args.mesh_out else ""))
+        if exact is not None:
+            print(exact)
+        print(f"wrote {args.out}" + (f" and {written}" if written else ""))
+        if args.napari_out is not None:
+            print(f"wrote {args.napari_out}: {rows} rows (track_id, t, "
+                  f"{'z, ' if ls.dim == 3 else ''}y, x) for napari's Tracks layer")
     return 0
+
+
+def _write_mesh_out(args, mesh, res) -> str:
+    """Write ``--mesh-out``; return what was written, for the closing line."""
+    from .io.mesh import write_frames
+
+    if args.mesh_format == "usd" and mesh is None:  # particles: a UsdGeom.Points stage
+        from .io import output_parent
+        from .io.usd import write_usd
+
+        d = Path(args.mesh_out)
+        output_parent(d, directory=True)
+        d.mkdir(exist_ok=True)
+        write_usd(d / "frames.usd", res.positions, res.times, alive=res.alive)
+        return f"{d / 'frames.usd'} (points)"
+    files = write_frames(args.mesh_out, mesh, res.positions, res.times, alive=res.alive,
+                         fmt=args.mesh_format, texture=res.texture)
+    if args.mesh_format == "usd":
+        return " and ".join(str(f) for f in files)
+    return (f"{len(res.times)} {args.mesh_format.upper()} frames + "
+            f"{' + '.join(f.name for f in files[len(res.times):])} in {args.mesh_out}")
+
+
+def _exact_motion(seeds, ls, res):
+    """Where the sequence stores its exact motion: fill ``res.exact_positions``, return the line.
+
+    Affine maps (``ls.exact_motion``) apply to the tracked points of the
+    first frame, whatever the seeds; known positions of points
+    (``ls.exact_points``, a bent mesh's vertices) apply only where the seeds
+    are those points.
+    """
+    from .scenes.exact import apply_affine
+
+    motion = getattr(ls, "exact_motion", None)
+    points = getattr(ls, "exact_points", None)
+    x0 = res.positions[0]
+    if motion is not None and len(motion) == len(res.times):
+        res.exact_positions = apply_affine(motion, x0)
+    elif points is not None and len(points[1]) == len(res.times):
+        scale = float(np.max(np.abs(points[0]))) + 1.0
+        if points[0].shape != seeds.shape or not np.allclose(points[0], seeds, rtol=0,
+                                                             atol=1e-9 * scale):
+            return (f"(the sequence knows the exact motion of {len(points[0])} points, its "
+                    "mesh's vertices, only: track those to compare with it)")
+        res.exact_positions = points[1]
+    else:
+        return None
+    ok = res.alive & np.isfinite(res.positions).all(axis=2)
+    err = np.linalg.norm(res.positions - res.exact_positions, axis=2)[ok]
+    size = float(np.linalg.norm(np.ptp(x0, axis=0))) if len(x0) > 1 else 0.0
+    if size <= 0 or len(err) == 0:
+        return None
+    return (f"error against the exact motion: mean {err.mean() / size:.2e}, max "
+            f"{err.max() / size:.2e} of the size ({size:.4g}, the diagonal of the seeds' box)")
+
+
+def _check_out_file(path, suffix, flag):
+    from .io import output_parent
+
+    if Path(path).suffix.lower() != suffix:
+        raise InputError(f"{flag} {path}: must be a {suffix} file")
+    try:
+        output_parent(path)
+    except InputError as e:
+        raise InputError(f"{flag} {e}") from None
 
 
 def _track_seeds(args, ls):
     """``(mesh or None, seeds (P, d), faces or None)`` from ``--seeds``; checks --mesh-out."""
     from .io.mesh import MESH_SUFFIXES, load_mesh
 
+    if args.mesh_out and args.mesh_format == "usd":
+        from .io.usd import usd_available
+
+        if not usd_available():
+            raise InputError(f"--mesh-out {args.mesh_out}: --mesh-format usd needs usd-core "
+                             "(pip install 'isotrack[usd]')")
     if Path(args.seeds).suffix.lower() not in MESH_SUFFIXES:
-        if args.mesh_out:
+        if args.mesh_out and args.mesh_format != "usd":
             raise InputError(f"--mesh-out {args.mesh_out}: needs --seeds to be a mesh file "
-                             f"({', '.join(MESH_SUFFIXES)}), got {args.seeds}")
+                             f"({', '.join(MESH_SUFFIXES)}), got {args.seeds} (or write the "
+                             "points with --mesh-format usd)")
+        _check_mesh_out(args.mesh_out)
         return None, _seeds_arg(args.seeds, ls, args.sequence), None
     mesh = load_mesh(args.seeds)
     if ls.dim != 3:
@@ -315,88 +480,39 @@ def _track_seeds(args, ls):
                          f"of {args.sequence} (first: vertex {k} at "
                          f"{np.round(seeds[k], 6).tolist()}; the grid spans "
                          f"{ls.grid.lower.tolist()} to {ls.grid.upper.tolist()})")
-    if args.mesh_out:
-        d = Path(args.mesh_out)
+    _check_mesh_out(args.mesh_out)
+    return mesh, seeds, mesh.welded_faces
+
+
+def _check_mesh_out(mesh_out):
+    if mesh_out:
+        d = Path(mesh_out)
         parent = d.parent if str(d.parent) else Path(".")
         if not parent.is_dir() or (d.exists() and not d.is_dir()):
             raise InputError(f"--mesh-out {d}: " + ("is not a directory" if d.exists() else
                                                     f"directory {parent} does not exist"))
-    return mesh, seeds, mesh.welded_faces
 
 
-class _Checkpoint:
-    """The frames of a run as it goes: ``OUT.partial.npz``, rewritten atomically each frame.
+class _Interrupted(Exception):
+    """Ctrl-C, with what the command saved and how to go on."""
 
-    ``write`` is the tracker's ``on_frame``; with ``resume`` an existing
-    checkpoint of the same seeds and settings becomes ``partial`` (the run
-    goes on from its last frame and ends exactly as an uninterrupted run).
-    """
 
-    def __init__(self, out, seeds, times, settings, *, resume):
-        import json
+_ARGV: list[str] = []  # the command line of this run (for the resume command)
 
-        out = Path(out)
-        if out.suffix != ".npz":
-            raise InputError(f"{out}: trajectories are written as an .npz file")
-        parent = out.parent if str(out.parent) else Path(".")
-        if not parent.is_dir():
-            raise InputError(f"{out}: directory {parent} does not exist")
-        self.path = out.with_name(out.stem + ".partial.npz")
-        self.seeds = np.asarray(seeds, dtype=float)
-        self.times = np.asarray(times, dtype=float)
-        self.settings = json.dumps(settings, sort_keys=True)
-        self.partial = self._load() if resume else None
 
-    def _load(self):
-        from .core.tracker import TrackResult
-        from .io.npz import _get, _open_npz
-
-        if not self.path.is_file():
-            raise InputError(f"{self.path}: no interrupted run to resume (run without --resume)")
-        with _open_npz(self.path) as npz:
-            pos = _get(npz, self.path, "positions", ndim=3)
-            alive = _get(npz, self.path, "alive", ndim=2)
-            times = _get(npz, self.path, "times", ndim=1)
-            seeds = _get(npz, self.path, "seeds", ndim=2)
-            settings = str(npz["settings"]) if "settings" in npz.files else ""
-        if seeds.shape != self.seeds.shape or not np.array_equal(seeds, self.seeds):
-            raise InputError(f"{self.path}: the interrupted run tracked other seeds; run "
-                             "without --resume to start again")
-        if settings != self.settings:
-            raise InputError(f"{self.path}: the interrupted run used other settings "
-                             f"({settings}, now {self.settings}); run without --resume")
-        if len(times) != len(pos) or alive.shape != pos.shape[:2]:
-            raise InputError(f"{self.path}: arrays 'positions', 'alive' and 'times' disagree "
-                             "in shape")
-        return TrackResult(pos.astype(float), alive.astype(bool), times.astype(float))
-
-    def write(self, k, positions, alive):
-        import os
-
-        from .io.npz import atomic_write
-
-        with atomic_write(self.path, ".npz") as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, positions=positions, alive=alive, times=self.times[: k + 1],
-                         seeds=self.seeds, settings=np.array(self.settings))
-                fh.flush()
-                os.fsync(fh.fileno())  # durable before the rename makes it current
-        try:
-            fd = os.open(self.path.parent if str(self.path.parent) else ".", os.O_RDONLY)
-            try:
-                os.fsync(fd)  # and the rename itself
-            finally:
-                os.close(fd)
-        except OSError:  # directories cannot be opened or synced on some systems
-            pass
-
-    def discard(self):
-        self.path.unlink(missing_ok=True)
+def _interrupted_note(run, saved) -> str:
+    """What an interrupted ``track`` left (``saved`` frames in ``run.path``) and how to go on."""
+    if not saved or not run.path.is_file():
+        return "interrupted before the first frame was saved; nothing was written"
+    argv = [a for a in _ARGV if a != "--resume"] + ["--resume"]
+    return (f"interrupted: {saved} of {len(run.times)} frames are saved in {run.path}; "
+            f"continue with: isotrack {shlex.join(argv)}")
 
 
 def _check_sequence_out(out):
-    if Path(out).suffix != ".npz" and not str(out).rstrip("/").endswith(".zarr"):
-        raise InputError(f"{out}: a sequence is written as an .npz file or a .zarr store")
+    from .core.formats import lookup
+
+    lookup(out, "save_sequence")  # InputError naming the suffixes that can be written
 
 
 def _make_scene_mesh(args) -> int:
@@ -405,43 +521,67 @@ def _make_scene_mesh(args) -> int:
 
     mesh = load_mesh(args.mesh)
     grid = args.grid or 64
-    show = None
-    if sys.stderr.isatty():
-        def show(k, n):
-            print(f"\rsigned distance: frame {k + 1}/{n}", end="\n" if k + 1 == n else "",
-                  file=sys.stderr, flush=True)
+    show = _reporter(False, lambda k, n, el: f"signed distance: frame {k + 1}/{n} "
+                     f"({el:.0f} s)")
     t0 = time.perf_counter()
     sc = mesh_scene(mesh, args.motion, grid=grid, frames=max(args.frames, 2), progress=show)
     wall = time.perf_counter() - t0
+    sc.levelset.exact_motion, note = _scene_motion(sc)
+    if sc.levelset.exact_motion is None:  # bend: the exact positions of the vertices
+        X = mesh.welded_vertices
+        sc.levelset.exact_points = (X, np.stack([sc.vertices(t) for t in sc.times]))
+        note = ", with the exact positions of its vertices (the motion is not affine)"
     sc.levelset.save(args.out)
     g = sc.grid
     print(f"wrote {args.out}: {args.mesh} ({len(mesh.welded_vertices)} vertices, "
           f"{len(mesh.faces)} triangles) under '{args.motion}', {len(sc.times)} frames on a "
           f"{g.shape} grid from {np.round(g.lower, 6).tolist()} to "
-          f"{np.round(g.upper, 6).tolist()} ({wall / len(sc.times):.2f} s per frame)")
+          f"{np.round(g.upper, 6).tolist()} ({wall / len(sc.times):.2f} s per frame){note}")
     print(f"track its vertices: isotrack track {args.out} --seeds {args.mesh} "
           "--out tracks.npz --mesh-out frames")
     return 0
 
 
 def _make_scene_labels(args) -> int:
-    from .io.labels import label_scene, load_labels
+    from .io.labels import load_labels
+    from .scenes.cells import label_levelset
 
     if args.cell is None:
         raise InputError(f"{args.labels}: --labels needs --cell ID (a label id in frame "
                          f"{args.frame})")
+    import warnings
+
+    from .scenes.cells import DivisionWarning, area_jumps
+
     labels = load_labels(args.labels)
-    sc = label_scene(labels, args.cell, frame=args.frame, name=args.labels)
-    sc.levelset.save(args.out)
-    print(f"wrote {args.out}: {sc.description}; {len(sc.times)} frames on a "
-          f"{sc.grid.shape} grid (pixel units)")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", DivisionWarning)
+        try:
+            ls, ids = label_levelset(labels, args.cell, frame=args.frame, name=args.labels,
+                                     through_divisions=args.through_divisions)
+        except InputError as e:
+            if " divides between " in str(e) or " merges between " in str(e):
+                raise InputError(f"{e} (--through-divisions larger follows the larger "
+                                 "part)") from None
+            raise
+        finally:
+            for w in caught:
+                if issubclass(w.category, DivisionWarning):
+                    print(f"isotrack: warning: {w.message}", file=sys.stderr)
+    for k, a0, a1 in area_jumps(labels, ids):
+        print(f"isotrack: warning: {args.labels}: cell {args.cell}'s area changes {a0} -> {a1} "
+              f"px between frames {k} and {k + 1} (did the segmentation lose part of it?)",
+              file=sys.stderr)
+    ls.save(args.out)
+    print(f"wrote {args.out}: cell {args.cell} of frame {args.frame}, ids per frame "
+          f"{ids.tolist()}; {len(ls.times)} frames on a {ls.grid.shape} grid (pixel units)")
     print(f"track points on its outline: isotrack track {args.out} --seeds 100 "
           "--out tracks.npz")
     return 0
 
 
 def _cmd_convert(args) -> int:
-    from .io.zarrstore import convert
+    from .io import convert
 
     convert(args.input, args.output)
     print(f"wrote {args.output}")
@@ -463,9 +603,9 @@ def _cmd_demo(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"scene {sc.name}: {sc.description}")
-    print(f"grid {sc.grid.shape}, {len(sc.times)} frames, {args.particles} particles, "
-          f"eps = 3/64")
     tr = Tracker(sc.levelset, sc.grid)
+    print(f"grid {sc.grid.shape}, {len(sc.times)} frames, {args.particles} particles, "
+          f"eps = {tr.eps:.4g}")
     t0 = time.perf_counter()
     res = tr.track(sc.seeds(args.particles), sc.times, progress=_progress(False))
     wall = time.perf_counter() - t0
@@ -479,6 +619,7 @@ def _cmd_demo(args) -> int:
         kind = "the exact rigid motion" if sc.rigid else "the reference motion"
         print(f"tracking error at the last frame vs {kind}: mean {err.mean():.2e}, "
               f"max {err.max():.2e} of the shape's diameter")
+    res.exact_positions = truth  # stored beside the positions where the motion is known
     res.save(out / "tracks.npz")
     title = f"{sc.name}: {res.positions.shape[1]} particles"
     how = "matplotlib"
@@ -512,7 +653,7 @@ def _cmd_bench(args) -> int:
         print(file=sys.stderr)
     text = json.dumps(rep, indent=1, allow_nan=False)
     if args.out:
-        from .io.npz import atomic_write
+        from .io import atomic_write
 
         with atomic_write(args.out, ".json") as tmp:
             tmp.write_text(text + "\n")
@@ -521,7 +662,7 @@ def _cmd_bench(args) -> int:
 
 
 def _cmd_plot(args) -> int:
-    from .io.npz import load_sequence, load_trajectories
+    from .io import load_sequence, load_trajectories
     from .viz import plot
 
     res = load_trajectories(args.trajectories)
@@ -531,27 +672,30 @@ def _cmd_plot(args) -> int:
     out = args.out
     if out is None and args.animate is None:
         out = str(Path(args.trajectories).with_suffix(".png"))
-    for path, kind in ((out, "picture"), (args.animate, "animation")):
+    page = out is not None and Path(out).suffix.lower() in (".html", ".htm")
+    for path, kind in ((None if page else out, "picture"), (args.animate, "animation")):
         if path is not None:  # every check before any work or write
             plot.check_output(path, kind)
+    texture = plot.texture_of(res, args.texture, name=args.trajectories)
     done = []
-    if out is not None:
+    if page:
+        from .viz.html import write_html
+
+        write_html(res, out, levelset=ls, texture=texture, fps=args.fps)
+        done.append((out, "three.js page" + (", textured" if texture else "")))
+    elif out is not None:
         field = None
         if ls.dim == 2 and not args.no_field:
             from .core.tracker import Tracker
 
-            eps = 3 / 64 * float(np.max(ls.grid.upper - ls.grid.lower))
             try:
-                field = Tracker(ls, eps=eps).field(float(res.times[k]))
+                field = Tracker(ls).field(float(res.times[k]))
             except InputError as e:
                 raise InputError(f"{args.sequence}: {e}") from None
-        done.append((out, plot.plot_result(res, ls, out, frame=k, field=field, names=names)))
+        done.append((out, plot.plot_result(res, ls, out, frame=k, field=field, names=names,
+                                           texture=texture)))
     if args.animate is not None:
-        show = None
-        if not args.quiet and sys.stderr.isatty():
-            def show(j, n):
-                print(f"\rdrawing frame {j + 1}/{n}", end="\n" if j + 1 == n else "",
-                      file=sys.stderr, flush=True)
+        show = _reporter(args.quiet, lambda j, n, el: f"drawing frame {j + 1}/{n}")
         done.append((args.animate, plot.animate(res, ls, args.animate, fps=args.fps,
                                                 names=names, progress=show)))
     if not args.quiet:
@@ -588,10 +732,51 @@ COMMANDS = {"demo": _cmd_demo, "scenes": _cmd_scenes, "make-scene": _cmd_make_sc
             "reproduce": _cmd_reproduce}
 
 
+def _unknown_option(parser, argv):
+    """The first ``--option`` of ``argv`` its command does not know, as an error line, or None.
+
+    argparse reports a missing required option before an unknown one, so
+    ``track ... --output c.npz`` would say "--out is required": this names
+    the unknown flag (and the nearest known one) instead.
+    """
+    import difflib
+
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    cmd = next((a for a in argv if a in sub.choices), None)
+    if cmd is None:
+        return None
+    known = [o for o in sub.choices[cmd]._option_string_actions if o.startswith("--")]
+    after = argv[argv.index(cmd) + 1:]
+    for tok in after:
+        if tok == "--":
+            break
+        if not tok.startswith("--"):
+            continue
+        name = tok.split("=", 1)[0]
+        if name in known or any(o.startswith(name) for o in known):  # argparse's prefixes
+            continue  # (an ambiguous prefix is argparse's to report)
+        near = difflib.get_close_matches(name, known, n=1)
+        hint = f" (did you mean {near[0]}?)" if near else ""
+        return (f"isotrack {cmd}: error: unknown option {name}{hint}; "
+                f"see isotrack {cmd} --help")
+    return None
+
+
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    global _ARGV
+    argv = list(sys.argv[1:] if argv is None else argv)
+    _ARGV = argv
+    parser = build_parser()
+    bad = _unknown_option(parser, argv)
+    if bad is not None:
+        print(bad, file=sys.stderr)
+        return 2
+    args = parser.parse_args(argv)
     try:
         return COMMANDS[args.command](args)
+    except _Interrupted as e:
+        print(f"isotrack: {e}", file=sys.stderr)
+        return 130
     except InputError as e:
         print(f"isotrack: error: {e}", file=sys.stderr)
         return 2
@@ -600,7 +785,8 @@ def main(argv=None) -> int:
               else f"isotrack: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("isotrack: interrupted", file=sys.stderr)
+        print("isotrack: interrupted (files are written whole or not at all: none is left "
+              "half-written)", file=sys.stderr)
         return 130
 
 

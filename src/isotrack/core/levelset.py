@@ -20,6 +20,7 @@ from collections import OrderedDict
 
 import numpy as np
 
+from . import formats
 from .errors import InputError
 from .grid import Grid
 
@@ -162,6 +163,20 @@ class SampledLevelSet(LevelSet):
     grad : (T, n1, n2[, n3], d) float array, optional
         Exact gradients; centered differences in space if omitted.
 
+    Attributes
+    ----------
+    exact_motion : (T, d, d + 1) float array or None
+        The exact motion where it is known (set by ``isotrack make-scene`` and
+        stored with the sequence): frame ``k`` maps a point ``X`` of the first
+        surface to ``exact_motion[k, :, :d] @ X + exact_motion[k, :, d]``.
+    exact_points : ((P, d), (T, P, d)) float arrays or None
+        Where the motion is known but not affine (a mesh bent by
+        ``make-scene --mesh ... --motion bend``): points of the first surface
+        (the mesh's vertices) and their exact positions in every frame.
+    image_convention : bool
+        The grid is the pixels of an image, ``x = (row, column)``: pictures
+        draw rows down, as the image is shown.
+
     Examples
     --------
     >>> import numpy as np
@@ -196,6 +211,9 @@ class SampledLevelSet(LevelSet):
             raise InputError(f"array 'grad' has shape {tuple(grad.shape)}, expected "
                              f"{tuple(values.shape) + (grid.dim,)}")
         self._values, self._dt, self._grad = values, dt, grad
+        self.exact_motion = None
+        self.exact_points = None
+        self.image_convention = False
         self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
         if isinstance(values, np.ndarray):
             _check_finite(values, "values")
@@ -207,16 +225,22 @@ class SampledLevelSet(LevelSet):
     # ------------------------------------------------------------------- io
     @classmethod
     def load(cls, path) -> SampledLevelSet:
-        """Read the sequence ``.npz`` format of DESIGN.md (values, times, origin, spacing)."""
-        from ..io.npz import load_sequence
-
-        return load_sequence(path)
+        """Read a sequence file: ``.npz`` or a ``.zarr`` store (docs/formats.md), by suffix."""
+        return formats.load_sequence(path)
 
     def save(self, path) -> None:
-        """Write the sequence ``.npz`` format of DESIGN.md (atomically)."""
-        from ..io.npz import save_sequence
+        """Write the sequence as ``.npz`` or a ``.zarr`` store (by suffix), atomically."""
+        formats.save_sequence(path, self)
 
-        save_sequence(path, self)
+    @property
+    def exact_dt(self):
+        """The exact time derivatives given with the sequence, ``(T, n1, n2[, n3])``, or None."""
+        return self._dt
+
+    @property
+    def exact_grad(self):
+        """The exact gradients given with the sequence, ``(T, n1, n2[, n3], d)``, or None."""
+        return self._grad
 
     @property
     def n_frames(self) -> int:
