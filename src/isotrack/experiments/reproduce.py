@@ -935,7 +935,7 @@ def _exp_real_data(ctx) -> list[Row]:
         ax = fig.add_subplot(1, 2, j + 1)
         _draw2d(ax, sc.levelset, sc.grid, res, truth=truth, title=(
             f"{'before' if before else 'after'}: mean error {e:.1e}"))
-        _zoom(ax, res.positions[-1], pad=0.03)
+        _zoom(ax, np.concatenate([res.positions[0], res.positions[-1]]), pad=0.03)
     fig.suptitle("Zalesak's disk, MacCormack-advected and re-distanced every frame", fontsize=10)
     ctx.save(fig, "real_data_zalesak.png")
     sc, out = shown["spot-rotate"]
