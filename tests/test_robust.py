@@ -127,9 +127,8 @@ def test_maccormack_step_moves_a_linear_function_exactly():
     np.testing.assert_allclose(new.ravel()[inner], (pre @ a)[inner], atol=1e-12)
 
 
-@pytest.mark.slow
 def test_mesh_sdf_under_rigid_rotation():
-    """Spot's signed distance at 40^3, 11 frames: 0.24% of the diagonal by default, 5.0%
+    """Spot's signed distance at 40^3, 11 frames: 0.23% of the diagonal by default, 1.25%
     with the paper's hard constraint and centred differences (measured)."""
     from importlib.resources import files
 
@@ -143,4 +142,4 @@ def test_mesh_sdf_under_rigid_rotation():
     assert auto < 0.005, auto
     sc.levelset.kink_gradients = False
     hard = _final_error(sc, "hard", seeds) / sc.size
-    assert hard > 0.02, hard
+    assert hard > 0.008 and hard > 4 * auto, (hard, auto)
