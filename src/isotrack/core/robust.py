@@ -36,7 +36,7 @@ import scipy.sparse as sp
 
 __all__ = ["TUKEY_C", "NOISE_FLOOR", "penalty_matrix", "tukey_weights",
            "robust_weights_reference", "robust_solve", "speed_noise", "DISCREPANCY",
-           "HARD_ABOVE"]
+           "HARD_ABOVE", "REL_HARD"]
 
 #: Tukey's constant, in robust standard deviations (4.685 gives 95 % efficiency under
 #: Gaussian noise; 3 rejects more readily the medial-axis vertices, whose errors are
@@ -51,6 +51,11 @@ DISCREPANCY = 3.0
 #: Residuals above this multiple of the noise (or above DISCREPANCY after every halving):
 #: the data are clean and the motion far from rigid; the paper's exact constraint is right.
 HARD_ABOVE = 10.0
+#: An inlier residual above this fraction of the RMS normal speed after the last solve: the
+#: motion is far from what a smoothed field can follow (a shear, a squash, a curvature flow,
+#: measured 0.31-0.81; rigid motions seen through noisy or kinked data 0.002-0.10), and the
+#: exact constraint is right.
+REL_HARD = 0.15
 _DEBUG = False  # print the discrepancy ratios (development)
 
 
@@ -139,7 +144,8 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
         follows what the data resolve beyond their noise (Morozov's
         discrepancy principle), so smooth non-rigid motions keep their normal
         speeds while noisy rigid ones are smoothed. Residuals above
-        ``HARD_ABOVE`` times the noise give up at once (None).
+        ``HARD_ABOVE`` times the noise give up at once (None), and so does a
+        last residual above ``REL_HARD`` times the RMS speed.
     iterations : int
         Reweighting steps after the first (unweighted) solve; 0 gives the plain
         least-squares penalty.
@@ -176,6 +182,11 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
                 it = min(it, iterations - 1) + 1  # at least one more (reweighted) solve
                 continue
         if last:
+            if noise is not None:  # the inliers' residual against the speeds themselves
+                wm = w * mass
+                rho = np.sqrt(np.sum(wm * r * r) / max(np.sum(wm), 1e-300))
+                if rho > REL_HARD * np.sqrt(np.mean(speed**2)):
+                    return None, info, w  # no near-rigid field fits: a non-rigid motion
             break
         it += 1
     return x.reshape(nv, d), info, w
