@@ -56,7 +56,6 @@ HARD_ABOVE = 10.0
 #: measured 0.31-0.81; rigid motions seen through noisy or kinked data 0.002-0.10), and the
 #: exact constraint is right.
 REL_HARD = 0.15
-_DEBUG = False  # print the discrepancy ratios (development)
 
 
 def penalty_matrix(normals: np.ndarray, weights: np.ndarray) -> sp.csr_matrix:
@@ -172,8 +171,6 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
         if left and noise is not None:
             wm = w * mass  # the inliers' residual: outliers do not count against L
             rho = np.sqrt(np.sum(wm * r * r) / max(np.sum(wm), 1e-300))
-            if _DEBUG:
-                print("discrepancy", rho / max(noise, 1e-300), mu)
             if rho > HARD_ABOVE * noise or (rho > DISCREPANCY * noise and not left - 1):
                 return None, info, w  # clean data, resolved far beyond their noise: exact
             if rho > DISCREPANCY * noise:  # smoothing more than the noise: shorten L
