@@ -112,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "deflated, pcg (block Jacobi) or cg (the paper's plain CG)")
     t.add_argument("--rtol", type=_positive_float, default=None,
                    help="relative residual of the linear solves (default 1e-10 when the "
-                        "sequence stores grad and dt, else 1e-6: finite differences in the "
+                        "sequence stores grad and dt, else 1e-4: finite differences in the "
                         "data are far less accurate than that)")
     t.add_argument("--backend", default=None, choices=("numpy", "cupy"),
                    help="where the linear solve runs: this CPU or an NVIDIA GPU (needs CuPy)")
@@ -167,6 +167,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default=None, help="also write the JSON report to this file")
     b.add_argument("--no-baselines", action="store_true", help="skip the baseline methods")
     b.add_argument("--no-peers", action="store_true", help="skip the peers (other tools)")
+    b.add_argument("--user-runs", type=_user_runs, default=None,
+                   metavar="SCENE:GRID:FRAMES:SEEDS[,...]|none",
+                   help="runs as a user makes them (values-only sequence, then `isotrack "
+                        "track` in a fresh process); default the targets' in full mode, "
+                        "small ones in quick mode; none: skip them")
 
     pl = sub.add_parser("plot", help="draw trajectories on their sequence: a PNG of one frame, "
                         "a GIF or MP4 of all frames, or a page that plays them in a browser")
@@ -352,6 +357,7 @@ def _cmd_track(args) -> int:
         run.discard()  # a user error would recur on resuming: keep nothing
         raise InputError(f"{args.sequence}: {e}") from None
     except KeyboardInterrupt:
+        run.flush()  # every finished frame on disk before stopping
         raise _Interrupted(_interrupted_note(run, saved[0])) from None
     exact = _exact_motion(seeds, ls, res)
     if mesh is not None:  # what a textured picture, page or stage of the result needs
@@ -632,6 +638,19 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _user_runs(value):
+    """``none`` or ``SCENE:GRID:FRAMES:SEEDS[,...]`` for bench --user-runs."""
+    if value.strip().lower() == "none":
+        return ()
+    runs = []
+    for item in value.split(","):
+        parts = item.strip().split(":")
+        if len(parts) != 4 or not all(p.isdigit() and int(p) > 0 for p in parts[1:]):
+            raise argparse.ArgumentTypeError(f"expected SCENE:GRID:FRAMES:SEEDS, got {item!r}")
+        runs.append((parts[0], int(parts[1]), int(parts[2]), int(parts[3])))
+    return tuple(runs)
+
+
 def _cmd_bench(args) -> int:
     import json
 
@@ -640,7 +659,7 @@ def _cmd_bench(args) -> int:
     cfg = dict(bench.QUICK if args.quick else bench.FULL)
     for key, val in (("grids3d", args.grid), ("grids2d", args.grid_2d), ("frames", args.frames),
                      ("paper_frames", args.paper_frames), ("track_frames", args.track_frames),
-                     ("workers", args.workers)):
+                     ("workers", args.workers), ("user_runs", args.user_runs)):
         if val is not None:
             cfg[key] = val
     quiet = args.json or not sys.stderr.isatty()

@@ -49,7 +49,6 @@ __all__ = [
     "band_system",
     "killing_fields",
     "killing_frame_part",
-    "aggregate_killing_basis",
     "lumped_mass",
     "soft_constraint_system",
 ]
@@ -229,7 +228,7 @@ def band_system(band: Band, Z: np.ndarray, w: np.ndarray, *, compiled=None):
     (to round-off: the blocks are summed in another order), with the stencil
     blocks ``inc @ W`` formed per vertex inside the compiled kernel, so the
     (nv, n_off, d, d) array of blocks never exists (1 KB per band vertex in 3D).
-    ``compiled=False`` (or numba absent) takes the numpy path.
+    ``compiled=False`` takes the numpy path (the stored blocks).
 
     Returns
     -------
@@ -238,11 +237,9 @@ def band_system(band: Band, Z: np.ndarray, w: np.ndarray, *, compiled=None):
     nbr, present : (nv, n_off)
         As from :func:`stencil_blocks` (the band's vertex graph).
     """
-    from ._kernels import HAVE_NUMBA, band_reduced_csr, band_stencil
+    from ._kernels import band_reduced_csr, band_stencil
 
-    if compiled is None:
-        compiled = HAVE_NUMBA
-    if not compiled:
+    if compiled is False:
         blocks, nbr, present = stencil_blocks(band)
         A, rhs = reduced_system(blocks, nbr, present, Z, w)
         return A, rhs, nbr, present
@@ -291,66 +288,9 @@ def killing_frame_part(frames: np.ndarray, y: np.ndarray) -> np.ndarray:
     (3D) gives ``t_a . (e_k x y) = (y x t_a)_k``, the 2D rotation
     ``-y_1 t_0 + y_0 t_1``. ``frames`` is ``(n, d, q)``: q tangents (or normals) per point.
     """
-    from ._kernels import HAVE_NUMBA, frame_part
+    from ._kernels import frame_part
 
-    if HAVE_NUMBA:
-        return frame_part(frames, y)
-    f = np.asarray(frames, dtype=float).transpose(0, 2, 1)  # (n, q, d)
-    y = np.asarray(y, dtype=float)
-    if y.shape[1] == 2:
-        rot = (-y[:, 1, None] * f[:, :, 0] + y[:, 0, None] * f[:, :, 1])[:, :, None]
-    else:
-        y0, y1, y2 = (y[:, k, None] for k in range(3))
-        rot = np.stack([y1 * f[:, :, 2] - y2 * f[:, :, 1], y2 * f[:, :, 0] - y0 * f[:, :, 2],
-                        y0 * f[:, :, 1] - y1 * f[:, :, 0]], axis=2)
-    return np.concatenate([f, rot], axis=2)
-
-
-def aggregate_killing_basis(band: Band, Z: np.ndarray, *, size: int = 4):
-    """Coarse space of the two-level solver: Killing fields on aggregates.
-
-    The band vertices are grouped into aggregates by the cells of a grid
-    ``size`` times coarser; on each aggregate the affine Killing fields
-    (``killing_fields`` about the aggregate's centroid) projected onto the
-    tangent frames ``Z`` span the coarse functions. They are orthonormalised
-    per aggregate (batched eigen-decomposition of the r x r Gram matrices),
-    dropping dependent ones (small aggregates at the band's edge).
-
-    Returns
-    -------
-    P : (nv (d-1), m) sparse CSR matrix, orthonormal columns
-        The prolongation; its range contains every projected global Killing
-        field, so rigid motions are solved by the coarse correction alone.
-    """
-    from ._kernels import aggregate_centroids, aggregate_gram, aggregate_keys, aggregate_values
-
-    grid = band.grid
-    q = Z.shape[2]  # d - 1 tangent frames, or d for full fields (Z = identity)
-    nv = band.n_vertices
-    key, used = aggregate_keys(band.vertices, grid.shape, size)
-    na = int(used.sum())
-    agg = (np.cumsum(used) - 1)[key]  # aggregates numbered in increasing key, as np.unique
-    x = band.points  # cached on the band: the symmetry test uses the same array
-    cent = aggregate_centroids(agg, x, na)
-    ZR = killing_frame_part(Z, (x - cent[agg]) / (size * grid.spacing.max()))  # (nv, q, r)
-    r = ZR.shape[2]
-    lam, U = np.linalg.eigh(aggregate_gram(agg, ZR, na))  # ascending
-    # drop only fields dependent to round-off: a 1e-8 cut also dropped nearly dependent
-    # ones in small edge aggregates and lost up to 4.5e-7 of a rigid motion (400^2 ellipse)
-    keep = lam > 1e-12 * lam[:, -1:]
-    scale = np.where(keep, 1.0 / np.sqrt(np.where(keep, lam, 1.0)), 0.0)
-    C = U * scale[:, None, :]  # (na, r, r): columns orthonormalise the aggregate's fields
-    vals = aggregate_values(agg, ZR, C)  # (nv, q, r)
-    col_id = (np.cumsum(keep.ravel()) - 1).reshape(na, r)  # kept (aggregate, k) -> column
-    m = int(keep.sum())
-    # CSR straight away: row (i, s) holds the kept columns of i's aggregate, increasing
-    mask = np.broadcast_to(keep[agg][:, None, :], (nv, q, r))
-    cols = np.broadcast_to(col_id[agg][:, None, :], (nv, q, r))[mask]
-    indptr = np.zeros(nv * q + 1, dtype=np.int64)
-    np.cumsum(np.repeat(keep.sum(axis=1)[agg], q), out=indptr[1:])
-    P = sp.csr_matrix((vals[mask], cols.astype(np.int32), indptr), shape=(nv * q, m))
-    P.has_sorted_indices = True
-    return P
+    return frame_part(frames, y)
 
 
 def lumped_mass(band: Band) -> np.ndarray:

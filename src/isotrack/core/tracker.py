@@ -6,7 +6,7 @@ Per frame (independent of every other frame):
 2. tangent frames Z, normal part w, the reduced system straight from the band's
    stencil (``killing.band_system``);
 3. conjugate gradients preconditioned by a two-level method on aggregated
-   Killing fields (``solvers.py``; on a GPU ``gpu.py``) -> :class:`VelocityField`.
+   Killing fields (``solvers/``; on a GPU with CuPy's modules) -> :class:`VelocityField`.
 
 Frames can be solved several at once (threads, processes, a dask cluster:
 ``parallel.py``); the floats are the same.
@@ -30,9 +30,7 @@ from .errors import InputError
 from .field import VelocityField
 from .integrate import antisymmetric_part, exponential_step, project_to_surface
 from .killing import (
-    aggregate_killing_basis,
     band_system,
-    killing_frame_part,
     lumped_mass,
     normal_component,
     soft_constraint_system,
@@ -40,7 +38,9 @@ from .killing import (
     tangent_basis,
 )
 from .levelset import _check_times
-from .solvers import SOLVERS, TwoLevel, solve
+from .solvers import TwoLevel, check_solver, killing_coarse_space, solve
+from .solvers import aggregate_size as aggregate_size  # kept importable here
+from .solvers import slow_modes as _slow_modes
 
 __all__ = ["Tracker", "TrackResult", "default_eps", "seed_warning"]
 
@@ -52,11 +52,6 @@ CONSTRAINTS = ("auto", "hard", "robust")
 ROBUST_CELLS = 16.0
 ROBUST_ITERATIONS = 3
 ROBUST_ROUGH_RTOL = 1e-2
-# Two-level solver: aggregates of AGGREGATE[d] cells per side while the band has at most
-# AGGREGATE_UP_TO[d] vertices; beyond that they grow so that the coarse system (and its
-# sparse LU) stays the same size, trading a few more iterations for linear growth.
-AGGREGATE = {2: 8, 3: 5}
-AGGREGATE_UP_TO = {2: 60_000, 3: 25_000}
 
 
 def default_eps(grid) -> float:
@@ -71,12 +66,6 @@ def default_eps(grid) -> float:
     0.1333
     """
     return max(3 / 64 * float(np.max(grid.upper - grid.lower)), 2.0 * float(grid.spacing.max()))
-
-
-def aggregate_size(n_vertices: int, dim: int) -> int:
-    """Aggregate size (grid cells per side) of the two-level solver for a band."""
-    grow = (max(n_vertices, 1) / AGGREGATE_UP_TO[dim]) ** (1.0 / dim)
-    return max(AGGREGATE[dim], int(round(AGGREGATE[dim] * grow)))
 
 
 @dataclass
@@ -102,7 +91,8 @@ class TrackResult:
         Where the sequence carries its exact motion: the positions the
         particles should have (the motion applied to ``positions[0]``).
     stats : dict
-        Per-frame band sizes, timings (s), solver iterations and residuals.
+        Per-frame band sizes, timings (s: ``band``, ``assembly``, ``solve`` of each
+        field, ``stepping`` of each step of the particles), solver iterations and residuals.
     """
 
     positions: np.ndarray
@@ -131,9 +121,9 @@ class TrackResult:
         if s.get("timings"):
             t = {k: np.mean(v) for k, v in s["timings"].items()}
             total = sum(t.values())
-            lines.append("time per frame: {:.3f} s (band {:.3f}, assembly {:.3f}, solve {:.3f})"
-                         .format(total, t.get("band", 0), t.get("assembly", 0),
-                                 t.get("solve", 0)))
+            lines.append("time per frame: {:.3f} s (band {:.3f}, assembly {:.3f}, solve {:.3f}, "
+                         "stepping {:.3f})".format(total, t.get("band", 0), t.get("assembly", 0),
+                                                   t.get("solve", 0), t.get("stepping", 0)))
         if s.get("iterations"):
             it = np.asarray(s["iterations"])
             lines.append(f"solver iterations per frame: {it.mean():.0f} (max {it.max()})")
@@ -174,16 +164,20 @@ class Tracker:
         Radius cut out around critical points of F, in domain units; default ``eps / 4``.
     crit_rtol : float
         A vertex is critical where ``|grad F| <= crit_rtol * median |grad F|``.
-    solver : {"auto", "deflated", "pcg", "cg"}
-        Linear solver (see :mod:`isotrack.core.solvers`); "cg" is the paper's plain CG.
+    solver : {"auto", "deflated", "pcg", "cg"}, LinearOperator or callable
+        Linear solver (see :mod:`isotrack.core.solvers`); "cg" is the paper's
+        plain CG. A callable ``solver(A, b, rtol=rtol)`` returning ``x`` or
+        ``(x, SolveInfo)`` replaces the solve of every frame.
     rtol : float, optional
         Relative residual at which the solve stops. Default: tied to the
         accuracy of the data, 1e-10 where grad F and dF/dt are exact
-        (``ls.exact_derivatives``), 1e-6 where they are finite differences:
-        there the field's discretisation error (2.8e-3 on the rotating
-        ellipsoid sampled at 75^3) dwarfs the solver's, 1e-6 moves the field
-        by 7e-8 of its norm from a 1e-13 solve and the tracks by nothing
-        visible (4.760e-3 either way), in half the iterations (27 -> 13).
+        (``ls.exact_derivatives``), 1e-4 where they are finite differences:
+        there the field's discretisation error (3.2e-3 of the largest speed
+        on the rotating ellipsoid sampled at 75^3, 3.1e-3 on the ellipse at
+        200^2) dwarfs the solver's: 1e-4 moves the field by 1.7e-5 of its
+        norm from a 1e-12 solve (6e-7 in 2D), leaves the field error as it
+        is and the 2D tracks within 1e-6 of the size (4.951e-3 against
+        4.950e-3 at 1e-6), in half the iterations (13 -> 6 at 75^3).
     method : {"akvf", "stam-schmidt", "normal"}
         Velocity model: the AKVF (the paper), or a baseline for comparison
         (:mod:`isotrack.core.baselines`) evaluated at the same band vertices and
@@ -245,8 +239,7 @@ class Tracker:
                 raise ValueError("an analytic level set needs a grid: Tracker(ls, grid)")
         if grid.dim != ls.dim:
             raise ValueError(f"the grid is {grid.dim}D but the level set is {ls.dim}D")
-        if solver not in SOLVERS:
-            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+        check_solver(solver)
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         if on_lost not in ON_LOST:
@@ -254,7 +247,7 @@ class Tracker:
         if backend not in ("numpy", "cupy"):
             raise ValueError(f"backend must be 'numpy' or 'cupy', got {backend!r}")
         if backend == "cupy":
-            if solver not in ("auto", "pcg"):
+            if not (isinstance(solver, str) and solver in ("auto", "pcg")):
                 raise ValueError(f"backend='cupy' solves with solver 'auto' or 'pcg', "
                                  f"not {solver!r}")
             from .gpu import array_modules
@@ -264,7 +257,7 @@ class Tracker:
         eps = default_eps(grid) if eps is None else eps
         self.eps, self.eps_bar, self.crit_rtol = float(eps), eps_bar, float(crit_rtol)
         if rtol is None:
-            rtol = 1e-10 if ls.exact_derivatives else 1e-6
+            rtol = 1e-10 if ls.exact_derivatives else 1e-4
         if not (np.isfinite(rtol) and 0 < rtol < 1):
             raise ValueError(f"rtol must be in (0, 1), got {rtol}")
         self.solver, self.rtol = solver, float(rtol)
@@ -339,18 +332,15 @@ class Tracker:
         q = frames.shape[2]
         D, null = _slow_modes(band.points, normals, frames, nbr, present, self.symmetry_rtol,
                               deflation=self.solver == "deflated")
-        P = (aggregate_killing_basis(band, frames, size=aggregate_size(band.n_vertices, d))
-             if self.solver == "auto" else None)
+        P = killing_coarse_space(band, frames) if self.solver == "auto" else None
         t2 = _time.perf_counter()
-        if self.backend == "cupy":  # the solve on the GPU (isotrack.core.gpu)
-            from .gpu import array_modules, solve_xp
+        modules = None
+        if self.backend == "cupy":  # the same solve on the GPU (isotrack.core.gpu)
+            from .gpu import array_modules
 
-            xp, xsp, xla = array_modules("cupy")
-            a, info = solve_xp(A, rhs, P=P, null_space=null, block=q, rtol=self.rtol,
-                               xp=xp, xsp=xsp, xla=xla)
-        else:
-            a, info = solve(A, rhs, solver=self.solver, rtol=self.rtol, block=q,
-                            deflation=D, coarse=P, null_space=null)
+            modules = array_modules("cupy")
+        a, info = solve(A, rhs, solver=self.solver, rtol=self.rtol, block=q,
+                        deflation=D, coarse=P, null_space=null, modules=modules)
         V = np.einsum("nda,na->nd", frames, a.reshape(-1, q))
         if hard:
             V += w
@@ -390,24 +380,31 @@ class Tracker:
         K, _, nbr, present = band_system(band, frames, np.zeros((nv, d)))
         D, null = _slow_modes(band.points, normals, frames, nbr, present, self.symmetry_rtol,
                               deflation=self.solver == "deflated")
-        P = (aggregate_killing_basis(band, frames, size=aggregate_size(nv, d))
-             if self.solver == "auto" else None)
+        P = killing_coarse_space(band, frames) if self.solver == "auto" else None
         t2 = _time.perf_counter()
+        modules = None
+        if self.backend == "cupy":  # the same solves on the GPU (isotrack.core.gpu)
+            from .gpu import array_modules
 
+            modules = array_modules("cupy")
         pre = []  # the two-level preconditioner of the first matrix serves every reweighting
 
         def solve_one(A, rhs, x0, rtol):
             rtol = self.rtol if rtol is None else max(rtol, self.rtol)
-            if self.backend == "cupy":
-                from .gpu import array_modules, solve_xp
+            if P is None or modules is not None:
+                return solve(A, rhs, solver=self.solver, rtol=rtol, block=d, deflation=D,
+                             coarse=P, null_space=null, x0=x0, modules=modules)
+            if not pre:
+                from scipy.sparse.linalg import LinearOperator
 
-                xp, xsp, xla = array_modules("cupy")
-                return solve_xp(A, rhs, P=P, null_space=null, block=d, rtol=rtol,
-                                xp=xp, xsp=xsp, xla=xla)
-            if P is not None and not pre:
-                pre.append(TwoLevel(A, P, block=d, reg=1e-10 if null.shape[1] else 1e-14))
-            return solve(A, rhs, solver=self.solver, rtol=rtol, block=d, deflation=D,
-                         coarse=P, null_space=null, x0=x0, two_level=pre[0] if pre else None)
+                two = TwoLevel(A, P, block=d, reg=1e-10 if null.shape[1] else 1e-14)
+                pre.append((two, LinearOperator(A.shape, matvec=two, dtype=float)))
+            two, op = pre[0]
+            if x0 is None:  # the coarse solution, as solver="auto" starts
+                x0 = two.coarse(rhs)
+            x, info = solve(A, rhs, solver=op, rtol=rtol, null_space=null, x0=x0)
+            info.method = "auto"  # the two-level preconditioner, built once
+            return x, info
 
         speed = -band.dt / gnorm
         noise = speed_noise(speed, nbr, present) if iterations else None
@@ -500,7 +497,7 @@ class Tracker:
                                  f"{float(max_seed_distance):g} from the surface (largest "
                                  f"{moved[k]:.3g}: seed {k} at {np.round(seeds[k], 6).tolist()})")
         stats = {"band_vertices": [], "iterations": [], "residuals": [], "not_converged": 0,
-                 "timings": {"band": [], "assembly": [], "solve": []},
+                 "timings": {"band": [], "assembly": [], "solve": [], "stepping": []},
                  "seed_distance": moved, "cell": float(np.max(self.grid.spacing))}
 
         def record(f):
@@ -528,7 +525,10 @@ class Tracker:
         cur = next(stream)
         record(cur)
         for m in range(start, T):
-            ok &= cur.contains(x)
+            # one location on the grid per particle and step: it serves this frame's band
+            # test and both fields' evaluations (the grid is the same, only the band differs)
+            located = self.grid.locate(x)
+            ok &= cur.contains(x, located=located)
             pos[m], alive[m] = x, ok
             if self.on_lost == "delete":
                 pos[m, ~ok] = np.nan
@@ -541,10 +541,13 @@ class Tracker:
             dt = times[m + 1] - times[m]
             nxt = next(stream)
             record(nxt)
+            t_step = _time.perf_counter()
             p = x[ok]
-            V, J = cur.evaluate(p)
+            at_p = tuple(a[ok] for a in located)
+            V, J = cur.evaluate(p, located=at_p)
             A = antisymmetric_part(J)
-            Vdot = (nxt(p, extend=True) - V) / dt  # forward difference (exact for affine-in-t V)
+            # forward difference (exact for affine-in-t V)
+            Vdot = (nxt(p, extend=True, located=at_p) - V) / dt
             xn, gn = project_to_surface(self.ls, exponential_step(p, V, Vdot, A, dt), times[m + 1])
             good = np.isfinite(xn).all(axis=1) & self.grid.contains(xn) & (gn > 0)
             idx = np.flatnonzero(ok)
@@ -553,6 +556,7 @@ class Tracker:
             ok[idx[~good]] = False
             if spring is not None:
                 x, ok = spring.apply(x, ok, self.ls, times[m + 1], nxt)
+            stats["timings"]["stepping"].append(_time.perf_counter() - t_step)
             cur = nxt
         return TrackResult(pos, alive, times, faces=faces, stats=stats)
 
@@ -568,53 +572,3 @@ class Tracker:
             raise InputError("the run to resume has other frame times than this sequence")
         return n - 1
 
-
-def _slow_modes(points, normals, Z, nbr, present, symmetry_rtol, *, deflation=True):
-    """Deflation space and exact null space of the reduced system.
-
-    Per connected component of the band, the Killing fields projected onto the
-    tangent frames, ``Z^T R``, are the slowest modes of ``Z^T K Z``; those
-    Killing fields that are tangent to the level sets at every vertex
-    (``n . R c = 0``, a rotational symmetry: Theorem 3) are its null space.
-
-    Returns ``(D, null)``: ``(n, k)`` deflation vectors (None unless
-    ``deflation``) and ``(n, j)`` orthonormal null-space vectors in reduced
-    coordinates.
-    """
-    from ._kernels import components
-
-    nv, d = points.shape
-    q = Z.shape[2]  # d - 1 tangent frames (or d: identity frames, full fields)
-    n_comp, label = components(nbr, present)
-    y = points - points.mean(axis=0)  # the Killing fields about the centroid
-    ZR = killing_frame_part(Z, y)  # tangential part, reduced coordinates (nv, q, r)
-    NR = killing_frame_part(normals[:, :, None], y)[:, 0, :]  # normal part (nv, r)
-    r = ZR.shape[2]
-    cols, nulls = [], []
-    for c in range(n_comp):  # components are few; each step is vectorised
-        sel = slice(None) if n_comp == 1 else label == c  # one component: views, no copies
-        if deflation:
-            block = np.zeros((nv, q, r))
-            block[sel] = ZR[sel]
-            cols.append(block.reshape(-1, r))
-        # Killing fields with vanishing normal part on this component: the singular
-        # values and right vectors of Ncomp = NR / (sqrt(n) scale), from its r x r Gram
-        # matrix (the threshold symmetry_rtol, 1e-3, is far above the round-off it squares)
-        Zc, Nc = ZR[sel].reshape(-1, r), NR[sel]
-        n_c = len(Nc)
-        scale = np.maximum(np.sqrt((Zc * Zc).sum(axis=0) / n_c), 1e-300)
-        lam, V = np.linalg.eigh((Nc.T @ Nc) / (n_c * np.outer(scale, scale)))
-        s, vt = np.sqrt(np.maximum(lam[::-1], 0.0)), V[:, ::-1].T
-        s_full = np.zeros(r)
-        s_full[: len(s)] = s
-        null_c = vt[s_full < symmetry_rtol * max(1.0, s_full.max())]
-        for cvec in null_c:
-            u = np.zeros((nv, q))
-            u[sel] = ZR[sel] @ (cvec / scale)
-            nulls.append(u.ravel())
-    D = np.concatenate(cols, axis=1) if deflation else None
-    if nulls:
-        null, _ = np.linalg.qr(np.stack(nulls, axis=1))
-    else:
-        null = np.zeros((nv * q, 0))
-    return D, null

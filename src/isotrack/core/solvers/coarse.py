@@ -1,0 +1,192 @@
+"""The coarse space of the two-level solver, in pyamg's three steps.
+
+1. :func:`aggregate`: band vertices grouped by the cells of a grid ``size``
+   times coarser (``size`` from :func:`aggregate_size`);
+2. :func:`killing_candidates`: on each aggregate, the affine Killing fields
+   about its centroid projected onto the frames of the unknowns (the
+   near-null space of the reduced Killing system, eq. 12);
+3. :func:`fit_candidates`: the candidates orthonormalised per aggregate
+   (batched eigen-decompositions of the r x r Gram matrices, dependent ones
+   dropped), as the columns of the prolongation P.
+
+:func:`killing_coarse_space` runs the three. The range of P holds every
+rigid motion projected onto the frames, to round-off, so a rigid frame is
+solved by the first coarse correction. :func:`galerkin_product` forms the
+coarse matrix ``P^T A P`` aggregate by aggregate.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+__all__ = ["AGGREGATE", "AGGREGATE_UP_TO", "aggregate_size", "aggregate", "killing_candidates",
+           "fit_candidates", "killing_coarse_space", "galerkin_product", "Aggregation"]
+
+# Aggregates of AGGREGATE[d] cells per side while the band has at most AGGREGATE_UP_TO[d]
+# vertices; beyond that they grow so that the coarse system (and its sparse LU) stays the
+# same size, trading a few more iterations for linear growth.
+AGGREGATE = {2: 8, 3: 5}
+AGGREGATE_UP_TO = {2: 60_000, 3: 25_000}
+
+
+def aggregate_size(n_vertices: int, dim: int) -> int:
+    """Aggregate size (grid cells per side) of the two-level solver for a band of ``n_vertices``."""
+    grow = (max(n_vertices, 1) / AGGREGATE_UP_TO[dim]) ** (1.0 / dim)
+    return max(AGGREGATE[dim], int(round(AGGREGATE[dim] * grow)))
+
+
+def aggregate(band, *, size: int):
+    """Aggregate of every band vertex: the cell of the ``size`` times coarser grid it lies in.
+
+    Returns
+    -------
+    agg : (nv,) int array
+        Aggregate index per band vertex, numbered by increasing coarse cell.
+    n_aggregates : int
+    """
+    from .._kernels import aggregate_keys
+
+    key, used = aggregate_keys(band.vertices, band.grid.shape, int(size))
+    return (np.cumsum(used) - 1)[key], int(used.sum())
+
+
+def killing_candidates(band, frames, agg, n_aggregates: int, *, size: int):
+    """The affine Killing fields of each aggregate projected onto the frames, ``(nv, q, r)``.
+
+    ``frames`` (nv, d, q): the tangent frames (or identity frames for full
+    fields). Rotations are about each aggregate's centroid, lengths scaled
+    by the aggregate's width so that the candidates are of one size.
+    """
+    from .._kernels import aggregate_centroids
+    from ..killing import killing_frame_part
+
+    x = band.points
+    cent = aggregate_centroids(agg, x, n_aggregates)
+    return killing_frame_part(frames, (x - cent[agg]) / (size * band.grid.spacing.max()))
+
+
+def fit_candidates(agg, candidates, n_aggregates: int):
+    """Prolongation with orthonormal columns spanning the candidates of each aggregate.
+
+    Parameters
+    ----------
+    agg : (nv,) int array
+    candidates : (nv, q, r) float array
+    n_aggregates : int
+
+    Returns
+    -------
+    P : (nv q, m) scipy CSR matrix with orthonormal columns; unknown ``i*q + s``.
+    """
+    from .._kernels import aggregate_gram, aggregate_values
+
+    nv, q, r = candidates.shape
+    na = n_aggregates
+    lam, U = np.linalg.eigh(aggregate_gram(agg, candidates, na))  # ascending
+    # drop only fields dependent to round-off: a 1e-8 cut also dropped nearly dependent
+    # ones in small edge aggregates and lost up to 4.5e-7 of a rigid motion (400^2 ellipse)
+    keep = lam > 1e-12 * lam[:, -1:]
+    scale = np.where(keep, 1.0 / np.sqrt(np.where(keep, lam, 1.0)), 0.0)
+    C = U * scale[:, None, :]  # (na, r, r): columns orthonormalise the aggregate's fields
+    vals = aggregate_values(agg, candidates, C)  # (nv, q, r)
+    col_id = (np.cumsum(keep.ravel()) - 1).reshape(na, r)  # kept (aggregate, k) -> column
+    m = int(keep.sum())
+    # CSR straight away: row (i, s) holds the kept columns of i's aggregate, increasing
+    mask = np.broadcast_to(keep[agg][:, None, :], (nv, q, r))
+    cols = np.broadcast_to(col_id[agg][:, None, :], (nv, q, r))[mask]
+    indptr = np.zeros(nv * q + 1, dtype=np.int64)
+    np.cumsum(np.repeat(keep.sum(axis=1)[agg], q), out=indptr[1:])
+    P = sp.csr_matrix((vals[mask], cols.astype(np.int32), indptr), shape=(nv * q, m))
+    P.has_sorted_indices = True
+    # how P was built, for the compiled Galerkin product (galerkin_product)
+    P.aggregation = Aggregation(agg, vals, keep, col_id)
+    return P
+
+
+#: Non-zeros of A from which :func:`galerkin_product` takes the compiled aggregate product.
+COMPILED_GALERKIN_FROM = 100_000
+
+
+class Aggregation:
+    """How a prolongation of :func:`fit_candidates` was built, for :func:`galerkin_product`.
+
+    ``agg`` (nv,): aggregate of each vertex; ``vals`` (nv, q, r): the rows of P
+    at each vertex over its aggregate's r candidates (zero where dropped);
+    ``keep`` (na, r): the candidates kept; ``col_id`` (na, r): their columns in P.
+    """
+
+    def __init__(self, agg, vals, keep, col_id):
+        self.agg, self.vals, self.keep, self.col_id = agg, vals, keep, col_id
+
+
+def galerkin_product(A, P):
+    """The coarse matrix ``P^T A P``, ``(m, m)`` scipy CSR.
+
+    For a prolongation of :func:`fit_candidates` and A in the block layout of
+    the reduced system, the compiled aggregate product
+    (:func:`isotrack.core._kernels.aggregate_galerkin`: 10.9 ms at 75^3 where
+    scipy's two general products take 23.7 ms); otherwise, and for systems of
+    fewer than :data:`COMPILED_GALERKIN_FROM` non-zeros (200^2: 0.84 ms
+    against scipy's 0.65), those two products.
+    """
+    ag = getattr(P, "aggregation", None)
+    if ag is not None and sp.issparse(A) and A.nnz >= COMPILED_GALERKIN_FROM:
+        from .._kernels import aggregate_galerkin
+
+        na, r = ag.keep.shape
+        out = aggregate_galerkin(A.tocsr(), ag.agg, ag.vals, na)
+        if out is not None:
+            return _blocks_to_csr(*out, ag.keep, ag.col_id, P.shape[1])
+    return P.T.tocsr() @ (A @ P)
+
+
+def _blocks_to_csr(arow, bcol, blocks, keep, col_id, m):
+    """CSR of the kept rows and columns of aggregate blocks sorted by (a, b), without a sort.
+
+    Row (a, k) holds, block after block of a, the kept columns of b: entry
+    (block, k, k') goes to ``indptr[row] + (kept columns of a's earlier
+    blocks) + (rank of k' among b's kept)``.
+    """
+    na = keep.shape[0]
+    nk = keep.sum(axis=1)  # kept columns per aggregate
+    nkb = nk[bcol]  # per block: kept columns of b
+    start = np.zeros(na + 1, dtype=np.int64)
+    np.cumsum(np.bincount(arow, minlength=na), out=start[1:])
+    csum = np.cumsum(nkb) - nkb  # exclusive prefix over all blocks
+    before = csum - csum[start[arow]]  # ... restarted at each aggregate
+    length = np.bincount(arow, weights=nkb, minlength=na).astype(np.int64)  # row length of a
+    indptr = np.zeros(m + 1, dtype=np.int64)
+    np.cumsum(np.repeat(length, nk), out=indptr[1:])
+    rank = np.cumsum(keep, axis=1) - 1  # (na, r): rank of each kept column of an aggregate
+    mask = keep[arow][:, :, None] & keep[bcol][:, None, :]  # (nb, r, r)
+    pos = (indptr[:-1][np.where(keep, col_id, 0)][arow][:, :, None] + before[:, None, None]
+           + rank[bcol][:, None, :])
+    data = np.empty(int(indptr[-1]))
+    indices = np.empty(int(indptr[-1]), dtype=np.int32)
+    data[pos[mask]] = blocks[mask]
+    indices[pos[mask]] = np.broadcast_to(col_id[bcol][:, None, :], mask.shape)[mask]
+    A = sp.csr_matrix((data, indices, indptr), shape=(m, m))
+    A.has_sorted_indices = True
+    return A
+
+
+def killing_coarse_space(band, frames, *, size: int | None = None):
+    """Prolongation of the two-level solver: Killing fields on aggregates (the three steps).
+
+    Parameters
+    ----------
+    band : Band
+    frames : (nv, d, q) float array
+        Frames of the unknowns (q = d - 1 tangents, or d).
+    size : int, optional
+        Aggregate size in grid cells per side; default :func:`aggregate_size`.
+
+    Returns
+    -------
+    P : (nv q, m) scipy CSR matrix, orthonormal columns
+    """
+    if size is None:
+        size = aggregate_size(band.n_vertices, band.grid.dim)
+    agg, na = aggregate(band, size=size)
+    return fit_candidates(agg, killing_candidates(band, frames, agg, na, size=size), na)
