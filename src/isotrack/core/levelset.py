@@ -193,6 +193,10 @@ class SampledLevelSet(LevelSet):
     0.0
     """
 
+    #: Finite-difference gradients one-sided where the centred stencil straddles a kink
+    #: (:func:`fd_gradient_at`); False: centred everywhere, as before.
+    kink_gradients = True
+
     def __init__(self, values, times, grid: Grid, dt=None, grad=None, *, name="values"):
         self.grid = grid
         self.dim = grid.dim
@@ -301,11 +305,12 @@ class SampledLevelSet(LevelSet):
         if grid != self.grid:
             raise ValueError(f"the sequence is sampled on {self.grid}, not on {grid}")
 
-    def _frame_gradient_at(self, k: int, index: np.ndarray) -> np.ndarray:
+    def _frame_gradient_at(self, k: int, index: np.ndarray, kinks=None) -> np.ndarray:
         if self._grad is not None:
             g = np.asarray(self._grad[k], dtype=float).reshape(-1, self.dim)
             return g[index]
-        return fd_gradient_at(self.frame(k), index, self.grid)
+        kinks = self.kink_gradients if kinks is None else kinks
+        return fd_gradient_at(self.frame(k), index, self.grid, kinks=kinks)
 
     def _frame_dt_at(self, k: int, index: np.ndarray) -> np.ndarray:
         if self._dt is not None:
@@ -323,7 +328,9 @@ class SampledLevelSet(LevelSet):
         fp = self.frame(k + 1).reshape(-1)[index]
         return (h1**2 * fp - h2**2 * fm + (h2**2 - h1**2) * f0) / (h1 * h2 * (h1 + h2))
 
-    def vertex_data(self, grid, t, index):
+    def vertex_data(self, grid, t, index, *, kinks=None):
+        """``(F, grad F, dF/dt)`` at flat vertex ``index``; ``kinks`` overrides
+        :attr:`kink_gradients` for this call."""
         self._check_grid(grid)
         index = np.asarray(index)
         F = np.zeros(len(index))
@@ -331,7 +338,7 @@ class SampledLevelSet(LevelSet):
         D = np.zeros(len(index))
         for k, w in self._bracket(t):
             F += w * self.frame(k).reshape(-1)[index]
-            G += w * self._frame_gradient_at(k, index)
+            G += w * self._frame_gradient_at(k, index, kinks)
             D += w * self._frame_dt_at(k, index)
         return F, G, D
 
@@ -384,21 +391,67 @@ def central_differences(f, x, t: float, h: float) -> np.ndarray:
     return np.stack(cols, axis=-1)
 
 
-def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid) -> np.ndarray:
-    """Centered-difference gradient of grid ``values`` at flat vertex ``index``, ``(n, d)``.
+#: Kink test of :func:`fd_gradient_at`: the centred second difference is a kink's when it
+#: exceeds KINK_SLOPE times the larger one-sided first difference (a smooth F with radius
+#: of curvature R gives h / R: only R below 4 cells counts) and KINK_RATIO times the
+#: smaller of the one-sided second differences.
+KINK_SLOPE = 0.25
+KINK_RATIO = 4.0
 
-    One-sided (first order) on the grid's faces.
+
+def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid, *,
+                   kinks: bool = True) -> np.ndarray:
+    """Finite-difference gradient of grid ``values`` at flat vertex ``index``, ``(n, d)``.
+
+    Centred differences, one-sided (first order) on the grid's faces. With
+    ``kinks`` (the default), along each axis where the centred stencil
+    straddles a kink of F (the medial axis of a distance function, where the
+    slope jumps; see ``KINK_SLOPE``, ``KINK_RATIO``), the second-order
+    one-sided difference from the smoother side instead,
+    ``(3 f_0 - 4 f_-1 + f_-2) / 2h`` or ``(-3 f_0 + 4 f_1 - f_2) / 2h``: the
+    centred difference there mixes the slopes of two sheets and is wrong by
+    up to |grad F|. Where the one-sided gradient comes out shorter than the
+    centred one (next to a corner of the surface, kinked on every side), the
+    centred one stays. Smooth data keep the centred difference everywhere.
     """
     flat = values.reshape(-1)
-    multi = np.unravel_index(np.asarray(index), grid.shape)
+    index = np.asarray(index)
+    multi = np.unravel_index(index, grid.shape)
     out = np.empty((len(index), grid.dim))
+    central = out if not kinks else np.empty_like(out)
     for k in range(grid.dim):  # d slices, each vectorised over all vertices
         i = multi[k]
-        ip = np.minimum(i + 1, grid.shape[k] - 1)
+        n, s, h = grid.shape[k], grid.strides[k], grid.spacing[k]
+        ip = np.minimum(i + 1, n - 1)
         im = np.maximum(i - 1, 0)
-        s = grid.strides[k]
-        out[:, k] = (flat[index + (ip - i) * s] - flat[index + (im - i) * s]) / (
-            (ip - im) * grid.spacing[k])
+        f0 = flat[index]
+        fp, fm = flat[index + (ip - i) * s], flat[index + (im - i) * s]
+        central[:, k] = out[:, k] = (fp - fm) / ((ip - im) * h)
+        if not kinks or n < 5:
+            continue
+        inner = (i >= 2) & (i <= n - 3)
+        j = np.flatnonzero(inner)
+        if len(j) == 0:
+            continue
+        b = index[j]
+        f0, fp, fm = f0[j], fp[j], fm[j]
+        fp2, fm2 = flat[b + 2 * s], flat[b - 2 * s]
+        dc = np.abs(fp - 2 * f0 + fm)
+        db = np.abs(f0 - 2 * fm + fm2)
+        df = np.abs(fp2 - 2 * fp + f0)
+        slope = np.maximum(np.abs(fp - f0), np.abs(f0 - fm))
+        kink = (dc > KINK_SLOPE * slope) & (dc > KINK_RATIO * np.minimum(db, df))
+        if not kink.any():
+            continue
+        back = (3 * f0 - 4 * fm + fm2) / (2 * h)
+        fwd = (-3 * f0 + 4 * fp - fp2) / (2 * h)
+        col = out[j, k]
+        out[j, k] = np.where(kink, np.where(db <= df, back, fwd), col)
+    if kinks:  # a stencil across a kink averages two sheets' slopes: it shortens the
+        # gradient; where the one-sided one comes out shorter (next to a corner of the
+        # surface, where every side is kinked) the centred one stays
+        shorter = np.einsum("nd,nd->n", out, out) < np.einsum("nd,nd->n", central, central)
+        out[shorter] = central[shorter]
     return out
 
 

@@ -39,14 +39,22 @@ from .killing import (
     tangent_basis,
 )
 from .levelset import _check_times
+from .solvers import TwoLevel, check_solver, killing_coarse_space, solve
 from .solvers import aggregate_size as aggregate_size  # kept importable here
-from .solvers import check_solver, killing_coarse_space, solve
 from .solvers import slow_modes as _slow_modes
 
 __all__ = ["Tracker", "TrackResult", "default_eps", "seed_warning"]
 
 METHODS = ("akvf", "stam-schmidt", "normal")
 ON_LOST = ("keep", "delete", "spring")
+CONSTRAINTS = ("auto", "hard", "robust")
+#: The robust normal constraint (sampled data): smoothing length in grid cells, and
+#: reweighting steps (isotrack.core.robust).
+ROBUST_CELLS = 16.0
+ROBUST_ITERATIONS = 3
+ROBUST_ROUGH_RTOL = 1e-2
+
+
 def default_eps(grid) -> float:
     """The default band half-width on ``grid``: 3/64 of its longest side, at least 2 cells.
 
@@ -176,14 +184,26 @@ class Tracker:
         (:mod:`isotrack.core.baselines`) evaluated at the same band vertices and
         integrated by the same integrator.
     normal_smoothing : float, optional
-        None (default): the normal part of the field is the data's,
-        ``-F_t grad F / |grad F|^2`` at every band vertex, as in the paper
-        (eq. 10). A length (domain units): the normal constraint becomes a
+        None (default): as ``constraint`` says (the paper's exact normal
+        part ``-F_t grad F / |grad F|^2`` at every band vertex, eq. 10, or
+        the robust penalty). A length (domain units): the normal constraint becomes a
         least-squares penalty weighed against the Killing energy, which
         smooths noise in the normal speeds over about that length
-        (:func:`isotrack.core.killing.soft_constraint_system`). Use it for
-        sequences of re-distanced frames (fast marching, segmentations),
-        whose finite-difference F_t is noisy; rigid motions stay exact.
+        (:func:`isotrack.core.killing.soft_constraint_system`); rigid
+        motions stay exact. Sampled data get a reweighted penalty by default
+        (``constraint``), which this length then replaces by a plain one.
+    constraint : {"auto", "hard", "robust"}
+        How the normal part is imposed. "hard": exactly at every band vertex
+        (the paper, eq. 10). "robust": as a penalty against the Killing energy
+        with smoothing length ``normal_smoothing`` (default ``ROBUST_CELLS``
+        grid cells), each vertex weighed by Tukey's biweight of its residual,
+        reweighted ``ROBUST_ITERATIONS`` times (:mod:`isotrack.core.robust`):
+        vertices whose data disagree with the rest (a gradient across a kink,
+        re-distancing noise) lose their say, and exact rigid data stay exact.
+        "auto" (default): "robust" for sampled sequences whose derivatives
+        are finite differences, "hard" for analytic level sets and data with
+        exact derivatives; with ``normal_smoothing`` given, the plain
+        penalty of that length (no reweighting).
     symmetry_rtol : float
         A Killing field whose normal part on a band component is below this
         fraction of its tangential part is treated as a symmetry of the shape
@@ -229,8 +249,8 @@ class Tracker:
 
     def __init__(self, ls, grid=None, *, eps=None, eps_bar=None, crit_rtol=1e-2,
                  solver="auto", rtol=None, method="akvf", backend="numpy", on_lost="keep",
-                 normal_smoothing=None, symmetry_rtol=1e-3, temporal_symmetry=True,
-                 weak_rtol=0.1):
+                 normal_smoothing=None, symmetry_rtol=1e-3, constraint="auto",
+                 temporal_symmetry=True, weak_rtol=0.1):
         if grid is None:
             grid = getattr(ls, "grid", None)
             if grid is None:
@@ -265,15 +285,24 @@ class Tracker:
             raise ValueError(f"normal_smoothing must be a positive length, got {normal_smoothing}")
         self.normal_smoothing = None if normal_smoothing is None else float(normal_smoothing)
         self.symmetry_rtol = float(symmetry_rtol)
+        if constraint not in CONSTRAINTS:
+            raise ValueError(f"constraint must be one of {CONSTRAINTS}, got {constraint!r}")
+        self.constraint = constraint
         if not (np.isfinite(weak_rtol) and 0 < weak_rtol < 1):
             raise ValueError(f"weak_rtol must be in (0, 1), got {weak_rtol}")
         self.temporal_symmetry, self.weak_rtol = bool(temporal_symmetry), float(weak_rtol)
 
     # ------------------------------------------------------------- one frame
-    def band(self, t: float):
-        """The narrow band at time ``t`` (with F, grad F, dF/dt at its vertices)."""
+    def band(self, t: float, *, kinks=None):
+        """The narrow band at time ``t`` (with F, grad F, dF/dt at its vertices).
+
+        ``kinks``: for sampled sequences, whether gradients go one-sided at kinks
+        (default: the sequence's ``kink_gradients``).
+        """
         values = self.ls.grid_values(self.grid, t)
-        return narrow_band(self.grid, values, lambda idx: self.ls.vertex_data(self.grid, t, idx),
+        opts = {} if kinks is None else {"kinks": kinks}
+        return narrow_band(self.grid, values,
+                           lambda idx: self.ls.vertex_data(self.grid, t, idx, **opts),
                            eps=self.eps, eps_bar=self.eps_bar, crit_rtol=self.crit_rtol)
 
     def field(self, t: float) -> VelocityField:
@@ -295,7 +324,23 @@ class Tracker:
         normals = g / gnorm[:, None]
         Z = tangent_basis(normals)
         w = normal_component(g, band.dt)
-        if self.normal_smoothing is None:  # the paper: exact normal part, tangential unknowns
+        robust = self._robust()
+        if robust is not None:  # sampled data: a reweighted penalty (isotrack.core.robust)
+            out = self._robust_field(band, t, normals, gnorm, robust, t0, t1)
+            if out is not None:
+                return out
+            # clean data, resolved beyond their noise: the exact constraint, with centred
+            # differences (one-sided ones are rougher, which only the penalty forgives)
+            # (and the critical points that go with them)
+            if getattr(self.ls, "kink_gradients", False):
+                band = self.band(t, kinks=False)
+                g = band.grad
+                gnorm = row_norms(g)
+                normals = g / gnorm[:, None]
+                Z = tangent_basis(normals)
+                w = normal_component(g, band.dt)
+        hard = robust is not None or self.normal_smoothing is None
+        if hard:  # the paper: exact normal part, tangential unknowns
             A, rhs, nbr, present = band_system(band, Z, w)
             frames = Z
         else:  # normal part as a penalty: all d components unknown
@@ -318,18 +363,93 @@ class Tracker:
         a, info = solve(A, rhs, solver=self.solver, rtol=self.rtol, block=q,
                         deflation=D, coarse=P, null_space=null, modules=modules)
         V = np.einsum("nda,na->nd", frames, a.reshape(-1, q))
-        if self.normal_smoothing is None:
+        if hard:
             V += w
-        modes = None
-        if self.temporal_symmetry:  # what the continuity pass needs (isotrack.core.continuity)
-            modes = frame_modes(band, normals, frames, V, nbr, present,
-                                origin=0.5 * (self.grid.lower + self.grid.upper),
-                                weak_rtol=self.weak_rtol)
+        modes = self._modes(band, normals, frames, V, nbr, present)
         t3 = _time.perf_counter()
         out = VelocityField(band, V, time=t, info=info,
                             timings={"band": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2})
         out.modes = modes
         return out
+
+    def _robust(self):
+        """``(length, iterations)`` of the robust normal constraint, or None for the hard one.
+
+        ``constraint="auto"``: robust on sampled data whose derivatives are finite
+        differences (``not ls.exact_derivatives`` and a grid of samples), with the
+        smoothing length ``ROBUST_CELLS`` cells; the paper's hard constraint on
+        analytic data and on data with exact derivatives. ``normal_smoothing``
+        given: that length, and no reweighting unless ``constraint="robust"``.
+        """
+        mode = self.constraint
+        if mode == "hard":
+            return None
+        sampled = getattr(self.ls, "grid", None) is not None and not self.ls.exact_derivatives
+        if mode == "auto" and self.normal_smoothing is not None:
+            return self.normal_smoothing, 0
+        if mode == "auto" and not sampled:
+            return None
+        length = (self.normal_smoothing if self.normal_smoothing is not None
+                  else ROBUST_CELLS * float(self.grid.spacing.max()))
+        return length, ROBUST_ITERATIONS
+
+    def _robust_field(self, band, t, normals, gnorm, robust, t0, t1):
+        """The field with the reweighted normal penalty (:func:`.robust.robust_solve`)."""
+        from .robust import robust_solve, speed_noise
+
+        length, iterations = robust
+        d = self.grid.dim
+        nv = band.n_vertices
+        frames = np.ascontiguousarray(np.broadcast_to(np.eye(d), (nv, d, d)))
+        K, _, nbr, present = band_system(band, frames, np.zeros((nv, d)))
+        D, null = _slow_modes(band.points, normals, frames, nbr, present, self.symmetry_rtol,
+                              deflation=self.solver == "deflated")
+        P = killing_coarse_space(band, frames) if self.solver == "auto" else None
+        t2 = _time.perf_counter()
+        modules = None
+        if self.backend == "cupy":  # the same solves on the GPU (isotrack.core.gpu)
+            from .gpu import array_modules
+
+            modules = array_modules("cupy")
+        pre = []  # the two-level preconditioner of the first matrix serves every reweighting
+
+        def solve_one(A, rhs, x0, rtol):
+            rtol = self.rtol if rtol is None else max(rtol, self.rtol)
+            if P is None or modules is not None:
+                return solve(A, rhs, solver=self.solver, rtol=rtol, block=d, deflation=D,
+                             coarse=P, null_space=null, x0=x0, modules=modules)
+            if not pre:
+                from scipy.sparse.linalg import LinearOperator
+
+                two = TwoLevel(A, P, block=d, reg=1e-10 if null.shape[1] else 1e-14)
+                pre.append((two, LinearOperator(A.shape, matvec=two, dtype=float)))
+            two, op = pre[0]
+            if x0 is None:  # the coarse solution, as solver="auto" starts
+                x0 = two.coarse(rhs)
+            x, info = solve(A, rhs, solver=op, rtol=rtol, null_space=null, x0=x0)
+            info.method = "auto"  # the two-level preconditioner, built once
+            return x, info
+
+        speed = -band.dt / gnorm
+        noise = speed_noise(speed, nbr, present) if iterations else None
+        V, info, _ = robust_solve(K, normals, speed, lumped_mass(band), 4.0 / length**2,
+                                  solve_one, iterations=iterations, noise=noise,
+                                  rough_rtol=ROBUST_ROUGH_RTOL)
+        if V is None:
+            return None
+        out = VelocityField(band, V, time=t, info=info, timings={})
+        out.modes = self._modes(band, normals, frames, V, nbr, present)
+        t3 = _time.perf_counter()
+        out.timings.update(band=t1 - t0, assembly=t2 - t1, solve=t3 - t2)
+        return out
+
+    def _modes(self, band, normals, frames, V, nbr, present):
+        """What the continuity pass needs of a frame (:mod:`isotrack.core.continuity`), or None."""
+        if not self.temporal_symmetry:
+            return None
+        return frame_modes(band, normals, frames, V, nbr, present,
+                           origin=0.5 * (self.grid.lower + self.grid.upper),
+                           weak_rtol=self.weak_rtol)
 
     # --------------------------------------------------------------- tracking
     def fields(self, times, *, scheduler=None):
