@@ -351,15 +351,8 @@ class Tracker:
                                             lumped_mass(band), mu)
             frames = np.broadcast_to(np.eye(d), (band.n_vertices, d, d))
         q = frames.shape[2]
-        D, null = _slow_modes(band.points, normals, frames, nbr, present, self.symmetry_rtol,
-                              deflation=self.solver == "deflated")
-        P = killing_coarse_space(band, frames) if self.solver == "auto" else None
+        D, null, P, modules = self._solve_setup(band, normals, frames, nbr, present)
         t2 = _time.perf_counter()
-        modules = None
-        if self.backend == "cupy":  # the same solve on the GPU (isotrack.core.gpu)
-            from .gpu import array_modules
-
-            modules = array_modules("cupy")
         a, info = solve(A, rhs, solver=self.solver, rtol=self.rtol, block=q,
                         deflation=D, coarse=P, null_space=null, modules=modules)
         V = np.einsum("nda,na->nd", frames, a.reshape(-1, q))
@@ -402,15 +395,8 @@ class Tracker:
         nv = band.n_vertices
         frames = np.ascontiguousarray(np.broadcast_to(np.eye(d), (nv, d, d)))
         K, _, nbr, present = band_system(band, frames, np.zeros((nv, d)))
-        D, null = _slow_modes(band.points, normals, frames, nbr, present, self.symmetry_rtol,
-                              deflation=self.solver == "deflated")
-        P = killing_coarse_space(band, frames) if self.solver == "auto" else None
+        D, null, P, modules = self._solve_setup(band, normals, frames, nbr, present)
         t2 = _time.perf_counter()
-        modules = None
-        if self.backend == "cupy":  # the same solves on the GPU (isotrack.core.gpu)
-            from .gpu import array_modules
-
-            modules = array_modules("cupy")
         pre = []  # the two-level preconditioner of the first matrix serves every reweighting
 
         def solve_one(A, rhs, x0, rtol):
@@ -442,6 +428,23 @@ class Tracker:
         t3 = _time.perf_counter()
         out.timings.update(band=t1 - t0, assembly=t2 - t1, solve=t3 - t2)
         return out
+
+    def _solve_setup(self, band, normals, frames, nbr, present):
+        """``(deflation, null space, coarse space, array modules)`` of one frame's solve.
+
+        The exact null space holds the shape's symmetries (Theorem 3); the coarse
+        space the Killing fields of aggregates (``solver="auto"``); the array
+        modules are CuPy's with ``backend="cupy"`` (isotrack.core.gpu), else None.
+        """
+        D, null = _slow_modes(band.points, normals, frames, nbr, present, self.symmetry_rtol,
+                              deflation=self.solver == "deflated")
+        P = killing_coarse_space(band, frames) if self.solver == "auto" else None
+        modules = None
+        if self.backend == "cupy":
+            from .gpu import array_modules
+
+            modules = array_modules("cupy")
+        return D, null, P, modules
 
     def _modes(self, band, normals, frames, V, nbr, present):
         """What the continuity pass needs of a frame (:mod:`isotrack.core.continuity`), or None."""

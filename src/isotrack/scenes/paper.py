@@ -194,6 +194,23 @@ BAR_LENGTH, BAR_RADIUS = 0.66, 0.065
 BAR_JOINTS = np.array([[0.5 - BAR_LENGTH / 2 + k * BAR_LENGTH / 3, 0.5, 0.5] for k in range(4)])
 
 
+def piecewise_rigid_truth(transforms, joints, radius):
+    """``truth(x0, t)`` of a capsule chain whose segment i moves by ``transforms(t)[i]``.
+
+    ``transforms(t)`` is a list of ``(M, c)``, one per segment (x -> M x + c);
+    each point of the t = 0 chain follows the segment nearest to it.
+    """
+    def truth(x0, t):
+        _, seg, _ = capsule_chain(x0, joints, radius)
+        out = np.empty_like(x0)
+        for i, (M, c) in enumerate(transforms(t)):  # 3 segments, vectorised over points
+            m = seg == i
+            out[m] = x0[m] @ M.T + c
+        return out
+
+    return truth
+
+
 def _bar(grid, frames):
     """Three capsules: the first fixed, the second turning about the z axis through joint 1,
     the third also about the (moving) y axis through joint 2 (a line skew to the first)."""
@@ -227,14 +244,7 @@ def _bar(grid, frames):
     def F(x, t):
         return capsule_chain(x, joints(t), r)[0]
 
-    def truth(x0, t):
-        _, seg, _ = capsule_chain(x0, J0, r)
-        out = np.empty_like(x0)
-        for i, (M, c) in enumerate(transforms(t)):  # 3 segments, vectorised over points
-            m = seg == i
-            out[m] = x0[m] @ M.T + c
-        return out
-
+    truth = piecewise_rigid_truth(transforms, J0, r)
     N = grid or 75
     g = _unit_grid(N, 3)
     times = np.linspace(0.0, 1.0, frames)

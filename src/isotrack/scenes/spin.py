@@ -42,7 +42,15 @@ import numpy as np
 from ..core.grid import Grid
 from ..core.levelset import AnalyticLevelSet
 from .affine import AXIS, _affine_scene, _generator, _rotation
-from .paper import BAR_JOINTS, BAR_LENGTH, BAR_RADIUS, _fd_gradient, _fd_time, capsule_chain
+from .paper import (
+    BAR_JOINTS,
+    BAR_LENGTH,
+    BAR_RADIUS,
+    _fd_gradient,
+    _fd_time,
+    capsule_chain,
+    piecewise_rigid_truth,
+)
 from .registry import Scene, register
 
 __all__ = ["SPIN_RATE", "ROUND_AT", "BAR_STRAIGHT_UNTIL", "BAR_DT_STEP"]
@@ -170,14 +178,7 @@ def _bar_spin(grid, frames):
     def F(x, t):
         return capsule_chain(x, joints(t), r)[0]
 
-    def truth(x0, t):
-        _, seg, _ = capsule_chain(x0, J0, r)
-        out = np.empty_like(x0)
-        for i, (M, c) in enumerate(transforms(t)):  # 3 segments, vectorised over points
-            m = seg == i
-            out[m] = x0[m] @ M.T + c
-        return out
-
+    truth = piecewise_rigid_truth(transforms, J0, r)
     N = grid or 60
     g = Grid((N,) * 3, (0.0,) * 3, (1.0,) * 3)
     times = np.linspace(0.0, 1.0, frames)
