@@ -65,7 +65,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ._util import row_norms
+from .field import VelocityField
 from .killing import killing_fields, killing_frame_part
+from .parallel import pack_field, unpack_field
 
 __all__ = ["FrameModes", "frame_modes", "carry", "carry_stream", "apply_correction",
            "run_start", "MAX_RUN"]
@@ -215,7 +218,8 @@ def frame_modes(band, normals, frames, values, nbr, present, *, origin,
     -------
     FrameModes
     """
-    from ._kernels import components
+    from ._kernels import components  # numba loads with the first frame, not at import
+
 
     points = band.points
     nv, d = points.shape
@@ -349,8 +353,6 @@ def apply_correction(field, beta):
     Returns a new :class:`~isotrack.core.field.VelocityField` (same band, info and
     timings, ``modes`` kept) or ``field`` itself where every coefficient is zero.
     """
-    from ._util import row_norms
-    from .field import VelocityField
 
     m = field.modes
     if not any(np.any(b != 0) for b in beta):
@@ -384,7 +386,6 @@ def _fixed(m: FrameModes, beta) -> FrameModes:
 
 def _solve_run(before, run, after, grid):
     """Correct the held frames ``run`` (packed) between boundaries; yield them in order."""
-    from .parallel import unpack_field
 
     chain = [before] + [p["modes"] for p in run] + [after]
     beta = carry(chain)[1:-1]
@@ -403,7 +404,6 @@ def carry_stream(fields, grid, *, max_run: int = MAX_RUN):
     Each field must carry ``modes`` (:func:`frame_modes`; None: passed as is,
     and it breaks the chain).
     """
-    from .parallel import pack_field
 
     before, run = None, []
     for f in fields:

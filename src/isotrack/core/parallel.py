@@ -37,17 +37,23 @@ Local pools start their processes with "forkserver" (or "spawn"), never
 
 from __future__ import annotations
 
+import hashlib
+import multiprocessing as mp
 import os
 import pickle
 import threading
 import uuid
 from collections import OrderedDict, deque
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
 
 import numpy as np
 
 from . import formats
+from .band import Band
 from .errors import InputError
+from .field import VelocityField
 
 __all__ = ["field_stream", "parse_scheduler", "default_scheduler", "cpu_count",
            "pack_field", "unpack_field"]
@@ -153,8 +159,6 @@ def _code_fingerprint() -> str:
     Workers must run the same code to give the same floats. Analytic level
     sets travel by value (cloudpickle), so the scene modules are not included.
     """
-    import hashlib
-    from pathlib import Path
 
     h = hashlib.sha256(__version__.encode())
     for p in sorted(Path(__file__).parent.glob("*.py")):
@@ -239,8 +243,6 @@ def pack_field(field) -> dict:
 
 def unpack_field(payload: dict, grid):
     """The :class:`VelocityField` that :func:`pack_field` packed, on ``grid``."""
-    from .band import Band
-    from .field import VelocityField
 
     mask = np.zeros(grid.n_cells * grid.n_simplex_types, dtype=bool)
     mask[payload["simplices"]] = True
@@ -334,7 +336,6 @@ def _in_order(submit, times, window, fetch, grid, cancel, unpack=unpack_field):
 
 
 def _thread_stream(tracker, times, n, window):
-    from concurrent.futures import ThreadPoolExecutor
 
     from threadpoolctl import threadpool_limits
 
@@ -352,8 +353,6 @@ def _thread_stream(tracker, times, n, window):
 
 
 def _pool_stream(tracker, times, n, window):
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
 
     recipe = _recipe(tracker)
     token = uuid.uuid4().hex

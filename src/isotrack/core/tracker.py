@@ -39,6 +39,7 @@ from .killing import (
     tangent_basis,
 )
 from .levelset import _check_times
+from .robust import robust_solve, speed_noise
 from .solvers import TwoLevel, check_solver, killing_coarse_space, solve
 from .solvers import aggregate_size as aggregate_size  # kept importable here
 from .solvers import slow_modes as _slow_modes
@@ -388,7 +389,6 @@ class Tracker:
 
     def _robust_field(self, band, t, normals, gnorm, robust, t0, t1):
         """The field with the reweighted normal penalty (:func:`.robust.robust_solve`)."""
-        from .robust import robust_solve, speed_noise
 
         length, iterations = robust
         d = self.grid.dim

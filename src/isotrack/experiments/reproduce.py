@@ -27,11 +27,19 @@ import math
 import platform
 import time
 from dataclasses import asdict, dataclass
+from importlib.resources import files
 from pathlib import Path
 
 import numpy as np
 
+from .. import scenes
+from ..core.tracker import Tracker
 from ..io import atomic_write
+from ..io.mesh import load_mesh
+from ..scenes.advected import advected_scene, surface_floor
+from ..scenes.motions import mesh_scene
+from ..scenes.paper import BAR_JOINTS, BAR_RADIUS, table1, volume
+from ..viz.plot import plot_textured
 
 __all__ = ["run", "EXPERIMENTS", "Row", "TABLE1_PAPER", "TABLE1_METRIC", "settings"]
 
@@ -132,7 +140,6 @@ def _figure(w, h):
 
 def _track(sc, n, *, method="akvf", eps=PAPER_EPS, on_lost="keep", seeds=None):
     """Track ``n`` seeds of scene ``sc``: ``(tracker, result, seconds)``."""
-    from ..core.tracker import Tracker
 
     tr = Tracker(sc.levelset, sc.grid, eps=eps, method=method, on_lost=on_lost)
     x = sc.seeds(n) if seeds is None else seeds
@@ -246,7 +253,6 @@ def _picture3d(ctx, res, sc, name, title) -> None:
 
 def _picture_textured(ctx, res, texture, name, title) -> None:
     """The textured mesh at t = 0 and at the end (:func:`isotrack.viz.plot.plot_textured`)."""
-    from ..viz.plot import plot_textured
 
     used = plot_textured(res, ctx.out / name, texture=texture, title=title)
     ctx.figures.append(f"{name} ({used})")
@@ -255,7 +261,6 @@ def _picture_textured(ctx, res, texture, name, title) -> None:
 # ------------------------------------------------------------ experiments
 def _exp_rigid(ctx) -> list[Row]:
     """Fig. 5 and 6: rigid motions are recovered exactly; Stam & Schmidt errs on rotation."""
-    from .. import scenes
 
     s = ctx.s
     rows, results = [], {}
@@ -318,14 +323,12 @@ def _exp_rigid(ctx) -> list[Row]:
 
 
 def _track_field(sc, t, eps=PAPER_EPS):
-    from ..core.tracker import Tracker
 
     return Tracker(sc.levelset, sc.grid, eps=eps).field(float(t))
 
 
 def _exp_linear(ctx) -> list[Row]:
     """Fig. 7: linear non-rigid motions (shear, dilation): bounded departures; [SS11] alike."""
-    from .. import scenes
 
     s = ctx.s
     rows, results = [], {}
@@ -372,10 +375,7 @@ def _exp_linear(ctx) -> list[Row]:
 
 def _exp_spot(ctx) -> list[Row]:
     """Fig. 8: the Spot mesh's signed distance under rotation, dilation, shear and squash."""
-    from importlib.resources import files
 
-    from ..io.mesh import load_mesh
-    from ..scenes.motions import mesh_scene
 
     s = ctx.s
     mesh = load_mesh(files("isotrack") / "data" / "spot_triangulated.obj")
@@ -417,7 +417,6 @@ def _exp_spot(ctx) -> list[Row]:
 
 def _exp_blob(ctx) -> list[Row]:
     """Fig. 9, 10, 12: the three-Gaussian blob returns to its start turned by 120 degrees."""
-    from .. import scenes
 
     s = ctx.s
     sc = scenes.get("blob", grid=s["blob_grid"], frames=s["blob_frames"])
@@ -457,8 +456,6 @@ def _rot_z(theta):
 
 def _exp_bar(ctx) -> list[Row]:
     """Fig. 11, 12: the articulated bar; rigid segments away from the joints stay rigid."""
-    from .. import scenes
-    from ..scenes.paper import BAR_JOINTS, BAR_RADIUS
 
     s = ctx.s
     sc = scenes.get("bar", grid=s["bar_grid"], frames=s["bar_frames"])
@@ -487,7 +484,6 @@ EPS_SWEEP = (1 / 128, 1 / 64, 1 / 32, 3 / 64, 1 / 16)
 
 def _exp_eps(ctx) -> list[Row]:
     """Fig. 13: tracking is insensitive to the band width eps."""
-    from .. import scenes
 
     s = ctx.s
     sc = scenes.get("pinch-rotate", grid=s["eps_grid"], frames=s["eps_frames"])
@@ -527,7 +523,6 @@ def _exp_eps(ctx) -> list[Row]:
 
 def _exp_levelset_function(ctx) -> list[Row]:
     """Fig. 14: p(F) tracks like F; (0.1 + |x|^2) F less so."""
-    from .. import scenes
 
     s = ctx.s
     names = ("pinch", "pinch-cubic", "pinch-scaled")
@@ -570,7 +565,6 @@ def _exp_levelset_function(ctx) -> list[Row]:
 
 def _exp_square(ctx) -> list[Row]:
     """Fig. 15: the rotating square's signed distance (discontinuous derivatives)."""
-    from .. import scenes
 
     s = ctx.s
     sc = scenes.get("square-rotate", grid=s["grid2"], frames=s["square_frames"])
@@ -586,7 +580,6 @@ def _exp_square(ctx) -> list[Row]:
     fig = _figure(9, 4.4)
     ax = fig.add_subplot(1, 2, 1)
     X, Y = sc.grid.meshgrid()
-    from ..core.tracker import Tracker
 
     band = Tracker(sc.levelset, sc.grid).band(0.0)
     pts = band.points
@@ -615,8 +608,6 @@ def _exp_square(ctx) -> list[Row]:
 
 
 def _table1_rows(ctx, derivatives) -> list[Row]:
-    from ..core.tracker import Tracker
-    from ..scenes.paper import table1
 
     s = ctx.s
     rows = []
@@ -735,7 +726,6 @@ def _table1_figure(ctx) -> None:
 
 def _exp_barycenter(ctx) -> list[Row]:
     """Fig. 16: shape interpolation by convolutional Wasserstein barycenters."""
-    from .. import scenes
 
     s = ctx.s
     t0 = time.perf_counter()
@@ -776,8 +766,6 @@ def _flow_figure(ctx, sc, res, name, title):
 
 def _exp_mcf(ctx) -> list[Row]:
     """Fig. 17: volume-preserving mean curvature flow (Smereka's semi-implicit scheme)."""
-    from .. import scenes
-    from ..scenes.paper import volume
 
     s = ctx.s
     rows = []
@@ -817,7 +805,6 @@ def _exp_mcf(ctx) -> list[Row]:
 
 def _exp_topology(ctx) -> list[Row]:
     """Fig. 18: two blobs merging and separating, tracked with 'delete' and with 'spring'."""
-    from .. import scenes
 
     if "blobs-merge" not in scenes.names():
         raise ImportError("the 'blobs-merge' scene is not available")
@@ -865,7 +852,6 @@ BEFORE = {"constraint": "hard"}
 
 def _real_track(sc, seeds, before: bool):
     """Track ``seeds`` with today's defaults, or as before them: ``(result, seconds)``."""
-    from ..core.tracker import Tracker
 
     ls = sc.levelset
     eps = PAPER_EPS * float((sc.grid.upper - sc.grid.lower).max())
@@ -884,11 +870,7 @@ def _real_track(sc, seeds, before: bool):
 
 def _exp_real_data(ctx) -> list[Row]:
     """Sampled data as users bring it: a mesh SDF, solver output, re-distanced frames."""
-    from importlib.resources import files
 
-    from ..io.mesh import load_mesh
-    from ..scenes.advected import advected_scene, surface_floor
-    from ..scenes.motions import mesh_scene
 
     s = ctx.s
     rows, detail, shown = [], ctx.details.setdefault("real-data", {}), {}

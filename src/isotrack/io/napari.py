@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..core.errors import InputError
+from ._common import atomic_write
 
 __all__ = ["napari_tracks", "save_napari_tracks", "load_napari_tracks"]
 
@@ -47,7 +48,6 @@ def save_napari_tracks(path, result) -> int:
     Returns the number of rows written. Open it with napari (File > Open, or
     ``viewer.add_tracks(np.loadtxt(path, delimiter=",", skiprows=1))``).
     """
-    from ._common import atomic_write
 
     data = napari_tracks(result)
     d = data.shape[1] - 2

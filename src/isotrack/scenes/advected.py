@@ -24,7 +24,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..core.grid import Grid
+from ..core.integrate import project_to_surface
 from ..core.levelset import SampledLevelSet
+from ..core.seeding import surface_points
 from .registry import Scene
 
 __all__ = ["SHAPES", "advected_scene", "maccormack_step", "surface_floor"]
@@ -159,7 +161,6 @@ def advected_scene(shape: str, *, grid: int = 200, frames: int = 26, angle: floa
     def truth(x0, t):
         return (x0 - centre) @ _rotation(angle * t, dim).T + centre
 
-    from ..core.seeding import surface_points
 
     def seeds(n):
         return surface_points(SampledLevelSet(values[:1], times[:1], g), g, 0.0, n)
@@ -173,7 +174,6 @@ def advected_scene(shape: str, *, grid: int = 200, frames: int = 26, angle: floa
 
 def surface_floor(sc: Scene, x0: np.ndarray, t: float) -> np.ndarray:
     """Distance ``(n,)`` from the exactly moved points to the sequence's own surface at ``t``."""
-    from ..core.integrate import project_to_surface
 
     x = sc.truth(x0, t)
     p, _ = project_to_surface(sc.levelset, x, t, iterations=10)

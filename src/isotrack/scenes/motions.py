@@ -32,6 +32,7 @@ import numpy as np
 from ..core.errors import InputError
 from ..core.grid import Grid
 from ..core.levelset import SampledLevelSet
+from .meshsdf import MeshDistance, sdf_grid
 from .registry import Scene
 
 __all__ = ["MOTIONS", "MeshScene", "mesh_scene", "motion_map"]
@@ -148,7 +149,6 @@ def mesh_scene(mesh, motion: str = "rotate", *, grid: int = 64, frames: int = 21
         ``size`` the mesh's bounding-box diagonal, ``seeds(n)`` ignored in
         favour of the mesh's vertices (``mesh.welded_vertices``).
     """
-    from .meshsdf import MeshDistance, sdf_grid
 
     if motion not in MOTIONS:
         raise InputError(f"motion must be one of {', '.join(MOTIONS)}, got {motion!r}")

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..core.grid import Grid
 from ..core.levelset import AnalyticLevelSet
+from ..core.seeding import surface_points
 
 __all__ = ["Scene", "register", "get", "names", "describe", "is_experiment"]
 
@@ -61,7 +62,6 @@ class Scene:
         """``n`` points spread over the t = 0 surface, ``(n, d)``."""
         if self._seeds is not None:
             return self._seeds(int(n))
-        from ..core.seeding import surface_points
 
         return surface_points(self.levelset, self.grid, self.times[0], n, seed=seed)
 
