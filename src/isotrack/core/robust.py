@@ -168,9 +168,11 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
         x, info = solve_one(A, rhs, x, None if last else rough_rtol)
         r = np.einsum("nd,nd->n", x.reshape(nv, d), normals) - speed
         w = tukey_weights(r, speed)  # the next solve's weights
-        if left and noise is not None:
-            wm = w * mass  # the inliers' residual: outliers do not count against L
+        rho = None
+        if noise is not None:  # the inliers' residual: outliers do not count against L
+            wm = w * mass
             rho = np.sqrt(np.sum(wm * r * r) / max(np.sum(wm), 1e-300))
+        if left and rho is not None:
             if rho > HARD_ABOVE * noise or (rho > DISCREPANCY * noise and not left - 1):
                 return None, info, w  # clean data, resolved far beyond their noise: exact
             if rho > DISCREPANCY * noise:  # smoothing more than the noise: shorten L
@@ -178,12 +180,9 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
                 left -= 1
                 it = min(it, iterations - 1) + 1  # at least one more (reweighted) solve
                 continue
-        if last:
-            if noise is not None:  # the inliers' residual against the speeds themselves
-                wm = w * mass
-                rho = np.sqrt(np.sum(wm * r * r) / max(np.sum(wm), 1e-300))
-                if rho > REL_HARD * np.sqrt(np.mean(speed**2)):
-                    return None, info, w  # no near-rigid field fits: a non-rigid motion
+        if last:  # the inliers' residual against the speeds themselves
+            if rho is not None and rho > REL_HARD * np.sqrt(np.mean(speed**2)):
+                return None, info, w  # no near-rigid field fits: a non-rigid motion
             break
         it += 1
     return x.reshape(nv, d), info, w

@@ -23,9 +23,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import formats
+from . import formats, gpu
 from ._util import row_norms
 from .band import narrow_band
+from .baselines import baseline_velocity
 from .continuity import carry_stream, frame_modes, run_start
 from .errors import InputError
 from .field import VelocityField
@@ -39,10 +40,12 @@ from .killing import (
     tangent_basis,
 )
 from .levelset import _check_times
+from .parallel import default_scheduler, field_stream
 from .robust import robust_solve, speed_noise
-from .solvers import TwoLevel, check_solver, killing_coarse_space, solve
+from .solvers import SolveInfo, TwoLevel, check_solver, killing_coarse_space, solve
 from .solvers import aggregate_size as aggregate_size  # kept importable here
 from .solvers import slow_modes as _slow_modes
+from .topology import SpringStrategy
 
 __all__ = ["Tracker", "TrackResult", "default_eps", "seed_warning"]
 
@@ -269,9 +272,7 @@ class Tracker:
             if not (isinstance(solver, str) and solver in ("auto", "pcg")):
                 raise ValueError(f"backend='cupy' solves with solver 'auto' or 'pcg', "
                                  f"not {solver!r}")
-            from .gpu import array_modules
-
-            array_modules("cupy")  # a clear error now, not at the first frame
+            gpu.array_modules("cupy")  # a clear error now, not at the first frame
         self.ls, self.grid = ls, grid
         eps = default_eps(grid) if eps is None else eps
         self.eps, self.eps_bar, self.crit_rtol = float(eps), eps_bar, float(crit_rtol)
@@ -312,19 +313,12 @@ class Tracker:
         band = self.band(t)
         t1 = _time.perf_counter()
         if self.method != "akvf":
-            from .baselines import baseline_velocity
-            from .solvers import SolveInfo
-
             V = baseline_velocity(self.method, self.ls, self.grid, t, band)
             t2 = _time.perf_counter()
             return VelocityField(band, V, time=t, info=SolveInfo(self.method, 0, 0.0, True),
                                  timings={"band": t1 - t0, "assembly": t2 - t1, "solve": 0.0})
         d = self.grid.dim
-        g = band.grad
-        gnorm = row_norms(g)
-        normals = g / gnorm[:, None]
-        Z = tangent_basis(normals)
-        w = normal_component(g, band.dt)
+        gnorm, normals = _unit_normals(band)
         robust = self._robust()
         if robust is not None:  # sampled data: a reweighted penalty (isotrack.core.robust)
             out = self._robust_field(band, t, normals, gnorm, robust, t0, t1)
@@ -335,15 +329,12 @@ class Tracker:
             # (and the critical points that go with them)
             if getattr(self.ls, "kink_gradients", False):
                 band = self.band(t, kinks=False)
-                g = band.grad
-                gnorm = row_norms(g)
-                normals = g / gnorm[:, None]
-                Z = tangent_basis(normals)
-                w = normal_component(g, band.dt)
+                gnorm, normals = _unit_normals(band)
         hard = robust is not None or self.normal_smoothing is None
         if hard:  # the paper: exact normal part, tangential unknowns
-            A, rhs, nbr, present = band_system(band, Z, w)
-            frames = Z
+            w = normal_component(band.grad, band.dt)
+            frames = tangent_basis(normals)
+            A, rhs, nbr, present = band_system(band, frames, w)
         else:  # normal part as a penalty: all d components unknown
             blocks, nbr, present = stencil_blocks(band)
             mu = 4.0 / self.normal_smoothing**2
@@ -439,11 +430,7 @@ class Tracker:
         D, null = _slow_modes(band.points, normals, frames, nbr, present, self.symmetry_rtol,
                               deflation=self.solver == "deflated")
         P = killing_coarse_space(band, frames) if self.solver == "auto" else None
-        modules = None
-        if self.backend == "cupy":
-            from .gpu import array_modules
-
-            modules = array_modules("cupy")
+        modules = gpu.array_modules("cupy") if self.backend == "cupy" else None
         return D, null, P, modules
 
     def _modes(self, band, normals, frames, V, nbr, present):
@@ -467,14 +454,10 @@ class Tracker:
         fields are the same floats whichever runs them.
         """
         if scheduler == "auto":
-            from .parallel import default_scheduler
-
             scheduler = default_scheduler(self.grid.dim)
         if scheduler is None:
             stream = (self.field(t) for t in times)
         else:
-            from .parallel import field_stream
-
             stream = field_stream(self, times, scheduler)
         if self.temporal_symmetry and self.method == "akvf":
             stream = carry_stream(stream, self.grid)
@@ -557,8 +540,6 @@ class Tracker:
             ok = alive[start].copy()
         spring = None
         if self.on_lost == "spring":
-            from .topology import SpringStrategy
-
             spring = SpringStrategy(pos[0] if start else x, faces=faces, crit_rtol=self.crit_rtol)
         back = start
         if start and self.temporal_symmetry and self.method == "akvf":
@@ -616,3 +597,8 @@ class Tracker:
             raise InputError("the run to resume has other frame times than this sequence")
         return n - 1
 
+
+def _unit_normals(band):
+    """``(|grad F|, grad F / |grad F|)`` at the band's vertices: (nv,), (nv, d)."""
+    gnorm = row_norms(band.grad)
+    return gnorm, band.grad / gnorm[:, None]
