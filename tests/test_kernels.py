@@ -92,6 +92,19 @@ def _cases(name, rng):
         A = sp.random(90, 90, density=0.2, random_state=np.random.default_rng(3), format="csr")
         out.append((A + A.T, 3))  # unsorted, general blocks
         return out
+    if name == "block_positions":
+        import scipy.sparse as sp
+
+        out = []
+        for (b, Z, w), q in zip(bands, (1, 2)):
+            data, indices, indptr, _ = K.band_reduced_csr(*_reduced_args(b, Z, w))
+            out.append((sp.csr_matrix((data, indices, indptr), shape=(len(indptr) - 1,) * 2), q))
+        A = sp.random(90, 90, density=0.2, random_state=np.random.default_rng(3), format="csr")
+        A = A + A.T + sp.eye(90)
+        out.append((A, 3))  # general blocks: some entries stored, some not
+        B = sp.block_diag([np.ones((3, 3))] * 30, format="csr") + A
+        out.append((B, 3))  # every block entry stored
+        return out
     if name == "aggregate_galerkin":
         import scipy.sparse as sp
 
@@ -108,6 +121,9 @@ def _cases(name, rng):
 
 
 def _agree(got, want, where):
+    if want is None or got is None:  # a kernel that declines its input: both must
+        assert got is None and want is None, where
+        return
     if isinstance(want, tuple):
         assert isinstance(got, tuple) and len(got) == len(want), where
         for k, (g, w) in enumerate(zip(got, want)):

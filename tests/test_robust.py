@@ -5,6 +5,7 @@ import pytest
 
 from isotrack import Grid, SampledLevelSet, Tracker
 from isotrack.core.robust import (
+    Penalised,
     penalty_matrix,
     robust_weights_reference,
     tukey_weights,
@@ -33,6 +34,39 @@ def test_penalty_matrix_is_the_block_diagonal_of_n_n_transposed(rng):
     for i in range(5):
         dense[3 * i: 3 * i + 3, 3 * i: 3 * i + 3] = w[i] * np.outer(n[i], n[i])
     np.testing.assert_allclose(penalty_matrix(n, w).toarray(), dense, atol=1e-15)
+
+
+def test_penalised_matrix_is_k_plus_the_penalty_and_keeps_the_block_layout(rng):
+    import scipy.sparse as sp
+
+    from isotrack import scenes
+    from isotrack.core._kernels import aggregate_galerkin
+    from isotrack.core.killing import band_system
+    from isotrack.core.solvers import killing_coarse_space
+
+    sc = scenes.get("ellipsoid-shear", grid=20)
+    tr = Tracker(sc.levelset, sc.grid)
+    band = tr.band(0.3)
+    nv, d = band.n_vertices, 3
+    frames = np.ascontiguousarray(np.broadcast_to(np.eye(d), (nv, d, d)))
+    K, _, _, _ = band_system(band, frames, np.zeros((nv, d)))
+    assert (K.data == 0).any()  # explicit zeros of the block layout, which a sum would drop
+    n = band.grad / np.linalg.norm(band.grad, axis=1, keepdims=True)
+    w = rng.uniform(size=nv)
+    want = (K + penalty_matrix(n, w)).toarray()
+    pen = Penalised(K, n)
+    assert pen.positions is not None
+    A = pen(w)
+    np.testing.assert_allclose(A.toarray(), want, rtol=0, atol=1e-14 * np.abs(want).max())
+    assert A.nnz == K.nnz  # K's structure, so the compiled Galerkin product applies
+    ag = killing_coarse_space(band, frames).aggregation
+    assert aggregate_galerkin(A, ag.agg, ag.vals, ag.keep.shape[0]) is not None
+    # a matrix without stored diagonal blocks: scipy's sum, the same matrix
+    K2 = sp.csr_matrix(K.multiply(abs(K) > 0))
+    K2.eliminate_zeros()
+    pen2 = Penalised(K2, n)
+    assert pen2.positions is None
+    np.testing.assert_allclose(pen2(w).toarray(), want, rtol=0, atol=1e-14 * np.abs(want).max())
 
 
 def _rotating_ellipse(n=80, frames=3):

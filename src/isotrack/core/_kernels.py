@@ -18,7 +18,7 @@ import numpy as np
 
 __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "components", "aggregate_gram",
            "aggregate_values", "frame_part", "aggregate_keys", "aggregate_centroids",
-           "block_diagonal", "aggregate_galerkin"]
+           "block_diagonal", "block_positions", "aggregate_galerkin"]
 
 def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, present):
     """Slot incidence, stencil neighbours and their presence per band vertex (killing.py).
@@ -372,6 +372,52 @@ def block_diagonal(A, q: int) -> np.ndarray:
     return out
 
 
+def _block_positions_py(indptr, indices, q, out):
+    """``out[(m q + s) q + t]``: where A[m q + s, m q + t] is stored in A's CSR arrays.
+
+    Returns False (and stops) where an entry of a diagonal block is not stored.
+    """
+    nb = out.shape[0] // (q * q)
+    for m in range(nb):
+        for s in range(q):
+            row = m * q + s
+            seen = 0
+            for k in range(indptr[row], indptr[row + 1]):
+                t = indices[k] - m * q
+                if 0 <= t < q:
+                    out[row * q + t] = k
+                    seen += 1
+            if seen != q:
+                return False
+    return True
+
+
+_block_positions_jit = numba.njit(cache=True, nogil=True)(_block_positions_py)
+
+
+def block_positions(A, q: int):
+    """Positions ``(n q,)`` in ``A.data`` of the q x q diagonal blocks' entries, or None.
+
+    Row-major by block: entry (s, t) of block m at ``(m q + s) q + t``. None
+    where some entry of a diagonal block is not stored (then its values cannot
+    be changed in place). One pass over the rows.
+    """
+    out = np.empty(A.shape[0] * q, dtype=np.int64)
+    ok = _block_positions_jit(A.indptr, A.indices, int(q), out)
+    return out if ok else None
+
+
+def block_positions_reference(A, q: int):
+    """:func:`block_positions` by numpy: the stored entries whose column is in the row's block."""
+    rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
+    own = A.indices // q == rows // q
+    if np.bincount(rows[own], minlength=A.shape[0]).min(initial=q) != q:
+        return None
+    pos = np.flatnonzero(own)
+    order = np.lexsort((A.indices[pos], rows[pos]))  # (row, column) order, sorted or not
+    return pos[order]
+
+
 # --------------------------------------------------------- Galerkin product
 def _make_aggregate_galerkin(Q: int, R: int):
     """The kernel below for q = Q and r = R, closure constants that numba unrolls."""
@@ -649,5 +695,6 @@ KERNELS = {
     "aggregate_keys": (aggregate_keys, aggregate_keys_reference),
     "aggregate_centroids": (aggregate_centroids, aggregate_centroids_reference),
     "block_diagonal": (block_diagonal, block_diagonal_reference),
+    "block_positions": (block_positions, block_positions_reference),
     "aggregate_galerkin": (aggregate_galerkin, aggregate_galerkin_reference),
 }

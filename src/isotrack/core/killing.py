@@ -237,17 +237,14 @@ def band_system(band: Band, Z: np.ndarray, w: np.ndarray, *, compiled=None):
     nbr, present : (nv, n_off)
         As from :func:`stencil_blocks` (the band's vertex graph).
     """
-    from ._kernels import band_reduced_csr, band_stencil
+    from ._kernels import band_reduced_csr
 
     if compiled is False:
         blocks, nbr, present = stencil_blocks(band)
         A, rhs = reduced_system(blocks, nbr, present, Z, w)
         return A, rhs, nbr, present
-    grid = band.grid
-    offsets, flat, _, C = _stencil(grid)
-    Wo, Wb = _stencil_slots(grid)
-    inc, nbr, present = band_stencil(band.simplex_mask, band.vertices, band.local, grid.shape,
-                                     grid.simplex_offsets, offsets, flat, C)
+    Wo, Wb = _stencil_slots(band.grid)
+    inc, nbr, present = _band_graph(band)
     data, indices, indptr, rhs = band_reduced_csr(inc, Wo, Wb, nbr, present, Z, w)
     n = len(indptr) - 1
     A = sp.csr_matrix((data, indices, indptr), shape=(n, n))
@@ -293,9 +290,27 @@ def killing_frame_part(frames: np.ndarray, y: np.ndarray) -> np.ndarray:
     return frame_part(frames, y)
 
 
+def _band_graph(band: Band):
+    """``(slot incidence, nbr, present)`` of a band by the compiled kernel, once per band.
+
+    Kept on the band: the system, the lumped mass and the robust constraint of
+    one frame all read it.
+    """
+    got = band.__dict__.get("_graph")
+    if got is None:
+        from ._kernels import band_stencil
+
+        grid = band.grid
+        offsets, flat, _, C = _stencil(grid)
+        got = band_stencil(band.simplex_mask, band.vertices, band.local, grid.shape,
+                           grid.simplex_offsets, offsets, flat, C)
+        band.__dict__["_graph"] = got
+    return got
+
+
 def lumped_mass(band: Band) -> np.ndarray:
     """Lumped mass of each band vertex: its share Vol(T) / (d+1) of every band simplex, (nv,)."""
-    return _incidence(band).sum(axis=1) * (band.grid.simplex_volume / (band.grid.dim + 1))
+    return _band_graph(band)[0].sum(axis=1) * (band.grid.simplex_volume / (band.grid.dim + 1))
 
 
 def soft_constraint_system(blocks, nbr, present, normals, speed, mass, mu):

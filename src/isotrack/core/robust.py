@@ -18,7 +18,8 @@ scaled by a robust spread (1.4826 times their median absolute value, never
 below ``NOISE_FLOOR`` of the RMS speed, so data exact to round-off keep weight
 one): ``w = (1 - (r / (c sigma))^2)^2`` for ``|r| < c sigma``, else 0, with
 ``c = TUKEY_C``. The weights are updated ``iterations`` times, each solve
-warm-started from the last. A rigid motion satisfies every constraint and
+warm-started from the last; once the weights change by less than
+``SETTLED`` the next solve is the last. A rigid motion satisfies every constraint and
 has zero Killing energy whatever the weights, so exact rigid data are still
 reproduced exactly; a rigid motion seen through a band where a tenth of the
 vertices are wrong comes out rigid, since those vertices' residuals are
@@ -34,9 +35,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["TUKEY_C", "NOISE_FLOOR", "penalty_matrix", "tukey_weights",
+__all__ = ["TUKEY_C", "NOISE_FLOOR", "penalty_matrix", "Penalised", "tukey_weights",
            "robust_weights_reference", "robust_solve", "speed_noise", "DISCREPANCY",
-           "HARD_ABOVE", "REL_HARD"]
+           "HARD_ABOVE", "REL_HARD", "SETTLED"]
 
 #: Tukey's constant, in robust standard deviations (4.685 gives 95 % efficiency under
 #: Gaussian noise; 3 rejects more readily the medial-axis vertices, whose errors are
@@ -48,6 +49,10 @@ NOISE_FLOOR = 1e-3
 #: Discrepancy principle: the smoothing length halves while the weighted RMS normal residual
 #: exceeds this multiple of the speeds' noise level.
 DISCREPANCY = 3.0
+#: Weights that change by at most this much from one solve to the next have settled:
+#: the next solve is the last (a reweighting more would change the field by less than
+#: the rough solves' tolerance).
+SETTLED = 0.02
 #: Residuals above this multiple of the noise (or above DISCREPANCY after every halving):
 #: the data are clean and the motion far from rigid; the paper's exact constraint is right.
 HARD_ABOVE = 10.0
@@ -66,14 +71,48 @@ def penalty_matrix(normals: np.ndarray, weights: np.ndarray) -> sp.csr_matrix:
     normals : (nv, d) unit normals
     weights : (nv,) non-negative weights (``mu m_i w_i``)
     """
-    nv, d = normals.shape
-    blocks = weights[:, None, None] * np.einsum("nk,nl->nkl", normals, normals)
+    return _block_diagonal_matrix(weights[:, None, None] * np.einsum("nk,nl->nkl", normals,
+                                                                     normals))
+
+
+def _block_diagonal_matrix(blocks) -> sp.csr_matrix:
+    """CSR of the block diagonal of ``blocks`` (nv, d, d)."""
+    nv, d, _ = blocks.shape
     indptr = np.arange(0, nv * d * d + 1, d, dtype=np.int64)
     cols = (np.arange(nv)[:, None, None] * d + np.arange(d)[None, None, :])
     cols = np.broadcast_to(cols, (nv, d, d)).reshape(-1)
     P = sp.csr_matrix((blocks.reshape(-1), cols, indptr), shape=(nv * d, nv * d))
     P.has_sorted_indices = True
     return P
+
+
+class Penalised:
+    """``K + diag(weights_i n_i n_i^T)`` for many weights, written into K's own structure.
+
+    Where K is in the block layout of the Killing system (every vertex's d x d
+    diagonal block stored, explicit zeros included), the penalty goes into a
+    copy of K's values at those positions: no sparse sum per reweighting
+    (scipy's drops K's explicit zeros, and with them the block layout that the
+    compiled Galerkin product of the two-level solver needs). Otherwise the
+    sum is scipy's.
+    """
+
+    def __init__(self, K, normals):
+        self.K = K.tocsr()
+        self.nn = np.einsum("nk,nl->nkl", normals, normals)
+        from ._kernels import block_positions
+
+        self.positions = block_positions(self.K, normals.shape[1])
+
+    def __call__(self, weights) -> sp.csr_matrix:
+        """The penalised matrix for weights ``(nv,)`` (``mu m_i w_i``)."""
+        if self.positions is None:
+            return (self.K + _block_diagonal_matrix(weights[:, None, None] * self.nn)).tocsr()
+        data = self.K.data.copy()
+        data[self.positions] += (weights[:, None, None] * self.nn).ravel()
+        A = sp.csr_matrix((data, self.K.indices, self.K.indptr), shape=self.K.shape)
+        A.has_sorted_indices = True
+        return A
 
 
 def tukey_weights(residual: np.ndarray, speed: np.ndarray) -> np.ndarray:
@@ -160,14 +199,15 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
     nv, d = normals.shape
     w = np.ones(nv)
     x = None
+    penalised = Penalised(K, normals)
     it, left = 0, int(halvings) if noise is not None else 0
     while True:
         rhs = ((mu * mass * w * speed)[:, None] * normals).ravel()
-        A = (K + penalty_matrix(normals, mu * mass * w)).tocsr()
+        A = penalised(mu * mass * w)
         last = it >= iterations
         x, info = solve_one(A, rhs, x, None if last else rough_rtol)
         r = np.einsum("nd,nd->n", x.reshape(nv, d), normals) - speed
-        w = tukey_weights(r, speed)  # the next solve's weights
+        used, w = w, tukey_weights(r, speed)  # the next solve's weights
         rho = None
         if noise is not None:  # the inliers' residual: outliers do not count against L
             wm = w * mass
@@ -185,4 +225,6 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
                 return None, info, w  # no near-rigid field fits: a non-rigid motion
             break
         it += 1
+        if it < iterations and np.max(np.abs(w - used)) <= SETTLED:
+            it = iterations  # the weights have settled: the next solve is the last
     return x.reshape(nv, d), info, w
