@@ -105,6 +105,29 @@ def _cases(name, rng):
         B = sp.block_diag([np.ones((3, 3))] * 30, format="csr") + A
         out.append((B, 3))  # every block entry stored
         return out
+    if name in ("block_rows", "block_matvec"):
+        import scipy.sparse as sp
+
+        mats = []
+        for (b, Z, w), q in zip(bands, (1, 2)):
+            data, indices, indptr, _ = K.band_reduced_csr(*_reduced_args(b, Z, w))
+            mats.append((sp.csr_matrix((data, indices, indptr), shape=(len(indptr) - 1,) * 2), q))
+        b, Z, w = bands[1]  # full fields in 3D: 3 x 3 blocks
+        nv = b.n_vertices
+        eye = np.ascontiguousarray(np.broadcast_to(np.eye(3), (nv, 3, 3)))
+        data, indices, indptr, _ = K.band_reduced_csr(*_reduced_args(b, eye, np.zeros((nv, 3))))
+        mats.append((sp.csr_matrix((data, indices, indptr), shape=(len(indptr) - 1,) * 2), 3))
+        if name == "block_rows":
+            A = sp.random(90, 90, density=0.2, random_state=np.random.default_rng(3),
+                          format="csr")
+            return mats + [(A + A.T, 3)]  # not in block layout: None
+        out = []
+        for A, q in mats:
+            bptr, bind, blocks = K.block_rows(A, q)
+            x = rng.standard_normal(A.shape[0])
+            out.append((bptr, bind, blocks, x))
+            out.append((bptr, bind, blocks.astype(np.float32), x.astype(np.float32)))
+        return out
     if name == "aggregate_galerkin":
         import scipy.sparse as sp
 

@@ -59,6 +59,13 @@ def test_penalised_matrix_is_k_plus_the_penalty_and_keeps_the_block_layout(rng):
     A = pen(w)
     np.testing.assert_allclose(A.toarray(), want, rtol=0, atol=1e-14 * np.abs(want).max())
     assert A.nnz == K.nnz  # K's structure, so the compiled Galerkin product applies
+    bptr, bind, blocks = A.block_rows  # and its block rows, rewritten alike
+    np.testing.assert_allclose(sp.bsr_matrix((blocks, bind, bptr), shape=A.shape).toarray(),
+                               want, rtol=0, atol=1e-14 * np.abs(want).max())
+    w2 = rng.uniform(size=nv)  # the next weights rewrite the same matrix
+    assert pen(w2) is A
+    want2 = (K + penalty_matrix(n, w2)).toarray()
+    np.testing.assert_allclose(A.toarray(), want2, rtol=0, atol=1e-14 * np.abs(want2).max())
     ag = killing_coarse_space(band, frames).aggregation
     assert aggregate_galerkin(A, ag.agg, ag.vals, ag.keep.shape[0]) is not None
     # a matrix without stored diagonal blocks: scipy's sum, the same matrix

@@ -18,7 +18,8 @@ import numpy as np
 
 __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "components", "aggregate_gram",
            "aggregate_values", "frame_part", "aggregate_keys", "aggregate_centroids",
-           "block_diagonal", "block_positions", "aggregate_galerkin"]
+           "block_diagonal", "block_positions", "block_rows", "block_matvec",
+           "aggregate_galerkin"]
 
 def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, present):
     """Slot incidence, stencil neighbours and their presence per band vertex (killing.py).
@@ -418,6 +419,134 @@ def block_positions_reference(A, q: int):
     return pos[order]
 
 
+# ------------------------------------------------------- block rows (BSR)
+def _block_rows_py(indptr, indices, data, q, bptr, bind, blocks):
+    """Fill the q x q blocks of a block-layout CSR matrix (see :func:`block_rows`).
+
+    Returns False (and stops) where the rows of a vertex differ in their
+    columns or a row does not hold q consecutive columns per neighbour.
+    """
+    nb = bptr.shape[0] - 1
+    for i in range(nb):
+        r0 = indptr[i * q]
+        width = indptr[i * q + 1] - r0
+        if width != (bptr[i + 1] - bptr[i]) * q:
+            return False
+        for s in range(q):
+            base = indptr[i * q + s]
+            if indptr[i * q + s + 1] - base != width:
+                return False
+            for kk in range(bptr[i + 1] - bptr[i]):
+                k = bptr[i] + kk
+                j = indices[base + kk * q]
+                if j % q != 0:
+                    return False
+                if s == 0:
+                    bind[k] = j // q
+                elif bind[k] != j // q:
+                    return False
+                for t in range(q):
+                    if indices[base + kk * q + t] != j + t:
+                        return False
+                    blocks[k, s, t] = data[base + kk * q + t]
+    return True
+
+
+_block_rows_jit = numba.njit(cache=True, nogil=True)(_block_rows_py)
+
+
+def block_rows(A, q: int):
+    """The block-CSR (BSR) form ``(bptr, bind, blocks)`` of a q-block-layout CSR matrix, or None.
+
+    The layout of the Killing systems (:func:`band_reduced_csr`): the q rows
+    of vertex i hold the same columns, q consecutive ones per neighbour j.
+    Then ``blocks[k]`` (q, q) is A's block (i, ``bind[k]``) for k in
+    ``bptr[i]:bptr[i+1]``: one column index per q x q block instead of one
+    per entry, which :func:`block_matvec` reads. None for any other layout.
+    """
+    n = A.shape[0]
+    if n % q or A.shape[1] != n:
+        return None
+    nb = n // q
+    widths = A.indptr[1::q][:nb] - A.indptr[0:-1:q][:nb]
+    if np.any(widths % q):
+        return None
+    bptr = np.zeros(nb + 1, dtype=np.int64)
+    np.cumsum(widths // q, out=bptr[1:])
+    bind = np.empty(int(bptr[-1]), dtype=np.int32)
+    blocks = np.empty((int(bptr[-1]), q, q))
+    ok = _block_rows_jit(A.indptr, A.indices, A.data, int(q), bptr, bind, blocks)
+    return (bptr, bind, blocks) if ok else None
+
+
+def block_rows_reference(A, q: int):
+    """:func:`block_rows` by scipy's BSR conversion (None where the layout differs)."""
+    import scipy.sparse as sp
+
+    n = A.shape[0]
+    if n % q or A.shape[1] != n:
+        return None
+    B = sp.bsr_matrix(A, blocksize=(q, q))
+    B.sort_indices()
+    # the layout stores every entry of a block that it touches: count the stored entries
+    rows = np.repeat(np.arange(n), np.diff(A.indptr))
+    touched = np.unique((rows // q).astype(np.int64) * (n // q) + A.indices // q)
+    if len(touched) * q * q != A.nnz or len(touched) != len(B.indices):
+        return None
+    return B.indptr.astype(np.int64), B.indices.astype(np.int32), B.data
+
+
+def _make_block_matvec(Q: int):
+    """The kernel below for q = Q, a closure constant that numba unrolls."""
+
+    def block_matvec_kernel(bptr, bind, blocks, x, y):
+        """``y = A x`` for A in block-CSR form (:func:`block_rows`)."""
+        q = Q
+        acc = np.empty(q, dtype=y.dtype)
+        for i in range(bptr.shape[0] - 1):
+            for s in range(q):
+                acc[s] = 0.0
+            for k in range(bptr[i], bptr[i + 1]):
+                j = bind[k] * q
+                for s in range(q):
+                    v = acc[s]
+                    for t in range(q):
+                        v += blocks[k, s, t] * x[j + t]
+                    acc[s] = v
+            for s in range(q):
+                y[i * q + s] = acc[s]
+
+    return block_matvec_kernel
+
+
+_BLOCK_MATVEC = {}
+
+
+def block_matvec(bptr, bind, blocks, x, out=None):
+    """``A x`` for A in block-CSR form ``(bptr, bind, blocks)`` (:func:`block_rows`).
+
+    One column index per block and the q x q products unrolled: 1.4x faster
+    than scipy's CSR product at 75^3 (3.2 against 4.6 ms, q = 3), and in
+    float32 blocks (with a float32 ``x``) 2x.
+    """
+    q = blocks.shape[1]
+    kernel = _BLOCK_MATVEC.get(q)
+    if kernel is None:
+        kernel = _BLOCK_MATVEC[q] = numba.njit(cache=True, nogil=True)(_make_block_matvec(q))
+    y = np.empty(len(x), dtype=np.result_type(blocks.dtype, x.dtype)) if out is None else out
+    kernel(bptr, bind, blocks, x, y)
+    return y
+
+
+def block_matvec_reference(bptr, bind, blocks, x, out=None):
+    """:func:`block_matvec` by scipy's BSR product."""
+    import scipy.sparse as sp
+
+    q = blocks.shape[1]
+    n = (len(bptr) - 1) * q
+    return sp.bsr_matrix((blocks, bind, bptr), shape=(n, n)) @ x
+
+
 # --------------------------------------------------------- Galerkin product
 def _make_aggregate_galerkin(Q: int, R: int):
     """The kernel below for q = Q and r = R, closure constants that numba unrolls."""
@@ -696,5 +825,7 @@ KERNELS = {
     "aggregate_centroids": (aggregate_centroids, aggregate_centroids_reference),
     "block_diagonal": (block_diagonal, block_diagonal_reference),
     "block_positions": (block_positions, block_positions_reference),
+    "block_rows": (block_rows, block_rows_reference),
+    "block_matvec": (block_matvec, block_matvec_reference),
     "aggregate_galerkin": (aggregate_galerkin, aggregate_galerkin_reference),
 }

@@ -91,28 +91,51 @@ class Penalised:
 
     Where K is in the block layout of the Killing system (every vertex's d x d
     diagonal block stored, explicit zeros included), the penalty goes into a
-    copy of K's values at those positions: no sparse sum per reweighting
-    (scipy's drops K's explicit zeros, and with them the block layout that the
-    compiled Galerkin product of the two-level solver needs). Otherwise the
-    sum is scipy's.
+    copy of K made once, at its diagonal blocks' positions: each reweighting
+    rewrites those ``nv d^2`` values only (no sparse sum: scipy's would also
+    drop K's explicit zeros, and with them the block layout that the compiled
+    Galerkin product of the two-level solver needs). The matrix carries its
+    block-CSR form too (``block_rows``, for
+    :func:`isotrack.core.solvers.host_operator`), rewritten alike.
+
+    Each call returns *the same* matrix, rewritten: a matrix from an earlier
+    call is not kept (a preconditioner built from it then applies the latest
+    matrix in its residuals; built from larger weights, it stays symmetric
+    positive definite). Where K has another layout, each call returns a new
+    matrix, scipy's sum.
     """
 
     def __init__(self, K, normals):
+        from ._kernels import block_positions, block_rows
+
         self.K = K.tocsr()
         self.nn = np.einsum("nk,nl->nkl", normals, normals)
-        from ._kernels import block_positions
-
-        self.positions = block_positions(self.K, normals.shape[1])
+        nv, d = normals.shape
+        self.positions = block_positions(self.K, d)
+        self.A = self.own = None
+        if self.positions is None:
+            return
+        self.A = sp.csr_matrix((self.K.data.copy(), self.K.indices, self.K.indptr),
+                               shape=self.K.shape)
+        self.A.has_sorted_indices = True
+        self.kdiag = self.K.data[self.positions]
+        rows = block_rows(self.K, d)
+        if rows is not None:  # the diagonal block of each vertex among its block row
+            bptr, bind, blocks = rows
+            own = np.flatnonzero(bind == np.repeat(np.arange(nv), np.diff(bptr)))
+            if len(own) == nv:
+                self.own, self.kblocks = own, blocks[own]
+                self.A.block_rows = rows
 
     def __call__(self, weights) -> sp.csr_matrix:
         """The penalised matrix for weights ``(nv,)`` (``mu m_i w_i``)."""
-        if self.positions is None:
-            return (self.K + _block_diagonal_matrix(weights[:, None, None] * self.nn)).tocsr()
-        data = self.K.data.copy()
-        data[self.positions] += (weights[:, None, None] * self.nn).ravel()
-        A = sp.csr_matrix((data, self.K.indices, self.K.indptr), shape=self.K.shape)
-        A.has_sorted_indices = True
-        return A
+        pen = weights[:, None, None] * self.nn
+        if self.A is None:
+            return (self.K + _block_diagonal_matrix(pen)).tocsr()
+        self.A.data[self.positions] = self.kdiag + pen.ravel()
+        if self.own is not None:
+            self.A.block_rows[2][self.own] = self.kblocks + pen
+        return self.A
 
 
 def tukey_weights(residual: np.ndarray, speed: np.ndarray) -> np.ndarray:

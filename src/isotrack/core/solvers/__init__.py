@@ -53,11 +53,12 @@ from .coarse import (
 )
 from .krylov import SolveInfo, host_dot, pcg_iterations
 from .nullspace import Complement, slow_modes
-from .twolevel import TwoLevel, block_jacobi, to_csr
+from .twolevel import TwoLevel, block_jacobi, host_operator, to_csr
 
 __all__ = ["SolveInfo", "solve", "SOLVERS", "TwoLevel", "pcg_iterations", "block_jacobi",
            "Complement", "slow_modes", "aggregate_size", "aggregate", "killing_candidates",
-           "fit_candidates", "killing_coarse_space", "galerkin_product", "check_solver"]
+           "fit_candidates", "killing_coarse_space", "galerkin_product", "check_solver",
+           "host_operator"]
 
 SOLVERS = ("auto", "deflated", "pcg", "cg")
 
@@ -137,9 +138,10 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
         raise ValueError(f"b must have shape ({n},) for A of shape {A.shape}, got {np.shape(b)}")
     maxiter = max(1000, 2 * n) if maxiter is None else int(maxiter)
     perp = Complement(null_space, xp=xp)
+    Aop = A if modules is not None else host_operator(A, block)  # block rows: faster products
 
     def matvec(v):  # perp A perp, symmetric on the complement
-        return perp(A @ v)
+        return perp(Aop @ v)
 
     def norm(v) -> float:  # through dot: numpy's norm calls BLAS, whose threads contend
         return float(np.sqrt(dot(v, v)))
@@ -173,7 +175,7 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
             return perp(xp.asarray(solver.matvec(r)).ravel())
     elif solver == "auto":
         two = TwoLevel(A, coarse, block=block, reg=1e-14 if perp.trivial else 1e-10,
-                       xp=xp, xsp=xsp, xla=xla, device=modules is not None)
+                       xp=xp, xsp=xsp, xla=xla, device=modules is not None, operator=Aop)
 
         def precond(r):
             return perp(two(r))

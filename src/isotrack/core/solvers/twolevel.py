@@ -10,7 +10,44 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["TwoLevel", "block_jacobi", "to_csr"]
+__all__ = ["TwoLevel", "block_jacobi", "to_csr", "host_operator"]
+
+
+class BlockOperator:
+    """A host matrix in block-CSR form, for its products ``A @ x`` (the Krylov loop's).
+
+    ``blocks`` may be float32 (a preconditioner's residuals): the product is
+    then taken in float32 and returned in float64.
+    """
+
+    def __init__(self, rows, shape, dtype=np.float64):
+        bptr, bind, blocks = rows
+        self.bptr, self.bind, self.blocks = bptr, bind, blocks.astype(dtype, copy=False)
+        self.shape, self.dtype = shape, np.dtype(dtype)
+
+    def __matmul__(self, x):
+        from .._kernels import block_matvec
+
+        if self.dtype != np.float64:
+            return block_matvec(self.bptr, self.bind, self.blocks,
+                                x.astype(self.dtype)).astype(np.float64)
+        return block_matvec(self.bptr, self.bind, self.blocks, np.ascontiguousarray(x))
+
+
+def host_operator(A, q: int):
+    """``A`` for products: its block-CSR form where it has q x q blocks (q >= 2), else ``A``.
+
+    The block rows come from ``A.block_rows`` where the matrix's maker left
+    them (the robust constraint's penalised systems), else from one compiled
+    pass over A (:func:`isotrack.core._kernels.block_rows`); a matrix in
+    another layout is returned as it is.
+    """
+    rows = getattr(A, "block_rows", None)
+    if rows is None and q >= 2 and getattr(A, "format", None) == "csr":
+        from .._kernels import block_rows
+
+        rows = block_rows(A, q)
+    return A if rows is None else BlockOperator(rows, A.shape)
 
 
 def to_csr(M, xp, xsp):
@@ -171,14 +208,19 @@ class TwoLevel:
         The device's strategy: the Galerkin matrix by two sparse products and
         a dense Cholesky; default for any module but numpy. ``device=True``
         with the numpy modules runs that code on the host (the tests do).
+    operator : optional
+        What ``A @ x`` the residuals take (an equal operator, e.g. the
+        :func:`host_operator` the caller has built already); default A's own.
     """
 
     def __init__(self, A, P, *, block=1, omega=0.7, reg=1e-14, xp=np, xsp=None, xla=None,
-                 device=None):
+                 device=None, operator=None):
         if xsp is None:
             import scipy.sparse as xsp
         device = (xp is not np) if device is None else bool(device)
-        self.xp, self.A, self.omega = xp, A, float(omega)
+        self.xp, self.omega = xp, float(omega)
+        # the residuals' products: A's block rows on the host (host_operator)
+        self.A = operator if operator is not None else (A if device else host_operator(A, block))
         self.P = P if xsp.issparse(P) else to_csr(P, xp, xsp)
         self.PT = self.P.T.tocsr()  # restriction, once (a transposed view makes each product slow)
         self.smooth = block_jacobi(A, block, xp=xp, compiled=not device)
