@@ -46,6 +46,10 @@ class Band:
         F_t, grad F_t and dF_t/dt at the band vertices.
     critical : (c, d) float
         Discrete critical points that were cut out, in domain units.
+    geometry : tuple or None
+        What :func:`narrow_band` found before the derivatives (its sub-box,
+        distances' simplices and candidate vertices), for another band of the
+        same values (``narrow_band(..., geometry=)``); the tracker drops it.
     """
 
     grid: Grid
@@ -56,6 +60,7 @@ class Band:
     grad: np.ndarray
     dt: np.ndarray
     critical: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    geometry = None  # not a field: set by narrow_band
 
     @property
     def n_vertices(self) -> int:
@@ -173,7 +178,8 @@ def _flat_map(sub_strides, start, strides):
     return to_global
 
 def narrow_band(grid: Grid, values: np.ndarray, vertex_data, *, eps: float,
-                eps_bar: float | None = None, crit_rtol: float = 1e-2) -> Band:
+                eps_bar: float | None = None, crit_rtol: float = 1e-2,
+                geometry=None) -> Band:
     """The narrow band of the zero level set of ``values`` (paper 3.10, 4.1).
 
     Parameters
@@ -190,13 +196,16 @@ def narrow_band(grid: Grid, values: np.ndarray, vertex_data, *, eps: float,
         default ``eps / 4``.
     crit_rtol : float
         Relative gradient magnitude below which a vertex is a critical point.
+    geometry : optional
+        ``band.geometry`` of a band of the same ``values`` and ``eps``: its
+        distances and simplices are taken as they are (no fast marching), and
+        only ``vertex_data`` and the critical points are new (the same band
+        with other derivatives).
 
     Returns
     -------
     Band
     """
-    import skfmm
-
     if not np.isfinite(eps) or eps <= 0:
         raise InputError(f"eps must be a positive band half-width, got {eps}")
     if eps < grid.spacing.max():
@@ -208,22 +217,9 @@ def narrow_band(grid: Grid, values: np.ndarray, vertex_data, *, eps: float,
     if values.min() > 0 or values.max() < 0:
         raise EmptyBandError(f"the surface F = 0 does not cross the grid (F ranges over "
                              f"[{values.min():.3g}, {values.max():.3g}]): the band is empty")
-    # everything below runs on the box around the surface: the band lies within eps of it
-    box, sub = _surface_box(grid, values, eps)
-    v = np.ascontiguousarray(values[box])
-    dist = skfmm.distance(v, dx=grid.spacing, narrow=eps + 2 * grid.spacing.max())
-    dist = np.abs(np.ma.filled(dist, np.inf))
-    # the paper's band, plus every simplex the surface passes through: with eps close to
-    # the cell size a surface point could otherwise fall in a simplex with a vertex
-    # farther than eps (a cell diagonal is sqrt(d) cells) and be lost
-    mask = _simplex_mask(sub, dist <= eps) | _crossing_mask(sub, v)
-    cand_sub = _simplex_vertex_set(sub, mask)
-    if len(cand_sub) == 0:
-        raise EmptyBandError(f"no simplex lies within eps = {eps:g} of the surface: "
-                             "the band is empty (is the grid too coarse?)")
-    start = np.array([b.start for b in box])
-    to_global = _flat_map(sub.strides, start, grid.strides)
-    cand = to_global(cand_sub)
+    if geometry is None:
+        geometry = _band_geometry(grid, values, eps)
+    box, sub, mask, cand_sub, cand = geometry
     F, G, D = vertex_data(cand)
     gnorm = row_norms(G)
     finite = np.isfinite(gnorm) & np.isfinite(F) & np.isfinite(D)
@@ -242,7 +238,7 @@ def narrow_band(grid: Grid, values: np.ndarray, vertex_data, *, eps: float,
         excluded = crit | (d <= eps_bar)
         ok = np.ones(sub.n_vertices, dtype=bool)
         ok[cand_sub[excluded]] = False
-        mask &= _simplex_mask(sub, ok.reshape(sub.shape))
+        mask = mask & _simplex_mask(sub, ok.reshape(sub.shape))  # geometry's stays as it is
         keep_sub = _simplex_vertex_set(sub, mask)
         sel = np.searchsorted(cand_sub, keep_sub)
         cand, F, G, D = cand[sel], F[sel], G[sel], D[sel]
@@ -255,4 +251,28 @@ def narrow_band(grid: Grid, values: np.ndarray, vertex_data, *, eps: float,
     mask = full.reshape(grid.n_cells, -1)
     local = np.full(grid.n_vertices, -1, dtype=np.int32)
     local[cand] = np.arange(len(cand), dtype=np.int32)
-    return Band(grid, mask, cand, local, F, G, D, critical)
+    band = Band(grid, mask, cand, local, F, G, D, critical)
+    band.geometry = geometry
+    return band
+
+
+def _band_geometry(grid: Grid, values: np.ndarray, eps: float):
+    """``(box, sub-grid, simplex mask, candidate vertices in the box and on the grid)``."""
+    import skfmm
+
+    # everything below runs on the box around the surface: the band lies within eps of it
+    box, sub = _surface_box(grid, values, eps)
+    v = np.ascontiguousarray(values[box])
+    dist = skfmm.distance(v, dx=grid.spacing, narrow=eps + 2 * grid.spacing.max())
+    dist = np.abs(np.ma.filled(dist, np.inf))
+    # the paper's band, plus every simplex the surface passes through: with eps close to
+    # the cell size a surface point could otherwise fall in a simplex with a vertex
+    # farther than eps (a cell diagonal is sqrt(d) cells) and be lost
+    mask = _simplex_mask(sub, dist <= eps) | _crossing_mask(sub, v)
+    cand_sub = _simplex_vertex_set(sub, mask)
+    if len(cand_sub) == 0:
+        raise EmptyBandError(f"no simplex lies within eps = {eps:g} of the surface: "
+                             "the band is empty (is the grid too coarse?)")
+    start = np.array([b.start for b in box])
+    cand = _flat_map(sub.strides, start, grid.strides)(cand_sub)
+    return box, sub, mask, cand_sub, cand

@@ -37,7 +37,7 @@ import scipy.sparse as sp
 
 __all__ = ["TUKEY_C", "NOISE_FLOOR", "penalty_matrix", "Penalised", "tukey_weights",
            "robust_weights_reference", "robust_solve", "speed_noise", "DISCREPANCY",
-           "HARD_ABOVE", "REL_HARD", "SETTLED"]
+           "HARD_ABOVE", "REL_HARD", "SETTLED", "EARLY_HARD"]
 
 #: Tukey's constant, in robust standard deviations (4.685 gives 95 % efficiency under
 #: Gaussian noise; 3 rejects more readily the medial-axis vertices, whose errors are
@@ -56,6 +56,11 @@ SETTLED = 0.02
 #: Residuals above this multiple of the noise (or above DISCREPANCY after every halving):
 #: the data are clean and the motion far from rigid; the paper's exact constraint is right.
 HARD_ABOVE = 10.0
+#: The coarse solution's inlier residual (the two-level solver's first step, before any
+#: iteration) above this multiple of ``HARD_ABOVE`` times the noise: the exact constraint
+#: without a rough solve (a shear frame's coarse and converged residuals differ by at most
+#: 1.5x; a rigid frame's are 0.1 times the noise).
+EARLY_HARD = 2.0
 #: An inlier residual above this fraction of the RMS normal speed after the last solve: the
 #: motion is far from what a smoothed field can follow (a shear, a squash, a curvature flow,
 #: measured 0.31-0.81; rigid motions seen through noisy or kinked data 0.002-0.10), and the
@@ -183,7 +188,7 @@ def speed_noise(speed: np.ndarray, nbr: np.ndarray, present: np.ndarray) -> floa
 
 
 def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_rtol=None,
-                 noise=None, halvings=4):
+                 noise=None, halvings=4, first=None):
     """Minimise the weighted energy of the module docstring by iteratively reweighted solves.
 
     Parameters
@@ -210,6 +215,10 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
     iterations : int
         Reweighting steps after the first (unweighted) solve; 0 gives the plain
         least-squares penalty.
+    first : callable ``(A, rhs) -> x``, optional
+        A cheap first solution (the two-level solver's coarse one). Given with
+        ``noise``, its inlier residual above ``EARLY_HARD * HARD_ABOVE`` times
+        the noise gives up before any solve (None), and it starts the first.
 
     Returns
     -------
@@ -224,17 +233,28 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
     x = None
     penalised = Penalised(K, normals)
     it, left = 0, int(halvings) if noise is not None else 0
+
+    def inliers(x):  # residuals, next weights, the inliers' RMS residual (None: no noise)
+        r = np.einsum("nd,nd->n", x.reshape(nv, d), normals) - speed
+        w = tukey_weights(r, speed)
+        if noise is None:  # outliers do not count against L
+            return r, w, None
+        wm = w * mass
+        return r, w, np.sqrt(np.sum(wm * r * r) / max(np.sum(wm), 1e-300))
+
+    info = None
+    if left and first is not None:  # a cheap first solution: far beyond the noise, the
+        rhs = ((mu * mass * speed)[:, None] * normals).ravel()  # exact constraint at once
+        x = first(penalised(mu * mass), rhs)
+        if inliers(x)[2] > EARLY_HARD * HARD_ABOVE * noise:
+            return None, info, w
     while True:
         rhs = ((mu * mass * w * speed)[:, None] * normals).ravel()
         A = penalised(mu * mass * w)
         last = it >= iterations
         x, info = solve_one(A, rhs, x, None if last else rough_rtol)
-        r = np.einsum("nd,nd->n", x.reshape(nv, d), normals) - speed
-        used, w = w, tukey_weights(r, speed)  # the next solve's weights
-        rho = None
-        if noise is not None:  # the inliers' residual: outliers do not count against L
-            wm = w * mass
-            rho = np.sqrt(np.sum(wm * r * r) / max(np.sum(wm), 1e-300))
+        used = w
+        r, w, rho = inliers(x)  # w: the next solve's weights
         if left and rho is not None:
             if rho > HARD_ABOVE * noise or (rho > DISCREPANCY * noise and not left - 1):
                 return None, info, w  # clean data, resolved far beyond their noise: exact

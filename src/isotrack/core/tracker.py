@@ -295,22 +295,26 @@ class Tracker:
         self.temporal_symmetry, self.weak_rtol = bool(temporal_symmetry), float(weak_rtol)
 
     # ------------------------------------------------------------- one frame
-    def band(self, t: float, *, kinks=None):
+    def band(self, t: float, *, kinks=None, geometry=None):
         """The narrow band at time ``t`` (with F, grad F, dF/dt at its vertices).
 
         ``kinks``: for sampled sequences, whether gradients go one-sided at kinks
-        (default: the sequence's ``kink_gradients``).
+        (default: the sequence's ``kink_gradients``). ``geometry``: the
+        ``geometry`` of a band at the same time, whose distances and simplices
+        are taken as they are (only the derivatives and critical points are new).
         """
         values = self.ls.grid_values(self.grid, t)
         opts = {} if kinks is None else {"kinks": kinks}
         return narrow_band(self.grid, values,
                            lambda idx: self.ls.vertex_data(self.grid, t, idx, **opts),
-                           eps=self.eps, eps_bar=self.eps_bar, crit_rtol=self.crit_rtol)
+                           eps=self.eps, eps_bar=self.eps_bar, crit_rtol=self.crit_rtol,
+                           geometry=geometry)
 
     def field(self, t: float) -> VelocityField:
         """The AKVF at time ``t`` (sections 3.6-4.1): one sparse solve on the band."""
         t0 = _time.perf_counter()
         band = self.band(t)
+        geometry, band.geometry = band.geometry, None  # for a second band only: not shipped
         t1 = _time.perf_counter()
         if self.method != "akvf":
             V = baseline_velocity(self.method, self.ls, self.grid, t, band)
@@ -328,7 +332,8 @@ class Tracker:
             # differences (one-sided ones are rougher, which only the penalty forgives)
             # (and the critical points that go with them)
             if getattr(self.ls, "kink_gradients", False):
-                band = self.band(t, kinks=False)
+                band = self.band(t, kinks=False, geometry=geometry)
+                band.geometry = None
                 gnorm, normals = _unit_normals(band)
         hard = robust is not None or self.normal_smoothing is None
         if hard:  # the paper: exact normal part, tangential unknowns
@@ -390,28 +395,36 @@ class Tracker:
         t2 = _time.perf_counter()
         pre = []  # the two-level preconditioner of the first matrix serves every reweighting
 
-        def solve_one(A, rhs, x0, rtol):
-            rtol = self.rtol if rtol is None else max(rtol, self.rtol)
-            if P is None or modules is not None:
-                return solve(A, rhs, solver=self.solver, rtol=rtol, block=d, deflation=D,
-                             coarse=P, null_space=null, x0=x0, modules=modules)
+        def two_level(A):
             if not pre:
                 from scipy.sparse.linalg import LinearOperator
 
                 two = TwoLevel(A, P, block=d, reg=1e-10 if null.shape[1] else 1e-14)
                 pre.append((two, LinearOperator(A.shape, matvec=two, dtype=float)))
-            two, op = pre[0]
+            return pre[0]
+
+        def solve_one(A, rhs, x0, rtol):
+            rtol = self.rtol if rtol is None else max(rtol, self.rtol)
+            if P is None or modules is not None:
+                return solve(A, rhs, solver=self.solver, rtol=rtol, block=d, deflation=D,
+                             coarse=P, null_space=null, x0=x0, modules=modules)
+            two, op = two_level(A)
             if x0 is None:  # the coarse solution, as solver="auto" starts
                 x0 = two.coarse(rhs)
             x, info = solve(A, rhs, solver=op, rtol=rtol, null_space=null, x0=x0)
             info.method = "auto"  # the two-level preconditioner, built once
             return x, info
 
+        def first(A, rhs):  # the coarse solution: no iteration (solve_one starts from it)
+            return two_level(A)[0].coarse(rhs)
+
+        if P is None or modules is not None:
+            first = None
         speed = -band.dt / gnorm
         noise = speed_noise(speed, nbr, present) if iterations else None
         V, info, _ = robust_solve(K, normals, speed, lumped_mass(band), 4.0 / length**2,
                                   solve_one, iterations=iterations, noise=noise,
-                                  rough_rtol=ROBUST_ROUGH_RTOL)
+                                  rough_rtol=ROBUST_ROUGH_RTOL, first=first)
         if V is None:
             return None
         out = VelocityField(band, V, time=t, info=info, timings={})
