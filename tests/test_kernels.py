@@ -57,6 +57,8 @@ def _cases(name, rng):
         return [_stencil_args(b) for b, _, _ in bands]
     if name == "band_reduced_csr":
         return [_reduced_args(*b) for b in bands]
+    if name == "band_stiffness_bsr":
+        return [_reduced_args(b, Z, w)[:5] + (b.grid.dim,) for b, Z, w in bands]
     if name == "components":
         out = []
         for band in [b for b, _, _ in bands] + [_two_bands()]:
@@ -92,19 +94,6 @@ def _cases(name, rng):
         A = sp.random(90, 90, density=0.2, random_state=np.random.default_rng(3), format="csr")
         out.append((A + A.T, 3))  # unsorted, general blocks
         return out
-    if name == "block_positions":
-        import scipy.sparse as sp
-
-        out = []
-        for (b, Z, w), q in zip(bands, (1, 2)):
-            data, indices, indptr, _ = K.band_reduced_csr(*_reduced_args(b, Z, w))
-            out.append((sp.csr_matrix((data, indices, indptr), shape=(len(indptr) - 1,) * 2), q))
-        A = sp.random(90, 90, density=0.2, random_state=np.random.default_rng(3), format="csr")
-        A = A + A.T + sp.eye(90)
-        out.append((A, 3))  # general blocks: some entries stored, some not
-        B = sp.block_diag([np.ones((3, 3))] * 30, format="csr") + A
-        out.append((B, 3))  # every block entry stored
-        return out
     if name in ("block_rows", "block_matvec"):
         import scipy.sparse as sp
 
@@ -138,7 +127,8 @@ def _cases(name, rng):
             data, indices, indptr, _ = K.band_reduced_csr(*_reduced_args(b, Z, w))
             A = sp.csr_matrix((data, indices, indptr), shape=(len(indptr) - 1,) * 2)
             agg, na = aggregate(b, size=size)
-            out.append((A, agg, killing_candidates(b, Z, agg, na, size=size), na))
+            rows = K.block_rows(A, Z.shape[2])
+            out.append((rows, agg, killing_candidates(b, Z, agg, na, size=size), na))
         return out
     raise AssertionError(f"no test inputs for kernel {name!r}")
 

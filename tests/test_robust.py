@@ -36,43 +36,35 @@ def test_penalty_matrix_is_the_block_diagonal_of_n_n_transposed(rng):
     np.testing.assert_allclose(penalty_matrix(n, w).toarray(), dense, atol=1e-15)
 
 
-def test_penalised_matrix_is_k_plus_the_penalty_and_keeps_the_block_layout(rng):
+def test_penalised_matrix_is_k_plus_the_penalty_in_k_s_own_blocks(rng):
     import scipy.sparse as sp
 
     from isotrack import scenes
-    from isotrack.core._kernels import aggregate_galerkin
-    from isotrack.core.killing import band_system
-    from isotrack.core.solvers import killing_coarse_space
+    from isotrack.core.killing import band_stiffness, band_system
 
     sc = scenes.get("ellipsoid-shear", grid=20)
-    tr = Tracker(sc.levelset, sc.grid)
-    band = tr.band(0.3)
+    band = Tracker(sc.levelset, sc.grid).band(0.3)
     nv, d = band.n_vertices, 3
     frames = np.ascontiguousarray(np.broadcast_to(np.eye(d), (nv, d, d)))
-    K, _, _, _ = band_system(band, frames, np.zeros((nv, d)))
-    assert (K.data == 0).any()  # explicit zeros of the block layout, which a sum would drop
+    K, _, _, _ = band_system(band, frames, np.zeros((nv, d)))  # CSR in block layout
+    Kb, _, _ = band_stiffness(band)  # the same matrix in block rows
+    assert Kb.format == "bsr"
+    np.testing.assert_allclose(Kb.toarray(), K.toarray(), rtol=0, atol=1e-13 * abs(K).max())
     n = band.grad / np.linalg.norm(band.grad, axis=1, keepdims=True)
-    w = rng.uniform(size=nv)
-    want = (K + penalty_matrix(n, w)).toarray()
-    pen = Penalised(K, n)
-    assert pen.positions is not None
-    A = pen(w)
-    np.testing.assert_allclose(A.toarray(), want, rtol=0, atol=1e-14 * np.abs(want).max())
-    assert A.nnz == K.nnz  # K's structure, so the compiled Galerkin product applies
-    bptr, bind, blocks = A.block_rows  # and its block rows, rewritten alike
-    np.testing.assert_allclose(sp.bsr_matrix((blocks, bind, bptr), shape=A.shape).toarray(),
-                               want, rtol=0, atol=1e-14 * np.abs(want).max())
-    w2 = rng.uniform(size=nv)  # the next weights rewrite the same matrix
-    assert pen(w2) is A
-    want2 = (K + penalty_matrix(n, w2)).toarray()
-    np.testing.assert_allclose(A.toarray(), want2, rtol=0, atol=1e-14 * np.abs(want2).max())
-    ag = killing_coarse_space(band, frames).aggregation
-    assert aggregate_galerkin(A, ag.agg, ag.vals, ag.keep.shape[0]) is not None
-    # a matrix without stored diagonal blocks: scipy's sum, the same matrix
+    for M in (K, Kb):
+        pen = Penalised(M, n)
+        for _ in range(2):  # each call rewrites the same matrix
+            w = rng.uniform(size=nv)
+            want = (K + penalty_matrix(n, w)).toarray()
+            A = pen(w)
+            assert A is pen.A and A.format == "bsr"
+            np.testing.assert_allclose(A.toarray(), want, rtol=0,
+                                       atol=1e-14 * np.abs(want).max())
+    # a matrix without block rows: scipy's sum, the same matrix
     K2 = sp.csr_matrix(K.multiply(abs(K) > 0))
     K2.eliminate_zeros()
     pen2 = Penalised(K2, n)
-    assert pen2.positions is None
+    assert pen2.A is None
     np.testing.assert_allclose(pen2(w).toarray(), want, rtol=0, atol=1e-14 * np.abs(want).max())
 
 

@@ -16,9 +16,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "components", "aggregate_gram",
-           "aggregate_values", "frame_part", "aggregate_keys", "aggregate_centroids",
-           "block_diagonal", "block_positions", "block_rows", "block_matvec",
+__all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_stiffness_bsr", "components",
+           "aggregate_gram", "aggregate_values", "frame_part", "aggregate_keys",
+           "aggregate_centroids", "block_diagonal", "block_rows", "block_matvec",
            "aggregate_galerkin"]
 
 def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, present):
@@ -172,6 +172,73 @@ def band_reduced_csr(inc, Wo, Wb, nbr, present, Z, w):
     kernel(inc, np.ascontiguousarray(Wo), np.ascontiguousarray(Wb), nbr, present,
            np.ascontiguousarray(Z), np.ascontiguousarray(w), indptr, data, indices, rhs)
     return data, indices, indptr, rhs
+
+
+def _make_band_stiffness_bsr(D: int, NO: int, N1: int):
+    """The kernel below for d = D, NO stencil offsets and N1 = d + 1 slots per type."""
+
+    def band_stiffness_bsr(inc, Wo, Wb, nbr, present, bptr, bind, blocks):
+        """The stiffness K of full fields in block rows: the d x d stencil blocks as they sum.
+
+        :func:`band_reduced_csr` with identity frames and no right-hand side,
+        written as block-CSR (one column index per block, no frame products).
+        """
+        nv = nbr.shape[0]
+        ns = inc.shape[1]
+        blk = np.empty((NO, D, D))
+        for i in range(nv):
+            blk[:] = 0.0
+            for s in range(ns):
+                if inc[i, s]:
+                    for b in range(N1):
+                        o = Wo[s, b]
+                        for k in range(D):
+                            for m in range(D):
+                                blk[o, k, m] += Wb[s, b, k, m]
+            k = bptr[i]
+            for o in range(NO):
+                if present[i, o]:
+                    bind[k] = nbr[i, o]
+                    for r in range(D):
+                        for c in range(D):
+                            blocks[k, r, c] = blk[o, r, c]
+                    k += 1
+
+    band_stiffness_bsr.__qualname__ = f"band_stiffness_bsr_d{D}"
+    return band_stiffness_bsr
+
+
+_BAND_BSR: dict = {}
+
+
+def band_stiffness_bsr(inc, Wo, Wb, nbr, present, d: int):
+    """``(bptr, bind, blocks)``: the full stiffness K of the band in block rows (d x d blocks).
+
+    Blocks in the order of the stencil offsets, which sorts the columns.
+    """
+    nv = nbr.shape[0]
+    bptr = np.zeros(nv + 1, dtype=np.int64)
+    np.cumsum(present.sum(axis=1), out=bptr[1:])
+    bind = np.empty(int(bptr[-1]), dtype=np.int32)
+    blocks = np.empty((int(bptr[-1]), d, d))
+    key = (int(d), nbr.shape[1], Wo.shape[1])
+    if key not in _BAND_BSR:
+        _BAND_BSR[key] = numba.njit(cache=True, nogil=True)(_make_band_stiffness_bsr(*key))
+    _BAND_BSR[key](inc, np.ascontiguousarray(Wo), np.ascontiguousarray(Wb), nbr, present,
+                   bptr, bind, blocks)
+    return bptr, bind, blocks
+
+
+def band_stiffness_bsr_reference(inc, Wo, Wb, nbr, present, d: int):
+    """:func:`band_stiffness_bsr` from :func:`band_reduced_csr_reference` with identity frames."""
+    nv = nbr.shape[0]
+    Z = np.broadcast_to(np.eye(d), (nv, d, d))
+    data, indices, indptr, _ = band_reduced_csr_reference(inc, Wo, Wb, nbr, present, Z,
+                                                          np.zeros((nv, d)))
+    import scipy.sparse as sp
+
+    A = sp.csr_matrix((data, indices, indptr), shape=(nv * d, nv * d))
+    return block_rows_reference(A, d)
 
 
 def _components_py(nbr, present, label):
@@ -373,52 +440,6 @@ def block_diagonal(A, q: int) -> np.ndarray:
     return out
 
 
-def _block_positions_py(indptr, indices, q, out):
-    """``out[(m q + s) q + t]``: where A[m q + s, m q + t] is stored in A's CSR arrays.
-
-    Returns False (and stops) where an entry of a diagonal block is not stored.
-    """
-    nb = out.shape[0] // (q * q)
-    for m in range(nb):
-        for s in range(q):
-            row = m * q + s
-            seen = 0
-            for k in range(indptr[row], indptr[row + 1]):
-                t = indices[k] - m * q
-                if 0 <= t < q:
-                    out[row * q + t] = k
-                    seen += 1
-            if seen != q:
-                return False
-    return True
-
-
-_block_positions_jit = numba.njit(cache=True, nogil=True)(_block_positions_py)
-
-
-def block_positions(A, q: int):
-    """Positions ``(n q,)`` in ``A.data`` of the q x q diagonal blocks' entries, or None.
-
-    Row-major by block: entry (s, t) of block m at ``(m q + s) q + t``. None
-    where some entry of a diagonal block is not stored (then its values cannot
-    be changed in place). One pass over the rows.
-    """
-    out = np.empty(A.shape[0] * q, dtype=np.int64)
-    ok = _block_positions_jit(A.indptr, A.indices, int(q), out)
-    return out if ok else None
-
-
-def block_positions_reference(A, q: int):
-    """:func:`block_positions` by numpy: the stored entries whose column is in the row's block."""
-    rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
-    own = A.indices // q == rows // q
-    if np.bincount(rows[own], minlength=A.shape[0]).min(initial=q) != q:
-        return None
-    pos = np.flatnonzero(own)
-    order = np.lexsort((A.indices[pos], rows[pos]))  # (row, column) order, sorted or not
-    return pos[order]
-
-
 # ------------------------------------------------------- block rows (BSR)
 def _block_rows_py(indptr, indices, data, q, bptr, bind, blocks):
     """Fill the q x q blocks of a block-layout CSR matrix (see :func:`block_rows`).
@@ -551,15 +572,15 @@ def block_matvec_reference(bptr, bind, blocks, x, out=None):
 def _make_aggregate_galerkin(Q: int, R: int):
     """The kernel below for q = Q and r = R, closure constants that numba unrolls."""
 
-    def aggregate_galerkin_kernel(indptr, indices, data, agg, mem_ptr, members, vals, bcol, nb,
+    def aggregate_galerkin_kernel(bptr, bind, bblocks, agg, mem_ptr, members, vals, bcol, nb,
                                   blocks):
-        """``P^T A P`` by aggregate blocks, for A in q x q block-CSR layout (see the wrapper).
+        """``P^T A P`` by aggregate blocks, for A in q x q block rows (see the wrapper).
 
         Aggregate a couples to ``nb[a]`` aggregates ``bcol[a, :nb[a]]`` (increasing)
         with the r x r blocks ``blocks[a, k]``. Per vertex i, ``T_b = sum_j
         A_ij P_j`` over its neighbours j in aggregate b first, then ``P_i^T T_b``:
-        r q (q + r) products per q x q block of A. Returns False (and stops) if A
-        is not in block layout or an aggregate meets more than ``bcol.shape[1]``.
+        r q (q + r) products per q x q block of A. Returns False (and stops) if an
+        aggregate meets more than ``bcol.shape[1]``.
         """
         na, maxb = bcol.shape
         q, r = Q, R
@@ -572,14 +593,9 @@ def _make_aggregate_galerkin(Q: int, R: int):
             cnt = 0
             for mi in range(mem_ptr[a], mem_ptr[a + 1]):
                 i = members[mi]
-                r0 = indptr[i * q]
-                width = indptr[i * q + 1] - r0
-                for s in range(1, q):  # block layout: every row of vertex i has i's columns
-                    if indptr[i * q + s + 1] - indptr[i * q + s] != width:
-                        return False
                 nt = 0
-                for k in range(r0, r0 + width, q):
-                    j = indices[k] // q
+                for k in range(bptr[i], bptr[i + 1]):
+                    j = bind[k]
                     b = agg[j]
                     if mark[b] != a:
                         if cnt == maxb:
@@ -593,17 +609,11 @@ def _make_aggregate_galerkin(Q: int, R: int):
                         seen[sl] = i
                         touched[nt] = sl
                         nt += 1
-                    off = k - r0
                     for s in range(q):
-                        base = indptr[i * q + s] + off
                         for t in range(q):
-                            c = indices[base + t]
-                            if c // q != j:  # not q consecutive entries of one neighbour
-                                return False
-                            v = data[base + t]
-                            tc = c - j * q
+                            v = bblocks[k, s, t]
                             for m in range(r):
-                                T[sl, s, m] += v * vals[j, tc, m]
+                                T[sl, s, m] += v * vals[j, t, m]
                 for u in range(nt):
                     sl = touched[u]
                     for k1 in range(r):
@@ -643,15 +653,14 @@ def _galerkin_kernel(Q, R):
     return _GALERKIN[Q, R]
 
 
-def aggregate_galerkin(A, agg, vals, na):
+def aggregate_galerkin(rows, agg, vals, na):
     """The Galerkin blocks of ``P^T A P`` for an aggregation prolongation, compiled.
 
     Parameters
     ----------
-    A : (nv q, nv q) scipy CSR matrix, unknown ``i*q + s``, in block layout: the q
-        rows of vertex i hold the same columns, q consecutive ones per neighbour
-        (what :func:`band_reduced_csr` and :func:`isotrack.core.killing.blocks_to_csr`
-        write), and neighbours at most one aggregate apart on each axis (stencil
+    rows : (bptr, bind, blocks)
+        A (nv q, nv q) in block rows (:func:`block_rows`), unknown ``i*q + s``,
+        with neighbours at most one aggregate apart on each axis (stencil
         offsets of one cell: at most 3^d aggregates meet).
     agg : (nv,) int array
         Aggregate of each vertex.
@@ -665,8 +674,9 @@ def aggregate_galerkin(A, agg, vals, na):
     (arow, bcol, blocks) or None
         Aggregate a = ``arow[k]`` couples to ``bcol[k]`` by the r x r block
         ``blocks[k] = P_a^T A P_b`` (k in increasing a, then increasing b); None
-        where A is not in that layout.
+        where more aggregates meet than that.
     """
+    bptr, bind, bblocks = rows
     agg = np.ascontiguousarray(agg, dtype=np.int64)
     members = np.argsort(agg, kind="stable")
     mem_ptr = np.zeros(na + 1, dtype=np.int64)
@@ -677,7 +687,7 @@ def aggregate_galerkin(A, agg, vals, na):
     nb = np.zeros(na, dtype=np.int64)
     blocks = np.zeros((na, maxb, r, r))
     kernel = _galerkin_kernel(int(q), int(r))
-    if not kernel(A.indptr, A.indices, A.data, agg, mem_ptr, members,
+    if not kernel(bptr, bind, bblocks, agg, mem_ptr, members,
                   np.ascontiguousarray(vals), bcol, nb, blocks):
         return None
     valid = np.arange(maxb)[None, :] < nb[:, None]  # sorted by b within each a already
@@ -795,17 +805,20 @@ def block_diagonal_reference(A, q: int) -> np.ndarray:
     return out
 
 
-def aggregate_galerkin_reference(A, agg, vals, na):
+def aggregate_galerkin_reference(rows, agg, vals, na):
     """:func:`aggregate_galerkin` by scipy's products with the full prolongation."""
     import scipy.sparse as sp
 
+    bptr, bind, bblocks = rows
+    q = bblocks.shape[1]
+    A = sp.bsr_matrix((bblocks, bind, bptr), shape=((len(bptr) - 1) * q,) * 2).tocsr()
     nv, q, r = vals.shape
     rows = np.repeat(np.arange(nv * q), r)
     cols = (agg[:, None, None] * r + np.arange(r)[None, None, :]).repeat(q, 1).ravel()
     P = sp.csr_matrix((vals.ravel(), (rows, cols)), shape=(nv * q, na * r))
     dense = (P.T @ (A @ P)).toarray().reshape(na, r, na, r)
-    # the aggregates coupled by A's vertex graph (rows i q .. i q + q - 1 are contiguous)
-    graph = sp.csr_matrix((np.ones(A.nnz), A.indices // q, A.indptr[::q]), shape=(nv, nv))
+    # the aggregates coupled by A's vertex graph: its blocks
+    graph = sp.csr_matrix((np.ones(len(bind)), bind, bptr), shape=(nv, nv))
     member = sp.csr_matrix((np.ones(nv), (agg, np.arange(nv))), shape=(na, nv))
     coupled = (member @ graph @ member.T).tocoo()
     order = np.lexsort((coupled.col, coupled.row))
@@ -817,6 +830,7 @@ def aggregate_galerkin_reference(A, agg, vals, na):
 KERNELS = {
     "band_stencil": (band_stencil, band_stencil_reference),
     "band_reduced_csr": (band_reduced_csr, band_reduced_csr_reference),
+    "band_stiffness_bsr": (band_stiffness_bsr, band_stiffness_bsr_reference),
     "components": (components, components_reference),
     "aggregate_gram": (aggregate_gram, aggregate_gram_reference),
     "aggregate_values": (aggregate_values, aggregate_values_reference),
@@ -824,7 +838,6 @@ KERNELS = {
     "aggregate_keys": (aggregate_keys, aggregate_keys_reference),
     "aggregate_centroids": (aggregate_centroids, aggregate_centroids_reference),
     "block_diagonal": (block_diagonal, block_diagonal_reference),
-    "block_positions": (block_positions, block_positions_reference),
     "block_rows": (block_rows, block_rows_reference),
     "block_matvec": (block_matvec, block_matvec_reference),
     "aggregate_galerkin": (aggregate_galerkin, aggregate_galerkin_reference),

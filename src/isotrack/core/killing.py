@@ -51,6 +51,7 @@ __all__ = [
     "killing_frame_part",
     "lumped_mass",
     "soft_constraint_system",
+    "band_stiffness",
 ]
 
 
@@ -250,6 +251,29 @@ def band_system(band: Band, Z: np.ndarray, w: np.ndarray, *, compiled=None):
     A = sp.csr_matrix((data, indices, indptr), shape=(n, n))
     A.has_sorted_indices = True
     return A, rhs, nbr, present
+
+
+def band_stiffness(band: Band):
+    """The stiffness K of full fields (d unknowns per vertex) in block rows, compiled.
+
+    ``band_system(band, identity frames, 0)``'s matrix as scipy BSR with d x d
+    blocks (:func:`isotrack.core._kernels.band_stiffness_bsr`: no frame
+    products, one column index per block), for the robust constraint.
+
+    Returns
+    -------
+    K : (nv d, nv d) scipy BSR matrix
+    nbr, present : (nv, n_off)
+        The band's vertex graph, as from :func:`band_system`.
+    """
+    from ._kernels import band_stiffness_bsr
+
+    d = band.grid.dim
+    Wo, Wb = _stencil_slots(band.grid)
+    inc, nbr, present = _band_graph(band)
+    bptr, bind, blocks = band_stiffness_bsr(inc, Wo, Wb, nbr, present, d)
+    n = band.n_vertices * d
+    return sp.bsr_matrix((blocks, bind, bptr), shape=(n, n)), nbr, present
 
 
 def killing_fields(points: np.ndarray, center=None) -> np.ndarray:

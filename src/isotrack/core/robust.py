@@ -92,54 +92,44 @@ def _block_diagonal_matrix(blocks) -> sp.csr_matrix:
 
 
 class Penalised:
-    """``K + diag(weights_i n_i n_i^T)`` for many weights, written into K's own structure.
+    """``K + diag(weights_i n_i n_i^T)`` for many weights, written into K's own blocks.
 
-    Where K is in the block layout of the Killing system (every vertex's d x d
-    diagonal block stored, explicit zeros included), the penalty goes into a
-    copy of K made once, at its diagonal blocks' positions: each reweighting
-    rewrites those ``nv d^2`` values only (no sparse sum: scipy's would also
-    drop K's explicit zeros, and with them the block layout that the compiled
-    Galerkin product of the two-level solver needs). The matrix carries its
-    block-CSR form too (``block_rows``, for
-    :func:`isotrack.core.solvers.host_operator`), rewritten alike.
+    Where K has d x d block rows (scipy BSR, or CSR in the block layout of
+    the Killing system: :func:`isotrack.core.solvers.block_rows_of`), the
+    penalty goes into a copy of K's blocks made once: each reweighting
+    rewrites the ``nv`` diagonal blocks only, and the matrix stays in block
+    rows for the solver's compiled products, smoother and Galerkin product (a
+    sparse sum would cost a pass over K and, in scipy, drop K's explicit
+    zeros and with them the block layout).
 
-    Each call returns *the same* matrix, rewritten: a matrix from an earlier
-    call is not kept (a preconditioner built from it then applies the latest
-    matrix in its residuals; built from larger weights, it stays symmetric
-    positive definite). Where K has another layout, each call returns a new
-    matrix, scipy's sum.
+    Each call returns *the same* matrix (scipy BSR), rewritten: a matrix from
+    an earlier call is not kept (a preconditioner built from it then applies
+    the latest matrix in its residuals; built from larger weights, it stays
+    symmetric positive definite). Where K has no block rows, each call returns
+    a new matrix, scipy's sum.
     """
 
     def __init__(self, K, normals):
-        from ._kernels import block_positions, block_rows
+        from .solvers.blocks import BlockOperator, block_rows_of
 
-        self.K = K.tocsr()
+        self.K = K
         self.nn = np.einsum("nk,nl->nkl", normals, normals)
         nv, d = normals.shape
-        self.positions = block_positions(self.K, d)
-        self.A = self.own = None
-        if self.positions is None:
+        rows = block_rows_of(K, d)
+        self.A = None
+        if rows is None:
             return
-        self.A = sp.csr_matrix((self.K.data.copy(), self.K.indices, self.K.indptr),
-                               shape=self.K.shape)
-        self.A.has_sorted_indices = True
-        self.kdiag = self.K.data[self.positions]
-        rows = block_rows(self.K, d)
-        if rows is not None:  # the diagonal block of each vertex among its block row
-            bptr, bind, blocks = rows
-            own = np.flatnonzero(bind == np.repeat(np.arange(nv), np.diff(bptr)))
-            if len(own) == nv:
-                self.own, self.kblocks = own, blocks[own]
-                self.A.block_rows = rows
+        bptr, bind, blocks = rows
+        self.A = sp.bsr_matrix((blocks.copy(), bind, bptr), shape=K.shape)
+        self.own = BlockOperator(rows, K.shape).own
+        self.kblocks = blocks[self.own]
 
-    def __call__(self, weights) -> sp.csr_matrix:
+    def __call__(self, weights):
         """The penalised matrix for weights ``(nv,)`` (``mu m_i w_i``)."""
         pen = weights[:, None, None] * self.nn
         if self.A is None:
             return (self.K + _block_diagonal_matrix(pen)).tocsr()
-        self.A.data[self.positions] = self.kdiag + pen.ravel()
-        if self.own is not None:
-            self.A.block_rows[2][self.own] = self.kblocks + pen
+        self.A.data[self.own] = self.kblocks + pen
         return self.A
 
 

@@ -32,6 +32,7 @@ from .errors import InputError
 from .field import VelocityField
 from .integrate import antisymmetric_part, exponential_step, project_to_surface
 from .killing import (
+    band_stiffness,
     band_system,
     lumped_mass,
     normal_component,
@@ -390,7 +391,7 @@ class Tracker:
         d = self.grid.dim
         nv = band.n_vertices
         frames = np.ascontiguousarray(np.broadcast_to(np.eye(d), (nv, d, d)))
-        K, _, nbr, present = band_system(band, frames, np.zeros((nv, d)))
+        K, nbr, present = band_stiffness(band)
         D, null, P, modules = self._solve_setup(band, normals, frames, nbr, present)
         t2 = _time.perf_counter()
         pre = []  # the two-level preconditioner of the first matrix serves every reweighting

@@ -15,6 +15,8 @@ One package, one of each part, whatever the array module:
 - :mod:`.coarse`: its coarse space in pyamg's steps: aggregation,
   candidates (the Killing fields of each aggregate), fit; and the Galerkin
   product ``P^T A P``;
+- :mod:`.blocks`: matrices in block rows (block-CSR): the compiled products
+  and diagonal blocks the loop and the preconditioner take from them;
 - :mod:`.nullspace`: the null space and slow modes (:func:`slow_modes`) and
   the projection onto the complement (:class:`Complement`).
 
@@ -43,6 +45,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .blocks import BlockOperator, block_rows_of, host_operator
 from .coarse import (
     aggregate,
     aggregate_size,
@@ -53,12 +56,12 @@ from .coarse import (
 )
 from .krylov import SolveInfo, host_dot, pcg_iterations
 from .nullspace import Complement, slow_modes
-from .twolevel import TwoLevel, block_jacobi, host_operator, to_csr
+from .twolevel import TwoLevel, block_jacobi, to_csr
 
 __all__ = ["SolveInfo", "solve", "SOLVERS", "TwoLevel", "pcg_iterations", "block_jacobi",
            "Complement", "slow_modes", "aggregate_size", "aggregate", "killing_candidates",
            "fit_candidates", "killing_coarse_space", "galerkin_product", "check_solver",
-           "host_operator"]
+           "host_operator", "BlockOperator", "block_rows_of"]
 
 SOLVERS = ("auto", "deflated", "pcg", "cg")
 

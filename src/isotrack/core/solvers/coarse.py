@@ -20,6 +20,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from .blocks import block_rows_of
+
 __all__ = ["AGGREGATE", "AGGREGATE_UP_TO", "aggregate_size", "aggregate", "killing_candidates",
            "fit_candidates", "killing_coarse_space", "galerkin_product", "Aggregation"]
 
@@ -120,11 +122,12 @@ class Aggregation:
         self.agg, self.vals, self.keep, self.col_id = agg, vals, keep, col_id
 
 
-def galerkin_product(A, P):
+def galerkin_product(A, P, *, rows=None):
     """The coarse matrix ``P^T A P``, ``(m, m)`` scipy CSR.
 
-    For a prolongation of :func:`fit_candidates` and A in the block layout of
-    the reduced system, the compiled aggregate product
+    For a prolongation of :func:`fit_candidates` and A in block rows (``rows``
+    given, or A scipy BSR, or CSR in the block layout of the reduced system:
+    :func:`.blocks.block_rows_of`), the compiled aggregate product
     (:func:`isotrack.core._kernels.aggregate_galerkin`: 10.9 ms at 75^3 where
     scipy's two general products take 23.7 ms); otherwise, and for systems of
     fewer than :data:`COMPILED_GALERKIN_FROM` non-zeros (200^2: 0.84 ms
@@ -135,7 +138,11 @@ def galerkin_product(A, P):
         from .._kernels import aggregate_galerkin
 
         na, r = ag.keep.shape
-        out = aggregate_galerkin(A.tocsr(), ag.agg, ag.vals, na)
+        rows = block_rows_of(A, ag.vals.shape[1]) if rows is None else rows
+        if rows is None and ag.vals.shape[1] == 1:  # scalar unknowns: CSR is its block rows
+            A = A.tocsr()
+            rows = (A.indptr, A.indices, A.data[:, None, None])
+        out = None if rows is None else aggregate_galerkin(rows, ag.agg, ag.vals, na)
         if out is not None:
             return _blocks_to_csr(*out, ag.keep, ag.col_id, P.shape[1])
     return P.T.tocsr() @ (A @ P)

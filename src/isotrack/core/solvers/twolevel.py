@@ -10,44 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["TwoLevel", "block_jacobi", "to_csr", "host_operator"]
+from .blocks import BlockOperator, block_rows_of, host_operator
 
-
-class BlockOperator:
-    """A host matrix in block-CSR form, for its products ``A @ x`` (the Krylov loop's).
-
-    ``blocks`` may be float32 (a preconditioner's residuals): the product is
-    then taken in float32 and returned in float64.
-    """
-
-    def __init__(self, rows, shape, dtype=np.float64):
-        bptr, bind, blocks = rows
-        self.bptr, self.bind, self.blocks = bptr, bind, blocks.astype(dtype, copy=False)
-        self.shape, self.dtype = shape, np.dtype(dtype)
-
-    def __matmul__(self, x):
-        from .._kernels import block_matvec
-
-        if self.dtype != np.float64:
-            return block_matvec(self.bptr, self.bind, self.blocks,
-                                x.astype(self.dtype)).astype(np.float64)
-        return block_matvec(self.bptr, self.bind, self.blocks, np.ascontiguousarray(x))
-
-
-def host_operator(A, q: int):
-    """``A`` for products: its block-CSR form where it has q x q blocks (q >= 2), else ``A``.
-
-    The block rows come from ``A.block_rows`` where the matrix's maker left
-    them (the robust constraint's penalised systems), else from one compiled
-    pass over A (:func:`isotrack.core._kernels.block_rows`); a matrix in
-    another layout is returned as it is.
-    """
-    rows = getattr(A, "block_rows", None)
-    if rows is None and q >= 2 and getattr(A, "format", None) == "csr":
-        from .._kernels import block_rows
-
-        rows = block_rows(A, q)
-    return A if rows is None else BlockOperator(rows, A.shape)
+__all__ = ["TwoLevel", "block_jacobi", "to_csr"]
 
 
 def to_csr(M, xp, xsp):
@@ -65,6 +30,17 @@ def to_csr(M, xp, xsp):
                            xp.asarray(M.indptr.astype(idx, copy=False))), shape=M.shape)
 
 
+def _host_diagonal_blocks(A, q: int) -> np.ndarray:
+    """The q x q diagonal blocks ``(n / q, q, q)`` of a host matrix or :class:`BlockOperator`."""
+    if isinstance(A, BlockOperator):
+        return A.diagonal_blocks()
+    if getattr(A, "format", None) == "bsr" and A.blocksize == (q, q):
+        return BlockOperator(block_rows_of(A, q), A.shape).diagonal_blocks()
+    from .._kernels import block_diagonal
+
+    return block_diagonal(A.tocsr(), q)
+
+
 def block_jacobi(A, q: int, *, xp=np, compiled=None):
     """Inverse of the q x q diagonal blocks of A, as a function ``r -> M r``.
 
@@ -76,10 +52,12 @@ def block_jacobi(A, q: int, *, xp=np, compiled=None):
     Parameters
     ----------
     A : (n, n) sparse matrix of the array module ``xp``, n a multiple of q
+        (on the host also a :class:`~isotrack.core.solvers.blocks.BlockOperator`,
+        whose diagonal blocks are read as they are)
     q : int
     compiled : bool, optional
-        Read the 2 x 2 blocks with the compiled kernel; default on the host
-        only (False runs the device's code on host arrays).
+        Read the blocks with the compiled kernel (or from the block rows);
+        default on the host only (False runs the device's code on host arrays).
     """
     compiled = (xp is np) if compiled is None else bool(compiled)
     n = A.shape[0] // q
@@ -88,9 +66,7 @@ def block_jacobi(A, q: int, *, xp=np, compiled=None):
         return lambda r: inv * r
     if q == 2:
         if compiled:  # one pass over the rows for the three entries (scipy: one per diagonal)
-            from .._kernels import block_diagonal
-
-            blocks = block_diagonal(A.tocsr(), 2)
+            blocks = _host_diagonal_blocks(A, 2)
             a, b, c = blocks[:, 0, 0], blocks[:, 0, 1], blocks[:, 1, 1]
         else:
             diag = A.diagonal()
@@ -108,9 +84,7 @@ def block_jacobi(A, q: int, *, xp=np, compiled=None):
 
         return apply
     if compiled:  # one pass over the rows for every entry of the blocks
-        from .._kernels import block_diagonal
-
-        blocks = block_diagonal(A.tocsr(), q)
+        blocks = _host_diagonal_blocks(A, q)
     else:  # entry (s, t) of block m is diagonal(t - s)[m q + min(s, t)]
         diags = {k: A.diagonal(k) for k in range(-q + 1, q)}
         start = xp.arange(n) * q
@@ -223,7 +197,8 @@ class TwoLevel:
         self.A = operator if operator is not None else (A if device else host_operator(A, block))
         self.P = P if xsp.issparse(P) else to_csr(P, xp, xsp)
         self.PT = self.P.T.tocsr()  # restriction, once (a transposed view makes each product slow)
-        self.smooth = block_jacobi(A, block, xp=xp, compiled=not device)
+        blockwise = isinstance(self.A, BlockOperator)  # the smoother's and Galerkin's rows
+        self.smooth = block_jacobi(self.A if blockwise else A, block, xp=xp, compiled=not device)
         if device:
             if xla is None:
                 raise ValueError("TwoLevel on a device needs its dense linear algebra (xla)")
@@ -232,7 +207,8 @@ class TwoLevel:
         else:
             from .coarse import galerkin_product
 
-            Ac = galerkin_product(A, P)  # compiled by aggregates for our own prolongations
+            # compiled by aggregates for our own prolongations
+            Ac = galerkin_product(A, P, rows=self.A.rows if blockwise else None)
             self._coarse_solve = _host_coarse_solver(Ac, reg)
 
     def coarse(self, r):
