@@ -51,6 +51,34 @@ def test_store_is_read_lazily_frame_by_frame(tmp_path):
     assert len(z._cache) == 1  # only the frame asked for was read
 
 
+def test_npz_values_are_memory_mapped_and_read_frame_by_frame(tmp_path):
+    sc, ls = ellipse_sequence(n=50, frames=6)
+    save_sequence(tmp_path / "s.npz", ls)
+    m = load_sequence(tmp_path / "s.npz")
+    assert isinstance(m._values, np.memmap) and m._values.dtype == np.float64
+    np.testing.assert_array_equal(m.frame(2), ls.frame(2))
+    assert len(m._cache) == 1 and not isinstance(m.frame(2), np.memmap)  # a copy in memory
+    seeds = sc.seeds(12)
+    a, b = Tracker(ls).track(seeds), Tracker(m).track(seeds)
+    assert np.array_equal(a.positions, b.positions)
+    # float32 values: frames read as float64; compressed: read whole, the same floats
+    with np.load(tmp_path / "s.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    np.savez(tmp_path / "f32.npz", **{**arrays, "values": arrays["values"].astype(np.float32)})
+    f = load_sequence(tmp_path / "f32.npz")
+    np.testing.assert_array_equal(f.frame(1), arrays["values"][1].astype(np.float32))
+    np.savez_compressed(tmp_path / "c.npz", **arrays)
+    c = load_sequence(tmp_path / "c.npz")
+    assert not isinstance(c._values, np.memmap)
+    np.testing.assert_array_equal(c.frame(4), ls.frame(4))
+    # a bad value in a later frame is found when the file is loaded, with its index
+    bad = arrays["values"].copy()
+    bad[4, 7, 9] = np.nan
+    np.savez(tmp_path / "bad.npz", **{**arrays, "values": bad})
+    with pytest.raises(InputError, match=r"1 NaN or Inf values \(first at index \(4, 7, 9\)\)"):
+        load_sequence(tmp_path / "bad.npz")
+
+
 def test_tracking_from_zarr_gives_the_same_floats_as_from_npz(tmp_path):
     sc, ls = ellipse_sequence(n=60, frames=8)
     save_sequence(tmp_path / "s.npz", ls)
@@ -62,7 +90,7 @@ def test_tracking_from_zarr_gives_the_same_floats_as_from_npz(tmp_path):
     assert np.array_equal(a.alive, b.alive)
 
 
-def test_peak_memory_of_a_zarr_run_does_not_grow_with_frames(tmp_path):
+def test_peak_memory_of_a_run_does_not_grow_with_frames(tmp_path):
     sc = scenes.get("ellipse-rotate", grid=120, frames=2)
     seeds = sc.seeds(8)
 
@@ -80,8 +108,10 @@ def test_peak_memory_of_a_zarr_run_does_not_grow_with_frames(tmp_path):
     peak(3, ".zarr")  # first use: imports and codec set-up are traced too
     z6, z24 = peak(6, ".zarr"), peak(24, ".zarr")
     n6, n24 = peak(6, ".npz"), peak(24, ".npz")
-    assert n24 - n6 > 10 * frame_bytes  # the npz run holds every frame ...
-    assert z24 - z6 < 2 * frame_bytes, (z6, z24)  # ... the zarr run a few, whatever their number
+    # a store and a sequence npz (memory-mapped) are read a few frames at a time, whatever
+    # their number (an npz read whole held every frame: n24 - n6 was 18 frames)
+    assert z24 - z6 < 2 * frame_bytes, (z6, z24)
+    assert n24 - n6 < 2 * frame_bytes, (n6, n24)
 
 
 def test_cli_convert_and_track_a_store(tmp_path, capsys):

@@ -159,8 +159,9 @@ class SampledLevelSet(LevelSet):
     ----------
     values : (T, n1, n2[, n3]) float array
         ``values[k, i, j, l] = F(times[k], grid.lower + (i, j, l) * grid.spacing)``.
-        Any array-like that supports ``values[k]`` works (e.g. a Zarr array):
-        frames are read one at a time.
+        Any array-like that supports ``values[k]`` works (e.g. a Zarr array or
+        a memory map, as :func:`isotrack.io.load_sequence` gives for ``.npz``
+        files): frames are read one at a time, and checked for NaN when read.
     times : (T,) float array, strictly increasing
     grid : Grid
     dt : (T, n1, n2[, n3]) float array, optional
@@ -220,7 +221,9 @@ class SampledLevelSet(LevelSet):
         self.exact_points = None
         self.image_convention = False
         self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
-        if isinstance(values, np.ndarray):
+        if isinstance(values, np.memmap):  # a frame at a time: memory stays flat
+            _check_finite(values, "values", by_frame=True)
+        elif isinstance(values, np.ndarray):  # (a Zarr array: each frame when it is read)
             _check_finite(values, "values")
             if dt is not None:
                 _check_finite(dt, "dt")
@@ -261,7 +264,9 @@ class SampledLevelSet(LevelSet):
                 self._cache.move_to_end(k)
                 return arr
         arr = np.asarray(self._values[k], dtype=float)
-        if not isinstance(self._values, np.ndarray):
+        if isinstance(self._values, np.memmap):  # off the file: this frame in memory
+            arr = np.array(arr, dtype=float)
+        elif not isinstance(self._values, np.ndarray):
             _check_finite(arr, f"values[{k}]")
         with self._lock:
             self._cache[k] = arr
@@ -483,9 +488,16 @@ def _check_times(times: np.ndarray, name: str) -> np.ndarray:
     return times
 
 
-def _check_finite(arr: np.ndarray, name: str) -> None:
-    bad = ~np.isfinite(arr)
-    if bad.any():
-        where = np.unravel_index(int(np.argmax(bad)), arr.shape)
-        raise InputError(f"array '{name}' contains {int(bad.sum())} NaN or Inf values "
-                         f"(first at index {tuple(int(i) for i in where)})")
+def _check_finite(arr: np.ndarray, name: str, *, by_frame: bool = False) -> None:
+    """InputError naming ``name`` where ``arr`` holds NaN or Inf (``by_frame``: scan arr[k])."""
+    count, first = 0, None
+    for k, part in enumerate(arr if by_frame else [arr]):
+        bad = ~np.isfinite(part)
+        if bad.any():
+            count += int(bad.sum())
+            if first is None:
+                where = np.unravel_index(int(np.argmax(bad)), part.shape)
+                first = ((k,) if by_frame else ()) + tuple(int(i) for i in where)
+    if count:
+        raise InputError(f"array '{name}' contains {count} NaN or Inf values "
+                         f"(first at index {first})")

@@ -16,7 +16,8 @@ import numpy as np
 
 from ..core.errors import InputError
 
-__all__ = ["output_parent", "atomic_write", "open_npz", "short_error", "get_array"]
+__all__ = ["output_parent", "atomic_write", "open_npz", "short_error", "get_array",
+           "FloatFrames", "npz_member_map"]
 
 
 def output_parent(path, *, directory=False) -> Path:
@@ -104,3 +105,70 @@ def get_array(npz, path, name, *, ndim=None, required=True):
         raise InputError(f"{path}: array '{name}' must have {ndim} dimension(s), "
                          f"got shape {arr.shape}")
     return arr
+
+
+class FloatFrames:
+    """An on-disk array (a Zarr array, a memory map) seen as float frames: ``a[k]`` reads
+    one frame as float64.
+
+    Read errors (a missing or corrupt chunk) become :class:`InputError` naming the file.
+    """
+
+    def __init__(self, arr, path, name):
+        self._arr, self._path, self._name = arr, path, name
+        self.shape = tuple(arr.shape)
+        self.ndim = len(self.shape)
+        self.dtype = np.dtype(float)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, key):
+        try:
+            return np.asarray(self._arr[key], dtype=float)
+        except Exception as e:  # zarr, its codecs and the OS raise many kinds
+            raise InputError(f"{self._path}: array '{self._name}'[{key}] cannot be read "
+                             f"({short_error(e)})") from None
+
+    def __array__(self, dtype=None, copy=None):
+        return np.asarray(self[...], dtype=dtype)
+
+
+def npz_member_map(path, name):
+    """Array ``name`` of the npz at ``path`` as a read-only memory map, or None.
+
+    Only for a member stored without compression (``np.savez``, which the
+    sequence files use) in ``.npy`` format: the map starts at the member's
+    data, found from its local zip header and its ``.npy`` header. Frames are
+    then read as they are used, so a sequence larger than the memory can be
+    tracked. None where the member is compressed, missing or not a plain
+    numeric array (the caller reads it whole instead).
+    """
+    import struct
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            info = zf.getinfo(name + ".npy")
+        if info.compress_type != zipfile.ZIP_STORED:
+            return None
+        with open(path, "rb") as fh:
+            fh.seek(info.header_offset)
+            local = fh.read(30)
+            if local[:4] != b"PK\x03\x04":
+                return None
+            n_name, n_extra = struct.unpack("<HH", local[26:30])
+            fh.seek(info.header_offset + 30 + n_name + n_extra)
+            version = np.lib.format.read_magic(fh)
+            read_header = {(1, 0): np.lib.format.read_array_header_1_0,
+                           (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+            if read_header is None:
+                return None
+            shape, fortran, dtype = read_header(fh)
+            offset = fh.tell()
+    except (KeyError, OSError, ValueError, zipfile.BadZipFile, struct.error):
+        return None
+    if dtype.kind not in "fiu" or dtype.hasobject or not shape or np.prod(shape) == 0:
+        return None
+    return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape,
+                     order="F" if fortran else "C")

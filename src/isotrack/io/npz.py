@@ -14,7 +14,7 @@ from ..core.errors import InputError
 from ..core.grid import Grid
 from ..core.levelset import SampledLevelSet
 from ..core.tracker import TrackResult
-from ._common import atomic_write, get_array, open_npz
+from ._common import FloatFrames, atomic_write, get_array, npz_member_map, open_npz
 
 __all__ = ["load_sequence", "save_sequence", "save_trajectories", "load_trajectories",
            "load_seeds", "sequence_grid", "check_motion",
@@ -28,7 +28,7 @@ def load_sequence(path):
     :func:`isotrack.io.load_sequence`, which dispatches on the suffix.
     """
     with open_npz(path) as npz:
-        values = get_array(npz, path, "values")
+        values = _frames(npz, path)
         times = get_array(npz, path, "times", ndim=1)
         origin = get_array(npz, path, "origin", ndim=1)
         spacing = get_array(npz, path, "spacing")
@@ -40,7 +40,7 @@ def load_sequence(path):
         image = get_array(npz, path, "image_convention", required=False)
     grid = sequence_grid(path, values.shape, times, origin, spacing)
     try:
-        ls = SampledLevelSet(values.astype(float, copy=False), times.astype(float), grid,
+        ls = SampledLevelSet(values, times.astype(float), grid,
                              dt=None if dt is None else dt.astype(float, copy=False),
                              grad=None if grad is None else grad.astype(float, copy=False))
     except InputError as e:
@@ -53,6 +53,21 @@ def load_sequence(path):
         ls.exact_points = check_points(mpoints, mpos, ls, path)
     ls.image_convention = bool(image is not None and image.size == 1 and image.item())
     return ls
+
+
+def _frames(npz, path):
+    """The ``values`` of a sequence npz as float frames, read as they are used.
+
+    Stored without compression (as :func:`save_sequence` writes), the member
+    is memory-mapped (:func:`~isotrack.io._common.npz_member_map`): a frame
+    is read from the file when the tracker asks for it, so the sequence need
+    not fit in memory. Otherwise it is read whole.
+    """
+    if "values" in npz.files:
+        mapped = npz_member_map(path, "values")
+        if mapped is not None and mapped.ndim >= 3:
+            return mapped if mapped.dtype == np.float64 else FloatFrames(mapped, path, "values")
+    return get_array(npz, path, "values").astype(float, copy=False)
 
 
 def check_points(points, positions, ls, path="sequence"):

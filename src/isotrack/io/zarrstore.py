@@ -23,7 +23,7 @@ import numpy as np
 from ..core import formats
 from ..core.errors import InputError
 from ..core.levelset import SampledLevelSet
-from ._common import output_parent, short_error
+from ._common import FloatFrames, output_parent, short_error
 from .npz import check_motion, check_points, sequence_grid
 
 __all__ = ["load_zarr", "save_zarr", "is_zarr_path"]
@@ -82,7 +82,7 @@ def load_zarr(path):
             except Exception as e:
                 raise InputError(f"{path}: array '{name}' cannot be read "
                                  f"({short_error(e)})") from None
-        return _FloatFrames(arr, path, name)
+        return FloatFrames(arr, path, name)
 
     values = get("values")
     times = get("times", small=True)
@@ -107,32 +107,6 @@ def load_zarr(path):
     image = get("image_convention", required=False, small=True)
     ls.image_convention = bool(image is not None and image.size == 1 and image.item())
     return ls
-
-
-class _FloatFrames:
-    """A Zarr array seen as float frames: ``a[k]`` reads one frame as float64.
-
-    Read errors (a missing or corrupt chunk) become :class:`InputError` naming the store.
-    """
-
-    def __init__(self, arr, path, name):
-        self._arr, self._path, self._name = arr, path, name
-        self.shape = tuple(arr.shape)
-        self.ndim = len(self.shape)
-        self.dtype = np.dtype(float)
-
-    def __len__(self) -> int:
-        return self.shape[0]
-
-    def __getitem__(self, key):
-        try:
-            return np.asarray(self._arr[key], dtype=float)
-        except Exception as e:  # zarr and its codecs raise many kinds for bad chunks
-            raise InputError(f"{self._path}: array '{self._name}'[{key}] cannot be read "
-                             f"({short_error(e)})") from None
-
-    def __array__(self, dtype=None, copy=None):
-        return np.asarray(self[...], dtype=dtype)
 
 
 def save_zarr(path, ls, *, compressor="default") -> None:
