@@ -60,6 +60,10 @@ def test_penalised_matrix_is_k_plus_the_penalty_in_k_s_own_blocks(rng):
             assert A is pen.A and A.format == "bsr"
             np.testing.assert_allclose(A.toarray(), want, rtol=0,
                                        atol=1e-14 * np.abs(want).max())
+    own = band_stiffness(band)[0]  # overwrite: K's own blocks become the penalised matrix
+    A = Penalised(own, n, overwrite=True)(w)
+    assert np.shares_memory(A.data, own.data)
+    np.testing.assert_allclose(A.toarray(), want, rtol=0, atol=1e-14 * np.abs(want).max())
     # a matrix without block rows: scipy's sum, the same matrix
     K2 = sp.csr_matrix(K.multiply(abs(K) > 0))
     K2.eliminate_zeros()

@@ -106,10 +106,12 @@ class Penalised:
     an earlier call is not kept (a preconditioner built from it then applies
     the latest matrix in its residuals; built from larger weights, it stays
     symmetric positive definite). Where K has no block rows, each call returns
-    a new matrix, scipy's sum.
+    a new matrix, scipy's sum. ``overwrite=True``: a BSR K's own blocks are
+    rewritten instead of a copy (K is then the penalised matrix: half the
+    memory, 1 GB at 256^3).
     """
 
-    def __init__(self, K, normals):
+    def __init__(self, K, normals, *, overwrite=False):
         from .solvers.blocks import BlockOperator, block_rows_of
 
         self.K = K
@@ -120,7 +122,9 @@ class Penalised:
         if rows is None:
             return
         bptr, bind, blocks = rows
-        self.A = sp.bsr_matrix((blocks.copy(), bind, bptr), shape=K.shape)
+        own_blocks = overwrite and getattr(K, "format", None) == "bsr"  # K's own, rewritten
+        self.A = sp.bsr_matrix((blocks if own_blocks else blocks.copy(), bind, bptr),
+                               shape=K.shape)
         self.own = BlockOperator(rows, K.shape).own
         self.kblocks = blocks[self.own]
 
@@ -178,7 +182,7 @@ def speed_noise(speed: np.ndarray, nbr: np.ndarray, present: np.ndarray) -> floa
 
 
 def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_rtol=None,
-                 noise=None, halvings=4, first=None):
+                 noise=None, halvings=4, first=None, overwrite=False):
     """Minimise the weighted energy of the module docstring by iteratively reweighted solves.
 
     Parameters
@@ -205,6 +209,8 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
     iterations : int
         Reweighting steps after the first (unweighted) solve; 0 gives the plain
         least-squares penalty.
+    overwrite : bool
+        Write the penalty into K itself (:class:`Penalised`); K is not kept.
     first : callable ``(A, rhs) -> x``, optional
         A cheap first solution (the two-level solver's coarse one). Given with
         ``noise``, its inlier residual above ``EARLY_HARD * HARD_ABOVE`` times
@@ -221,7 +227,7 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
     nv, d = normals.shape
     w = np.ones(nv)
     x = None
-    penalised = Penalised(K, normals)
+    penalised = Penalised(K, normals, overwrite=overwrite)
     it, left = 0, int(halvings) if noise is not None else 0
 
     def inliers(x):  # residuals, next weights, the inliers' RMS residual (None: no noise)

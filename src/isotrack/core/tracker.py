@@ -425,7 +425,7 @@ class Tracker:
         noise = speed_noise(speed, nbr, present) if iterations else None
         V, info, _ = robust_solve(K, normals, speed, lumped_mass(band), 4.0 / length**2,
                                   solve_one, iterations=iterations, noise=noise,
-                                  rough_rtol=ROBUST_ROUGH_RTOL, first=first)
+                                  rough_rtol=ROBUST_ROUGH_RTOL, first=first, overwrite=True)
         if V is None:
             return None
         out = VelocityField(band, V, time=t, info=info, timings={})
