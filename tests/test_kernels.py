@@ -55,7 +55,7 @@ def _cases(name, rng):
     bands = [_band("ellipse-shear", 60), _band("ellipsoid-shear", 26)]
     if name == "band_stencil":
         return [_stencil_args(b) for b, _, _ in bands]
-    if name == "band_reduced_csr":
+    if name in ("band_reduced_csr", "band_reduced_bsr"):
         return [_reduced_args(*b) for b in bands]
     if name == "band_stiffness_bsr":
         return [_reduced_args(b, Z, w)[:5] + (b.grid.dim,) for b, Z, w in bands]

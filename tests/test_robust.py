@@ -46,7 +46,7 @@ def test_penalised_matrix_is_k_plus_the_penalty_in_k_s_own_blocks(rng):
     band = Tracker(sc.levelset, sc.grid).band(0.3)
     nv, d = band.n_vertices, 3
     frames = np.ascontiguousarray(np.broadcast_to(np.eye(d), (nv, d, d)))
-    K, _, _, _ = band_system(band, frames, np.zeros((nv, d)))  # CSR in block layout
+    K, _, _, _ = band_system(band, frames, np.zeros((nv, d)), blocks=False)  # CSR, block layout
     Kb, _, _ = band_stiffness(band)  # the same matrix in block rows
     assert Kb.format == "bsr"
     np.testing.assert_allclose(Kb.toarray(), K.toarray(), rtol=0, atol=1e-13 * abs(K).max())

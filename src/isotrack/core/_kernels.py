@@ -16,7 +16,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_stiffness_bsr", "components",
+__all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_reduced_bsr",
+           "band_stiffness_bsr", "components",
            "aggregate_gram", "aggregate_values", "frame_part", "aggregate_keys",
            "aggregate_centroids", "block_diagonal", "block_rows", "block_matvec",
            "aggregate_galerkin"]
@@ -67,11 +68,13 @@ def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, p
             present[i, o] = cnt[o] > 0.5 and j >= 0
 
 
-def _make_band_reduced_csr(D: int, Q: int, NO: int, N1: int):
+def _make_band_reduced_csr(D: int, Q: int, NO: int, N1: int, BSR: bool = False):
     """The kernel below for d = D, q = Q, NO stencil offsets and N1 = d + 1 slots per type.
 
     The sizes are closure constants, so numba unrolls the small d x d loops:
     2.6x faster than the same code with run-time sizes (28 ms -> 11 ms at 75^3).
+    ``BSR``: the same numbers written as block rows (``indices`` then holds one
+    column per q x q block; see :func:`band_reduced_bsr`).
     """
 
     def band_reduced_csr(inc, Wo, Wb, nbr, present, Z, w, indptr, data, indices, rhs):
@@ -114,9 +117,14 @@ def _make_band_reduced_csr(D: int, Q: int, NO: int, N1: int):
                             for m in range(D):
                                 tmp += blk[o, k, m] * Z[j, m, t]
                             acc += Z[i, k, s] * tmp
-                        pos = base + s * cnt * Q + col * Q + t
-                        data[pos] = acc
-                        indices[pos] = j * Q + t
+                        if BSR:  # block (i, col): entries (s, t) in row-major order
+                            data[base + col * Q * Q + s * Q + t] = acc
+                        else:  # row (i, s): column (j, t) after col earlier neighbours
+                            pos = base + s * cnt * Q + col * Q + t
+                            data[pos] = acc
+                            indices[pos] = j * Q + t
+                if BSR:
+                    indices[base // (Q * Q) + col] = j
                 for k in range(D):
                     for m in range(D):
                         kw[k] += blk[o, k, m] * w[j, m]
@@ -127,15 +135,15 @@ def _make_band_reduced_csr(D: int, Q: int, NO: int, N1: int):
                     acc += Z[i, k, s] * kw[k]
                 rhs[i * Q + s] = -acc
 
-    band_reduced_csr.__qualname__ = f"band_reduced_csr_d{D}_q{Q}"
+    band_reduced_csr.__qualname__ = f"band_reduced_{'bsr' if BSR else 'csr'}_d{D}_q{Q}"
     return band_reduced_csr
 
 
 _BAND_REDUCED: dict = {}
 
 
-def _band_reduced_kernel(D, Q, NO, N1):
-    key = (D, Q, NO, N1)
+def _band_reduced_kernel(D, Q, NO, N1, BSR=False):
+    key = (D, Q, NO, N1, bool(BSR))
     if key not in _BAND_REDUCED:  # numba keys its cache on the closure's constants too
         _BAND_REDUCED[key] = numba.njit(cache=True, nogil=True)(_make_band_reduced_csr(*key))
     return _BAND_REDUCED[key]
@@ -239,6 +247,36 @@ def band_stiffness_bsr_reference(inc, Wo, Wb, nbr, present, d: int):
 
     A = sp.csr_matrix((data, indices, indptr), shape=(nv * d, nv * d))
     return block_rows_reference(A, d)
+
+
+def band_reduced_bsr(inc, Wo, Wb, nbr, present, Z, w):
+    """:func:`band_reduced_csr`'s system as block rows ``(bptr, bind, blocks)`` and rhs.
+
+    The same sums, written as q x q blocks (one column index per block): what
+    the solvers' compiled products, smoother and Galerkin product read, with
+    no conversion.
+    """
+    nv, q = Z.shape[0], Z.shape[2]
+    per_row = np.repeat(present.sum(axis=1) * q, q)
+    indptr = np.zeros(nv * q + 1, dtype=np.int64)
+    np.cumsum(per_row, out=indptr[1:])
+    data = np.empty(int(indptr[-1]))
+    bind = np.empty(int(indptr[-1]) // (q * q), dtype=np.int32)
+    rhs = np.empty(nv * q)
+    kernel = _band_reduced_kernel(Z.shape[1], q, nbr.shape[1], Wo.shape[1], True)
+    kernel(inc, np.ascontiguousarray(Wo), np.ascontiguousarray(Wb), nbr, present,
+           np.ascontiguousarray(Z), np.ascontiguousarray(w), indptr, data, bind, rhs)
+    return indptr[0::q] // (q * q), bind, data.reshape(-1, q, q), rhs
+
+
+def band_reduced_bsr_reference(inc, Wo, Wb, nbr, present, Z, w):
+    """:func:`band_reduced_bsr` from :func:`band_reduced_csr_reference`'s CSR."""
+    import scipy.sparse as sp
+
+    data, indices, indptr, rhs = band_reduced_csr_reference(inc, Wo, Wb, nbr, present, Z, w)
+    n = len(indptr) - 1
+    return block_rows_reference(sp.csr_matrix((data, indices, indptr), shape=(n, n)),
+                                Z.shape[2]) + (rhs,)
 
 
 def _components_py(nbr, present, label):
@@ -830,6 +868,7 @@ def aggregate_galerkin_reference(rows, agg, vals, na):
 KERNELS = {
     "band_stencil": (band_stencil, band_stencil_reference),
     "band_reduced_csr": (band_reduced_csr, band_reduced_csr_reference),
+    "band_reduced_bsr": (band_reduced_bsr, band_reduced_bsr_reference),
     "band_stiffness_bsr": (band_stiffness_bsr, band_stiffness_bsr_reference),
     "components": (components, components_reference),
     "aggregate_gram": (aggregate_gram, aggregate_gram_reference),

@@ -222,7 +222,7 @@ def reduced_system(blocks, nbr, present, Z, w, *, xp=np, xsp=sp):
     return blocks_to_csr(R, nbr, present, xp=xp, xsp=xsp), rhs
 
 
-def band_system(band: Band, Z: np.ndarray, w: np.ndarray, *, compiled=None):
+def band_system(band: Band, Z: np.ndarray, w: np.ndarray, *, compiled=None, blocks=True):
     """The reduced system of eq. 12 straight from the band, without stored stiffness blocks.
 
     The same matrix and right-hand side as ``reduced_system(*stencil_blocks(band), Z, w)``
@@ -233,12 +233,14 @@ def band_system(band: Band, Z: np.ndarray, w: np.ndarray, *, compiled=None):
 
     Returns
     -------
-    A : (nv q, nv q) CSR matrix
+    A : (nv q, nv q) scipy sparse matrix
+        CSR for q = 1 or ``compiled=False``; else BSR of q x q blocks (with
+        ``blocks=False``, CSR in block layout).
     rhs : (nv q,) float
     nbr, present : (nv, n_off)
         As from :func:`stencil_blocks` (the band's vertex graph).
     """
-    from ._kernels import band_reduced_csr
+    from ._kernels import band_reduced_bsr, band_reduced_csr
 
     if compiled is False:
         blocks, nbr, present = stencil_blocks(band)
@@ -246,8 +248,12 @@ def band_system(band: Band, Z: np.ndarray, w: np.ndarray, *, compiled=None):
         return A, rhs, nbr, present
     Wo, Wb = _stencil_slots(band.grid)
     inc, nbr, present = _band_graph(band)
+    q = Z.shape[2]
+    n = band.n_vertices * q
+    if blocks and q >= 2:  # block rows: what the host solvers read, no conversion
+        bptr, bind, bl, rhs = band_reduced_bsr(inc, Wo, Wb, nbr, present, Z, w)
+        return sp.bsr_matrix((bl, bind, bptr), shape=(n, n)), rhs, nbr, present
     data, indices, indptr, rhs = band_reduced_csr(inc, Wo, Wb, nbr, present, Z, w)
-    n = len(indptr) - 1
     A = sp.csr_matrix((data, indices, indptr), shape=(n, n))
     A.has_sorted_indices = True
     return A, rhs, nbr, present
