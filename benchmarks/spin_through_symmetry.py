@@ -2,6 +2,19 @@
 
     python benchmarks/spin_through_symmetry.py [--repeat 3] [--only ellipse,spheroid,bar]
     python benchmarks/spin_through_symmetry.py --cost
+    python benchmarks/spin_through_symmetry.py --frames [--grid 60 --n-frames 26]
+
+``--frames``: where ``bar-spin``'s spin goes, frame by frame (hard constraint, the
+scene's default): the visibility ``s`` of its least visible Killing direction K (unit
+RMS velocity), its cosine with the true spin (in the Killing fields' metric), the
+coefficient along K of the frame's rigid part relative to the true spin's ("seen", a
+fraction of the spin where the cosine is near 1), and the frame's response to a unit
+spin along K in two forms: with data ``n . K`` (a Killing field's own normal part:
+the solve returns K, response 1 to the solver's tolerance) and with the data that F
+itself gives for that spin, the directional derivative of F along K by a central
+difference (step 1e-5) against the finite-difference gradient (what the frame sees
+of a spin: at the joints' creases the two disagree, and the least-energy field gives
+up part of the spin).
 
 ``--cost``: what the continuity costs, per frame: ``Tracker.field`` with and
 without the per-frame summary, timed in pairs frame by frame (two passes over
@@ -104,14 +117,63 @@ def cost():
               "per frame", flush=True)
 
 
+def frames_report(grid, n_frames):
+    """Per frame of ``bar-spin``: s, the spin seen, the response to a unit spin (two data)."""
+    from isotrack.core._util import row_norms
+    from isotrack.core.continuity import _killing_at, _project
+    from isotrack.core.killing import band_system, tangent_basis
+    from isotrack.core.solvers import solve
+    from isotrack.scenes.spin import SPIN_RATE
+
+    sc = scenes.get("bar-spin", grid=grid, frames=n_frames)
+    tr = Tracker(sc.levelset, sc.grid, weak_rtol=0.5)  # summaries of directions up to s = 0.5
+    spin = np.array([0.0, 0.0, 0.0, SPIN_RATE, 0.0, 0.0])  # about x through the centre
+    print(f"{'t':>5s} {'s':>6s} {'cos':>6s} {'seen':>7s} {'resp n.K':>9s} {'resp dF':>8s}")
+    for t in sc.times:
+        f = tr.field(t)
+        (c,) = f.modes.components
+        if not c.weak.shape[1]:
+            print(f"{t:5.2f}  (no weak direction)")
+            continue
+        band, G = f.band, c.gram
+        nrm = band.grad / row_norms(band.grad)[:, None]
+        Z = tangent_basis(nrm)
+        y = band.points - f.modes.origin
+        C = c.weak[:, 0]  # the least visible direction
+        K = _killing_at(y, C[:, None])[:, :, 0]
+        h = 1e-5
+        dF = (sc.levelset.values(band.points + h * K, t)
+              - sc.levelset.values(band.points - h * K, t)) / (2 * h)
+        resp = []
+        for w in (np.einsum("nd,nd->n", nrm, K)[:, None] * nrm,
+                  (dF / np.einsum("nd,nd->n", band.grad, band.grad))[:, None] * band.grad):
+            A, rhs, nbr, present = band_system(band, Z, w)
+            D, null, P, _ = tr._solve_setup(band, nrm, Z, nbr, present)
+            a, _ = solve(A, rhs, solver=tr.solver, rtol=tr.rtol, block=Z.shape[2],
+                         deflation=D, coarse=P, null_space=null)
+            V = np.einsum("nda,na->nd", Z, a.reshape(len(y), -1)) + w
+            resp.append(C @ G @ np.linalg.solve(G, _project(y, V[:, :, None])[:, 0]))
+        seen = (C @ G @ c.theta) / (C @ G @ spin)
+        cos = abs(C @ G @ spin) / np.sqrt(spin @ G @ spin)  # "seen" holds where it is near 1
+        print(f"{t:5.2f} {c.visibility[0]:6.3f} {cos:6.3f} {seen:7.3f} {resp[0]:9.3f} "
+              f"{resp[1]:8.3f}",
+              flush=True)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--only", default="ellipse,spheroid,bar,bar-0.3,sphere-spin")
     ap.add_argument("--cost", action="store_true", help="time the continuity per frame")
+    ap.add_argument("--frames", action="store_true",
+                    help="bar-spin frame by frame: visibility, spin seen, response to a spin")
+    ap.add_argument("--grid", type=int, default=60)
+    ap.add_argument("--n-frames", type=int, default=26)
     args = ap.parse_args(argv)
     if args.cost:
         return cost()
+    if args.frames:
+        return frames_report(args.grid, args.n_frames)
     print(f"{'case':12s} {'continuity':10s} {'rotation':>9s} {'at round':>9s} "
           f"{'max err':>8s} {'s/frame':>8s}")
     for key in args.only.split(","):
