@@ -36,13 +36,33 @@ an exact symmetry (``h = 0``) takes its spin from the neighbours only, and as
 ``s -> weak_rtol`` the frame's own value is kept.
 
 ``weak_rtol`` trades two cases that the data cannot tell apart. The bar of
-``bar-spin`` at 60^3 shows 0.39 of its true spin at s = 0.075, 0.72 at
-s = 0.11, 0.91 at s = 0.2: carried from frames with s up to 0.3
+``bar-spin`` at 60^3 (26 frames) shows 0.39 of its true spin at s = 0.075, 0.72
+at s = 0.11, 0.91 at s = 0.2: carried from frames with s up to 0.3
 (``weak_rtol=0.3``) its straight phase gets 97% of the spin, with the default
 0.1 47%. The paper's bar (``bar``, Fig. 11) starts from rest, and its frames
-with s = 0.1-0.2 show a spin about its axis that the truth has only in part:
-carried back to t = 0 from them, its error away from the joints grows from
-1.34e-2 to 1.40e-2 (0.2); with the default 0.1 it is 1.33e-2.
+with s = 0.1-0.2 show a spin about its axis that the truth has only in part
+(the truth's grows with the skew bend, from 0): carried back to t = 0 from
+them, its error away from the joints grows from 1.34e-2 to 1.40e-2 (0.2);
+with the default 0.1 it is 1.33e-2 (50^3, 26 frames, as ``reproduce --quick``).
+
+Where the bar's spin goes (``benchmarks/spin_through_symmetry.py --frames``):
+not into the solve, which returns a Killing field K exactly from data ``n . K``,
+but into the data: at the joints' creases the finite-difference gradient
+disagrees with F_t, and a unit spin as F itself shows it (F's derivative along
+K) comes back at 0.58 (s = 0.076), 0.80 (0.11), 0.96 (0.17); with the capsules'
+exact gradient the default gives the straight phase 90%. Weights alone do not
+separate the two scenes: of some 60 choices of h and of the threshold, each
+that gives the straight phase 90% gives the bar 1.47e-2 or more. Dividing each
+frame's value by that response (one more solve per weak direction) reaches
+0.92 at 1.32e-2 for one tuning at 26 frames, but 0.83 at 51 frames.
+
+The weights are per frame: the frames' own terms add up with their number
+while first differences shrink with the spacing, so finer frames lean more on
+what each frame shows. At 51 frames ``bar-spin``'s straight phase gets 27%
+(default) and 70% (0.3); scaling the own terms by the squared spacing ratio
+gives back 47% and 97%, but makes the paper's bar at 75^3 and 50 frames (the
+full ``reproduce``) 1.27e-2 where it is 1.23e-2 with the default and 1.20e-2
+without continuity.
 
 The field of a weak frame gets ``sum_j beta_j (K_j - (n . K_j) n)`` at its
 band vertices, K_j the Killing field of direction j: its normal part, the
