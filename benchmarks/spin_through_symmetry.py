@@ -8,7 +8,9 @@
 scene's default): the visibility ``s`` of its least visible Killing direction K (unit
 RMS velocity), its cosine with the true spin (in the Killing fields' metric), the
 coefficient along K of the frame's rigid part relative to the true spin's ("seen", a
-fraction of the spin where the cosine is near 1), and the frame's response to a unit
+fraction of the spin where the cosine is near 1), the same from a rigid fit of the
+field's normal part alone ("normal": the data's own, least squares over the six
+Killing fields' normal parts), and the frame's response to a unit
 spin along K in two forms: with data ``n . K`` (a Killing field's own normal part:
 the solve returns K, response 1 to the solver's tolerance) and with the data that F
 itself gives for that spin, the directional derivative of F along K by a central
@@ -120,15 +122,16 @@ def cost():
 def frames_report(grid, n_frames):
     """Per frame of ``bar-spin``: s, the spin seen, the response to a unit spin (two data)."""
     from isotrack.core._util import row_norms
-    from isotrack.core.continuity import _killing_at, _project
-    from isotrack.core.killing import band_system, tangent_basis
+    from isotrack.core.continuity import _killing_at, _project, _recentre
+    from isotrack.core.killing import band_system, killing_frame_part, tangent_basis
     from isotrack.core.solvers import solve
     from isotrack.scenes.spin import SPIN_RATE
 
     sc = scenes.get("bar-spin", grid=grid, frames=n_frames)
     tr = Tracker(sc.levelset, sc.grid, weak_rtol=0.5)  # summaries of directions up to s = 0.5
     spin = np.array([0.0, 0.0, 0.0, SPIN_RATE, 0.0, 0.0])  # about x through the centre
-    print(f"{'t':>5s} {'s':>6s} {'cos':>6s} {'seen':>7s} {'resp n.K':>9s} {'resp dF':>8s}")
+    print(f"{'t':>5s} {'s':>6s} {'cos':>6s} {'seen':>7s} {'normal':>7s} {'resp n.K':>9s} "
+          f"{'resp dF':>8s}")
     for t in sc.times:
         f = tr.field(t)
         (c,) = f.modes.components
@@ -154,9 +157,13 @@ def frames_report(grid, n_frames):
             V = np.einsum("nda,na->nd", Z, a.reshape(len(y), -1)) + w
             resp.append(C @ G @ np.linalg.solve(G, _project(y, V[:, :, None])[:, 0]))
         seen = (C @ G @ c.theta) / (C @ G @ spin)
+        m0 = band.points.mean(axis=0)
+        NR = killing_frame_part(nrm[:, :, None], band.points - m0)[:, 0, :]
+        fit = np.linalg.lstsq(NR, np.einsum("nd,nd->n", nrm, f.vertex_values), rcond=None)[0]
+        normal = (C @ G @ _recentre(fit[:, None], m0, f.modes.origin)[:, 0]) / (C @ G @ spin)
         cos = abs(C @ G @ spin) / np.sqrt(spin @ G @ spin)  # "seen" holds where it is near 1
-        print(f"{t:5.2f} {c.visibility[0]:6.3f} {cos:6.3f} {seen:7.3f} {resp[0]:9.3f} "
-              f"{resp[1]:8.3f}",
+        print(f"{t:5.2f} {c.visibility[0]:6.3f} {cos:6.3f} {seen:7.3f} {normal:7.3f} "
+              f"{resp[0]:9.3f} {resp[1]:8.3f}",
               flush=True)
 
 

@@ -54,7 +54,14 @@ exact gradient the default gives the straight phase 90%. Weights alone do not
 separate the two scenes: of some 60 choices of h and of the threshold, each
 that gives the straight phase 90% gives the bar 1.47e-2 or more. Dividing each
 frame's value by that response (one more solve per weak direction) reaches
-0.92 at 1.32e-2 for one tuning at 26 frames, but 0.83 at 51 frames.
+0.92 at 1.32e-2 for one tuning at 26 frames, but 0.83 at 51 frames. The
+normal data themselves hold the spin: a rigid fit of the field's normal part
+alone sees 0.95 of it at s = 0.041 and 1.0 from s = 0.076. Taken as each weak
+frame's value (``weak_rtol=0.2``), it gives the straight phase 107% (26
+frames) and 94% (51), and the paper's bar 1.39e-2 (50^3, 26 frames; 1.34e-2
+without continuity) and 1.22e-2 (75^3, 50 frames; 1.20e-2 without, 1.23e-2
+with the default): the bar's error does not follow the whole body's rigid
+part, which for the bar moves its fixed first segment too.
 
 The weights are per frame: the frames' own terms add up with their number
 while first differences shrink with the spacing, so finer frames lean more on
