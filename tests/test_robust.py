@@ -37,9 +37,12 @@ def test_penalty_matrix_is_the_block_diagonal_of_n_n_transposed(rng):
 
 def _rotating_ellipse(n=80, frames=3):
     """An ellipse turning at unit speed about (0.5, 0.5), with exact grad and dt."""
+    return _rotating_ellipse_at(np.linspace(0.0, 0.2, frames), n)
+
+
+def _rotating_ellipse_at(times, n):
     g = Grid((n, n), (0, 0), (1, 1))
     X, Y = g.meshgrid()
-    times = np.linspace(0.0, 0.2, frames)
     vals, grads, dts = [], [], []
     for t in times:
         c, s = np.cos(t), np.sin(t)
@@ -143,3 +146,60 @@ def test_mesh_sdf_under_rigid_rotation():
     sc.levelset.kink_gradients = False
     hard = _final_error(sc, "hard", seeds) / sc.size
     assert hard > 0.008 and hard > 4 * auto, (hard, auto)
+
+
+def test_five_frame_time_derivative_weights():
+    from isotrack.core.levelset import _derivative_weights
+
+    c = _derivative_weights(0.1 * np.arange(-2, 3), 0.0)
+    np.testing.assert_allclose(c * 0.1 * 12, [1, -8, 0, 8, -1], atol=1e-12)
+    t = np.array([0.0, 0.1, 0.3, 0.35, 0.6])  # uneven steps: exact on quartics
+    f = lambda s: 2 - s + 3 * s**2 - s**3 + 0.5 * s**4  # noqa: E731
+    np.testing.assert_allclose(_derivative_weights(t, 0.3) @ f(t),
+                               -1 + 6 * 0.3 - 3 * 0.09 + 2 * 0.027, atol=1e-10)
+
+
+def test_rotation_speeds_lose_the_three_frame_bias():
+    """Values only, 0.04 rad a frame: the three-frame dF/dt of a rotating ellipse is 1.1e-3
+    wrong in RMS about its surface (measured), the five-frame one 1.4e-6."""
+    times = 0.04 * np.arange(7)
+    g, _, v, gr, d = _rotating_ellipse_at(times, 80)
+    ls = SampledLevelSet(v, times, g)
+    near = np.flatnonzero(np.abs(v[3]).ravel() < 0.3)
+    got = ls.vertex_data(g, times[3], near)[2]
+    want = d[3].ravel()[near]
+    err = np.sqrt(np.mean((got - want) ** 2) / np.mean(want**2))
+    assert err < 2e-4, err
+    three = ls.vertex_data(g, times[1], near)[2]  # next to the first frame: three frames
+    want1 = d[1].ravel()[near]
+    assert np.sqrt(np.mean((three - want1) ** 2) / np.mean(want1**2)) > 5e-4
+
+
+def test_a_kink_in_time_keeps_three_frames():
+    """Where five frames straddle a kink in time, the three-frame derivative stays."""
+    g = Grid((3, 3), (0, 0), (1, 1))
+    times = np.arange(7.0)
+    kink = np.abs(times - 1.5)[:, None, None] * np.ones((7, 3, 3))  # kink between frames 1, 2
+    smooth = (0.3 * times**3 + 100 * times)[:, None, None] * np.ones((7, 3, 3))
+    for vals in (kink, smooth):
+        ls = SampledLevelSet(vals, times, g)
+        got = ls.vertex_data(g, 3.0, np.array([4]))[2][0]
+        f = vals[:, 1, 1]
+        if vals is kink:
+            assert got == pytest.approx(0.5 * (f[4] - f[2]))  # not (f1 - 8 f2 + 8 f4 - f5) / 12
+        else:
+            assert got == pytest.approx(0.9 * 9.0 + 100)  # exact (three frames: 108.4)
+
+
+def test_advected_ellipse_reaches_the_surface_floor():
+    """The MacCormack-advected ellipse at 120^2, 26 frames (0.04 rad a frame): the
+    three-frame normal speeds made the rotation lag, 0.101 % of the size against a target
+    of 0.088 % (2.5 x floor + 2e-4); five frames: 0.035 % (measured)."""
+    from isotrack.scenes.advected import advected_scene, surface_floor
+
+    sc = advected_scene("ellipse", grid=120, frames=26)
+    seeds = sc.seeds(60)
+    floor = surface_floor(sc, seeds, 1.0).mean() / sc.size
+    err = _final_error(sc, "auto", seeds) / sc.size
+    assert err <= 2.5 * floor + 2e-4, (err, floor)
+    assert err < 6e-4, err

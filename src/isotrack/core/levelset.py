@@ -10,7 +10,8 @@ asks (paper section 3.1, inside negative: Omega_t = {F_t <= 0}):
   arbitrary points (for the integrator and its projection, section 4.3).
 
 Missing derivatives come from centered finite differences in space and in
-time, one-sided at the ends of the grid and of the sequence.
+time (in time of fourth order on five frames, second order on three next to
+the ends), one-sided at the ends of the grid and of the sequence.
 """
 
 from __future__ import annotations
@@ -24,7 +25,18 @@ from . import formats
 from .errors import InputError
 from .grid import Grid
 
-__all__ = ["AnalyticLevelSet", "SampledLevelSet", "LevelSet"]
+__all__ = ["AnalyticLevelSet", "SampledLevelSet", "LevelSet", "DT_SMOOTH"]
+
+#: The five-frame time derivative replaces the three-frame one at a vertex where the two
+#: differ by at most this fraction of their size (:meth:`SampledLevelSet._frame_dt_at`):
+#: the three-frame error of a rotation is 2e-3 of the speed at 0.04 rad a frame, a kink
+#: passing or re-distancing noise make far larger differences. Measured (mean final
+#: error / size): the MacCormack-advected ellipse at 200^2, 26 frames, 0.133 % with three
+#: frames, 0.036 % with five everywhere, 0.047 % at 0.02, 0.062 % at 0.01; the rotating
+#: square (kinks; section 5.3, quick settings) 0.31 % with three, 0.36 % at 0.02, 0.32 %
+#: at 0.01, 4.0 % with five everywhere (101^2, 26 frames); the re-distanced ellipsoid at
+#: 64^3 1.69 % with three and at 0.02, 1.74 % at 0.05, 2.28 % with five everywhere.
+DT_SMOOTH = 0.02
 
 
 class LevelSet:
@@ -164,7 +176,8 @@ class SampledLevelSet(LevelSet):
     times : (T,) float array, strictly increasing
     grid : Grid
     dt : (T, n1, n2[, n3]) float array, optional
-        Exact time derivatives; centered differences in time if omitted.
+        Exact time derivatives; centered differences in time if omitted (fourth
+        order on five frames, second order on three next to the ends).
     grad : (T, n1, n2[, n3], d) float array, optional
         Exact gradients; centered differences in space if omitted.
 
@@ -265,7 +278,7 @@ class SampledLevelSet(LevelSet):
             _check_finite(arr, f"values[{k}]")
         with self._lock:
             self._cache[k] = arr
-            while len(self._cache) > 4:
+            while len(self._cache) > 6:  # the five frames of a time derivative
                 self._cache.popitem(last=False)
         return arr
 
@@ -322,11 +335,18 @@ class SampledLevelSet(LevelSet):
             a, b = (0, 1) if k == 0 else (T - 2, T - 1)
             return (self.frame(b).reshape(-1)[index] - self.frame(a).reshape(-1)[index]) / (
                 t[b] - t[a])
-        h1, h2 = t[k] - t[k - 1], t[k + 1] - t[k]  # second-order, non-uniform steps
-        fm = self.frame(k - 1).reshape(-1)[index]
-        f0 = self.frame(k).reshape(-1)[index]
-        fp = self.frame(k + 1).reshape(-1)[index]
-        return (h1**2 * fp - h2**2 * fm + (h2**2 - h1**2) * f0) / (h1 * h2 * (h1 + h2))
+        five = 2 <= k <= T - 3
+        f = {j: self.frame(j).reshape(-1)[index] for j in range(k - 1 - five, k + 2 + five)}
+        c = _derivative_weights(t[k - 1:k + 2], t[k])  # centred, second order on three frames
+        d2 = sum(c[j - k + 1] * f[j] for j in range(k - 1, k + 2))
+        if not five:
+            return d2
+        c = _derivative_weights(t[k - 2:k + 3], t[k])  # fourth order on five frames
+        d4 = sum(c[j - k + 2] * f[j] for j in range(k - 2, k + 3))
+        # where the two differ by more than a rotation's curvature error, the values are not
+        # smooth in time over five frames (a kink passing, re-distancing noise): three frames
+        smooth = np.abs(d4 - d2) <= DT_SMOOTH * 0.5 * (np.abs(d2) + np.abs(d4))
+        return np.where(smooth, d4, d2)
 
     def vertex_data(self, grid, t, index, *, kinks=None):
         """``(F, grad F, dF/dt)`` at flat vertex ``index``; ``kinks`` overrides
@@ -375,6 +395,27 @@ class SampledLevelSet(LevelSet):
 
 
 # ------------------------------------------------------------------- helpers
+def _derivative_weights(nodes, at: float) -> np.ndarray:
+    """Weights ``c`` with ``sum c_j f(nodes_j) = f'(at)`` for every polynomial of degree
+    ``len(nodes) - 1`` (the derivative of the interpolating polynomial; Fornberg 1988).
+
+    Five equally spaced frames give ``(1, -8, 0, 8, -1) / (12 dt)``, error
+    ``dt^4 f5 / 30`` against the three frames' ``dt^2 f3 / 6`` (``fk`` the k-th
+    time derivative). A rotation seen at a fixed point has ``f3 ~ (r / rho)^2 f'``
+    (``r`` the distance from the axis, ``rho`` the level sets' radius of
+    curvature): at 0.04 rad per frame the three-frame normal speeds of a rotating
+    ellipse are 2e-3 too slow, a rotation rate biased by as much.
+    """
+    x = np.asarray(nodes, dtype=float) - float(at)
+    scale = float(np.abs(x).max()) or 1.0
+    u = x / scale
+    n = len(u)
+    V = u[None, :] ** np.arange(n)[:, None]  # V[p, j] = u_j^p
+    e = np.zeros(n)
+    e[1] = 1.0  # d/du of u^p at 0
+    return np.linalg.solve(V, e) / scale
+
+
 def central_differences(f, x, t: float, h: float) -> np.ndarray:
     """Spatial derivatives of ``f(x, t)`` by centered differences with step ``h``.
 
