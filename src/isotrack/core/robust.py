@@ -24,6 +24,34 @@ reproduced exactly; a rigid motion seen through a band where a tenth of the
 vertices are wrong comes out rigid, since those vertices' residuals are
 large and their weights fall to zero.
 
+What is left of the error on rigid motions seen through sampled values
+(measured; mean final error over the shape's size, ``benchmarks/real_data.py``):
+on the MacCormack-advected ellipse (200^2, 26 frames) the field at the surface is
+3-4e-3 of the speed off, almost all tangentially, because the normal speeds
+said the shape turned 2.3e-3 too slowly: the three-frame time difference of the
+values (:class:`~isotrack.core.levelset.SampledLevelSet` now takes five frames
+where they are smooth in time; 0.133 % -> 0.047 %). Re-distanced every frame,
+the data's own surface lags: the rotation that best maps the first surface onto
+the last frame's falls 4.9e-3 rad short, so that following the data's surface
+exactly ends 0.19 % off on the ellipse, which the surface floor (a normal
+distance) does not see. On the ellipsoid re-distanced at 64^3 the normals are
+8-10 % off in angle, and a rotation fitted to normal speeds through noisy
+normals comes out short (errors in variables: 4 % a frame, 2 % with exact
+normals): where the gradients are finite differences, the constraint's normals
+are averaged over each vertex's stencil on its own side of any kink
+(:func:`smoothed_normals`; 1.69 % -> 1.26 %, the advected ellipse 0.047 % ->
+0.024 %, the advected ellipsoid 0.14 % -> 0.24 %, Spot at 64^3 with 51 frames
+0.16 % -> 0.17 %). Tried and left: Tukey's constant 2 or 1.5 (the advected
+cases gain, Spot at 64^3 loses 0.12 % -> 0.16 % / 0.21 %; at 1.5 the
+Wasserstein barycenter and the 2D curvature flow end 2.8 and 1.8 times farther
+off); 4.685 (the re-distanced ellipse and ellipsoid end 2.2 % and 13 % off); a
+smoothing length of 32 cells (the re-distanced ellipsoid 1.7 % -> 4.1 %);
+least-squares slopes over 5-9 frames (the rotation's curvature error grows
+with the window, and one-sided fits at the ends are noisy: 8-22 % on the
+re-distanced ellipse, 0.74 % with three frames); normal speeds measured as the
+surface's displacement along the normal (root finding on each frame's
+interpolant: a third less noise at 64^3, the same short rotation).
+
 :func:`penalty_matrix` is the block-diagonal penalty, :func:`tukey_weights`
 the weights; :func:`robust_weights_reference` is the plain loop kept beside
 the vectorised weights for the tests.
@@ -34,7 +62,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["TUKEY_C", "NOISE_FLOOR", "penalty_matrix", "tukey_weights",
+__all__ = ["TUKEY_C", "NOISE_FLOOR", "penalty_matrix", "tukey_weights", "smoothed_normals",
            "robust_weights_reference", "robust_solve", "speed_noise", "DISCREPANCY",
            "HARD_ABOVE", "REL_HARD"]
 
@@ -98,6 +126,29 @@ def robust_weights_reference(residual, speed) -> np.ndarray:
         u = v / (TUKEY_C * sigma)
         out.append((1.0 - u * u) ** 2 if abs(u) < 1.0 else 0.0)
     return np.array(out)
+
+
+#: Neighbours whose unit normals' dot product with a vertex's is below this lie across a
+#: kink and stay out of its smoothed normal (noise turns normals by 0.1 rad at most).
+SAME_SHEET = 0.9
+
+
+def smoothed_normals(normals: np.ndarray, nbr: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """Unit normals ``(nv, d)`` averaged over each vertex's stencil in the band (itself included).
+
+    Finite-difference normals of re-distanced values are 8-10 % off in angle at 64^3,
+    and a motion fitted to normal speeds through noisy normals comes out short (errors
+    in variables: the fitted rotation of the re-distanced ellipsoid is 4 % slow a frame
+    with its own normals, 2 % with exact ones). The mean over a symmetric stencil keeps
+    a smooth normal field to O(h^2 kappa^2); across the band (the missing neighbours at
+    its edges) an SDF's normals do not change.
+    """
+    other = normals[np.maximum(nbr, 0)]  # (nv, n_off, d)
+    # only neighbours on the same sheet: across a kink (a medial axis) normals disagree
+    same = present & (np.einsum("nkd,nd->nk", other, normals) > SAME_SHEET)
+    total = np.where(same[:, :, None], other, 0.0).sum(axis=1)
+    size = np.linalg.norm(total, axis=1)
+    return np.where(size[:, None] > 1e-12, total / np.maximum(size, 1e-300)[:, None], normals)
 
 
 def speed_noise(speed: np.ndarray, nbr: np.ndarray, present: np.ndarray) -> float:
