@@ -74,9 +74,12 @@ def test_penalised_matrix_is_k_plus_the_penalty_in_k_s_own_blocks(rng):
 
 def _rotating_ellipse(n=80, frames=3):
     """An ellipse turning at unit speed about (0.5, 0.5), with exact grad and dt."""
+    return _rotating_ellipse_at(np.linspace(0.0, 0.2, frames), n)
+
+
+def _rotating_ellipse_at(times, n):
     g = Grid((n, n), (0, 0), (1, 1))
     X, Y = g.meshgrid()
-    times = np.linspace(0.0, 0.2, frames)
     vals, grads, dts = [], [], []
     for t in times:
         c, s = np.cos(t), np.sin(t)
@@ -138,7 +141,8 @@ def _final_error(sc, constraint, seeds, **opts):
 def test_solver_output_is_tracked_to_the_surface_floor(redistance):
     """Zalesak's disk advected by MacCormack steps (and re-distanced): the default ends
     within 2.5 times the data's own surface error plus 2e-4 of the size; the paper's hard
-    constraint ends more than ten times farther."""
+    constraint ends more than eight times farther (advected: 11.2 % against 1.25 %,
+    1.07 % before the constraint's normals were smoothed; measured)."""
     from isotrack.scenes.advected import advected_scene, surface_floor
 
     sc = advected_scene("zalesak", grid=100, frames=11, redistance=redistance)
@@ -148,7 +152,7 @@ def test_solver_output_is_tracked_to_the_surface_floor(redistance):
     auto = _final_error(sc, "auto", seeds)
     hard = _final_error(sc, "hard", seeds)
     assert auto <= 2.5 * floor + 2e-4 * sc.size, (auto / sc.size, floor / sc.size)
-    assert hard > 10 * auto, (hard / sc.size, auto / sc.size)
+    assert hard > 8 * auto, (hard / sc.size, auto / sc.size)
 
 
 def test_maccormack_step_moves_a_linear_function_exactly():
@@ -180,3 +184,73 @@ def test_mesh_sdf_under_rigid_rotation():
     sc.levelset.kink_gradients = False
     hard = _final_error(sc, "hard", seeds) / sc.size
     assert hard > 0.008 and hard > 4 * auto, (hard, auto)
+
+
+def test_five_frame_time_derivative_weights():
+    from isotrack.core.levelset import _derivative_weights
+
+    c = _derivative_weights(0.1 * np.arange(-2, 3), 0.0)
+    np.testing.assert_allclose(c * 0.1 * 12, [1, -8, 0, 8, -1], atol=1e-12)
+    t = np.array([0.0, 0.1, 0.3, 0.35, 0.6])  # uneven steps: exact on quartics
+    f = lambda s: 2 - s + 3 * s**2 - s**3 + 0.5 * s**4  # noqa: E731
+    np.testing.assert_allclose(_derivative_weights(t, 0.3) @ f(t),
+                               -1 + 6 * 0.3 - 3 * 0.09 + 2 * 0.027, atol=1e-10)
+
+
+def test_rotation_speeds_lose_the_three_frame_bias():
+    """Values only, 0.04 rad a frame: the three-frame dF/dt of a rotating ellipse is 1.1e-3
+    wrong in RMS about its surface (measured), the five-frame one 1.4e-6."""
+    times = 0.04 * np.arange(7)
+    g, _, v, gr, d = _rotating_ellipse_at(times, 80)
+    ls = SampledLevelSet(v, times, g)
+    near = np.flatnonzero(np.abs(v[3]).ravel() < 0.3)
+    got = ls.vertex_data(g, times[3], near)[2]
+    want = d[3].ravel()[near]
+    err = np.sqrt(np.mean((got - want) ** 2) / np.mean(want**2))
+    assert err < 2e-4, err
+    three = ls.vertex_data(g, times[1], near)[2]  # next to the first frame: three frames
+    want1 = d[1].ravel()[near]
+    assert np.sqrt(np.mean((three - want1) ** 2) / np.mean(want1**2)) > 5e-4
+
+
+def test_a_kink_in_time_keeps_three_frames():
+    """Where five frames straddle a kink in time, the three-frame derivative stays."""
+    g = Grid((3, 3), (0, 0), (1, 1))
+    times = np.arange(7.0)
+    kink = np.abs(times - 1.5)[:, None, None] * np.ones((7, 3, 3))  # kink between frames 1, 2
+    smooth = (0.3 * times**3 + 100 * times)[:, None, None] * np.ones((7, 3, 3))
+    for vals in (kink, smooth):
+        ls = SampledLevelSet(vals, times, g)
+        got = ls.vertex_data(g, 3.0, np.array([4]))[2][0]
+        f = vals[:, 1, 1]
+        if vals is kink:
+            assert got == pytest.approx(0.5 * (f[4] - f[2]))  # not (f1 - 8 f2 + 8 f4 - f5) / 12
+        else:
+            assert got == pytest.approx(0.9 * 9.0 + 100)  # exact (three frames: 108.4)
+
+
+def test_advected_ellipse_reaches_the_surface_floor():
+    """The MacCormack-advected ellipse at 120^2, 26 frames (0.04 rad a frame): the
+    three-frame normal speeds made the rotation lag, 0.101 % of the size against a target
+    of 0.088 % (2.5 x floor + 2e-4); five frames: 0.035 % (measured)."""
+    from isotrack.scenes.advected import advected_scene, surface_floor
+
+    sc = advected_scene("ellipse", grid=120, frames=26)
+    seeds = sc.seeds(60)
+    floor = surface_floor(sc, seeds, 1.0).mean() / sc.size
+    err = _final_error(sc, "auto", seeds) / sc.size
+    assert err <= 2.5 * floor + 2e-4, (err, floor)
+    assert err < 6e-4, err
+
+
+def test_smoothed_normals_stay_on_their_side_of_a_kink():
+    from isotrack.core.robust import smoothed_normals
+
+    a = 0.1
+    n = np.array([[1.0, 0.0], [np.cos(a), np.sin(a)], [0.0, 1.0]])  # 2 across a kink from 1
+    nbr = np.array([[0, 1, -1], [1, 0, 2], [2, 1, -1]])
+    present = nbr >= 0
+    got = smoothed_normals(n, nbr, present)
+    np.testing.assert_allclose(got[0], [np.cos(a / 2), np.sin(a / 2)], atol=1e-12)
+    np.testing.assert_allclose(got[1], [np.cos(a / 2), np.sin(a / 2)], atol=1e-12)
+    np.testing.assert_allclose(got[2], [0.0, 1.0], atol=1e-12)
