@@ -141,8 +141,8 @@ def _final_error(sc, constraint, seeds, **opts):
 def test_solver_output_is_tracked_to_the_surface_floor(redistance):
     """Zalesak's disk advected by MacCormack steps (and re-distanced): the default ends
     within 2.5 times the data's own surface error plus 2e-4 of the size; the paper's hard
-    constraint ends more than eight times farther (advected: 11.2 % against 1.25 %,
-    1.07 % before the constraint's normals were smoothed; measured)."""
+    constraint ends more than ten times farther (advected: 11.2 % against 1.07 %;
+    measured)."""
     from isotrack.scenes.advected import advected_scene, surface_floor
 
     sc = advected_scene("zalesak", grid=100, frames=11, redistance=redistance)
@@ -152,7 +152,7 @@ def test_solver_output_is_tracked_to_the_surface_floor(redistance):
     auto = _final_error(sc, "auto", seeds)
     hard = _final_error(sc, "hard", seeds)
     assert auto <= 2.5 * floor + 2e-4 * sc.size, (auto / sc.size, floor / sc.size)
-    assert hard > 8 * auto, (hard / sc.size, auto / sc.size)
+    assert hard > 10 * auto, (hard / sc.size, auto / sc.size)
 
 
 def test_maccormack_step_moves_a_linear_function_exactly():
@@ -241,6 +241,21 @@ def test_advected_ellipse_reaches_the_surface_floor():
     err = _final_error(sc, "auto", seeds) / sc.size
     assert err <= 2.5 * floor + 2e-4, (err, floor)
     assert err < 6e-4, err
+
+
+def test_values_only_rotating_ellipsoid_keeps_its_accuracy():
+    """make-scene's rotating ellipsoid, values only (48^3, 26 frames): the default ends at
+    2.3e-3 of the size (measured; 3.1e-3 with the hard constraint). The constraint's normals
+    averaged over each stencil (:func:`~isotrack.core.robust.smoothed_normals`) made it
+    1.2e-2, which is why the default leaves them as they are."""
+    from isotrack import scenes
+
+    sc = scenes.get("ellipsoid-rotate", grid=48, frames=26)
+    ls = sc.levelset.sample(sc.grid, sc.times)
+    seeds = sc.seeds(60)
+    res = Tracker(ls).track(seeds)
+    err = np.linalg.norm(res.positions[-1] - sc.truth(res.positions[0], 1.0), axis=1).mean()
+    assert err < 4e-3 * sc.size, err / sc.size
 
 
 def test_smoothed_normals_stay_on_their_side_of_a_kink():

@@ -25,32 +25,30 @@ reproduced exactly; a rigid motion seen through a band where a tenth of the
 vertices are wrong comes out rigid, since those vertices' residuals are
 large and their weights fall to zero.
 
-What is left of the error on rigid motions seen through sampled values
-(measured; mean final error over the shape's size, ``benchmarks/real_data.py``):
-on the MacCormack-advected ellipse (200^2, 26 frames) the field at the surface is
-3-4e-3 of the speed off, almost all tangentially, because the normal speeds
-said the shape turned 2.3e-3 too slowly: the three-frame time difference of the
-values (:class:`~isotrack.core.levelset.SampledLevelSet` now takes five frames
-where they are smooth in time; 0.133 % -> 0.047 %). Re-distanced every frame,
-the data's own surface lags: the rotation that best maps the first surface onto
-the last frame's falls 4.9e-3 rad short, so that following the data's surface
-exactly ends 0.19 % off on the ellipse, which the surface floor (a normal
-distance) does not see. On the ellipsoid re-distanced at 64^3 the normals are
-8-10 % off in angle, and a rotation fitted to normal speeds through noisy
-normals comes out short (errors in variables: 4 % a frame, 2 % with exact
-normals): where the gradients are finite differences, the constraint's normals
-are averaged over each vertex's stencil on its own side of any kink
-(:func:`smoothed_normals`; 1.69 % -> 1.26 %, the advected ellipse 0.047 % ->
-0.024 %, the advected ellipsoid 0.14 % -> 0.24 %, Spot at 64^3 with 51 frames
-0.16 % -> 0.17 %). Tried and left: Tukey's constant 2 or 1.5 (the advected
-cases gain, Spot at 64^3 loses 0.12 % -> 0.16 % / 0.21 %; at 1.5 the
-Wasserstein barycenter and the 2D curvature flow end 2.8 and 1.8 times farther
-off); 4.685 (the re-distanced ellipse and ellipsoid end 2.2 % and 13 % off); a
-smoothing length of 32 cells (the re-distanced ellipsoid 1.7 % -> 4.1 %);
-least-squares slopes over 5-9 frames (the rotation's curvature error grows
-with the window, and one-sided fits at the ends are noisy: 8-22 % on the
-re-distanced ellipse, 0.74 % with three frames); normal speeds measured as the
-surface's displacement along the normal (root finding on each frame's
+What is left of the error on rigid motions seen through sampled values (measured; mean
+final error over the shape's size, ``benchmarks/real_data.py``): on the MacCormack-
+advected ellipse (200^2, 26 frames) the field at the surface is 3-4e-3 of the speed off,
+almost all tangentially, because the normal speeds said the shape turned 2.3e-3 too
+slowly: the three-frame time difference of the values
+(:class:`~isotrack.core.levelset.SampledLevelSet` now takes five frames where they are
+smooth in time; 0.133 % -> 0.047 %). Re-distanced every frame, the data's own surface
+lags: the rotation that best maps the first surface onto the last frame's falls 4.9e-3
+rad short, so that following the data's surface exactly ends 0.19 % off on the ellipse,
+which the surface floor (a normal distance) does not see. On the ellipsoid re-distanced
+at 64^3 the normals are 8-10 % off in angle, and a rotation fitted to normal speeds
+through noisy normals comes out short (errors in variables: 4 % a frame, 2 % with exact
+normals). Averaging the constraint's normals over each vertex's stencil on its own side
+of any kink (:func:`smoothed_normals`) helps there (1.69 % -> 1.26 %, the advected
+ellipse 0.047 % -> 0.024 %) but not by default: the advected ellipsoid loses (0.14 % ->
+0.24 %) and make-scene's values-only rotating ellipsoid at 75^3 ends three times farther
+off (1.05e-3 -> 3.6e-3). Tried and left: Tukey's constant 2 or 1.5 (the advected cases
+gain, Spot at 64^3 loses 0.12 % -> 0.16 % / 0.21 %; at 1.5 the Wasserstein barycenter
+and the 2D curvature flow end 2.8 and 1.8 times farther off); 4.685 (the re-distanced
+ellipse and ellipsoid end 2.2 % and 13 % off); a smoothing length of 32 cells (the re-
+distanced ellipsoid 1.7 % -> 4.1 %); least-squares slopes over 5-9 frames (the
+rotation's curvature error grows with the window, and one-sided fits at the ends are
+noisy: 8-22 % on the re-distanced ellipse, 0.74 % with three frames); normal speeds
+measured as the surface's displacement along the normal (root finding on each frame's
 interpolant: a third less noise at 64^3, the same short rotation).
 
 :func:`penalty_matrix` is the block-diagonal penalty, :func:`tukey_weights`
@@ -204,6 +202,15 @@ def smoothed_normals(normals: np.ndarray, nbr: np.ndarray, present: np.ndarray) 
     with its own normals, 2 % with exact ones). The mean over a symmetric stencil keeps
     a smooth normal field to O(h^2 kappa^2); across the band (the missing neighbours at
     its edges) an SDF's normals do not change.
+
+    Not used by default (measured, the robust constraint with these normals against the
+    data's own): the re-distanced ellipsoid gains (1.69 % -> 1.26 % of the size at 64^3)
+    and the re-distanced ellipse (0.53 % -> 0.39 %), but the advected ellipsoid loses
+    (0.14 % -> 0.24 %) and make-scene's rotating ellipsoid, values only, ends three
+    times farther off (75^3, 51 frames: 1.05e-3 -> 3.6e-3): the averaged normals of a
+    curved level set that is not a distance are biased. A default would need a test
+    that tells noise from curvature (the deviation from the stencil mean falls as h^2
+    for a smooth field, not for noise).
     """
     other = normals[np.maximum(nbr, 0)]  # (nv, n_off, d)
     # only neighbours on the same sheet: across a kink (a medial axis) normals disagree

@@ -42,7 +42,7 @@ from .killing import (
 )
 from .levelset import _check_times
 from .parallel import default_scheduler, field_stream
-from .robust import robust_solve, smoothed_normals, speed_noise
+from .robust import robust_solve, speed_noise
 from .solvers import SolveInfo, TwoLevel, check_solver, killing_coarse_space, solve
 from .solvers import aggregate_size as aggregate_size  # kept importable here
 from .solvers import slow_modes as _slow_modes
@@ -423,10 +423,7 @@ class Tracker:
             first = None
         speed = -band.dt / gnorm
         noise = speed_noise(speed, nbr, present) if iterations else None
-        # finite-difference gradients: the constraint's normals averaged over the stencil
-        fd_grad = getattr(self.ls, "grid", None) is not None and self.ls.exact_grad is None
-        cn = smoothed_normals(normals, nbr, present) if fd_grad else normals
-        V, info, _ = robust_solve(K, cn, speed, lumped_mass(band), 4.0 / length**2,
+        V, info, _ = robust_solve(K, normals, speed, lumped_mass(band), 4.0 / length**2,
                                   solve_one, iterations=iterations, noise=noise,
                                   rough_rtol=ROBUST_ROUGH_RTOL, first=first, overwrite=True)
         if V is None:
