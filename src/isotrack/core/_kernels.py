@@ -68,13 +68,16 @@ def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, p
             present[i, o] = cnt[o] > 0.5 and j >= 0
 
 
-def _make_band_reduced_csr(D: int, Q: int, NO: int, N1: int, BSR: bool = False):
+def _make_band_reduced_csr(D: int, Q: int, NO: int, N1: int, BSR: bool = False,
+                           IDENT: bool = False):
     """The kernel below for d = D, q = Q, NO stencil offsets and N1 = d + 1 slots per type.
 
     The sizes are closure constants, so numba unrolls the small d x d loops:
     2.6x faster than the same code with run-time sizes (28 ms -> 11 ms at 75^3).
     ``BSR``: the same numbers written as block rows (``indices`` then holds one
-    column per q x q block; see :func:`band_reduced_bsr`).
+    column per q x q block; see :func:`band_reduced_bsr`). ``IDENT``: identity
+    frames (q = d, full fields), so Z is not read and no frame products are
+    taken (:func:`band_stiffness_bsr`).
     """
 
     def band_reduced_csr(inc, Wo, Wb, nbr, present, Z, w, indptr, data, indices, rhs):
@@ -111,12 +114,15 @@ def _make_band_reduced_csr(D: int, Q: int, NO: int, N1: int, BSR: bool = False):
                 j = nbr[i, o]
                 for t in range(Q):
                     for s in range(Q):
-                        acc = 0.0
-                        for k in range(D):
-                            tmp = 0.0
-                            for m in range(D):
-                                tmp += blk[o, k, m] * Z[j, m, t]
-                            acc += Z[i, k, s] * tmp
+                        if IDENT:
+                            acc = blk[o, s, t]
+                        else:
+                            acc = 0.0
+                            for k in range(D):
+                                tmp = 0.0
+                                for m in range(D):
+                                    tmp += blk[o, k, m] * Z[j, m, t]
+                                acc += Z[i, k, s] * tmp
                         if BSR:  # block (i, col): entries (s, t) in row-major order
                             data[base + col * Q * Q + s * Q + t] = acc
                         else:  # row (i, s): column (j, t) after col earlier neighbours
@@ -130,20 +136,24 @@ def _make_band_reduced_csr(D: int, Q: int, NO: int, N1: int, BSR: bool = False):
                         kw[k] += blk[o, k, m] * w[j, m]
                 col += 1
             for s in range(Q):
-                acc = 0.0
-                for k in range(D):
-                    acc += Z[i, k, s] * kw[k]
-                rhs[i * Q + s] = -acc
+                if IDENT:
+                    rhs[i * Q + s] = -kw[s]
+                else:
+                    acc = 0.0
+                    for k in range(D):
+                        acc += Z[i, k, s] * kw[k]
+                    rhs[i * Q + s] = -acc
 
-    band_reduced_csr.__qualname__ = f"band_reduced_{'bsr' if BSR else 'csr'}_d{D}_q{Q}"
+    band_reduced_csr.__qualname__ = (f"band_reduced_{'bsr' if BSR else 'csr'}_d{D}_q{Q}"
+                                     f"{'_identity' if IDENT else ''}")
     return band_reduced_csr
 
 
 _BAND_REDUCED: dict = {}
 
 
-def _band_reduced_kernel(D, Q, NO, N1, BSR=False):
-    key = (D, Q, NO, N1, bool(BSR))
+def _band_reduced_kernel(D, Q, NO, N1, BSR=False, IDENT=False):
+    key = (D, Q, NO, N1, bool(BSR), bool(IDENT))
     if key not in _BAND_REDUCED:  # numba keys its cache on the closure's constants too
         _BAND_REDUCED[key] = numba.njit(cache=True, nogil=True)(_make_band_reduced_csr(*key))
     return _BAND_REDUCED[key]
@@ -182,59 +192,22 @@ def band_reduced_csr(inc, Wo, Wb, nbr, present, Z, w):
     return data, indices, indptr, rhs
 
 
-def _make_band_stiffness_bsr(D: int, NO: int, N1: int):
-    """The kernel below for d = D, NO stencil offsets and N1 = d + 1 slots per type."""
-
-    def band_stiffness_bsr(inc, Wo, Wb, nbr, present, bptr, bind, blocks):
-        """The stiffness K of full fields in block rows: the d x d stencil blocks as they sum.
-
-        :func:`band_reduced_csr` with identity frames and no right-hand side,
-        written as block-CSR (one column index per block, no frame products).
-        """
-        nv = nbr.shape[0]
-        ns = inc.shape[1]
-        blk = np.empty((NO, D, D))
-        for i in range(nv):
-            blk[:] = 0.0
-            for s in range(ns):
-                if inc[i, s]:
-                    for b in range(N1):
-                        o = Wo[s, b]
-                        for k in range(D):
-                            for m in range(D):
-                                blk[o, k, m] += Wb[s, b, k, m]
-            k = bptr[i]
-            for o in range(NO):
-                if present[i, o]:
-                    bind[k] = nbr[i, o]
-                    for r in range(D):
-                        for c in range(D):
-                            blocks[k, r, c] = blk[o, r, c]
-                    k += 1
-
-    band_stiffness_bsr.__qualname__ = f"band_stiffness_bsr_d{D}"
-    return band_stiffness_bsr
-
-
-_BAND_BSR: dict = {}
-
-
 def band_stiffness_bsr(inc, Wo, Wb, nbr, present, d: int):
     """``(bptr, bind, blocks)``: the full stiffness K of the band in block rows (d x d blocks).
 
-    Blocks in the order of the stencil offsets, which sorts the columns.
+    :func:`band_reduced_bsr`'s kernel with identity frames, which it never reads
+    (no frame products); blocks in the order of the stencil offsets, which sorts
+    the columns.
     """
     nv = nbr.shape[0]
-    bptr = np.zeros(nv + 1, dtype=np.int64)
-    np.cumsum(present.sum(axis=1), out=bptr[1:])
-    bind = np.empty(int(bptr[-1]), dtype=np.int32)
-    blocks = np.empty((int(bptr[-1]), d, d))
-    key = (int(d), nbr.shape[1], Wo.shape[1])
-    if key not in _BAND_BSR:
-        _BAND_BSR[key] = numba.njit(cache=True, nogil=True)(_make_band_stiffness_bsr(*key))
-    _BAND_BSR[key](inc, np.ascontiguousarray(Wo), np.ascontiguousarray(Wb), nbr, present,
-                   bptr, bind, blocks)
-    return bptr, bind, blocks
+    indptr = np.zeros(nv * d + 1, dtype=np.int64)
+    np.cumsum(np.repeat(present.sum(axis=1) * d, d), out=indptr[1:])
+    data = np.empty(int(indptr[-1]))
+    bind = np.empty(int(indptr[-1]) // (d * d), dtype=np.int32)
+    kernel = _band_reduced_kernel(int(d), int(d), nbr.shape[1], Wo.shape[1], True, True)
+    kernel(inc, np.ascontiguousarray(Wo), np.ascontiguousarray(Wb), nbr, present,
+           np.empty((0, d, d)), np.zeros((nv, d)), indptr, data, bind, np.empty(nv * d))
+    return indptr[0::d] // (d * d), bind, data.reshape(-1, d, d)
 
 
 def band_stiffness_bsr_reference(inc, Wo, Wb, nbr, present, d: int):

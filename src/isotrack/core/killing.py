@@ -252,7 +252,7 @@ def band_system(band: Band, Z: np.ndarray, w: np.ndarray, *, compiled=None, bloc
     n = band.n_vertices * q
     if blocks and q >= 2:  # block rows: what the host solvers read, no conversion
         bptr, bind, bl, rhs = band_reduced_bsr(inc, Wo, Wb, nbr, present, Z, w)
-        return sp.bsr_matrix((bl, bind, bptr), shape=(n, n)), rhs, nbr, present
+        return _bsr(bl, bind, bptr, n), rhs, nbr, present
     data, indices, indptr, rhs = band_reduced_csr(inc, Wo, Wb, nbr, present, Z, w)
     A = sp.csr_matrix((data, indices, indptr), shape=(n, n))
     A.has_sorted_indices = True
@@ -263,8 +263,8 @@ def band_stiffness(band: Band):
     """The stiffness K of full fields (d unknowns per vertex) in block rows, compiled.
 
     ``band_system(band, identity frames, 0)``'s matrix as scipy BSR with d x d
-    blocks (:func:`isotrack.core._kernels.band_stiffness_bsr`: no frame
-    products, one column index per block), for the robust constraint.
+    blocks (:func:`isotrack.core._kernels.band_stiffness_bsr`: the reduced
+    system's kernel with no frame products), for the robust constraint.
 
     Returns
     -------
@@ -278,8 +278,14 @@ def band_stiffness(band: Band):
     Wo, Wb = _stencil_slots(band.grid)
     inc, nbr, present = _band_graph(band)
     bptr, bind, blocks = band_stiffness_bsr(inc, Wo, Wb, nbr, present, d)
-    n = band.n_vertices * d
-    return sp.bsr_matrix((blocks, bind, bptr), shape=(n, n)), nbr, present
+    return _bsr(blocks, bind, bptr, band.n_vertices * d), nbr, present
+
+
+def _bsr(blocks, bind, bptr, n):
+    """scipy BSR of the kernels' block rows, whose columns come out sorted (stencil order)."""
+    A = sp.bsr_matrix((blocks, bind, bptr), shape=(n, n))
+    A.has_sorted_indices = True
+    return A
 
 
 def killing_fields(points: np.ndarray, center=None) -> np.ndarray:

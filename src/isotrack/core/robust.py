@@ -292,9 +292,9 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
     def inliers(x):  # residuals, next weights, the inliers' RMS residual (None: no noise)
         r = np.einsum("nd,nd->n", x.reshape(nv, d), normals) - speed
         w = tukey_weights(r, speed)
-        if noise is None:  # outliers do not count against L
+        if noise is None:
             return r, w, None
-        wm = w * mass
+        wm = w * mass  # the inliers' residual: outliers do not count against L
         return r, w, np.sqrt(np.sum(wm * r * r) / max(np.sum(wm), 1e-300))
 
     info = None

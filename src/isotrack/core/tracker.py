@@ -395,6 +395,7 @@ class Tracker:
         D, null, P, modules = self._solve_setup(band, normals, frames, nbr, present)
         t2 = _time.perf_counter()
         pre = []  # the two-level preconditioner of the first matrix serves every reweighting
+        host_two_level = P is not None and modules is None
 
         def two_level(A):
             if not pre:
@@ -406,7 +407,7 @@ class Tracker:
 
         def solve_one(A, rhs, x0, rtol):
             rtol = self.rtol if rtol is None else max(rtol, self.rtol)
-            if P is None or modules is not None:
+            if not host_two_level:
                 return solve(A, rhs, solver=self.solver, rtol=rtol, block=d, deflation=D,
                              coarse=P, null_space=null, x0=x0, modules=modules)
             two, op = two_level(A)
@@ -419,13 +420,12 @@ class Tracker:
         def first(A, rhs):  # the coarse solution: no iteration (solve_one starts from it)
             return two_level(A)[0].coarse(rhs)
 
-        if P is None or modules is not None:
-            first = None
         speed = -band.dt / gnorm
         noise = speed_noise(speed, nbr, present) if iterations else None
         V, info, _ = robust_solve(K, normals, speed, lumped_mass(band), 4.0 / length**2,
                                   solve_one, iterations=iterations, noise=noise,
-                                  rough_rtol=ROBUST_ROUGH_RTOL, first=first, overwrite=True)
+                                  rough_rtol=ROBUST_ROUGH_RTOL,
+                                  first=first if host_two_level else None, overwrite=True)
         if V is None:
             return None
         out = VelocityField(band, V, time=t, info=info, timings={})

@@ -29,10 +29,13 @@ class BlockOperator:
 
     def __init__(self, rows, shape):
         self.bptr, self.bind, self.blocks = rows
-        self.rows = rows
         self.shape = shape
-        self.q = self.blocks.shape[1]
         self._own = None
+
+    @property
+    def rows(self):
+        """``(bptr, bind, blocks)``."""
+        return self.bptr, self.bind, self.blocks
 
     def __matmul__(self, x):
         from .._kernels import block_matvec
@@ -55,21 +58,26 @@ class BlockOperator:
         return self.blocks[self.own]
 
 
-def block_rows_of(A, q: int):
+def block_rows_of(A, q=None):
     """``(bptr, bind, blocks)`` of A, or None where A has no q x q block rows.
 
-    A scipy BSR matrix of blocksize (q, q) (any square blocks for q None)
-    gives its own arrays; a CSR matrix
-    in the block layout of :func:`isotrack.core._kernels.band_reduced_csr` one
-    compiled pass (:func:`isotrack.core._kernels.block_rows`); q = 1 and any
-    other matrix None.
+    A scipy BSR matrix of blocksize (q, q) (of any square blocks for q None)
+    gives its own arrays; a CSR matrix its 1 x 1 blocks for q = 1, or for
+    q >= 2, in the block layout of :func:`isotrack.core._kernels.band_reduced_csr`,
+    one compiled pass (:func:`isotrack.core._kernels.block_rows`); any other
+    matrix None.
     """
     fmt = getattr(A, "format", None)
-    if fmt == "bsr" and A.blocksize == (q, q) or fmt == "bsr" and q is None:
-        if not A.has_canonical_format:
+    if fmt == "bsr":
+        r, c = A.blocksize
+        if r != c or (q is not None and r != q):
+            return None
+        if not A.has_sorted_indices:
             A.sort_indices()
         return A.indptr, A.indices, A.data
-    if fmt == "csr" and q >= 2:
+    if fmt == "csr" and q == 1:
+        return A.indptr, A.indices, A.data[:, None, None]
+    if fmt == "csr" and q is not None and q >= 2:
         from .._kernels import block_rows
 
         return block_rows(A, q)
@@ -77,10 +85,13 @@ def block_rows_of(A, q: int):
 
 
 def host_operator(A, q: int):
-    """``A`` for products: a :class:`BlockOperator` where it has q x q block rows, else ``A``.
+    """``A`` for products: a :class:`BlockOperator` where it has q x q blocks, q >= 2, else ``A``.
 
-    A scipy BSR matrix of square blocks is taken in its own blocks, whatever q.
+    A scipy BSR matrix of square blocks is taken in its own blocks, whatever q
+    (scalar unknowns keep scipy's CSR product, as fast).
     """
-    square_bsr = getattr(A, "format", None) == "bsr" and A.blocksize[0] == A.blocksize[1] > 1
-    rows = block_rows_of(A, None if square_bsr else q)
-    return A if rows is None else BlockOperator(rows, A.shape)
+    bsr = getattr(A, "format", None) == "bsr"
+    rows = block_rows_of(A, None if bsr else q) if bsr or q >= 2 else None
+    if rows is None or rows[2].shape[1] == 1:
+        return A
+    return BlockOperator(rows, A.shape)

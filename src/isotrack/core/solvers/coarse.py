@@ -139,9 +139,6 @@ def galerkin_product(A, P, *, rows=None):
 
         na, r = ag.keep.shape
         rows = block_rows_of(A, ag.vals.shape[1]) if rows is None else rows
-        if rows is None and ag.vals.shape[1] == 1:  # scalar unknowns: CSR is its block rows
-            A = A.tocsr()
-            rows = (A.indptr, A.indices, A.data[:, None, None])
         out = None if rows is None else aggregate_galerkin(rows, ag.agg, ag.vals, na)
         if out is not None:
             return _blocks_to_csr(*out, ag.keep, ag.col_id, P.shape[1])

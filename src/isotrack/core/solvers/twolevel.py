@@ -32,10 +32,10 @@ def to_csr(M, xp, xsp):
 
 def _host_diagonal_blocks(A, q: int) -> np.ndarray:
     """The q x q diagonal blocks ``(n / q, q, q)`` of a host matrix or :class:`BlockOperator`."""
+    if getattr(A, "format", None) == "bsr":  # its own blocks, no pass over the rows
+        A = BlockOperator(block_rows_of(A, q), A.shape)
     if isinstance(A, BlockOperator):
         return A.diagonal_blocks()
-    if getattr(A, "format", None) == "bsr" and A.blocksize == (q, q):
-        return BlockOperator(block_rows_of(A, q), A.shape).diagonal_blocks()
     from .._kernels import block_diagonal
 
     return block_diagonal(A.tocsr(), q)
