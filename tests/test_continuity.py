@@ -242,7 +242,8 @@ def test_resume_inside_a_weak_run_equals_the_uninterrupted_run():
     seeds = sc.seeds(20)
     full = tr.track(seeds)
     m = int(np.argmin(np.abs(sc.times - 0.5)))  # inside the weak run around the round frame
-    part = type(full)(full.positions[: m + 1], full.alive[: m + 1], full.times[: m + 1])
+    part = type(full)(full.positions[: m + 1], full.alive[: m + 1], full.times[: m + 1],
+                     offsets=full.offsets[: m + 1])
     again = tr.track(seeds, resume=part)
     assert np.array_equal(again.positions, full.positions)
 

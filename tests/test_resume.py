@@ -30,8 +30,8 @@ def interrupt_after(monkeypatch, frame, seen):
     def track(self, seeds, times=None, **kw):
         on_frame = kw["on_frame"]
 
-        def hook(k, positions, alive):
-            on_frame(k, positions, alive)
+        def hook(k, positions, alive, offsets=None):  # the integrator's offsets pass on too
+            on_frame(k, positions, alive, offsets=offsets)
             seen.append(k)
             if k == frame:
                 raise KeyboardInterrupt

@@ -269,3 +269,35 @@ def test_smoothed_normals_stay_on_their_side_of_a_kink():
     np.testing.assert_allclose(got[0], [np.cos(a / 2), np.sin(a / 2)], atol=1e-12)
     np.testing.assert_allclose(got[1], [np.cos(a / 2), np.sin(a / 2)], atol=1e-12)
     np.testing.assert_allclose(got[2], [0.0, 1.0], atol=1e-12)
+
+
+def _square_errors(grid, frames, seeds=40, **options):
+    from isotrack import scenes
+
+    sc = scenes.get("square-rotate", grid=grid, frames=frames)
+    res = Tracker(sc.levelset, sc.grid, **options).track(sc.seeds(seeds), sc.times)
+    assert res.alive[-1].all()
+    return np.linalg.norm(res.positions[-1] - sc.truth(res.positions[0], 1.0),
+                          axis=1) / sc.size
+
+
+def test_piecewise_linear_speeds_are_not_taken_for_clean_data():
+    """The rotating square's sampled distance (Fig. 15): on its sides the normal speeds are
+    linear, so that the neighbour test finds no noise at most vertices; the noise floor
+    (``SPEED_NOISE_FLOOR``) keeps the robust constraint for the tenth that the diagonals and
+    corners spoil. Measured at 100^2: 6.2 % of the size at 51 frames without the floor (the
+    exact constraint took every vertex, and the square turned 16 % too fast), 0.10 % with."""
+    err = _square_errors(100, 51)
+    assert err.mean() < 3e-3, err.mean()
+
+
+def test_projection_slack_keeps_more_frames_from_walking_points_along_the_surface():
+    """The integrator carries on from within SLACK_CELLS of the projected point, not from
+    the projected point itself: projecting it every step walks it along the surface where
+    the sampled gradient is wrong (the square's corners), more with more frames. Measured
+    at 100^2, mean final error: 0.17 % / 0.40 % at 51 / 101 frames projecting every step,
+    0.099 % / 0.105 % with the slack."""
+    e51, e101 = _square_errors(100, 51), _square_errors(100, 101)
+    assert e101.mean() <= 1.25 * e51.mean(), (e51.mean(), e101.mean())
+    paper = _square_errors(100, 101, slack=0.0)
+    assert paper.mean() > 2 * e101.mean(), (paper.mean(), e101.mean())

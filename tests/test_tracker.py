@@ -157,7 +157,8 @@ def test_resume_equals_uninterrupted_run():
     s = sc.seeds(10)
     full = tr.track(s)
     for k in (1, 5, 11):
-        part = TrackResult(full.positions[:k], full.alive[:k], full.times[:k])
+        part = TrackResult(full.positions[:k], full.alive[:k], full.times[:k],
+                           offsets=full.offsets[:k])
         np.testing.assert_array_equal(tr.track(s, resume=part).positions, full.positions)
 
 

@@ -350,8 +350,8 @@ def _cmd_track(args) -> int:
         _check_out_file(args.napari_out, ".csv", "--napari-out")
     saved = [0 if run.partial is None else len(run.partial.times)]
 
-    def on_frame(k, positions, alive):
-        run.write(k, positions, alive)
+    def on_frame(k, positions, alive, offsets=None):
+        run.write(k, positions, alive, offsets)
         saved[0] = k + 1
 
     try:

@@ -34,7 +34,8 @@ __all__ = ["AnalyticLevelSet", "SampledLevelSet", "LevelSet", "DT_SMOOTH"]
 #: error / size): the MacCormack-advected ellipse at 200^2, 26 frames, 0.133 % with three
 #: frames, 0.036 % with five everywhere, 0.047 % at 0.02, 0.062 % at 0.01; the rotating
 #: square (kinks; section 5.3, quick settings) 0.31 % with three, 0.36 % at 0.02, 0.32 %
-#: at 0.01, 4.0 % with five everywhere (101^2, 26 frames); the re-distanced ellipsoid at
+#: at 0.01, 4.0 % with five everywhere (101^2, 26 frames; before the speeds' noise floor,
+#: robust.SPEED_NOISE_FLOOR, with which it ends at 0.017 %); the re-distanced ellipsoid at
 #: 64^3 1.69 % with three and at 0.02, 1.74 % at 0.05, 2.28 % with five everywhere.
 DT_SMOOTH = 0.02
 

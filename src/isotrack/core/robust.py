@@ -64,7 +64,7 @@ import scipy.sparse as sp
 __all__ = ["TUKEY_C", "NOISE_FLOOR", "penalty_matrix", "Penalised", "tukey_weights",
            "smoothed_normals",
            "robust_weights_reference", "robust_solve", "speed_noise", "DISCREPANCY",
-           "HARD_ABOVE", "REL_HARD", "SETTLED", "EARLY_HARD"]
+           "HARD_ABOVE", "REL_HARD", "SETTLED", "EARLY_HARD", "SPEED_NOISE_FLOOR"]
 
 #: Tukey's constant, in robust standard deviations (4.685 gives 95 % efficiency under
 #: Gaussian noise; 3 rejects more readily the medial-axis vertices, whose errors are
@@ -73,6 +73,14 @@ TUKEY_C = 3.0
 #: The residuals' spread never counts as below this fraction of the RMS normal speed:
 #: residuals at round-off never lose weight.
 NOISE_FLOOR = 1e-3
+#: The speeds' noise level (:func:`speed_noise`) never counts as below this fraction of
+#: their RMS: piecewise-linear speeds (a polygon's or a mesh's flat sides turning) differ
+#: from their neighbours' mean by zero at most vertices, and a median of zero called data
+#: with a tenth of the vertices wrong (a square's diagonals, its corners) clean, so that the
+#: exact constraint took them all (the sampled rotating square, Fig. 15, at 200^2: 11.5 %,
+#: 0.57 % and 6.0 % of the size at 26, 51 and 101 frames; with this floor 0.021 %, 0.010 %,
+#: 0.0054 %; the same at 1e-2, at 1e-3 still 11.5 % at 26 frames).
+SPEED_NOISE_FLOOR = 3e-3
 #: Discrepancy principle: the smoothing length halves while the weighted RMS normal residual
 #: exceeds this multiple of the speeds' noise level.
 DISCREPANCY = 3.0
@@ -226,7 +234,8 @@ def speed_noise(speed: np.ndarray, nbr: np.ndarray, present: np.ndarray) -> floa
     ``speed`` (nv,), ``nbr``/``present`` (nv, n_off) the band's vertex graph
     (offset 0 included, skipped). A smooth speed differs from the mean of a
     symmetric stencil by O(h^2); noise by its own size. Returns
-    ``1.4826 median |s_i - mean_j s_j| sqrt(k / (k + 1))``.
+    ``1.4826 median |s_i - mean_j s_j| sqrt(k / (k + 1))``, and never less than
+    ``SPEED_NOISE_FLOOR`` times the RMS speed.
     """
     own = nbr == np.arange(len(speed))[:, None]
     use = present & ~own
@@ -234,10 +243,11 @@ def speed_noise(speed: np.ndarray, nbr: np.ndarray, present: np.ndarray) -> floa
     ok = k > 0
     total = np.where(use, speed[np.maximum(nbr, 0)], 0.0).sum(axis=1)
     dev = speed[ok] - total[ok] / k[ok]
+    floor = SPEED_NOISE_FLOOR * float(np.sqrt(np.mean(speed**2))) if len(speed) else 0.0
     if not len(dev):
-        return 0.0
+        return floor
     kk = k[ok]
-    return float(1.4826 * np.median(np.abs(dev) * np.sqrt(kk / (kk + 1.0))))
+    return max(float(1.4826 * np.median(np.abs(dev) * np.sqrt(kk / (kk + 1.0)))), floor)
 
 
 def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_rtol=None,

@@ -58,6 +58,19 @@ CONSTRAINTS = ("auto", "hard", "robust")
 ROBUST_CELLS = 16.0
 ROBUST_ITERATIONS = 3
 ROBUST_ROUGH_RTOL = 1e-2
+#: How far (in grid cells) the integrator's own point may sit off the projected one
+#: (``Tracker(slack=...)``): each step projects onto F = 0 (section 4.3) for the
+#: positions, but the next step starts from the stepped point moved back only to within
+#: this distance of the surface. Projecting the integrator's point itself every step
+#: moves it along the surface wherever the sampled gradient is wrong (thin parts,
+#: creases), and that walk grows with the number of frames (the sampled rotating square
+#: at 100^2: mean final error 0.31 / 0.17 / 0.40 % of the size at 26 / 51 / 101 frames;
+#: with 0.1 cells 0.30 / 0.099 / 0.105 %). Larger slacks gain little more (0.25: 0.29 /
+#: 0.10 / 0.10 %) and cost non-rigid flows, whose fields change across the band (the
+#: Wasserstein barycenter's particles end less evenly spread: smallest over median
+#: neighbour distance 0.68 at 0 and 0.66 at 0.1, 0.61 at 0.25). 0 is the paper's
+#: projection of the integrator's point.
+SLACK_CELLS = 0.1
 
 
 def default_eps(grid) -> float:
@@ -96,6 +109,11 @@ class TrackResult:
     exact_positions : (T, P, d) float or None
         Where the sequence carries its exact motion: the positions the
         particles should have (the motion applied to ``positions[0]``).
+    offsets : (T, P, d) float or None
+        Where the integrator carries each particle on from, less its position
+        (within ``Tracker.slack`` grid cells, :data:`SLACK_CELLS`): what a run
+        resumed from these frames needs to continue exactly (without them it
+        starts from the positions, the same within the slack).
     stats : dict
         Per-frame band sizes, timings (s: ``band``, ``assembly``, ``solve`` of each
         field, ``stepping`` of each step of the particles), solver iterations and residuals.
@@ -110,6 +128,7 @@ class TrackResult:
     face_uv: np.ndarray | None = None
     texture: str | None = None
     exact_positions: np.ndarray | None = None
+    offsets: np.ndarray | None = None
 
     def save(self, path) -> None:
         """Write the trajectories file (``.npz``, docs/formats.md), atomically."""
@@ -235,6 +254,12 @@ class Tracker:
         Where the linear solve runs: this CPU, or an NVIDIA GPU with CuPy
         (:mod:`isotrack.core.gpu`; solvers "auto" and "pcg"). The band and the
         assembly stay on the CPU's compiled kernels; the fields agree to 1e-6.
+    slack : float, optional
+        How far (grid cells) the point the integrator carries on from may lie
+        off the projected position (default ``SLACK_CELLS``): the positions
+        are always projected onto F = 0; 0 projects the integrator's point
+        too, every step (the paper, section 4.3). Exact data keep their points
+        on the surface either way.
     on_lost : {"keep", "delete", "spring"}
         Particles that can no longer be followed (they left the band, or sit
         where grad F vanishes, section 5.6): "keep" freezes them at their last
@@ -255,7 +280,7 @@ class Tracker:
     def __init__(self, ls, grid=None, *, eps=None, eps_bar=None, crit_rtol=1e-2,
                  solver="auto", rtol=None, method="akvf", backend="numpy", on_lost="keep",
                  normal_smoothing=None, symmetry_rtol=1e-3, constraint="auto",
-                 temporal_symmetry=True, weak_rtol=0.1):
+                 temporal_symmetry=True, weak_rtol=0.1, slack=None):
         if grid is None:
             grid = getattr(ls, "grid", None)
             if grid is None:
@@ -294,6 +319,10 @@ class Tracker:
         if not (np.isfinite(weak_rtol) and 0 < weak_rtol < 1):
             raise ValueError(f"weak_rtol must be in (0, 1), got {weak_rtol}")
         self.temporal_symmetry, self.weak_rtol = bool(temporal_symmetry), float(weak_rtol)
+        slack = SLACK_CELLS if slack is None else slack
+        if not (np.isfinite(slack) and slack >= 0):
+            raise ValueError(f"slack must be a non-negative number of grid cells, got {slack}")
+        self.slack = float(slack)
 
     # ------------------------------------------------------------- one frame
     def band(self, t: float, *, kinks=None, geometry=None):
@@ -494,6 +523,8 @@ class Tracker:
         the result is the same floats whichever it is.
 
         ``on_frame(k, positions[:k+1], alive[:k+1])`` is called once each frame
+        (with ``offsets=offsets[:k+1]``, :attr:`TrackResult.offsets`, where
+        ``on_frame`` takes that keyword: what ``resume`` continues from)
         is done (to write partial results as the run goes). ``resume``, a
         partial :class:`TrackResult` of the same seeds and times (its first
         frames), continues that run from its last frame; the result equals
@@ -545,6 +576,8 @@ class Tracker:
                 stats["timings"][k].append(v)
 
         start = 0
+        off = np.zeros_like(x)  # the integrator's point minus the projected position
+        offsets = np.zeros((T, P, d))
         if resume is not None:
             start = self._check_resume(resume, times, P)
             pos[: start + 1] = resume.positions[: start + 1]
@@ -552,6 +585,11 @@ class Tracker:
             # deleted particles (NaN) stay deleted; they are never stepped again
             x = np.where(np.isfinite(pos[start]), pos[start], resume.positions[0])
             ok = alive[start].copy()
+            if resume.offsets is not None:
+                offsets[: start + 1] = resume.offsets[: start + 1]
+                off = np.where(np.isfinite(offsets[start]), offsets[start], 0.0)
+        slack = self.slack * float(np.max(self.grid.spacing))
+        with_offsets = on_frame is not None and _takes_offsets(on_frame)
         spring = None
         if self.on_lost == "spring":
             spring = SpringStrategy(pos[0] if start else x, faces=faces, crit_rtol=self.crit_rtol)
@@ -564,16 +602,22 @@ class Tracker:
         cur = next(stream)
         record(cur)
         for m in range(start, T):
+            # the integrator's points: within the slack of the positions (SLACK_CELLS)
+            y = x + off
             # one location on the grid per particle and step: it serves this frame's band
             # test and both fields' evaluations (the grid is the same, only the band differs)
-            located = self.grid.locate(x)
-            ok &= cur.contains(x, located=located)
-            pos[m], alive[m] = x, ok
+            located = self.grid.locate(y)
+            ok &= cur.contains(y, located=located)
+            if np.any(off[ok]):  # and the positions themselves (out of a critical point's hole)
+                ok[ok] = cur.contains(x[ok])
+            pos[m], alive[m], offsets[m] = x, ok, off
             if self.on_lost == "delete":
                 pos[m, ~ok] = np.nan
             if progress is not None:
                 progress(m, T, int(ok.sum()))
-            if on_frame is not None:
+            if with_offsets:
+                on_frame(m, pos[: m + 1], alive[: m + 1], offsets=offsets[: m + 1])
+            elif on_frame is not None:
                 on_frame(m, pos[: m + 1], alive[: m + 1])
             if m == T - 1:
                 break
@@ -581,23 +625,28 @@ class Tracker:
             nxt = next(stream)
             record(nxt)
             t_step = _time.perf_counter()
-            p = x[ok]
+            p = y[ok]
             at_p = tuple(a[ok] for a in located)
             V, J = cur.evaluate(p, located=at_p)
             A = antisymmetric_part(J)
             # forward difference (exact for affine-in-t V)
             Vdot = (nxt(p, extend=True, located=at_p) - V) / dt
-            xn, gn = project_to_surface(self.ls, exponential_step(p, V, Vdot, A, dt), times[m + 1])
+            stepped = exponential_step(p, V, Vdot, A, dt)
+            # two Newton steps: from up to the slack off the surface onto it to round-off
+            xn, gn = project_to_surface(self.ls, stepped, times[m + 1], iterations=2)
             good = np.isfinite(xn).all(axis=1) & self.grid.contains(xn) & (gn > 0)
             idx = np.flatnonzero(ok)
-            x = x.copy()
+            x, off = x.copy(), off.copy()
             x[idx[good]] = xn[good]
+            off[idx[good]] = _within(stepped[good] - xn[good], slack)
             ok[idx[~good]] = False
             if spring is not None:
+                before = x
                 x, ok = spring.apply(x, ok, self.ls, times[m + 1], nxt)
+                off[np.any(x != before, axis=1)] = 0.0  # moved by the springs: on F = 0
             stats["timings"]["stepping"].append(_time.perf_counter() - t_step)
             cur = nxt
-        return TrackResult(pos, alive, times, faces=faces, stats=stats)
+        return TrackResult(pos, alive, times, faces=faces, stats=stats, offsets=offsets)
 
     @staticmethod
     def _check_resume(resume, times, P) -> int:
@@ -610,6 +659,24 @@ class Tracker:
                                                           atol=1e-12):
             raise InputError("the run to resume has other frame times than this sequence")
         return n - 1
+
+
+def _within(d, radius: float):
+    """Displacements ``d`` (n, dim) shortened to at most ``radius`` (their directions kept)."""
+    n = row_norms(d)
+    scale = np.where(n > radius, radius / np.maximum(n, 1e-300), 1.0)
+    return d * scale[:, None]
+
+
+def _takes_offsets(fn) -> bool:
+    """Whether the callable ``fn`` accepts an ``offsets`` keyword."""
+    import inspect
+
+    try:
+        params = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):
+        return False
+    return any(q.name == "offsets" or q.kind is q.VAR_KEYWORD for q in params)
 
 
 def _unit_normals(band):

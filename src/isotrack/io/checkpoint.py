@@ -1,7 +1,8 @@
 """The checkpoint behind ``isotrack track --resume``: the frames of a run as it goes.
 
 ``OUT.partial.npz`` holds ``positions`` (k, P, d), ``alive`` (k, P), ``times``
-(k,), the ``seeds`` (P, d) and the run's ``settings`` (JSON); it is rewritten
+(k,), the ``seeds`` (P, d), the run's ``settings`` (JSON) and the integrator's
+``offsets`` (k, P, d) from the positions (``TrackResult.offsets``); it is rewritten
 atomically and durably as the run goes (at most once every
 :attr:`RunCheckpoint.EVERY_S` seconds, and on :meth:`RunCheckpoint.flush`)
 and removed when the run ends.
@@ -60,6 +61,8 @@ class RunCheckpoint:
             times = get_array(npz, self.path, "times", ndim=1)
             seeds = get_array(npz, self.path, "seeds", ndim=2)
             settings = str(npz["settings"]) if "settings" in npz.files else ""
+            offsets = (get_array(npz, self.path, "offsets", ndim=3)
+                       if "offsets" in npz.files else None)
         if seeds.shape != self.seeds.shape or not np.array_equal(seeds, self.seeds):
             raise InputError(f"{self.path}: the interrupted run tracked other seeds; run "
                              "without --resume to start again")
@@ -69,10 +72,14 @@ class RunCheckpoint:
         if len(times) != len(pos) or alive.shape != pos.shape[:2]:
             raise InputError(f"{self.path}: arrays 'positions', 'alive' and 'times' disagree "
                              "in shape")
-        return TrackResult(pos.astype(float), alive.astype(bool), times.astype(float))
+        if offsets is not None and offsets.shape != pos.shape:
+            raise InputError(f"{self.path}: array 'offsets' has shape {offsets.shape}, "
+                             f"not that of 'positions' {pos.shape}")
+        return TrackResult(pos.astype(float), alive.astype(bool), times.astype(float),
+                           offsets=None if offsets is None else offsets.astype(float))
 
-    def write(self, k, positions, alive):
-        self._pending = (k, positions, alive)
+    def write(self, k, positions, alive, offsets=None):
+        self._pending = (k, positions, alive, offsets)
         if time.perf_counter() - self._last >= self.EVERY_S:
             self.flush()
 
@@ -80,15 +87,15 @@ class RunCheckpoint:
         """Write the latest frames given to :meth:`write`, if not written yet."""
         if self._pending is None:
             return
-        k, positions, alive = self._pending
-        self._write(k, positions, alive)
+        self._write(*self._pending)
         self._pending, self._last = None, time.perf_counter()
 
-    def _write(self, k, positions, alive):
+    def _write(self, k, positions, alive, offsets=None):
+        extra = {} if offsets is None else {"offsets": offsets}
         with atomic_write(self.path, ".npz") as tmp:
             with open(tmp, "wb") as fh:
                 np.savez(fh, positions=positions, alive=alive, times=self.times[: k + 1],
-                         seeds=self.seeds, settings=np.array(self.settings))
+                         seeds=self.seeds, settings=np.array(self.settings), **extra)
                 fh.flush()
                 os.fsync(fh.fileno())  # durable before the rename makes it current
         try:
