@@ -301,3 +301,21 @@ def test_projection_slack_keeps_more_frames_from_walking_points_along_the_surfac
     assert e101.mean() <= 1.25 * e51.mean(), (e51.mean(), e101.mean())
     paper = _square_errors(100, 101, slack=0.0)
     assert paper.mean() > 2 * e101.mean(), (paper.mean(), e101.mean())
+
+
+def test_values_only_error_falls_as_the_grid_is_refined():
+    """make-scene's rotating ellipsoid, values only, 26 frames: the mean final error falls
+    with the grid (measured 6.5e-3, 2.3e-3, 9.9e-4 of the size at 32^3, 48^3, 64^3; the
+    three-frame time derivative made it grow from 75^3 to 128^3 before, 1.3e-3 -> 2.0e-3,
+    now 1.06e-3 -> 2.7e-4 with 51 frames)."""
+    from isotrack import scenes
+
+    errs = {}
+    for g in (32, 48, 64):
+        sc = scenes.get("ellipsoid-rotate", grid=g, frames=26)
+        res = Tracker(sc.levelset.sample(sc.grid, sc.times)).track(sc.seeds(60))
+        errs[g] = np.linalg.norm(res.positions[-1] - sc.truth(res.positions[0], 1.0),
+                                 axis=1).mean() / sc.size
+    order = np.polyfit(np.log([1 / 31, 1 / 47, 1 / 63]), np.log(list(errs.values())), 1)[0]
+    assert errs[32] > errs[48] > errs[64], errs
+    assert order > 1.5, (order, errs)
