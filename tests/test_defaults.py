@@ -68,3 +68,7 @@ def test_default_eps_is_relative_and_never_below_two_cells():
     assert default_eps(Grid((75, 75, 75), (0, 0, 0), (1, 1, 1))) == 3 / 64
     assert default_eps(Grid((200, 200), (-3, 0), (5, 2))) == pytest.approx(8 * 3 / 64)
     assert default_eps(Grid((10, 10), (0, 0), (1, 1))) == pytest.approx(2 / 9)
+    # in 3D at most six cells: 3/64 of the box up to 128^3, then the band's surface only
+    assert default_eps(Grid((128,) * 3, (0,) * 3, (1,) * 3)) == 3 / 64
+    assert default_eps(Grid((256,) * 3, (0,) * 3, (1,) * 3)) == pytest.approx(6 / 255)
+    assert default_eps(Grid((400, 400), (0, 0), (1, 1))) == 3 / 64  # 2D: the paper's

@@ -89,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="trajectories .npz to write")
     t.add_argument("--eps", type=_positive_float, default=None,
                    help="band half-width in domain units (default 3/64 of the box's longest "
-                        "side, and at least two grid cells)")
+                        "side, at least two grid cells and in 3D at most six)")
     t.add_argument("--mesh-out", default=None, metavar="DIR",
                    help="with mesh seeds: write the moving mesh to DIR, one file per frame "
                         "with the mesh's own faces and UVs plus an XDMF time series (arrays in "

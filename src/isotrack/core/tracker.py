@@ -73,8 +73,19 @@ ROBUST_ROUGH_RTOL = 1e-2
 SLACK_CELLS = 0.1
 
 
+#: The default band's half-width in 3D is at most this many grid cells (:func:`default_eps`).
+#: The paper's 3/64 of the box is 6 cells at 128^3 and 12 at 256^3, where the band's
+#: vertices then grow like the grid's volume, not its surface. Measured on make-scene's
+#: rotating ellipsoid, values only: at 128^3 (51 frames) 6, 4 and 3 cells end 2.66e-4,
+#: 2.91e-4 and 3.06e-4 of the size off (40, 27, 18 s); at 256^3 (11 frames) 6 cells end
+#: 5.48e-2 off against 5.58e-2 with 12, in 113 s against 186 s and 5.6 against 7.8 GB.
+EPS_CELLS_3D = 6.0
+
+
 def default_eps(grid) -> float:
     """The default band half-width on ``grid``: 3/64 of its longest side, at least 2 cells.
+
+    In 3D at most ``EPS_CELLS_3D`` cells (6; the two agree up to 128^3).
 
     Examples
     --------
@@ -83,8 +94,14 @@ def default_eps(grid) -> float:
     True
     >>> round(default_eps(Grid((16, 16), (0, 0), (1, 1))), 4)  # two cells of 1/15
     0.1333
+    >>> round(default_eps(Grid((256,) * 3, (0,) * 3, (1,) * 3)) * 255, 6)  # six cells
+    6.0
     """
-    return max(3 / 64 * float(np.max(grid.upper - grid.lower)), 2.0 * float(grid.spacing.max()))
+    h = float(grid.spacing.max())
+    eps = 3 / 64 * float(np.max(grid.upper - grid.lower))
+    if grid.dim == 3:
+        eps = min(eps, EPS_CELLS_3D * h)
+    return max(eps, 2.0 * h)
 
 
 @dataclass
@@ -183,8 +200,10 @@ class Tracker:
         The background grid; default ``ls.grid`` for sampled sequences.
     eps : float, optional
         Narrow-band half-width, in domain units. Default: 3/64 of the grid
-        box's longest side (the paper's 3/64 of the unit box), and never less
-        than two grid cells, so that coarse grids work too (:func:`default_eps`).
+        box's longest side (the paper's 3/64 of the unit box), never less
+        than two grid cells, so that coarse grids work too, and in 3D never
+        more than six (finer grids than 128^3 then pay for their surface, not
+        their volume; :func:`default_eps`).
     eps_bar : float, optional
         Radius cut out around critical points of F, in domain units; default ``eps / 4``.
     crit_rtol : float

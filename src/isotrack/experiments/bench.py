@@ -294,8 +294,9 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
     grid, frames, seeds : int
         Vertices per axis, frames of the sequence, seeds spread over the first surface.
     eps : float
-        Band half-width (domain units) of the split and the paper runs (the
-        command line's default, 3/64 of the box, on the unit box of the scenes).
+        Band half-width of the paper runs, as a fraction of the box's longest
+        side (the paper's 3/64). The split runs as ``isotrack track`` does,
+        with the default band (:func:`isotrack.core.tracker.default_eps`).
     paper_frames : int
         Frames of the paper configuration (:func:`paper_field`) on the same sequence.
     backend : {"numpy", "cupy"}
@@ -337,8 +338,7 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
         if proc.returncode != 0:
             raise RuntimeError(f"isotrack track failed: {proc.stderr.strip()[-500:]}")
         ls = load_sequence(seq)
-        tracker = Tracker(ls, eps=eps * float(np.max(ls.grid.upper - ls.grid.lower)),
-                          backend=backend)
+        tracker = Tracker(ls, backend=backend)  # every default, as isotrack track
         x0 = surface_points(ls, ls.grid, ls.times[0], seeds)
         if progress is not None:
             progress(f"{scene} {grid}: the split, in this process")
@@ -353,10 +353,12 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
             error = float(np.linalg.norm(res.positions[-1][alive] - truth[alive], axis=1).max()
                           / sc.size)
         paper = []
+        paper_tracker = Tracker(ls, eps=eps * float(np.max(ls.grid.upper - ls.grid.lower)),
+                                backend=backend)
         for t in ls.times[: max(int(paper_frames), 0)]:
             if progress is not None:
                 progress(f"{scene} {grid}: paper configuration")
-            f = paper_field(tracker, t)
+            f = paper_field(paper_tracker, t)
             paper.append(dict(timings={k: float(v) for k, v in f.timings.items()},
                               iterations=int(f.info.iterations)))
     out = {"scene": scene, "dim": sc.dim, "grid": int(grid), "frames": int(frames),
