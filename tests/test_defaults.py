@@ -72,3 +72,17 @@ def test_default_eps_is_relative_and_never_below_two_cells():
     assert default_eps(Grid((128,) * 3, (0,) * 3, (1,) * 3)) == 3 / 64
     assert default_eps(Grid((256,) * 3, (0,) * 3, (1,) * 3)) == pytest.approx(6 / 255)
     assert default_eps(Grid((400, 400), (0, 0), (1, 1))) == 3 / 64  # 2D: the paper's
+
+
+def test_slack_only_where_gradients_are_finite_differences():
+    """The integrator's slack (SLACK_CELLS) is for gradients that can be wrong at kinks:
+    analytic level sets keep the paper's projection of the integrator's point."""
+    from isotrack import Tracker, scenes
+    from isotrack.core.tracker import SLACK_CELLS
+
+    sc = scenes.get("ellipse-rotate", grid=40, frames=3)
+    assert Tracker(sc.levelset, sc.grid).slack == 0.0
+    assert Tracker(sc.levelset.sample(sc.grid, sc.times)).slack == SLACK_CELLS
+    assert Tracker(sc.levelset, sc.grid, slack=0.3).slack == 0.3
+    with pytest.raises(ValueError, match="slack"):
+        Tracker(sc.levelset, sc.grid, slack=-1)

@@ -69,7 +69,8 @@ ROBUST_ROUGH_RTOL = 1e-2
 #: 0.10 / 0.10 %) and cost non-rigid flows, whose fields change across the band (the
 #: Wasserstein barycenter's particles end less evenly spread: smallest over median
 #: neighbour distance 0.68 at 0 and 0.66 at 0.1, 0.61 at 0.25). 0 is the paper's
-#: projection of the integrator's point.
+#: projection of the integrator's point, and the default where gradients are exact (the
+#: analytic bar of Fig. 11 moved by +0.6 % at 0.1, for nothing to gain).
 SLACK_CELLS = 0.1
 
 
@@ -275,10 +276,12 @@ class Tracker:
         assembly stay on the CPU's compiled kernels; the fields agree to 1e-6.
     slack : float, optional
         How far (grid cells) the point the integrator carries on from may lie
-        off the projected position (default ``SLACK_CELLS``): the positions
-        are always projected onto F = 0; 0 projects the integrator's point
-        too, every step (the paper, section 4.3). Exact data keep their points
-        on the surface either way.
+        off the projected position: the positions are always projected onto
+        F = 0; 0 projects the integrator's point too, every step (the paper,
+        section 4.3). Default: ``SLACK_CELLS`` on sampled data whose gradients
+        are finite differences (whose projections walk points along the
+        surface at kinks), 0 where the gradient is exact (analytic level
+        sets, sequences with stored derivatives), whose projections do not.
     on_lost : {"keep", "delete", "spring"}
         Particles that can no longer be followed (they left the band, or sit
         where grad F vanishes, section 5.6): "keep" freezes them at their last
@@ -338,7 +341,9 @@ class Tracker:
         if not (np.isfinite(weak_rtol) and 0 < weak_rtol < 1):
             raise ValueError(f"weak_rtol must be in (0, 1), got {weak_rtol}")
         self.temporal_symmetry, self.weak_rtol = bool(temporal_symmetry), float(weak_rtol)
-        slack = SLACK_CELLS if slack is None else slack
+        if slack is None:  # finite-difference gradients: their projections walk points
+            sampled = getattr(ls, "grid", None) is not None and not ls.exact_derivatives
+            slack = SLACK_CELLS if sampled else 0.0
         if not (np.isfinite(slack) and slack >= 0):
             raise ValueError(f"slack must be a non-negative number of grid cells, got {slack}")
         self.slack = float(slack)
