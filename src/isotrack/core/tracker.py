@@ -547,9 +547,9 @@ class Tracker:
         the result is the same floats whichever it is.
 
         ``on_frame(k, positions[:k+1], alive[:k+1])`` is called once each frame
-        (with ``offsets=offsets[:k+1]``, :attr:`TrackResult.offsets`, where
-        ``on_frame`` takes that keyword: what ``resume`` continues from)
-        is done (to write partial results as the run goes). ``resume``, a
+        is done (to write partial results as the run goes); where ``on_frame``
+        takes an ``offsets`` keyword it also gets ``offsets=offsets[:k+1]``
+        (:attr:`TrackResult.offsets`, what ``resume`` continues from). ``resume``, a
         partial :class:`TrackResult` of the same seeds and times (its first
         frames), continues that run from its last frame; the result equals
         the uninterrupted run's exactly, since every frame is recomputed from
