@@ -319,3 +319,19 @@ def test_values_only_error_falls_as_the_grid_is_refined():
     order = np.polyfit(np.log([1 / 31, 1 / 47, 1 / 63]), np.log(list(errs.values())), 1)[0]
     assert errs[32] > errs[48] > errs[64], errs
     assert order > 1.5, (order, errs)
+
+
+def test_speed_noise_of_linear_speeds_is_the_floor():
+    """Linear speeds differ from their neighbours' mean by zero (a polygon's sides turning):
+    the noise level is then the floor, SPEED_NOISE_FLOOR times the RMS speed, not zero."""
+    from isotrack.core.robust import SPEED_NOISE_FLOOR, speed_noise
+
+    s = np.linspace(-1.0, 1.0, 11)
+    nbr = np.stack([np.arange(11) - 1, np.arange(11), np.arange(11) + 1], axis=1)
+    present = (nbr >= 0) & (nbr < 11)
+    nbr = np.where(present, nbr, -1)
+    inner = speed_noise(s, nbr, present)
+    assert inner == pytest.approx(SPEED_NOISE_FLOOR * np.sqrt(np.mean(s**2)))
+    rng = np.random.default_rng(0)
+    noisy = s + 0.1 * rng.standard_normal(11)
+    assert speed_noise(noisy, nbr, present) > 10 * inner
