@@ -3,7 +3,15 @@
 import numpy as np
 import pytest
 
-from isotrack import AnalyticLevelSet, Grid, SampledLevelSet, Tracker, TrackResult, scenes
+from isotrack import (
+    AnalyticLevelSet,
+    Grid,
+    InputError,
+    SampledLevelSet,
+    Tracker,
+    TrackResult,
+    scenes,
+)
 
 RIGID_2D = ["ellipse-rotate", "ellipse-translate", "ellipse-rotate-translate"]
 RIGID_3D = ["ellipsoid-rotate", "ellipsoid-translate", "ellipsoid-rotate-translate",
@@ -160,6 +168,29 @@ def test_resume_equals_uninterrupted_run():
         part = TrackResult(full.positions[:k], full.alive[:k], full.times[:k],
                            offsets=full.offsets[:k])
         np.testing.assert_array_equal(tr.track(s, resume=part).positions, full.positions)
+    part = TrackResult(full.positions[:5], full.alive[:5], full.times[:5],
+                       offsets=full.offsets[:4])
+    with pytest.raises(InputError, match="offsets of shape"):
+        tr.track(s, resume=part)
+
+
+def test_resume_from_sampled_data_needs_the_offsets_to_be_exact():
+    """Sampled data: the integrator carries on from within the slack of the positions, so a
+    partial result with its offsets resumes exactly, and one without them from the positions
+    (within the slack: 0.1 cells)."""
+    sc = scenes.get("ellipse-rotate", grid=80, frames=11)
+    ls = sc.levelset.sample(sc.grid, sc.times)
+    tr = Tracker(ls)
+    s = sc.seeds(10)
+    full = tr.track(s)
+    assert np.abs(full.offsets).max() > 0  # the slack is used
+    k = 5
+    part = TrackResult(full.positions[:k], full.alive[:k], full.times[:k],
+                       offsets=full.offsets[:k])
+    np.testing.assert_array_equal(tr.track(s, resume=part).positions, full.positions)
+    bare = TrackResult(full.positions[:k], full.alive[:k], full.times[:k])
+    moved = np.abs(tr.track(s, resume=bare).positions - full.positions).max()
+    assert 0 < moved < 0.1 * float(sc.grid.spacing.max()) * len(sc.times)
 
 
 def test_track_validates_seeds():

@@ -682,6 +682,10 @@ class Tracker:
         if n == 0 or n > len(times) or not np.allclose(resume.times, times[:n], rtol=0,
                                                           atol=1e-12):
             raise InputError("the run to resume has other frame times than this sequence")
+        offsets = getattr(resume, "offsets", None)
+        if offsets is not None and np.shape(offsets) != np.shape(resume.positions):
+            raise InputError(f"the run to resume has offsets of shape {np.shape(offsets)}, "
+                             f"not that of its positions {np.shape(resume.positions)}")
         return n - 1
 
 
