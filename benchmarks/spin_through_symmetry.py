@@ -147,11 +147,13 @@ def frames_report(grid, n_frames):
         h = 1e-5
         dF = (sc.levelset.values(band.points + h * K, t)
               - sc.levelset.values(band.points - h * K, t)) / (2 * h)
-        resp = []
+        resp, setup = [], None
         for w in (np.einsum("nd,nd->n", nrm, K)[:, None] * nrm,
                   (dF / np.einsum("nd,nd->n", band.grad, band.grad))[:, None] * band.grad):
-            A, rhs, nbr, present = band_system(band, Z, w)
-            D, null, P, _ = tr._solve_setup(band, nrm, Z, nbr, present)
+            A, rhs, nbr, present = band_system(band, Z, w)  # the same A, the data's rhs
+            if setup is None:  # the band's, whatever the data
+                setup = tr._solve_setup(band, nrm, Z, nbr, present)
+            D, null, P, _ = setup
             a, _ = solve(A, rhs, solver=tr.solver, rtol=tr.rtol, block=Z.shape[2],
                          deflation=D, coarse=P, null_space=null)
             V = np.einsum("nda,na->nd", Z, a.reshape(len(y), -1)) + w

@@ -200,14 +200,8 @@ def band_stiffness_bsr(inc, Wo, Wb, nbr, present, d: int):
     the columns.
     """
     nv = nbr.shape[0]
-    indptr = np.zeros(nv * d + 1, dtype=np.int64)
-    np.cumsum(np.repeat(present.sum(axis=1) * d, d), out=indptr[1:])
-    data = np.empty(int(indptr[-1]))
-    bind = np.empty(int(indptr[-1]) // (d * d), dtype=np.int32)
-    kernel = _band_reduced_kernel(int(d), int(d), nbr.shape[1], Wo.shape[1], True, True)
-    kernel(inc, np.ascontiguousarray(Wo), np.ascontiguousarray(Wb), nbr, present,
-           np.empty((0, d, d)), np.zeros((nv, d)), indptr, data, bind, np.empty(nv * d))
-    return indptr[0::d] // (d * d), bind, data.reshape(-1, d, d)
+    return _reduced_block_rows(inc, Wo, Wb, nbr, present, np.empty((0, d, d)),
+                               np.zeros((nv, d)), d, d, True)[:3]
 
 
 def band_stiffness_bsr_reference(inc, Wo, Wb, nbr, present, d: int):
@@ -229,16 +223,21 @@ def band_reduced_bsr(inc, Wo, Wb, nbr, present, Z, w):
     the solvers' compiled products, smoother and Galerkin product read, with
     no conversion.
     """
-    nv, q = Z.shape[0], Z.shape[2]
-    per_row = np.repeat(present.sum(axis=1) * q, q)
+    return _reduced_block_rows(inc, Wo, Wb, nbr, present, np.ascontiguousarray(Z),
+                               np.ascontiguousarray(w), Z.shape[1], Z.shape[2], False)
+
+
+def _reduced_block_rows(inc, Wo, Wb, nbr, present, Z, w, d: int, q: int, identity: bool):
+    """Run the block-rows kernel (``BSR``) for q x q blocks: ``(bptr, bind, blocks, rhs)``."""
+    nv = nbr.shape[0]
     indptr = np.zeros(nv * q + 1, dtype=np.int64)
-    np.cumsum(per_row, out=indptr[1:])
+    np.cumsum(np.repeat(present.sum(axis=1) * q, q), out=indptr[1:])
     data = np.empty(int(indptr[-1]))
     bind = np.empty(int(indptr[-1]) // (q * q), dtype=np.int32)
     rhs = np.empty(nv * q)
-    kernel = _band_reduced_kernel(Z.shape[1], q, nbr.shape[1], Wo.shape[1], True)
-    kernel(inc, np.ascontiguousarray(Wo), np.ascontiguousarray(Wb), nbr, present,
-           np.ascontiguousarray(Z), np.ascontiguousarray(w), indptr, data, bind, rhs)
+    kernel = _band_reduced_kernel(int(d), int(q), nbr.shape[1], Wo.shape[1], True, identity)
+    kernel(inc, np.ascontiguousarray(Wo), np.ascontiguousarray(Wb), nbr, present, Z, w,
+           indptr, data, bind, rhs)
     return indptr[0::q] // (q * q), bind, data.reshape(-1, q, q), rhs
 
 

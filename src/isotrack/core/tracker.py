@@ -342,8 +342,7 @@ class Tracker:
             raise ValueError(f"weak_rtol must be in (0, 1), got {weak_rtol}")
         self.temporal_symmetry, self.weak_rtol = bool(temporal_symmetry), float(weak_rtol)
         if slack is None:  # finite-difference gradients: their projections walk points
-            sampled = getattr(ls, "grid", None) is not None and not ls.exact_derivatives
-            slack = SLACK_CELLS if sampled else 0.0
+            slack = SLACK_CELLS if _finite_differences(ls) else 0.0
         if not (np.isfinite(slack) and slack >= 0):
             raise ValueError(f"slack must be a non-negative number of grid cells, got {slack}")
         self.slack = float(slack)
@@ -428,7 +427,7 @@ class Tracker:
         mode = self.constraint
         if mode == "hard":
             return None
-        sampled = getattr(self.ls, "grid", None) is not None and not self.ls.exact_derivatives
+        sampled = _finite_differences(self.ls)
         if mode == "auto" and self.normal_smoothing is not None:
             return self.normal_smoothing, 0
         if mode == "auto" and not sampled:
@@ -600,8 +599,7 @@ class Tracker:
                 stats["timings"][k].append(v)
 
         start = 0
-        off = np.zeros_like(x)  # the integrator's point minus the projected position
-        offsets = np.zeros((T, P, d))
+        offsets = np.zeros((T, P, d))  # the integrator's points less the positions
         if resume is not None:
             start = self._check_resume(resume, times, P)
             pos[: start + 1] = resume.positions[: start + 1]
@@ -611,7 +609,7 @@ class Tracker:
             ok = alive[start].copy()
             if resume.offsets is not None:
                 offsets[: start + 1] = resume.offsets[: start + 1]
-                off = np.where(np.isfinite(offsets[start]), offsets[start], 0.0)
+                offsets[start] = np.where(np.isfinite(offsets[start]), offsets[start], 0.0)
         slack = self.slack * float(np.max(self.grid.spacing))
         with_offsets = on_frame is not None and _takes_offsets(on_frame)
         spring = None
@@ -627,6 +625,7 @@ class Tracker:
         record(cur)
         for m in range(start, T):
             # the integrator's points: within the slack of the positions (SLACK_CELLS)
+            off = offsets[m]
             y = x + off
             # one location on the grid per particle and step: it serves this frame's band
             # test and both fields' evaluations (the grid is the same, only the band differs)
@@ -634,7 +633,7 @@ class Tracker:
             ok &= cur.contains(y, located=located)
             if np.any(off[ok]):  # and the positions themselves (out of a critical point's hole)
                 ok[ok] = cur.contains(x[ok])
-            pos[m], alive[m], offsets[m] = x, ok, off
+            pos[m], alive[m] = x, ok
             if self.on_lost == "delete":
                 pos[m, ~ok] = np.nan
             if progress is not None:
@@ -660,14 +659,15 @@ class Tracker:
             xn, gn = project_to_surface(self.ls, stepped, times[m + 1], iterations=2)
             good = np.isfinite(xn).all(axis=1) & self.grid.contains(xn) & (gn > 0)
             idx = np.flatnonzero(ok)
-            x, off = x.copy(), off.copy()
+            x = x.copy()
             x[idx[good]] = xn[good]
-            off[idx[good]] = _within(stepped[good] - xn[good], slack)
+            offsets[m + 1] = off  # the particles not stepped keep theirs
+            offsets[m + 1, idx[good]] = _within(stepped[good] - xn[good], slack)
             ok[idx[~good]] = False
             if spring is not None:
                 before = x
                 x, ok = spring.apply(x, ok, self.ls, times[m + 1], nxt)
-                off[np.any(x != before, axis=1)] = 0.0  # moved by the springs: on F = 0
+                offsets[m + 1, np.any(x != before, axis=1)] = 0.0  # moved by the springs
             stats["timings"]["stepping"].append(_time.perf_counter() - t_step)
             cur = nxt
         return TrackResult(pos, alive, times, faces=faces, stats=stats, offsets=offsets)
@@ -687,6 +687,11 @@ class Tracker:
             raise InputError(f"the run to resume has offsets of shape {np.shape(offsets)}, "
                              f"not that of its positions {np.shape(resume.positions)}")
         return n - 1
+
+
+def _finite_differences(ls) -> bool:
+    """Whether ``ls`` is sampled on a grid with finite-difference derivatives (values only)."""
+    return getattr(ls, "grid", None) is not None and not ls.exact_derivatives
 
 
 def _within(d, radius: float):
