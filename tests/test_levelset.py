@@ -1,7 +1,9 @@
+import sys
+
 import numpy as np
 import pytest
 
-from isotrack import AnalyticLevelSet, Grid, InputError, SampledLevelSet
+from isotrack import AnalyticLevelSet, Grid, InputError, SampledLevelSet, Tracker, scenes
 from isotrack.core.levelset import fd_gradient_at
 
 
@@ -123,3 +125,55 @@ def test_fd_gradient_is_centred_on_smooth_data():
     far = np.flatnonzero(np.hypot(X - 0.5, Y - 0.45).ravel() > 4 / 60)
     np.testing.assert_array_equal(fd_gradient_at(v, far, g), fd_gradient_at(v, far, g,
                                                                              kinks=False))
+
+
+def _mapped_rss(path) -> int:
+    """Resident bytes of this process's mappings of ``path`` (Linux /proc/self/smaps)."""
+    total, mine = 0, False
+    with open("/proc/self/smaps") as fh:
+        for line in fh:
+            head = line.split()
+            if head and "-" in head[0] and len(head) >= 5:  # a mapping's first line
+                mine = len(head) >= 6 and head[-1] == str(path)
+            elif mine and head[:1] == ["Rss:"]:
+                total += int(head[1]) * 1024
+    return total
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/smaps")
+def test_frames_read_from_a_mapped_file_leave_no_pages_resident(tmp_path, monkeypatch):
+    """A sequence file's frames are read through a memory map; the pages read (the check at
+    load, each frame) are given back, so memory does not grow with the file (6 frames of
+    64^3: 12.6 MB)."""
+    import isotrack.core.levelset as L
+    from isotrack.io import load_sequence, save_sequence
+
+    sc = scenes.get("ellipsoid-rotate", grid=64, frames=6)
+    save_sequence(tmp_path / "s.npz", sc.levelset.sample(sc.grid, sc.times))
+    path = (tmp_path / "s.npz").resolve()
+    ls = load_sequence(path)
+    assert isinstance(ls._values, np.memmap)
+    for k in range(6):
+        ls.frame(k)
+    assert _mapped_rss(path) <= 64 * 1024
+    monkeypatch.setattr(L, "release_pages", lambda part: None)  # the test can fail
+    kept = load_sequence(path)
+    for k in range(6):
+        kept.frame(k)
+    assert _mapped_rss(path) > 10 * 2**20
+    np.testing.assert_array_equal(kept.frame(3), ls.frame(3))
+
+
+def test_frames_kept_in_memory_are_bounded_in_bytes(monkeypatch):
+    """Large frames: two kept (not six); the fields are the same floats."""
+    import isotrack.core.levelset as L
+
+    sc = scenes.get("ellipse-rotate", grid=60, frames=8)
+    full = sc.levelset.sample(sc.grid, sc.times)
+    a = Tracker(full).track(sc.seeds(20))
+    assert len(full._cache) == 6
+    monkeypatch.setattr(L, "FRAME_CACHE_BYTES", 1)
+    small = sc.levelset.sample(sc.grid, sc.times)
+    b = Tracker(small).track(sc.seeds(20))
+    assert len(small._cache) == 2
+    assert np.array_equal(a.positions, b.positions)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import mmap
+
 import numpy as np
 
 
@@ -14,3 +16,29 @@ def row_norms(a: np.ndarray) -> np.ndarray:
     """
     a = np.asarray(a, dtype=float)
     return np.sqrt((a * a) @ np.ones(a.shape[1]))
+
+
+def release_pages(part: np.ndarray) -> None:
+    """Drop the pages of ``part``, a view of a read-only memory map, from this process's memory.
+
+    Pages of a file mapping that have been read count in the process's resident
+    memory until the system needs them back: reading every frame of a 21-frame
+    256^3 file (its check at load, each frame as it is used) would make 2.8 GB of
+    it. The file's pages stay in the system's cache, and are read again from
+    there (the map is read-only, so nothing is lost). Nothing happens where the
+    platform or the array does not allow it.
+    """
+    raw = getattr(part, "_mmap", None)
+    if (raw is None or getattr(part, "mode", None) not in ("r", "readonly")  # not a copy-on-
+            or not hasattr(raw, "madvise") or not hasattr(mmap, "MADV_DONTNEED")):  # write map
+        return
+    try:
+        start = np.frombuffer(raw, dtype=np.uint8).__array_interface__["data"][0]
+        lo = part.__array_interface__["data"][0] - start
+        hi = lo + part.nbytes if part.flags.c_contiguous else len(raw)
+        lo = 0 if not part.flags.c_contiguous else lo // mmap.PAGESIZE * mmap.PAGESIZE
+        hi = min(len(raw), -(-hi // mmap.PAGESIZE) * mmap.PAGESIZE)
+        if hi > lo:
+            raw.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
+    except (ValueError, OSError, TypeError):  # a closed map, an unaligned one: keep the pages
+        pass

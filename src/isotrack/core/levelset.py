@@ -22,10 +22,18 @@ from collections import OrderedDict
 import numpy as np
 
 from . import formats
+from ._util import release_pages
 from .errors import InputError
 from .grid import Grid
 
-__all__ = ["AnalyticLevelSet", "SampledLevelSet", "LevelSet", "DT_SMOOTH"]
+__all__ = ["AnalyticLevelSet", "SampledLevelSet", "LevelSet", "DT_SMOOTH", "FRAME_CACHE_BYTES"]
+
+#: The frames a sampled sequence keeps in memory (:meth:`SampledLevelSet.frame`): at most
+#: six (the five of a time derivative, and the next), and no more than fit in this many
+#: bytes, but always two. A 256^3 frame is 134 MB: six of them were 0.8 GB of a run's peak;
+#: a frame read again from the operating system's file cache costs about 30 ms there,
+#: against 10 s for its field.
+FRAME_CACHE_BYTES = 384 * 2**20
 
 #: The five-frame time derivative replaces the three-frame one at a vertex where the two
 #: differ by at most this fraction of their size (:meth:`SampledLevelSet._frame_dt_at`):
@@ -236,7 +244,7 @@ class SampledLevelSet(LevelSet):
         self.image_convention = False
         self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
         if isinstance(values, np.memmap):  # a frame at a time: memory stays flat
-            _check_finite(values, "values", by_frame=True)
+            _check_finite(values, "values", by_frame=True, release=True)
         elif isinstance(values, np.ndarray):  # (a Zarr array: each frame when it is read)
             _check_finite(values, "values")
             if dt is not None:
@@ -278,13 +286,15 @@ class SampledLevelSet(LevelSet):
                 self._cache.move_to_end(k)
                 return arr
         arr = np.asarray(self._values[k], dtype=float)
-        if isinstance(self._values, np.memmap):  # off the file: this frame in memory
-            arr = np.array(arr, dtype=float)
+        if isinstance(self._values, np.memmap):  # off the file: this frame in memory, and
+            arr = np.array(arr, dtype=float)  # the map's pages out of this process's memory
+            release_pages(self._values[k])
         elif not isinstance(self._values, np.ndarray):
             _check_finite(arr, f"values[{k}]")
+        keep = min(6, max(2, FRAME_CACHE_BYTES // max(arr.nbytes, 1)))
         with self._lock:
             self._cache[k] = arr
-            while len(self._cache) > 6:  # the five frames of a time derivative
+            while len(self._cache) > keep:  # the five frames of a time derivative, if they fit
                 self._cache.popitem(last=False)
         return arr
 
@@ -530,11 +540,15 @@ def _check_times(times: np.ndarray, name: str) -> np.ndarray:
     return times
 
 
-def _check_finite(arr: np.ndarray, name: str, *, by_frame: bool = False) -> None:
-    """InputError naming ``name`` where ``arr`` holds NaN or Inf (``by_frame``: scan arr[k])."""
+def _check_finite(arr: np.ndarray, name: str, *, by_frame: bool = False,
+                  release: bool = False) -> None:
+    """InputError naming ``name`` where ``arr`` holds NaN or Inf (``by_frame``: scan arr[k];
+    ``release``: each frame's pages of a memory map dropped once checked)."""
     count, first = 0, None
     for k, part in enumerate(arr if by_frame else [arr]):
         bad = ~np.isfinite(part)
+        if release:
+            release_pages(part)
         if bad.any():
             count += int(bad.sum())
             if first is None:

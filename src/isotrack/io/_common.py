@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core._util import release_pages
 from ..core.errors import InputError
 
 __all__ = ["output_parent", "atomic_write", "open_npz", "short_error", "get_array",
@@ -125,7 +126,10 @@ class FloatFrames:
 
     def __getitem__(self, key):
         try:
-            return np.asarray(self._arr[key], dtype=float)
+            out = np.asarray(self._arr[key], dtype=float)
+            if isinstance(self._arr, np.memmap):  # converted: the map's pages are not needed
+                release_pages(self._arr[key])
+            return out
         except Exception as e:  # zarr, its codecs and the OS raise many kinds
             raise InputError(f"{self._path}: array '{self._name}'[{key}] cannot be read "
                              f"({short_error(e)})") from None
