@@ -130,6 +130,12 @@ def _cases(name, rng):
             rows = K.block_rows(A, Z.shape[2])
             out.append((rows, agg, killing_candidates(b, Z, agg, na, size=size), na))
         return out
+    if name == "project_block_rows":
+        out = []
+        for b, Z, w in bands:
+            bptr, bind, blocks = K.band_stiffness_bsr(*_reduced_args(b, Z, w)[:5], b.grid.dim)
+            out.append((bptr, bind, blocks, np.ascontiguousarray(Z), w))
+        return out
     raise AssertionError(f"no test inputs for kernel {name!r}")
 
 
@@ -171,3 +177,18 @@ def test_components_finds_two_shapes():
     _, nbr, present = K.band_stencil(*_stencil_args(_two_bands()))
     n, label = K.components(nbr, present)
     assert n == 2 and label[0] == 0 and set(label.tolist()) == {0, 1}
+
+
+@pytest.mark.parametrize("case", [("ellipse-shear", 60), ("ellipsoid-shear", 26)])
+def test_reduced_system_read_from_the_stiffness_is_the_assembled_one(case):
+    """Z^T K Z and -Z^T K w from K's blocks (the robust constraint's K, where the exact one
+    takes over) are band_reduced_bsr's sums from the simplices, to round-off."""
+    b, Z, w = _band(*case)
+    args = _reduced_args(b, Z, w)
+    bptr, bind, blocks, rhs = K.band_reduced_bsr(*args)
+    kptr, kind, kblocks = K.band_stiffness_bsr(*args[:5], b.grid.dim)
+    assert np.array_equal(kptr, bptr) and np.array_equal(kind, bind)
+    got, got_rhs = K.project_block_rows(kptr, kind, kblocks, np.ascontiguousarray(Z), w)
+    scale = np.abs(blocks).max()
+    np.testing.assert_allclose(got, blocks, rtol=0, atol=1e-13 * scale)
+    np.testing.assert_allclose(got_rhs, rhs, rtol=0, atol=1e-13 * np.abs(rhs).max())

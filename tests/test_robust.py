@@ -335,3 +335,54 @@ def test_speed_noise_of_linear_speeds_is_the_floor():
     rng = np.random.default_rng(0)
     noisy = s + 0.1 * rng.standard_normal(11)
     assert speed_noise(noisy, nbr, present) > 10 * inner
+
+
+def test_a_robust_solve_that_gives_way_leaves_k_as_it_was():
+    """Written into K's own blocks (overwrite=True), the penalty is taken out again where the
+    exact constraint takes over, which reads its reduced system from the same K."""
+    from isotrack import scenes
+    from isotrack.core.killing import band_stiffness, lumped_mass
+    from isotrack.core.robust import robust_solve
+
+    sc = scenes.get("ellipse-shear", grid=60, frames=5)
+    ls = sc.levelset.sample(sc.grid, sc.times)
+    band = Tracker(ls).band(sc.times[2])
+    K, _, _ = band_stiffness(band)
+    before = K.data.copy()
+    normals = band.grad / np.linalg.norm(band.grad, axis=1)[:, None]
+    speed = -band.dt / np.linalg.norm(band.grad, axis=1)
+    calls = []
+
+    def first(A, rhs):  # a first solution far from the speeds: give way at once
+        calls.append(np.shares_memory(A.data, K.data))
+        return np.zeros(len(rhs))
+
+    V, _, _ = robust_solve(K, normals, speed, lumped_mass(band), 1e3, None, noise=1e-9,
+                           first=first, overwrite=True)
+    assert V is None and calls == [True]  # the penalty was written into K's blocks ...
+    assert np.array_equal(K.data, before)  # ... and taken out
+
+
+def test_exact_constraint_after_the_robust_one_reads_k_to_round_off(monkeypatch):
+    """Non-rigid sampled frames (a shear): the robust constraint gives way, and the exact
+    one's reduced system is read from its K; the fields are those assembled afresh."""
+    from isotrack import scenes
+
+    sc = scenes.get("ellipsoid-shear", grid=30, frames=5)
+    ls = sc.levelset.sample(sc.grid, sc.times)
+    new = [Tracker(ls).field(t) for t in sc.times[1:4]]
+    orig, gave_way = Tracker._robust_field, []
+
+    def afresh(self, *args):  # the stiffness dropped: the exact system from the simplices
+        out = orig(self, *args)
+        if isinstance(out, tuple):
+            gave_way.append(True)
+            return None
+        return out
+
+    monkeypatch.setattr(Tracker, "_robust_field", afresh)
+    old = [Tracker(ls).field(t) for t in sc.times[1:4]]
+    assert gave_way  # the case is the one meant
+    for f, g in zip(new, old):
+        scale = np.abs(g.vertex_values).max()
+        np.testing.assert_allclose(f.vertex_values, g.vertex_values, rtol=0, atol=1e-10 * scale)

@@ -20,7 +20,7 @@ __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_reduced_bsr",
            "band_stiffness_bsr", "components",
            "aggregate_gram", "aggregate_values", "frame_part", "aggregate_keys",
            "aggregate_centroids", "block_diagonal", "block_rows", "block_matvec",
-           "aggregate_galerkin"]
+           "aggregate_galerkin", "project_block_rows"]
 
 def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, present):
     """Slot incidence, stencil neighbours and their presence per band vertex (killing.py).
@@ -579,6 +579,76 @@ def block_matvec_reference(bptr, bind, blocks, x, out=None):
 
 
 # --------------------------------------------------------- Galerkin product
+def _make_project_blocks(D: int, Q: int):
+    """The kernel below for d = D and q = Q, closure constants that numba unrolls."""
+
+    def project_blocks_kernel(bptr, bind, blocks, Z, w, out, rhs):
+        """``out[k] = Z_i^T K_k Z_j`` and ``rhs_i = -sum_k Z_i^T K_k w_j`` over row i's blocks."""
+        T = np.empty((D, Q))
+        Kw = np.empty(D)
+        for i in range(bptr.shape[0] - 1):
+            for s in range(Q):
+                rhs[i * Q + s] = 0.0
+            for k in range(bptr[i], bptr[i + 1]):
+                j = bind[k]
+                for a in range(D):
+                    v = 0.0
+                    for c in range(D):
+                        v += blocks[k, a, c] * w[j, c]
+                    Kw[a] = v
+                    for b in range(Q):
+                        v = 0.0
+                        for c in range(D):
+                            v += blocks[k, a, c] * Z[j, c, b]
+                        T[a, b] = v
+                for s in range(Q):
+                    v = 0.0
+                    for a in range(D):
+                        v += Z[i, a, s] * Kw[a]
+                    rhs[i * Q + s] -= v
+                    for b in range(Q):
+                        v = 0.0
+                        for a in range(D):
+                            v += Z[i, a, s] * T[a, b]
+                        out[k, s, b] = v
+
+    return project_blocks_kernel
+
+
+_PROJECT = {}
+
+
+def project_block_rows(bptr, bind, blocks, Z, w):
+    """The reduced system of eq. 12 from the stiffness K in block rows: ``(blocks, rhs)``.
+
+    ``K`` as ``(bptr, bind, blocks)`` with d x d blocks (:func:`band_stiffness_bsr`),
+    ``Z`` (nv, d, q) the tangent frames and ``w`` (nv, d) the normal part: the
+    blocks ``Z_i^T K_ij Z_j`` of ``Z^T K Z`` in K's own layout and ``-Z^T K w``.
+    What :func:`band_reduced_bsr` sums from the simplices, to round-off (another
+    order of the same sums): where the robust constraint has assembled K and gives
+    way to the exact one, the reduced system is read from K, not assembled again.
+    """
+    d, q = Z.shape[1], Z.shape[2]
+    kernel = _PROJECT.get((d, q))
+    if kernel is None:
+        kernel = _PROJECT[d, q] = numba.njit(cache=True, nogil=True)(_make_project_blocks(d, q))
+    out = np.empty((len(bind), q, q))
+    rhs = np.empty((len(bptr) - 1) * q)
+    kernel(bptr, bind, np.ascontiguousarray(blocks, dtype=float), np.ascontiguousarray(Z),
+           np.ascontiguousarray(w, dtype=float), out, rhs)
+    return out, rhs
+
+
+def project_block_rows_reference(bptr, bind, blocks, Z, w):
+    """:func:`project_block_rows` by numpy products over all blocks at once."""
+    rows = np.repeat(np.arange(len(bptr) - 1), np.diff(bptr))
+    out = np.einsum("kas,kac,kcb->ksb", Z[rows], blocks, Z[bind])
+    Kw = np.einsum("kac,kc->ka", blocks, w[bind])
+    rhs = np.zeros((len(bptr) - 1, Z.shape[2]))
+    np.add.at(rhs, rows, -np.einsum("kas,ka->ks", Z[rows], Kw))
+    return out, rhs.reshape(-1)
+
+
 def _make_aggregate_galerkin(Q: int, R: int):
     """The kernel below for q = Q and r = R, closure constants that numba unrolls."""
 
@@ -852,4 +922,5 @@ KERNELS = {
     "block_rows": (block_rows, block_rows_reference),
     "block_matvec": (block_matvec, block_matvec_reference),
     "aggregate_galerkin": (aggregate_galerkin, aggregate_galerkin_reference),
+    "project_block_rows": (project_block_rows, project_block_rows_reference),
 }

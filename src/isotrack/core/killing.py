@@ -281,6 +281,28 @@ def band_stiffness(band: Band):
     return _bsr(blocks, bind, bptr, band.n_vertices * d), nbr, present
 
 
+def stiffness_system(K, Z: np.ndarray, w: np.ndarray):
+    """The reduced system of eq. 12 read from the stiffness of full fields, ``(A, rhs)``.
+
+    ``K`` as from :func:`band_stiffness` (scipy BSR, d x d blocks); ``Z`` (nv, d, q)
+    tangent frames, ``w`` (nv, d) the normal part. The blocks ``Z_i^T K_ij Z_j``
+    in K's layout (:func:`isotrack.core._kernels.project_block_rows`):
+    :func:`band_system`'s matrix and right-hand side to round-off, without a
+    second pass over the simplices (where the robust constraint assembled K and
+    gives way to the exact one). BSR for q >= 2, CSR for q = 1, as there.
+    """
+    from ._kernels import project_block_rows
+
+    q = Z.shape[2]
+    n = Z.shape[0] * q
+    blocks, rhs = project_block_rows(K.indptr, K.indices, K.data, Z, w)
+    if q == 1:
+        A = sp.csr_matrix((blocks.reshape(-1), K.indices, K.indptr), shape=(n, n))
+        A.has_sorted_indices = True
+        return A, rhs
+    return _bsr(blocks, K.indices, K.indptr, n), rhs
+
+
 def _bsr(blocks, bind, bptr, n):
     """scipy BSR of the kernels' block rows, whose columns come out sorted (stencil order)."""
     A = sp.bsr_matrix((blocks, bind, bptr), shape=(n, n))

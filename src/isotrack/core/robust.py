@@ -162,6 +162,12 @@ class Penalised:
                                shape=K.shape)
         self.own = BlockOperator(rows, K.shape).own
         self.kblocks = blocks[self.own]
+        self._blocks = blocks if own_blocks else None  # K's own, to be put back
+
+    def restore(self):
+        """Put K's own diagonal blocks back where ``overwrite=True`` wrote the penalty in."""
+        if self._blocks is not None:
+            self._blocks[self.own] = self.kblocks
 
     def __call__(self, weights):
         """The penalised matrix for weights ``(nv,)`` (``mu m_i w_i``)."""
@@ -250,6 +256,12 @@ def speed_noise(speed: np.ndarray, nbr: np.ndarray, present: np.ndarray) -> floa
     return max(float(1.4826 * np.median(np.abs(dev) * np.sqrt(kk / (kk + 1.0)))), floor)
 
 
+def _gave_up(penalised, info, w):
+    """robust_solve's None: K as it was (:meth:`Penalised.restore`)."""
+    penalised.restore()
+    return None, info, w
+
+
 def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_rtol=None,
                  noise=None, halvings=4, first=None, overwrite=False):
     """Minimise the weighted energy of the module docstring by iteratively reweighted solves.
@@ -279,7 +291,9 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
         Reweighting steps after the first (unweighted) solve; 0 gives the plain
         least-squares penalty.
     overwrite : bool
-        Write the penalty into K itself (:class:`Penalised`); K is not kept.
+        Write the penalty into K itself (:class:`Penalised`): K is not kept where a
+        field is returned, and is put back as it was where None is (for the exact
+        constraint, which reads its reduced system from K).
     first : callable ``(A, rhs) -> x``, optional
         A cheap first solution (the two-level solver's coarse one). Given with
         ``noise``, its inlier residual above ``EARLY_HARD * HARD_ABOVE`` times
@@ -312,7 +326,7 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
         rhs = ((mu * mass * speed)[:, None] * normals).ravel()  # exact constraint at once
         x = first(penalised(mu * mass), rhs)
         if inliers(x)[2] > EARLY_HARD * HARD_ABOVE * noise:
-            return None, info, w
+            return _gave_up(penalised, info, w)
     while True:
         rhs = ((mu * mass * w * speed)[:, None] * normals).ravel()
         A = penalised(mu * mass * w)
@@ -322,7 +336,8 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
         r, w, rho = inliers(x)  # w: the next solve's weights
         if left and rho is not None:
             if rho > HARD_ABOVE * noise or (rho > DISCREPANCY * noise and not left - 1):
-                return None, info, w  # clean data, resolved far beyond their noise: exact
+                # clean data, resolved far beyond their noise: the exact constraint
+                return _gave_up(penalised, info, w)
             if rho > DISCREPANCY * noise:  # smoothing more than the noise: shorten L
                 mu *= 4.0
                 left -= 1
@@ -330,7 +345,7 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
                 continue
         if last:  # the inliers' residual against the speeds themselves
             if rho is not None and rho > REL_HARD * np.sqrt(np.mean(speed**2)):
-                return None, info, w  # no near-rigid field fits: a non-rigid motion
+                return _gave_up(penalised, info, w)  # no near-rigid field fits: non-rigid
             break
         it += 1
         if it < iterations and np.max(np.abs(w - used)) <= SETTLED:

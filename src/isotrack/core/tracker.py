@@ -38,6 +38,7 @@ from .killing import (
     normal_component,
     soft_constraint_system,
     stencil_blocks,
+    stiffness_system,
     tangent_basis,
 )
 from .levelset import _check_times
@@ -377,22 +378,31 @@ class Tracker:
         d = self.grid.dim
         gnorm, normals = _unit_normals(band)
         robust = self._robust()
+        stiffness = None
         if robust is not None:  # sampled data: a reweighted penalty (isotrack.core.robust)
             out = self._robust_field(band, t, normals, gnorm, robust, t0, t1)
-            if out is not None:
+            if isinstance(out, VelocityField):
                 return out
+            stiffness = out  # (K, nbr, present) of this band: the exact constraint's too
             # clean data, resolved beyond their noise: the exact constraint, with centred
             # differences (one-sided ones are rougher, which only the penalty forgives)
             # (and the critical points that go with them)
             if getattr(self.ls, "kink_gradients", False):
+                critical = band.critical
                 band = self.band(t, kinks=False, geometry=geometry)
                 band.geometry = None
                 gnorm, normals = _unit_normals(band)
+                if not np.array_equal(band.critical, critical):  # other simplices
+                    stiffness = None
         hard = robust is not None or self.normal_smoothing is None
         if hard:  # the paper: exact normal part, tangential unknowns
             w = normal_component(band.grad, band.dt)
             frames = tangent_basis(normals)
-            A, rhs, nbr, present = band_system(band, frames, w)
+            if stiffness is not None:  # K is geometry only: Z^T K Z from its blocks
+                K, nbr, present = stiffness
+                A, rhs = stiffness_system(K, frames, w)
+            else:
+                A, rhs, nbr, present = band_system(band, frames, w)
         else:  # normal part as a penalty: all d components unknown
             blocks, nbr, present = stencil_blocks(band)
             mu = 4.0 / self.normal_smoothing**2
@@ -437,7 +447,9 @@ class Tracker:
         return length, ROBUST_ITERATIONS
 
     def _robust_field(self, band, t, normals, gnorm, robust, t0, t1):
-        """The field with the reweighted normal penalty (:func:`.robust.robust_solve`)."""
+        """The field with the reweighted normal penalty (:func:`.robust.robust_solve`), or,
+        where it gives way to the exact constraint, ``(K, nbr, present)``: the band's stiffness
+        as it was assembled (geometry only, for the exact constraint's reduced system)."""
 
         length, iterations = robust
         d = self.grid.dim
@@ -478,8 +490,8 @@ class Tracker:
                                   solve_one, iterations=iterations, noise=noise,
                                   rough_rtol=ROBUST_ROUGH_RTOL,
                                   first=first if host_two_level else None, overwrite=True)
-        if V is None:
-            return None
+        if V is None:  # K as it was (robust_solve puts it back): for the exact constraint
+            return K, nbr, present
         out = VelocityField(band, V, time=t, info=info, timings={})
         out.modes = self._modes(band, normals, frames, V, nbr, present)
         t3 = _time.perf_counter()
