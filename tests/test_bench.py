@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -168,10 +169,18 @@ def test_user_run_reports_the_whole_command_and_its_split():
     # values only: finite differences in time over 21 frames (3.2e-2 of the size)
     assert u["alive"] == 1.0 and u["error"] < 0.1
     assert u["paper"]["frames"] == 1 and u["paper"]["iterations"] > u["iterations"]
+    if hasattr(os, "wait4"):  # the child's own peak: an interpreter with numpy, under 2 GB
+        assert 30e6 < u["peak_rss_bytes"] < 2e9
     rep = {"mode": "custom", "eps": 3 / 64, "frames": 21, "rtol": 1e-4,
            "machine": {"cpus": 2, "numpy": np.__version__}, "cases": [], "growth": {},
            "targets": bench._targets([], {}, [u]), "peers": {}, "wall_s": 1.0,
            "user_runs": [u]}
     text = bench.format_report(rep)
     assert "runs as a user makes them" in text and "ellipse-rotate 40^2" in text
+    assert "peak GB" in text
+    big = dict(u, grid=256, scene="ellipsoid-rotate", wall_s_per_frame=2.0,
+               peak_rss_bytes=int(2e9))
+    got = {t["target"].split(":")[1].strip(): t["met"] for t in bench._targets([], {}, [big])}
+    assert got == {"wall time per frame (s)": True,
+                   "peak memory of the process (GB)": False}
     assert "issue" not in text.lower()

@@ -79,6 +79,10 @@ TARGETS = (
      "user_ellipse-rotate_200", 0.005),
     ("3D 75^3 user run, shearing frames against rigid ones (ratio of wall times)",
      "shear_ratio", 1.5),
+    ("3D 256^3 user run (values only, 21 frames): wall time per frame (s)",
+     "user_ellipsoid-rotate_256", 3.0),
+    ("3D 256^3 user run (values only, 21 frames): peak memory of the process (GB)",
+     "user_peak_ellipsoid-rotate_256", 1.5),
     ("3D 150^3 default wall time per frame of the sequence (s)", "time3d150", 1.5),
     ("growth exponent of default time vs band vertices (3D)", "growth", 1.1),
     ("peak memory of default per band vertex (bytes)", "bytes_per_vertex", 2048.0),
@@ -307,7 +311,8 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
     -------
     dict
         ``wall_s`` and ``wall_s_per_frame``: the ``isotrack track`` process,
-        start-up, reading and writing included; ``split``: per-frame means (s) of
+        start-up, reading and writing included; ``peak_rss_bytes``: its largest
+        resident memory (None where the platform does not say); ``split``: per-frame means (s) of
         ``band``, ``assembly``, ``solve`` and ``stepping`` from the same run in
         this process (in 3D frames run in threads, so these overlap and add up
         to more than the wall time), with its ``in_process_s_per_frame`` and
@@ -333,10 +338,10 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
         if progress is not None:
             progress(f"{scene} {grid}: isotrack track ({frames} frames)")
         t0 = time.perf_counter()
-        proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        code, stderr, peak = _run_measured(cmd, env)
         wall = time.perf_counter() - t0
-        if proc.returncode != 0:
-            raise RuntimeError(f"isotrack track failed: {proc.stderr.strip()[-500:]}")
+        if code != 0:
+            raise RuntimeError(f"isotrack track failed: {stderr.strip()[-500:]}")
         ls = load_sequence(seq)
         tracker = Tracker(ls, backend=backend)  # every default, as isotrack track
         x0 = surface_points(ls, ls.grid, ls.times[0], seeds)
@@ -363,6 +368,7 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
                               iterations=int(f.info.iterations)))
     out = {"scene": scene, "dim": sc.dim, "grid": int(grid), "frames": int(frames),
            "seeds": int(seeds), "wall_s": wall, "wall_s_per_frame": wall / frames,
+           "peak_rss_bytes": peak,
            "split": split, "in_process_s_per_frame": inproc,
            "iterations": float(np.mean(res.stats["iterations"])),
            "band_vertices": float(np.mean(res.stats["band_vertices"])),
@@ -373,6 +379,25 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
                         "time_per_frame": float(sum(mean.values())),
                         "iterations": float(np.mean([p["iterations"] for p in paper]))}
     return out
+
+
+def _run_measured(cmd, env):
+    """Run ``cmd``: ``(exit code, its stderr, its peak resident memory in bytes or None)``.
+
+    The peak is the child's own (``wait4``'s resource usage, where the platform has
+    it): what ``/usr/bin/time`` reports as the maximum resident set size.
+    """
+    with tempfile.TemporaryFile(mode="w+") as err:
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=err, text=True)
+        if hasattr(os, "wait4"):
+            _, status, usage = os.wait4(proc.pid, 0)
+            proc.returncode = code = os.waitstatus_to_exitcode(status)
+            scale = 1 if sys.platform == "darwin" else 1024  # bytes there, KiB on Linux
+            peak = int(usage.ru_maxrss) * scale
+        else:
+            code, peak = proc.wait(), None
+        err.seek(0)
+        return code, err.read(), peak
 
 
 def _summarise(r):
@@ -505,6 +530,8 @@ def _targets(cases, growth, users=()) -> list:
     found = {}
     for u in users:
         found[f"user_{u['scene']}_{u['grid']}"] = u["wall_s_per_frame"]
+        if u.get("peak_rss_bytes") is not None:
+            found[f"user_peak_{u['scene']}_{u['grid']}"] = u["peak_rss_bytes"] / 1e9
     rigid = {u["grid"]: u["wall_s_per_frame"] for u in users if u["scene"] == "ellipsoid-rotate"}
     for u in users:
         if u["scene"] == "ellipsoid-shear" and u["grid"] == 75 and 75 in rigid:
@@ -524,6 +551,10 @@ def _targets(cases, growth, users=()) -> list:
 
 
 # ------------------------------------------------------------------ report
+def _gb(nbytes):
+    return None if nbytes is None else nbytes / 1e9
+
+
 def _num(v, fmt) -> str:
     return format(v, fmt) if v is not None else format("-", ">" + fmt.split(".")[0])
 
@@ -574,8 +605,11 @@ def format_report(rep: dict) -> str:
                      "`isotrack track` with every default in a fresh process")
         lines.append("  wall = that process / frames (start-up and file reading included); "
                      "split = per-frame means of the same run in this process")
+        lines.append("  peak GB = that process's largest resident memory (as /usr/bin/time "
+                     "reports it)")
         lines.append(f"  {'case':24s} {'wall':>7s} {'band':>7s} {'assem':>7s} {'solve':>7s} "
-                     f"{'step':>7s} {'iters':>6s} {'error':>8s}   paper config per frame")
+                     f"{'step':>7s} {'iters':>6s} {'error':>8s} {'peak GB':>8s}   "
+                     "paper config per frame")
         for u in rep["user_runs"]:
             sp_ = u["split"]
             label = f"{u['scene']} {u['grid']}^{u['dim']}"
@@ -589,7 +623,8 @@ def format_report(rep: dict) -> str:
             lines.append(f"  {label:24s} {u['wall_s_per_frame']:7.4f} {sp_.get('band', 0):7.4f} "
                          f"{sp_.get('assembly', 0):7.4f} {sp_.get('solve', 0):7.4f} "
                          f"{sp_.get('stepping', 0):7.4f} {u['iterations']:6.1f} "
-                         f"{_num(u['error'], '8.1e')}   {paper}")
+                         f"{_num(u['error'], '8.1e')} "
+                         f"{_num(_gb(u.get('peak_rss_bytes')), '8.2f')}   {paper}")
     g = rep["growth"]
     if any(v is not None for v in g.values()):
         lines.append("")
