@@ -17,7 +17,7 @@ cost the box, not the grid, with the same floats as on the whole grid.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import numpy as np
@@ -26,7 +26,71 @@ from ._util import row_norms
 from .errors import EmptyBandError, InputError
 from .grid import Grid
 
-__all__ = ["Band", "narrow_band"]
+__all__ = ["Band", "narrow_band", "SimplexIndex", "VertexIndex"]
+
+
+class SimplexIndex:
+    """A band's simplex mask kept as the sorted flat indices ``cell * S + type`` of its simplices.
+
+    It answers what the dense ``(n_cells, S)`` bool mask answers where a field is
+    evaluated (``mask[cells, types]``, ``.sum()``, ``np.nonzero``) in memory of the
+    band's size, not the grid's (at 256^3 the dense mask is 99 MB, the band's simplices
+    20 MB); ``np.asarray(mask)`` gives the dense mask.
+    """
+
+    ndim = 2
+    dtype = np.dtype(bool)
+
+    def __init__(self, indices, shape):
+        self.indices = np.asarray(indices, dtype=np.int64)
+        self.shape = (int(shape[0]), int(shape[1]))
+
+    def __getitem__(self, key):
+        cells, types = key
+        k = np.asarray(cells, dtype=np.int64) * self.shape[1] + np.asarray(types, dtype=np.int64)
+        if not len(self.indices):
+            return np.zeros(k.shape, dtype=bool)
+        pos = np.minimum(np.searchsorted(self.indices, k), len(self.indices) - 1)
+        return self.indices[pos] == k
+
+    def sum(self) -> int:
+        return len(self.indices)
+
+    def nonzero(self):
+        return np.divmod(self.indices, self.shape[1])
+
+    def __array__(self, dtype=None, copy=None):
+        out = np.zeros(self.shape[0] * self.shape[1], dtype=bool)
+        out[self.indices] = True
+        return out.reshape(self.shape) if dtype is None else out.reshape(self.shape).astype(dtype)
+
+
+class VertexIndex:
+    """A band's local index of the grid vertices, kept as its sorted vertices.
+
+    ``local[flat]`` is the band-local index of grid vertices ``flat`` (any shape), -1
+    off the band, as the dense ``(n_vertices,)`` int32 array answers it (67 MB at
+    256^3); ``np.asarray(local)`` gives that array.
+    """
+
+    ndim = 1
+    dtype = np.dtype(np.int32)
+
+    def __init__(self, vertices, n_vertices: int):
+        self.vertices = np.asarray(vertices, dtype=np.int64)
+        self.shape = (int(n_vertices),)
+
+    def __getitem__(self, idx):
+        idx = np.asarray(idx, dtype=np.int64)
+        if not len(self.vertices):
+            return np.full(idx.shape, -1, dtype=np.int32)
+        pos = np.minimum(np.searchsorted(self.vertices, idx), len(self.vertices) - 1)
+        return np.where(self.vertices[pos] == idx, pos, -1).astype(np.int32)
+
+    def __array__(self, dtype=None, copy=None):
+        out = np.full(self.shape[0], -1, dtype=np.int32)
+        out[self.vertices] = np.arange(len(self.vertices), dtype=np.int32)
+        return out if dtype is None else out.astype(dtype)
 
 
 @dataclass
@@ -37,11 +101,13 @@ class Band:
     ----------
     grid : Grid
     simplex_mask : (n_cells, S) bool
-        Whether simplex type ``p`` of each cell is in the band.
+        Whether simplex type ``p`` of each cell is in the band (after
+        :meth:`compact`, a :class:`SimplexIndex` that answers the same lookups).
     vertices : (nv,) int
         Flat grid indices of the band vertices, increasing.
     local : (n_vertices,) int32
-        Band-local index of each grid vertex, -1 outside the band.
+        Band-local index of each grid vertex, -1 outside the band (after
+        :meth:`compact`, a :class:`VertexIndex`).
     F, grad, dt : (nv,), (nv, d), (nv,) float
         F_t, grad F_t and dF_t/dt at the band vertices.
     critical : (c, d) float
@@ -74,6 +140,30 @@ class Band:
     def points(self) -> np.ndarray:
         """Band vertex coordinates, ``(nv, d)``."""
         return self.grid.points(self.vertices)
+
+    @property
+    def is_compact(self) -> bool:
+        return isinstance(self.simplex_mask, SimplexIndex)
+
+    def compact(self) -> Band:
+        """The same band with its grid-sized arrays as index views (:class:`SimplexIndex`,
+        :class:`VertexIndex`): what a field needs to be evaluated, in memory of the band's
+        size. The tracker's fields carry compact bands; assembling a system needs the
+        dense ones (``np.asarray`` of each)."""
+        if self.is_compact:
+            return self
+        n_cells, S = self.simplex_mask.shape
+        out = replace(self, simplex_mask=SimplexIndex(np.flatnonzero(self.simplex_mask),
+                                                      (n_cells, S)),
+                      local=VertexIndex(self.vertices, len(self.local)))
+        out.geometry = self.geometry
+        return out
+
+    def simplex_indices(self) -> np.ndarray:
+        """Flat indices ``cell * S + type`` of the band simplices, increasing."""
+        if self.is_compact:
+            return self.simplex_mask.indices
+        return np.flatnonzero(self.simplex_mask)
 
     def simplices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(cells, types, local vertex indices (m, d+1))`` of the band simplices."""

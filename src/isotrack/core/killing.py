@@ -360,7 +360,8 @@ def _band_graph(band: Band):
 
         grid = band.grid
         offsets, flat, _, C = _stencil(grid)
-        got = band_stencil(band.simplex_mask, band.vertices, band.local, grid.shape,
+        got = band_stencil(np.asarray(band.simplex_mask), band.vertices,  # dense (compact
+                           np.asarray(band.local), grid.shape,  # bands: densified here)
                            grid.simplex_offsets, offsets, flat, C)
         band.__dict__["_graph"] = got
     return got

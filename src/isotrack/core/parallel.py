@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from . import formats
-from .band import Band
+from .band import Band, SimplexIndex, VertexIndex
 from .errors import InputError
 from .field import VelocityField
 
@@ -233,7 +233,7 @@ def pack_field(field) -> dict:
     """
     b = field.band
     n = b.grid.n_cells * b.grid.n_simplex_types
-    flat = np.flatnonzero(b.simplex_mask)
+    flat = b.simplex_indices()
     return dict(time=field.time, info=field.info, timings=dict(field.timings),
                 vertex_values=field.vertex_values, vertices=b.vertices,
                 simplices=flat.astype(np.int32 if n < 2**31 else np.int64),
@@ -244,13 +244,10 @@ def pack_field(field) -> dict:
 def unpack_field(payload: dict, grid):
     """The :class:`VelocityField` that :func:`pack_field` packed, on ``grid``."""
 
-    mask = np.zeros(grid.n_cells * grid.n_simplex_types, dtype=bool)
-    mask[payload["simplices"]] = True
-    local = np.full(grid.n_vertices, -1, dtype=np.int32)
     verts = payload["vertices"]
-    local[verts] = np.arange(len(verts), dtype=np.int32)
-    band = Band(grid, mask.reshape(grid.n_cells, grid.n_simplex_types), verts, local,
-                payload["F"], payload["grad"], payload["dt"], payload["critical"])
+    mask = SimplexIndex(payload["simplices"], (grid.n_cells, grid.n_simplex_types))
+    band = Band(grid, mask, verts, VertexIndex(verts, grid.n_vertices),  # compact, as the
+                payload["F"], payload["grad"], payload["dt"], payload["critical"])  # tracker's
     out = VelocityField(band, payload["vertex_values"], time=payload["time"],
                         info=payload["info"], timings=payload["timings"])
     out.modes = payload.get("modes")  # the continuity summary, where the tracker made one

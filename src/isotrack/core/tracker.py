@@ -365,7 +365,17 @@ class Tracker:
                            geometry=geometry)
 
     def field(self, t: float) -> VelocityField:
-        """The AKVF at time ``t`` (sections 3.6-4.1): one sparse solve on the band."""
+        """The AKVF at time ``t`` (sections 3.6-4.1): one sparse solve on the band.
+
+        The field's band is compact (:meth:`Band.compact`): the fields held while
+        points are stepped and frames are solved ahead cost the band's memory, not
+        the grid's (167 MB a field at 256^3 otherwise).
+        """
+        out = self._field(t)
+        out.band = out.band.compact()
+        return out
+
+    def _field(self, t: float) -> VelocityField:
         t0 = _time.perf_counter()
         band = self.band(t)
         geometry, band.geometry = band.geometry, None  # for a second band only: not shipped
