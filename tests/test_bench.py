@@ -138,6 +138,16 @@ def test_cli_errors(capsys):
     with pytest.raises(SystemExit):
         main(["bench", "--user-runs", "ellipse-rotate:40:x:3"])
     assert "expected SCENE:GRID:FRAMES:SEEDS" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["bench", "--user-paper-frames", "-1"])
+    assert "must be a non-negative integer, got -1" in capsys.readouterr().err
+
+
+def test_cli_user_run_without_the_paper_configuration(capsys):
+    assert main(["bench", "--json", "--grid", "0", "--grid-2d", "0", "--no-peers",
+                 "--user-runs", "ellipse-rotate:30:5:4", "--user-paper-frames", "0"]) == 0
+    u = json.loads(capsys.readouterr().out)["user_runs"][0]
+    assert u["paper"] is None and u["grid"] == 30 and u["frames"] == 5
 
 
 def test_sequence_on_two_processes_gives_the_same_floats(monkeypatch):

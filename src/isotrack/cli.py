@@ -26,6 +26,13 @@ def _positive_int(s):
     return v
 
 
+def _non_negative_int(s):
+    v = int(s)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {s}")
+    return v
+
+
 def _positive_float(s):
     v = float(s)
     if not np.isfinite(v) or v <= 0:
@@ -176,6 +183,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="runs as a user makes them (values-only sequence, then `isotrack "
                         "track` in a fresh process); default the targets' in full mode, "
                         "small ones in quick mode; none: skip them")
+    b.add_argument("--user-paper-frames", type=_non_negative_int, default=None, metavar="K",
+                   help="frames of the paper configuration timed beside each user run "
+                        "(default 1; 0: none, as for 256^3, where its band and assembly "
+                        "take tens of GB)")
 
     pl = sub.add_parser("plot", help="draw trajectories on their sequence: a PNG of one frame, "
                         "a GIF or MP4 of all frames, or a page that plays them in a browser")
@@ -665,7 +676,8 @@ def _cmd_bench(args) -> int:
     cfg = dict(bench.QUICK if args.quick else bench.FULL)
     for key, val in (("grids3d", args.grid), ("grids2d", args.grid_2d), ("frames", args.frames),
                      ("paper_frames", args.paper_frames), ("track_frames", args.track_frames),
-                     ("workers", args.workers), ("user_runs", args.user_runs)):
+                     ("workers", args.workers), ("user_runs", args.user_runs),
+                     ("user_paper_frames", args.user_paper_frames)):
         if val is not None:
             cfg[key] = val
     quiet = args.json or not sys.stderr.isatty()

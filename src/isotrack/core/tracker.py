@@ -411,6 +411,7 @@ class Tracker:
             if stiffness is not None:  # K is geometry only: Z^T K Z from its blocks
                 K, nbr, present = stiffness
                 A, rhs = stiffness_system(K, frames, w)
+                stiffness = K = None  # not held through the solve (560 MB at 256^3)
             else:
                 A, rhs, nbr, present = band_system(band, frames, w)
         else:  # normal part as a penalty: all d components unknown
