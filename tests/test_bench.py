@@ -194,3 +194,16 @@ def test_user_run_reports_the_whole_command_and_its_split():
     assert got == {"wall time per frame (s)": True,
                    "peak memory of the process (GB)": False}
     assert "issue" not in text.lower()
+
+
+@pytest.mark.skipif(not hasattr(os, "wait4"), reason="Unix: the resource module")
+def test_a_user_run_s_peak_memory_is_its_own_not_the_bench_s():
+    """A child that fills 120 MB: its peak is 120 MB and an interpreter's, whatever the bench
+    itself holds (Linux counts the parent's memory in a direct child's ru_maxrss)."""
+    import sys
+
+    held = np.ones(400_000_000 // 8)  # the bench after its in-process runs
+    child = "import numpy as np; a = np.ones(120_000_000 // 8); a[:] = 2"
+    code, _, peak = bench._run_measured([sys.executable, "-c", child], dict(os.environ))
+    assert code == 0 and 120e6 < peak < 120e6 + 150e6, peak
+    assert held.sum() > 0

@@ -381,23 +381,36 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
     return out
 
 
+#: Runs a command and prints its peak resident memory (bytes) on its own line: a small
+#: process between the bench and the measured one, since Linux counts in a child's
+#: ``ru_maxrss`` the memory of the process it was started from (the bench's, a GB and
+#: more after its in-process runs).
+_MEASURE = """import resource, subprocess, sys
+code = subprocess.call(sys.argv[1:], stdout=subprocess.DEVNULL)
+peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+print(peak * (1 if sys.platform == "darwin" else 1024))
+sys.exit(code)
+"""
+
+
 def _run_measured(cmd, env):
     """Run ``cmd``: ``(exit code, its stderr, its peak resident memory in bytes or None)``.
 
-    The peak is the child's own (``wait4``'s resource usage, where the platform has
-    it): what ``/usr/bin/time`` reports as the maximum resident set size.
+    The peak is the command's own, as ``/usr/bin/time`` reports it, measured by a
+    small process that starts it (:data:`_MEASURE`); None where the platform has
+    no ``resource`` module.
     """
-    with tempfile.TemporaryFile(mode="w+") as err:
-        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=err, text=True)
-        if hasattr(os, "wait4"):
-            _, status, usage = os.wait4(proc.pid, 0)
-            proc.returncode = code = os.waitstatus_to_exitcode(status)
-            scale = 1 if sys.platform == "darwin" else 1024  # bytes there, KiB on Linux
-            peak = int(usage.ru_maxrss) * scale
-        else:
-            code, peak = proc.wait(), None
-        err.seek(0)
-        return code, err.read(), peak
+    try:
+        import resource  # noqa: F401  (Unix only)
+    except ImportError:
+        proc = subprocess.run(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              text=True)
+        return proc.returncode, proc.stderr, None
+    proc = subprocess.run([sys.executable, "-c", _MEASURE, *cmd], env=env,
+                          capture_output=True, text=True)
+    lines = proc.stdout.split()
+    peak = int(lines[-1]) if lines and lines[-1].isdigit() else None
+    return proc.returncode, proc.stderr, peak
 
 
 def _summarise(r):
