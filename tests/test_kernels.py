@@ -130,6 +130,15 @@ def _cases(name, rng):
             rows = K.block_rows(A, Z.shape[2])
             out.append((rows, agg, killing_candidates(b, Z, agg, na, size=size), na))
         return out
+    if name == "aggregate_restrict":
+        from isotrack.core.solvers import killing_coarse_space
+
+        out = []
+        for b, Z, _ in bands:
+            ag = killing_coarse_space(b, Z).aggregation
+            r = rng.standard_normal(b.n_vertices * Z.shape[2])
+            out.append((ag.agg, ag.vals, ag.keep, ag.col_id, r, int(ag.keep.sum())))
+        return out
     if name == "project_block_rows":
         out = []
         for b, Z, w in bands:
@@ -192,3 +201,20 @@ def test_reduced_system_read_from_the_stiffness_is_the_assembled_one(case):
     scale = np.abs(blocks).max()
     np.testing.assert_allclose(got, blocks, rtol=0, atol=1e-13 * scale)
     np.testing.assert_allclose(got_rhs, rhs, rtol=0, atol=1e-13 * np.abs(rhs).max())
+
+
+def test_restriction_by_aggregates_is_the_transposed_product_float_for_float(rng):
+    """TwoLevel restricts by P's aggregates (no transpose of P stored): P^T r exactly."""
+    from isotrack.core.solvers import killing_coarse_space
+    from isotrack.core.solvers.twolevel import TwoLevel
+
+    b, Z, w = _band("ellipsoid-shear", 26)
+    data, indices, indptr, _ = K.band_reduced_csr(*_reduced_args(b, Z, w))
+    import scipy.sparse as sp
+
+    A = sp.csr_matrix((data, indices, indptr), shape=(len(indptr) - 1,) * 2)
+    P = killing_coarse_space(b, Z)
+    two = TwoLevel(A, P, block=Z.shape[2])
+    assert two.PT is None
+    r = rng.standard_normal(A.shape[0])
+    assert np.array_equal(two.restrict(r), P.T.tocsr() @ r)

@@ -20,7 +20,7 @@ __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_reduced_bsr",
            "band_stiffness_bsr", "components",
            "aggregate_gram", "aggregate_values", "frame_part", "aggregate_keys",
            "aggregate_centroids", "block_diagonal", "block_rows", "block_matvec",
-           "aggregate_galerkin", "project_block_rows"]
+           "aggregate_galerkin", "project_block_rows", "aggregate_restrict"]
 
 def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, present):
     """Slot incidence, stencil neighbours and their presence per band vertex (killing.py).
@@ -579,6 +579,49 @@ def block_matvec_reference(bptr, bind, blocks, x, out=None):
 
 
 # --------------------------------------------------------- Galerkin product
+def _aggregate_restrict_py(agg, vals, keep, col_id, r, out):
+    """``out = P^T r`` for P of an aggregation: vertex i's rows over its aggregate's columns."""
+    nv, q, R = vals.shape
+    for i in range(nv):
+        a = agg[i]
+        for k in range(R):
+            if keep[a, k]:
+                c = col_id[a, k]
+                acc = out[c]  # the terms of column c one by one, in the order of P's rows
+                for s in range(q):
+                    acc += vals[i, s, k] * r[i * q + s]
+                out[c] = acc
+
+
+_aggregate_restrict_jit = numba.njit(cache=True, nogil=True)(_aggregate_restrict_py)
+
+
+def aggregate_restrict(agg, vals, keep, col_id, r, m: int):
+    """``P^T r``, ``(m,)``, for the prolongation ``P`` of an aggregation (solvers/coarse.py).
+
+    ``vals`` (nv, q, R) are P's rows at each vertex over its aggregate's R candidates,
+    ``keep`` (na, R) the candidates kept and ``col_id`` (na, R) their columns. Each
+    column's terms are added in the order of P's rows, as the product with P's
+    transpose in CSR adds them: the same floats, without that transpose (a copy of P,
+    107 MB at 256^3).
+    """
+    out = np.zeros(m)
+    _aggregate_restrict_jit(np.ascontiguousarray(agg, dtype=np.int64),
+                            np.ascontiguousarray(vals), np.ascontiguousarray(keep),
+                            np.ascontiguousarray(col_id, dtype=np.int64),
+                            np.ascontiguousarray(r, dtype=float), out)
+    return out
+
+
+def aggregate_restrict_reference(agg, vals, keep, col_id, r, m: int):
+    """:func:`aggregate_restrict` by numpy: every kept term, summed per column."""
+    nv, q, R = vals.shape
+    mask = np.broadcast_to(keep[agg][:, None, :], (nv, q, R))
+    cols = np.broadcast_to(col_id[agg][:, None, :], (nv, q, R))[mask]
+    terms = (vals * np.asarray(r, dtype=float).reshape(nv, q)[:, :, None])[mask]
+    return np.bincount(cols, weights=terms, minlength=m).astype(float)
+
+
 def _make_project_blocks(D: int, Q: int):
     """The kernel below for d = D and q = Q, closure constants that numba unrolls."""
 
@@ -923,4 +966,5 @@ KERNELS = {
     "block_matvec": (block_matvec, block_matvec_reference),
     "aggregate_galerkin": (aggregate_galerkin, aggregate_galerkin_reference),
     "project_block_rows": (project_block_rows, project_block_rows_reference),
+    "aggregate_restrict": (aggregate_restrict, aggregate_restrict_reference),
 }

@@ -196,7 +196,11 @@ class TwoLevel:
         # the residuals' products: A's block rows on the host (host_operator)
         self.A = operator if operator is not None else (A if device else host_operator(A, block))
         self.P = P if xsp.issparse(P) else to_csr(P, xp, xsp)
-        self.PT = self.P.T.tocsr()  # restriction, once (a transposed view makes each product slow)
+        # restriction: on the host by P's aggregates where it has them (the same floats as
+        # P's transpose, which is not built: 107 MB at 256^3), else P^T once (a transposed
+        # view makes each product slow)
+        self._aggregation = None if device else getattr(P, "aggregation", None)
+        self.PT = self.P.T.tocsr() if self._aggregation is None else None
         blockwise = isinstance(self.A, BlockOperator)  # the smoother's and Galerkin's rows
         self.smooth = block_jacobi(self.A if blockwise else A, block, xp=xp, compiled=not device)
         if device:
@@ -211,9 +215,18 @@ class TwoLevel:
             Ac = galerkin_product(A, P, rows=self.A.rows if blockwise else None)
             self._coarse_solve = _host_coarse_solver(Ac, reg)
 
+    def restrict(self, r):
+        """``P^T r``."""
+        ag = self._aggregation
+        if ag is None:
+            return self.PT @ r
+        from .._kernels import aggregate_restrict
+
+        return aggregate_restrict(ag.agg, ag.vals, ag.keep, ag.col_id, r, self.P.shape[1])
+
     def coarse(self, r):
         """The Galerkin coarse correction ``P (P^T A P)^-1 P^T r``."""
-        return self.P @ self._coarse_solve(self.PT @ r)
+        return self.P @ self._coarse_solve(self.restrict(r))
 
     def __call__(self, r):
         A, w = self.A, self.omega
