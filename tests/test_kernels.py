@@ -130,6 +130,12 @@ def _cases(name, rng):
             rows = K.block_rows(A, Z.shape[2])
             out.append((rows, agg, killing_candidates(b, Z, agg, na, size=size), na))
         return out
+    if name == "block_apply":
+        out = []
+        for nv in (1, 500):
+            inv = rng.standard_normal((nv, 3, 3))
+            out.append((inv + inv.transpose(0, 2, 1), rng.standard_normal(3 * nv)))
+        return out
     if name == "aggregate_restrict":
         from isotrack.core.solvers import killing_coarse_space
 

@@ -91,6 +91,10 @@ def block_jacobi(A, q: int, *, xp=np, compiled=None):
         blocks = xp.stack([xp.stack([diags[t - s][start + min(s, t)] for t in range(q)],
                                     axis=1) for s in range(q)], axis=1)  # (n, q, q)
     inv = _inverse_3x3(blocks, xp) if q == 3 else xp.linalg.inv(blocks)
+    if compiled and q == 3:  # one compiled pass: 3-6x numpy's einsum over the blocks
+        from .._kernels import block_apply
+
+        return lambda r: block_apply(inv, r)
     return lambda r: xp.einsum("nst,nt->ns", inv, r.reshape(n, q)).ravel()
 
 
