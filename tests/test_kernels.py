@@ -132,9 +132,9 @@ def _cases(name, rng):
         return out
     if name == "block_apply":
         out = []
-        for nv in (1, 500):
-            inv = rng.standard_normal((nv, 3, 3))
-            out.append((inv + inv.transpose(0, 2, 1), rng.standard_normal(3 * nv)))
+        for nv, q in ((1, 3), (500, 3), (1, 2), (400, 2)):
+            inv = rng.standard_normal((nv, q, q))
+            out.append((inv + inv.transpose(0, 2, 1), rng.standard_normal(q * nv)))
         return out
     if name == "aggregate_restrict":
         from isotrack.core.solvers import killing_coarse_space
@@ -224,3 +224,25 @@ def test_restriction_by_aggregates_is_the_transposed_product_float_for_float(rng
     assert two.PT is None
     r = rng.standard_normal(A.shape[0])
     assert np.array_equal(two.restrict(r), P.T.tocsr() @ r)
+
+
+def test_compiled_2x2_smoother_is_the_closed_form_float_for_float(rng):
+    """In 2D the smoother's compiled pass gives the closed form's products exactly."""
+    import scipy.sparse as sp
+
+    from isotrack.core.solvers.twolevel import block_jacobi
+
+    b, Z, w = _band("ellipse-shear", 60)
+    nv = b.n_vertices
+    eye = np.ascontiguousarray(np.broadcast_to(np.eye(2), (nv, 2, 2)))
+    data, indices, indptr, _ = K.band_reduced_csr(*_reduced_args(b, eye, np.zeros((nv, 2))))
+    A = sp.csr_matrix((data, indices, indptr), shape=(len(indptr) - 1,) * 2)
+    r = rng.standard_normal(A.shape[0])
+    got = block_jacobi(A, 2)(r)
+    blocks = K.block_diagonal(A, 2)
+    a, c, o = blocks[:, 0, 0], blocks[:, 1, 1], blocks[:, 0, 1]
+    det = a * c - o * o
+    want = np.empty_like(r)
+    want[0::2] = (c / det) * r[0::2] + (-o / det) * r[1::2]
+    want[1::2] = (-o / det) * r[0::2] + (a / det) * r[1::2]
+    assert np.array_equal(got, want)

@@ -587,25 +587,36 @@ def _block_apply_py(inv, r, out):
             out[3 * i + s] = inv[i, s, 0] * r0 + inv[i, s, 1] * r1 + inv[i, s, 2] * r2
 
 
-_block_apply_jit = numba.njit(cache=True, nogil=True)(_block_apply_py)
+def _block_apply2_py(inv, r, out):
+    """``out_i = inv_i r_i`` for 2 x 2 blocks ``inv`` (nv, 2, 2) and ``r`` (2 nv,)."""
+    for i in range(inv.shape[0]):
+        r0, r1 = r[2 * i], r[2 * i + 1]
+        out[2 * i] = inv[i, 0, 0] * r0 + inv[i, 0, 1] * r1
+        out[2 * i + 1] = inv[i, 1, 0] * r0 + inv[i, 1, 1] * r1
+
+
+_block_apply_jit = {3: numba.njit(cache=True, nogil=True)(_block_apply_py),
+                    2: numba.njit(cache=True, nogil=True)(_block_apply2_py)}
 
 
 def block_apply(inv, r):
-    """The block-Jacobi smoother's product ``inv_i r_i`` over 3 x 3 blocks, ``(3 nv,)``.
+    """The block-Jacobi smoother's product ``inv_i r_i`` over 2 x 2 or 3 x 3 blocks, ``(q nv,)``.
 
     One pass over the blocks: 0.08 ms at 75^3 (21,840 blocks) and 3.0 ms at 256^3
     (448,026) where numpy's ``einsum("nst,nt->ns")`` takes 0.48 and 10.1 ms, twice
-    in every cycle of the two-level preconditioner.
+    in every cycle of the two-level preconditioner; in 2D the same products as the
+    closed form on strided halves, in one pass.
     """
     out = np.empty(len(r))
-    _block_apply_jit(np.ascontiguousarray(inv, dtype=float), np.ascontiguousarray(r, dtype=float),
-                     out)
+    _block_apply_jit[inv.shape[1]](np.ascontiguousarray(inv, dtype=float),
+                                   np.ascontiguousarray(r, dtype=float), out)
     return out
 
 
 def block_apply_reference(inv, r):
     """:func:`block_apply` by numpy's einsum."""
-    return np.einsum("nst,nt->ns", inv, np.asarray(r, dtype=float).reshape(-1, 3)).ravel()
+    q = inv.shape[1]
+    return np.einsum("nst,nt->ns", inv, np.asarray(r, dtype=float).reshape(-1, q)).ravel()
 
 
 def _aggregate_restrict_py(agg, vals, keep, col_id, r, out):

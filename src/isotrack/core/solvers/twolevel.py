@@ -74,6 +74,11 @@ def block_jacobi(A, q: int, *, xp=np, compiled=None):
             b = A.diagonal(1)[0::2]  # A[2j, 2j+1]
         det = a * c - b * b
         ia, ib, ic = c / det, -b / det, a / det  # closed-form 2 x 2 inverse, vectorised
+        if compiled:  # the same products in one compiled pass
+            from .._kernels import block_apply
+
+            inv = np.stack([np.stack([ia, ib], axis=1), np.stack([ib, ic], axis=1)], axis=1)
+            return lambda r: block_apply(inv, r)
 
         def apply(r):
             r0, r1 = r[0::2], r[1::2]
