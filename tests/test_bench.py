@@ -207,3 +207,14 @@ def test_a_user_run_s_peak_memory_is_its_own_not_the_bench_s():
     code, _, peak = bench._run_measured([sys.executable, "-c", child], dict(os.environ))
     assert code == 0 and 120e6 < peak < 120e6 + 150e6, peak
     assert held.sum() > 0
+
+
+def test_fine_3d_user_runs_get_no_paper_configuration():
+    """The full bench's 256^3 user run (its targets: 3 s a frame, 1.5 GB) runs without the
+    paper configuration, whose band and assembly would take tens of GB there."""
+    assert ("ellipsoid-rotate", 256, 21, 500) in bench.USER_FULL
+    assert bench._user_paper_frames(3, 256, 1) == 0
+    assert bench._user_paper_frames(3, 75, 1) == 1
+    assert bench._user_paper_frames(2, 400, 2) == 2
+    assert {t[1] for t in bench.TARGETS} >= {"user_ellipsoid-rotate_256",
+                                              "user_peak_ellipsoid-rotate_256"}

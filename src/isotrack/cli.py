@@ -185,8 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "small ones in quick mode; none: skip them")
     b.add_argument("--user-paper-frames", type=_non_negative_int, default=None, metavar="K",
                    help="frames of the paper configuration timed beside each user run "
-                        "(default 1; 0: none, as for 256^3, where its band and assembly "
-                        "take tens of GB)")
+                        "(default 1; 0: none; never beside 3D runs finer than 128^3, where "
+                        "its band and assembly take tens of GB)")
 
     pl = sub.add_parser("plot", help="draw trajectories on their sequence: a PNG of one frame, "
                         "a GIF or MP4 of all frames, or a page that plays them in a browser")

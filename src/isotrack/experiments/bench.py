@@ -60,7 +60,10 @@ __all__ = ["run", "format_report", "paper_field", "QUICK", "FULL", "PEERS", "TAR
 #: and reading the file included.
 USER_QUICK = (("ellipse-rotate", 100, 11, 100), ("ellipsoid-rotate", 40, 11, 100))
 USER_FULL = (("ellipse-rotate", 200, 51, 300), ("ellipsoid-rotate", 75, 51, 500),
-             ("ellipsoid-shear", 75, 51, 500))
+             ("ellipsoid-shear", 75, 51, 500), ("ellipsoid-rotate", 256, 21, 500))
+#: 3D user runs on grids finer than this get no paper configuration beside them: at 256^3
+#: its band (the paper's 3/64, 12 cells) and COO assembly would take tens of GB.
+USER_PAPER_UP_TO = 128
 
 #: ``--quick``: small grids, under 2 minutes on 2 cores.
 QUICK = dict(grids3d=(32, 40, 50), grids2d=(100,), frames=3, track_frames=3, workers=0,
@@ -302,7 +305,8 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
         side (the paper's 3/64). The split runs as ``isotrack track`` does,
         with the default band (:func:`isotrack.core.tracker.default_eps`).
     paper_frames : int
-        Frames of the paper configuration (:func:`paper_field`) on the same sequence.
+        Frames of the paper configuration (:func:`paper_field`) on the same sequence
+        (none on 3D grids finer than :data:`USER_PAPER_UP_TO`).
     backend : {"numpy", "cupy"}
     workdir : path, optional
         Where the sequence and the tracks are written (default a temporary folder).
@@ -360,7 +364,7 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
         paper = []
         paper_tracker = Tracker(ls, eps=eps * float(np.max(ls.grid.upper - ls.grid.lower)),
                                 backend=backend)
-        for t in ls.times[: max(int(paper_frames), 0)]:
+        for t in ls.times[: _user_paper_frames(sc.dim, int(grid), paper_frames)]:
             if progress is not None:
                 progress(f"{scene} {grid}: paper configuration")
             f = paper_field(paper_tracker, t)
@@ -391,6 +395,12 @@ peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
 print(peak * (1 if sys.platform == "darwin" else 1024))
 sys.exit(code)
 """
+
+
+def _user_paper_frames(dim: int, grid: int, frames: int) -> int:
+    """Frames of the paper configuration beside a user run: none on 3D grids finer than
+    :data:`USER_PAPER_UP_TO`."""
+    return 0 if dim == 3 and grid > USER_PAPER_UP_TO else max(int(frames), 0)
 
 
 def _run_measured(cmd, env):
@@ -468,7 +478,8 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
         Runs as a user makes them (:func:`user_run`): values-only sequences
         through ``isotrack track`` in a fresh process (:data:`USER_FULL`).
     user_paper_frames : int
-        Frames of the paper configuration beside each user run.
+        Frames of the paper configuration beside each user run (none beside 3D runs
+        finer than :data:`USER_PAPER_UP_TO`).
     workers : int or None
         Also run that sequence on ``workers`` threads and on as many processes,
         as a user with that many cores would (None: one per CPU when there are
