@@ -130,12 +130,6 @@ def _cases(name, rng):
             rows = K.block_rows(A, Z.shape[2])
             out.append((rows, agg, killing_candidates(b, Z, agg, na, size=size), na))
         return out
-    if name == "block_apply":
-        out = []
-        for nv, q in ((1, 3), (500, 3), (1, 2), (400, 2)):
-            inv = rng.standard_normal((nv, q, q))
-            out.append((inv + inv.transpose(0, 2, 1), rng.standard_normal(q * nv)))
-        return out
     if name == "aggregate_restrict":
         from isotrack.core.solvers import killing_coarse_space
 
@@ -226,8 +220,8 @@ def test_restriction_by_aggregates_is_the_transposed_product_float_for_float(rng
     assert np.array_equal(two.restrict(r), P.T.tocsr() @ r)
 
 
-def test_compiled_2x2_smoother_is_the_closed_form_float_for_float(rng):
-    """In 2D the smoother's compiled pass gives the closed form's products exactly."""
+def test_2x2_smoother_is_the_closed_form_float_for_float(rng):
+    """In 2D the smoother applies the closed-form inverse of each 2 x 2 block, exactly."""
     import scipy.sparse as sp
 
     from isotrack.core.solvers.twolevel import block_jacobi

@@ -177,3 +177,14 @@ def test_frames_kept_in_memory_are_bounded_in_bytes(monkeypatch):
     b = Tracker(small).track(sc.seeds(20))
     assert len(small._cache) == 2
     assert np.array_equal(a.positions, b.positions)
+
+
+def test_vertex_gradient_is_vertex_data_s_gradient():
+    """grad F alone (the exact fallback's second band) is vertex_data's, float for float."""
+    sc = scenes.get("ellipse-rotate", grid=50, frames=6)
+    ls = sc.levelset.sample(sc.grid, sc.times)
+    idx = np.arange(0, sc.grid.n_vertices, 7)
+    for t in (sc.times[2], 0.5 * (sc.times[2] + sc.times[3])):
+        for kinks in (None, False):
+            _, G, _ = ls.vertex_data(sc.grid, t, idx, kinks=kinks)
+            assert np.array_equal(ls.vertex_gradient(sc.grid, t, idx, kinks=kinks), G)

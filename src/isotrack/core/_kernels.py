@@ -20,7 +20,7 @@ __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_reduced_bsr",
            "band_stiffness_bsr", "components",
            "aggregate_gram", "aggregate_values", "frame_part", "aggregate_keys",
            "aggregate_centroids", "block_diagonal", "block_rows", "block_matvec",
-           "aggregate_galerkin", "project_block_rows", "aggregate_restrict", "block_apply"]
+           "aggregate_galerkin", "project_block_rows", "aggregate_restrict"]
 
 def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, present):
     """Slot incidence, stencil neighbours and their presence per band vertex (killing.py).
@@ -528,7 +528,9 @@ def block_rows_reference(A, q: int):
 
 
 def _make_block_matvec(Q: int):
-    """The kernel below for q = Q, a closure constant that numba unrolls."""
+    """The kernel below for q = Q, a closure constant that numba unrolls; q = 2 and 3 keep
+    each row's sums in scalars (2.19 -> 2.05 ms at 75^3, 48.9 -> 43.5 ms at 256^3, the same
+    floats: each sum still adds its terms one by one in the same order)."""
 
     def block_matvec_kernel(bptr, bind, blocks, x, y):
         """``y = A x`` for A in block-CSR form (:func:`block_rows`)."""
@@ -547,7 +549,32 @@ def _make_block_matvec(Q: int):
             for s in range(q):
                 y[i * q + s] = acc[s]
 
-    return block_matvec_kernel
+    def block_matvec_kernel_2(bptr, bind, blocks, x, y):
+        """``y = A x`` for 2 x 2 blocks."""
+        zero = y.dtype.type(0)
+        for i in range(bptr.shape[0] - 1):
+            a0 = a1 = zero
+            for k in range(bptr[i], bptr[i + 1]):
+                j = bind[k] * 2
+                x0, x1 = x[j], x[j + 1]
+                a0 = (a0 + blocks[k, 0, 0] * x0) + blocks[k, 0, 1] * x1
+                a1 = (a1 + blocks[k, 1, 0] * x0) + blocks[k, 1, 1] * x1
+            y[2 * i], y[2 * i + 1] = a0, a1
+
+    def block_matvec_kernel_3(bptr, bind, blocks, x, y):
+        """``y = A x`` for 3 x 3 blocks."""
+        zero = y.dtype.type(0)
+        for i in range(bptr.shape[0] - 1):
+            a0 = a1 = a2 = zero
+            for k in range(bptr[i], bptr[i + 1]):
+                j = bind[k] * 3
+                x0, x1, x2 = x[j], x[j + 1], x[j + 2]
+                a0 = ((a0 + blocks[k, 0, 0] * x0) + blocks[k, 0, 1] * x1) + blocks[k, 0, 2] * x2
+                a1 = ((a1 + blocks[k, 1, 0] * x0) + blocks[k, 1, 1] * x1) + blocks[k, 1, 2] * x2
+                a2 = ((a2 + blocks[k, 2, 0] * x0) + blocks[k, 2, 1] * x1) + blocks[k, 2, 2] * x2
+            y[3 * i], y[3 * i + 1], y[3 * i + 2] = a0, a1, a2
+
+    return {2: block_matvec_kernel_2, 3: block_matvec_kernel_3}.get(Q, block_matvec_kernel)
 
 
 _BLOCK_MATVEC = {}
@@ -579,46 +606,6 @@ def block_matvec_reference(bptr, bind, blocks, x, out=None):
 
 
 # --------------------------------------------------------- Galerkin product
-def _block_apply_py(inv, r, out):
-    """``out_i = inv_i r_i`` for 3 x 3 blocks ``inv`` (nv, 3, 3) and ``r`` (3 nv,)."""
-    for i in range(inv.shape[0]):
-        r0, r1, r2 = r[3 * i], r[3 * i + 1], r[3 * i + 2]
-        for s in range(3):
-            out[3 * i + s] = inv[i, s, 0] * r0 + inv[i, s, 1] * r1 + inv[i, s, 2] * r2
-
-
-def _block_apply2_py(inv, r, out):
-    """``out_i = inv_i r_i`` for 2 x 2 blocks ``inv`` (nv, 2, 2) and ``r`` (2 nv,)."""
-    for i in range(inv.shape[0]):
-        r0, r1 = r[2 * i], r[2 * i + 1]
-        out[2 * i] = inv[i, 0, 0] * r0 + inv[i, 0, 1] * r1
-        out[2 * i + 1] = inv[i, 1, 0] * r0 + inv[i, 1, 1] * r1
-
-
-_block_apply_jit = {3: numba.njit(cache=True, nogil=True)(_block_apply_py),
-                    2: numba.njit(cache=True, nogil=True)(_block_apply2_py)}
-
-
-def block_apply(inv, r):
-    """The block-Jacobi smoother's product ``inv_i r_i`` over 2 x 2 or 3 x 3 blocks, ``(q nv,)``.
-
-    One pass over the blocks: 0.08 ms at 75^3 (21,840 blocks) and 3.0 ms at 256^3
-    (448,026) where numpy's ``einsum("nst,nt->ns")`` takes 0.48 and 10.1 ms, twice
-    in every cycle of the two-level preconditioner; in 2D the same products as the
-    closed form on strided halves, in one pass.
-    """
-    out = np.empty(len(r))
-    _block_apply_jit[inv.shape[1]](np.ascontiguousarray(inv, dtype=float),
-                                   np.ascontiguousarray(r, dtype=float), out)
-    return out
-
-
-def block_apply_reference(inv, r):
-    """:func:`block_apply` by numpy's einsum."""
-    q = inv.shape[1]
-    return np.einsum("nst,nt->ns", inv, np.asarray(r, dtype=float).reshape(-1, q)).ravel()
-
-
 def _aggregate_restrict_py(agg, vals, keep, col_id, r, out):
     """``out = P^T r`` for P of an aggregation: vertex i's rows over its aggregate's columns."""
     nv, q, R = vals.shape
@@ -1007,5 +994,4 @@ KERNELS = {
     "aggregate_galerkin": (aggregate_galerkin, aggregate_galerkin_reference),
     "project_block_rows": (project_block_rows, project_block_rows_reference),
     "aggregate_restrict": (aggregate_restrict, aggregate_restrict_reference),
-    "block_apply": (block_apply, block_apply_reference),
 }

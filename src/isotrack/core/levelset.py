@@ -244,7 +244,7 @@ class SampledLevelSet(LevelSet):
         self.image_convention = False
         self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
         if isinstance(values, np.memmap):  # a frame at a time: memory stays flat
-            _check_finite(values, "values", by_frame=True, release=True)
+            _check_finite(values, "values", by_frame=True)
         elif isinstance(values, np.ndarray):  # (a Zarr array: each frame when it is read)
             _check_finite(values, "values")
             if dt is not None:
@@ -285,10 +285,11 @@ class SampledLevelSet(LevelSet):
             if arr is not None:
                 self._cache.move_to_end(k)
                 return arr
-        arr = np.asarray(self._values[k], dtype=float)
+        view = self._values[k]
+        arr = np.asarray(view, dtype=float)
         if isinstance(self._values, np.memmap):  # off the file: this frame in memory, and
             arr = np.array(arr, dtype=float)  # the map's pages out of this process's memory
-            release_pages(self._values[k])
+            release_pages(view)
         elif not isinstance(self._values, np.ndarray):
             _check_finite(arr, f"values[{k}]")
         keep = min(6, max(2, FRAME_CACHE_BYTES // max(arr.nbytes, 1)))
@@ -370,13 +371,20 @@ class SampledLevelSet(LevelSet):
         self._check_grid(grid)
         index = np.asarray(index)
         F = np.zeros(len(index))
-        G = np.zeros((len(index), self.dim))
         D = np.zeros(len(index))
         for k, w in self._bracket(t):
             F += w * self.frame(k).reshape(-1)[index]
-            G += w * self._frame_gradient_at(k, index, kinks)
             D += w * self._frame_dt_at(k, index)
-        return F, G, D
+        return F, self.vertex_gradient(grid, t, index, kinks=kinks), D
+
+    def vertex_gradient(self, grid, t, index, *, kinks=None):
+        """``grad F`` at flat vertex ``index`` alone (:meth:`vertex_data`'s, the same floats)."""
+        self._check_grid(grid)
+        index = np.asarray(index)
+        G = np.zeros((len(index), self.dim))
+        for k, w in self._bracket(t):
+            G += w * self._frame_gradient_at(k, index, kinks)
+        return G
 
     # ------------------------------------------------------- arbitrary points
     def values(self, x, t):
@@ -540,15 +548,13 @@ def _check_times(times: np.ndarray, name: str) -> np.ndarray:
     return times
 
 
-def _check_finite(arr: np.ndarray, name: str, *, by_frame: bool = False,
-                  release: bool = False) -> None:
-    """InputError naming ``name`` where ``arr`` holds NaN or Inf (``by_frame``: scan arr[k];
-    ``release``: each frame's pages of a memory map dropped once checked)."""
+def _check_finite(arr: np.ndarray, name: str, *, by_frame: bool = False) -> None:
+    """InputError naming ``name`` where ``arr`` holds NaN or Inf (``by_frame``: scan arr[k],
+    each frame's pages of a memory map given back once checked)."""
     count, first = 0, None
     for k, part in enumerate(arr if by_frame else [arr]):
         bad = ~np.isfinite(part)
-        if release:
-            release_pages(part)
+        release_pages(part)  # nothing for an array in memory
         if bad.any():
             count += int(bad.sum())
             if first is None:

@@ -357,12 +357,26 @@ class Tracker:
         ``geometry`` of a band at the same time, whose distances and simplices
         are taken as they are (only the derivatives and critical points are new).
         """
-        values = self.ls.grid_values(self.grid, t)
+        return self._band(t, kinks=kinks, geometry=geometry)
+
+    def _band(self, t, *, kinks=None, geometry=None, seen=None):
+        """:meth:`band`; ``seen`` (a dict) keeps the grid values and the candidates' F and
+        dF/dt, and where it holds them already (a band of the same geometry) only grad F is
+        computed anew: the same floats, without reading five frames again."""
         opts = {} if kinks is None else {"kinks": kinks}
-        return narrow_band(self.grid, values,
-                           lambda idx: self.ls.vertex_data(self.grid, t, idx, **opts),
-                           eps=self.eps, eps_bar=self.eps_bar, crit_rtol=self.crit_rtol,
-                           geometry=geometry)
+        again = seen is not None and "F" in seen and hasattr(self.ls, "vertex_gradient")
+        values = seen["values"] if again else self.ls.grid_values(self.grid, t)
+
+        def data(idx):
+            if again and idx is seen["index"]:
+                return seen["F"], self.ls.vertex_gradient(self.grid, t, idx, **opts), seen["dt"]
+            F, G, D = self.ls.vertex_data(self.grid, t, idx, **opts)
+            if seen is not None:
+                seen.update(values=values, index=idx, F=F, dt=D)
+            return F, G, D
+
+        return narrow_band(self.grid, values, data, eps=self.eps, eps_bar=self.eps_bar,
+                           crit_rtol=self.crit_rtol, geometry=geometry)
 
     def field(self, t: float) -> VelocityField:
         """The AKVF at time ``t`` (sections 3.6-4.1): one sparse solve on the band.
@@ -377,7 +391,8 @@ class Tracker:
 
     def _field(self, t: float) -> VelocityField:
         t0 = _time.perf_counter()
-        band = self.band(t)
+        seen = {}  # F and dF/dt of the candidates, for a second band with other gradients
+        band = self._band(t, seen=seen)
         geometry, band.geometry = band.geometry, None  # for a second band only: not shipped
         t1 = _time.perf_counter()
         if self.method != "akvf":
@@ -399,7 +414,7 @@ class Tracker:
             # (and the critical points that go with them)
             if getattr(self.ls, "kink_gradients", False):
                 critical = band.critical
-                band = self.band(t, kinks=False, geometry=geometry)
+                band = self._band(t, kinks=False, geometry=geometry, seen=seen)
                 band.geometry = None
                 gnorm, normals = _unit_normals(band)
                 if not np.array_equal(band.critical, critical):  # other simplices

@@ -126,9 +126,9 @@ class FloatFrames:
 
     def __getitem__(self, key):
         try:
-            out = np.asarray(self._arr[key], dtype=float)
-            if isinstance(self._arr, np.memmap):  # converted: the map's pages are not needed
-                release_pages(self._arr[key])
+            part = self._arr[key]
+            out = np.asarray(part, dtype=float)
+            release_pages(part)  # converted: a memory map's pages are not needed (else nothing)
             return out
         except Exception as e:  # zarr, its codecs and the OS raise many kinds
             raise InputError(f"{self._path}: array '{self._name}'[{key}] cannot be read "

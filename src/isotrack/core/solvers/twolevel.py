@@ -74,11 +74,6 @@ def block_jacobi(A, q: int, *, xp=np, compiled=None):
             b = A.diagonal(1)[0::2]  # A[2j, 2j+1]
         det = a * c - b * b
         ia, ib, ic = c / det, -b / det, a / det  # closed-form 2 x 2 inverse, vectorised
-        if compiled:  # the same products in one compiled pass
-            from .._kernels import block_apply
-
-            inv = np.stack([np.stack([ia, ib], axis=1), np.stack([ib, ic], axis=1)], axis=1)
-            return lambda r: block_apply(inv, r)
 
         def apply(r):
             r0, r1 = r[0::2], r[1::2]
@@ -96,11 +91,23 @@ def block_jacobi(A, q: int, *, xp=np, compiled=None):
         blocks = xp.stack([xp.stack([diags[t - s][start + min(s, t)] for t in range(q)],
                                     axis=1) for s in range(q)], axis=1)  # (n, q, q)
     inv = _inverse_3x3(blocks, xp) if q == 3 else xp.linalg.inv(blocks)
-    if compiled and q == 3:  # one compiled pass: 3-6x numpy's einsum over the blocks
-        from .._kernels import block_apply
-
-        return lambda r: block_apply(inv, r)
+    if compiled and q == 3:  # one compiled pass: 3x numpy's einsum over the blocks
+        return _diagonal_product(inv)
     return lambda r: xp.einsum("nst,nt->ns", inv, r.reshape(n, q)).ravel()
+
+
+def _diagonal_product(inv):
+    """``r -> inv_i r_i`` over q x q blocks ``inv`` (n, q, q), by the compiled block product
+    (:func:`isotrack.core._kernels.block_matvec`) of the block diagonal: at 75^3 (21,840
+    blocks) 0.15-0.18 ms where numpy's ``einsum("nst,nt->ns")`` takes 0.48, at 256^3
+    3.2-3.7 against 10.1 ms, twice in every cycle of the two-level preconditioner (2 x 2
+    blocks gain nothing over their closed form: 42 against 44 us at 200^2)."""
+    from .._kernels import block_matvec
+
+    n = len(inv)
+    inv = np.ascontiguousarray(inv, dtype=float)
+    bptr, bind = np.arange(n + 1, dtype=np.int64), np.arange(n, dtype=np.int32)
+    return lambda r: block_matvec(bptr, bind, inv, np.ascontiguousarray(r, dtype=float))
 
 
 def _inverse_3x3(M, xp):
