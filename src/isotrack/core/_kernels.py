@@ -529,8 +529,9 @@ def block_rows_reference(A, q: int):
 
 def _make_block_matvec(Q: int):
     """The kernel below for q = Q, a closure constant that numba unrolls; q = 2 and 3 keep
-    each row's sums in scalars (2.19 -> 2.05 ms at 75^3, 48.9 -> 43.5 ms at 256^3, the same
-    floats: each sum still adds its terms one by one in the same order)."""
+    each row's sums in scalars (the same floats: each sum still adds its terms one by one
+    in the same order; at 256^3 44.4-45.4 -> 36.4-41.6 ms a product, at 75^3 1.8-2.2 ms
+    either way, min and median of five rounds)."""
 
     def block_matvec_kernel(bptr, bind, blocks, x, y):
         """``y = A x`` for A in block-CSR form (:func:`block_rows`)."""
