@@ -42,6 +42,27 @@ def test_sampled_fd_gradient_is_second_order_inside():
     assert min(order) > 1.8, order  # first-order differences would give ~1
 
 
+def test_fourth_order_gradient_is_exact_for_quartics_inside_and_second_order_at_the_faces():
+    g = Grid((9, 8, 7), (0, -1, 0), (1, 1, 2))
+    X, Y, Z = g.meshgrid()
+    v = X**4 - 2 * X * Y**3 + Z**4 * Y + 0.5 * Z
+    idx = np.arange(g.n_vertices)
+    x = g.points(idx)
+    exact = np.stack([4 * x[:, 0]**3 - 2 * x[:, 1]**3,
+                      -6 * x[:, 0] * x[:, 1]**2 + x[:, 2]**4,
+                      4 * x[:, 2]**3 * x[:, 1] + 0.5], 1)
+    G4 = fd_gradient_at(v, idx, g, order=4)
+    G2 = fd_gradient_at(v, idx, g)
+    axis_inner = np.stack([(m >= 2) & (m <= n - 3)
+                           for m, n in zip(np.unravel_index(idx, g.shape), g.shape)], 1)
+    inner = axis_inner.all(axis=1)
+    np.testing.assert_allclose(G4[inner], exact[inner], atol=1e-11)
+    assert np.abs(G2[inner] - exact[inner]).max() > 1e-2  # second order is not exact
+    np.testing.assert_array_equal(G4[~axis_inner], G2[~axis_inner])  # near the faces
+    with pytest.raises(ValueError, match="order must be 2 or 4"):
+        fd_gradient_at(v, idx, g, order=3)
+
+
 def test_sampled_time_derivative_is_exact_for_quadratics_with_uneven_steps():
     g = Grid((5, 5), (0, 0), (1, 1))
     times = np.array([0.0, 0.1, 0.35, 0.5])

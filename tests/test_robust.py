@@ -295,30 +295,94 @@ def test_projection_slack_keeps_more_frames_from_walking_points_along_the_surfac
     """The integrator carries on from within SLACK_CELLS of the projected point, not from
     the projected point itself: projecting it every step walks it along the surface where
     the sampled gradient is wrong (the square's corners), more with more frames. Measured
-    at 100^2, mean final error: 0.17 % / 0.40 % at 51 / 101 frames projecting every step,
-    0.099 % / 0.105 % with the slack."""
-    e51, e101 = _square_errors(100, 51), _square_errors(100, 101)
+    at 100^2 with second-order gradients, mean final error: 0.17 % / 0.40 % at 51 / 101
+    frames projecting every step, 0.099 % / 0.105 % with the slack."""
+    e51, e101 = (_square_errors(100, n, gradient_order=2) for n in (51, 101))
     assert e101.mean() <= 1.25 * e51.mean(), (e51.mean(), e101.mean())
-    paper = _square_errors(100, 101, slack=0.0)
+    paper = _square_errors(100, 101, slack=0.0, gradient_order=2)
     assert paper.mean() > 2 * e101.mean(), (paper.mean(), e101.mean())
 
 
-def test_values_only_error_falls_as_the_grid_is_refined():
-    """make-scene's rotating ellipsoid, values only, 26 frames: the mean final error falls
-    with the grid (measured 6.5e-3, 2.3e-3, 9.9e-4 of the size at 32^3, 48^3, 64^3; the
-    three-frame time derivative made it grow from 75^3 to 128^3 before, 1.3e-3 -> 2.0e-3,
-    now 1.06e-3 -> 2.7e-4 with 51 frames)."""
+def test_fourth_order_gradients_where_they_fit_the_motion_better():
+    """The square's exact samples (Fig. 15): the fourth-order gradients' normals fit the
+    rigid motion better than the centred ones on most frames, ``gradient_order="auto"``
+    takes them there, and their directions walk points along the sides far less.
+    Measured at 100^2, 101 frames, mean final error: projecting every step (slack 0)
+    0.080 % with second-order gradients, 0.029 % by default; with the slack 0.027 % and
+    0.024 %."""
+    walk2 = _square_errors(100, 101, slack=0.0, gradient_order=2).mean()
+    walk = _square_errors(100, 101, slack=0.0).mean()
+    assert walk < 0.5 * walk2, (walk, walk2)
+    second = _square_errors(100, 101, gradient_order=2).mean()
+    auto = _square_errors(100, 101).mean()
+    assert auto < second, (auto, second)
+
+
+def test_rigid_consistency_is_zero_for_a_rigid_motion_and_grows_with_wrong_normals(rng):
+    from isotrack.core.robust import rigid_consistency
+
+    x = rng.normal(size=(500, 3))
+    n = rng.normal(size=(500, 3))
+    w, u = np.array([0.3, -1.0, 0.5]), np.array([0.1, 0.2, -0.4])
+    v = np.cross(w, x) + u
+    dt = -np.einsum("nd,nd->n", v, n)  # -F_t = grad F . v with grad F = n (any length)
+    assert rigid_consistency(x, n, dt) < 1e-12
+    tilted = n + 0.05 * rng.normal(size=n.shape)
+    assert rigid_consistency(x, tilted, dt) > 1e-3
+
+
+def test_fourth_order_gradients_are_taken_for_exact_samples_not_for_solver_output():
+    """``gradient_order="auto"``: make-scene's rotating ellipsoid sampled exactly (values
+    only) takes the fourth-order gradients, and its field comes out closer to the motion
+    (40^3, 26 frames: 2.2e-4 against 6.9e-3 relative; with 11 frames, 0.31 rad apart, the
+    time differences' 7 % error hides the gradients' and the centred ones stay: ratio of
+    the misfits 1.10 against 0.34); MacCormack's advected ellipse, whose values carry the
+    scheme's own second-order error, keeps the centred ones (measured at 200^2: 0.047 % of
+    the size with them, 0.10 % with the fourth-order ones)."""
+    from isotrack import scenes
+    from isotrack.core.parallel import pack_field, unpack_field
+    from isotrack.scenes.advected import advected_scene
+
+    sc = scenes.get("ellipsoid-rotate", grid=40, frames=26)
+    ls = sc.levelset.sample(sc.grid, sc.times)
+    errs = {}
+    for order in ("auto", 2):
+        f = Tracker(ls, gradient_order=order).field(0.5)
+        V = sc.velocity(f.points, 0.5)
+        errs[order] = np.linalg.norm(f.vertex_values - V) / np.linalg.norm(V)
+        assert f.gradient_order == (4 if order == "auto" else 2)
+    assert errs["auto"] < 0.1 * errs[2], errs
+    assert unpack_field(pack_field(f), sc.grid).gradient_order == 2
+    f = Tracker(ls).field(0.5)
+    assert unpack_field(pack_field(f), sc.grid).gradient_order == 4
+    adv = advected_scene("ellipse", grid=100, frames=11)
+    assert Tracker(adv.levelset).field(float(adv.times[5])).gradient_order == 2
+
+
+def _ellipsoid_errors(grid, frames, **options):
     from isotrack import scenes
 
-    errs = {}
-    for g in (32, 48, 64):
-        sc = scenes.get("ellipsoid-rotate", grid=g, frames=26)
-        res = Tracker(sc.levelset.sample(sc.grid, sc.times)).track(sc.seeds(60))
-        errs[g] = np.linalg.norm(res.positions[-1] - sc.truth(res.positions[0], 1.0),
-                                 axis=1).mean() / sc.size
-    order = np.polyfit(np.log([1 / 31, 1 / 47, 1 / 63]), np.log(list(errs.values())), 1)[0]
-    assert errs[32] > errs[48] > errs[64], errs
-    assert order > 1.5, (order, errs)
+    sc = scenes.get("ellipsoid-rotate", grid=grid, frames=frames)
+    res = Tracker(sc.levelset.sample(sc.grid, sc.times), **options).track(sc.seeds(60))
+    return np.linalg.norm(res.positions[-1] - sc.truth(res.positions[0], 1.0),
+                          axis=1).mean() / sc.size
+
+
+def test_values_only_error_falls_as_the_grid_is_refined_and_with_more_frames():
+    """make-scene's rotating ellipsoid, values only. With second-order gradients the mean
+    final error falls with the grid at order 2.65 (measured 6.5e-3, 2.3e-3, 9.9e-4 of the
+    size at 32^3, 48^3, 64^3 with 26 frames), but grew with the frames (8.5e-3, 3.8e-3,
+    2.0e-3 with 51). The default takes fourth-order gradients on these exact samples
+    (``gradient_order="auto"``): 1.6e-3, 1.1e-3, 7.6e-4 with 26 frames, where the time
+    differences' error is the floor, and 5.7e-4, 2.7e-4, 2.3e-4 with 51."""
+    hs = np.log([1 / 31, 1 / 47, 1 / 63])
+    second = [_ellipsoid_errors(g, 26, gradient_order=2) for g in (32, 48, 64)]
+    assert second[0] > second[1] > second[2], second
+    assert np.polyfit(hs, np.log(second), 1)[0] > 1.5, second
+    auto = [_ellipsoid_errors(g, 26) for g in (32, 48, 64)]
+    assert auto[0] > auto[1] > auto[2], auto
+    assert all(a < 0.8 * b for a, b in zip(auto, second)), (auto, second)
+    assert _ellipsoid_errors(48, 51) < 0.5 * auto[1]
 
 
 def test_speed_noise_of_linear_speeds_is_the_floor():

@@ -131,6 +131,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="treat Killing fields whose normal part is below R of their tangential "
                         "part as symmetries (no spin along them); e.g. 0.05 for near-round "
                         "re-distanced shapes (default 1e-3)")
+    t.add_argument("--gradient-order", default=None, choices=("auto", "2", "4"),
+                   help="finite-difference gradients of a values-only sequence: 2 (centred, "
+                        "one-sided at kinks), 4 (fourth order), or auto (default: per frame, "
+                        "the one whose normals fit the motion better)")
     t.add_argument("--no-temporal-symmetry", dest="temporal_symmetry", action="store_false",
                    default=None,
                    help="take every frame's own least-norm field, with no spin along its "
@@ -338,6 +342,11 @@ def _progress(quiet):
                      f"{el / (k + 1):.2f} s/frame  alive {alive}")
 
 
+def _gradient_order(text):
+    """``--gradient-order``'s value as ``Tracker(gradient_order=)`` takes it (None: not set)."""
+    return text if text in (None, "auto") else int(text)
+
+
 def _cmd_track(args) -> int:
     from .core.tracker import Tracker
     from .io import load_sequence
@@ -350,7 +359,8 @@ def _cmd_track(args) -> int:
                                      normal_smoothing=args.normal_smoothing,
                                      symmetry_rtol=args.symmetry_rtol,
                                      backend=args.backend,
-                                     temporal_symmetry=args.temporal_symmetry).items()
+                                     temporal_symmetry=args.temporal_symmetry,
+                                     gradient_order=_gradient_order(args.gradient_order)).items()
                if v is not None}
     run = RunCheckpoint(args.out, seeds, ls.times, options, resume=args.resume)
     if args.threads is not None:

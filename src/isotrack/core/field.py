@@ -43,6 +43,9 @@ class VelocityField:
     """
 
     modes = None
+    #: The finite-difference order of the gradients the field was solved with (2 or 4,
+    #: ``Tracker(gradient_order=)``); the tracker projects onto that frame's surface with it.
+    gradient_order = 2
 
     def __init__(self, band: Band, vertex_values: np.ndarray, *, time: float = 0.0,
                  info=None, timings=None):

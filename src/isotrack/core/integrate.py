@@ -94,16 +94,20 @@ def exponential_step(p, V, Vdot, A, dt: float) -> np.ndarray:
             + 0.5 * dt**2 * Vdot + c2[:, None] * AW + c3[:, None] * AAW)
 
 
-def project_to_surface(ls, x, t: float, *, iterations: int = 1):
+def project_to_surface(ls, x, t: float, *, iterations: int = 1, order: int = 2):
     """Project points onto F_t = 0 by ``x <- x - F grad F / |grad F|^2`` (section 4.3).
 
     Returns the projected points ``(n, d)`` and ``|grad F|`` at them ``(n,)``
     (zero where the gradient vanishes; those points are left in place).
+    ``order=4``: a sampled sequence's fourth-order gradients
+    (:func:`isotrack.core.levelset.fd_gradient_at`), as the field of that frame took.
     """
     x = np.array(x, dtype=float)
     both = getattr(ls, "value_and_gradient", None)  # one stencil where ls has it
+    opts = {} if order == 2 else {"order": order}
     for _ in range(iterations):
-        F, g = both(x, t) if both is not None else (ls.values(x, t), ls.gradient(x, t))
+        F, g = (both(x, t, **opts) if both is not None
+                else (ls.values(x, t), ls.gradient(x, t, **opts)))
         g2 = np.einsum("nd,nd->n", g, g)
         ok = g2 > 0
         step = np.zeros_like(F)

@@ -335,12 +335,12 @@ class SampledLevelSet(LevelSet):
         if grid != self.grid:
             raise ValueError(f"the sequence is sampled on {self.grid}, not on {grid}")
 
-    def _frame_gradient_at(self, k: int, index: np.ndarray, kinks=None) -> np.ndarray:
+    def _frame_gradient_at(self, k: int, index: np.ndarray, kinks=None, order=2) -> np.ndarray:
         if self._grad is not None:
             g = np.asarray(self._grad[k], dtype=float).reshape(-1, self.dim)
             return g[index]
         kinks = self.kink_gradients if kinks is None else kinks
-        return fd_gradient_at(self.frame(k), index, self.grid, kinks=kinks)
+        return fd_gradient_at(self.frame(k), index, self.grid, kinks=kinks, order=order)
 
     def _frame_dt_at(self, k: int, index: np.ndarray) -> np.ndarray:
         if self._dt is not None:
@@ -377,13 +377,14 @@ class SampledLevelSet(LevelSet):
             D += w * self._frame_dt_at(k, index)
         return F, self.vertex_gradient(grid, t, index, kinks=kinks), D
 
-    def vertex_gradient(self, grid, t, index, *, kinks=None):
-        """``grad F`` at flat vertex ``index`` alone (:meth:`vertex_data`'s, the same floats)."""
+    def vertex_gradient(self, grid, t, index, *, kinks=None, order=2):
+        """``grad F`` at flat vertex ``index`` alone (:meth:`vertex_data`'s, the same floats);
+        ``order=4``: fourth-order centred differences (:func:`fd_gradient_at`)."""
         self._check_grid(grid)
         index = np.asarray(index)
         G = np.zeros((len(index), self.dim))
         for k, w in self._bracket(t):
-            G += w * self._frame_gradient_at(k, index, kinks)
+            G += w * self._frame_gradient_at(k, index, kinks, order)
         return G
 
     # ------------------------------------------------------- arbitrary points
@@ -392,23 +393,24 @@ class SampledLevelSet(LevelSet):
         return sum(w * (self.frame(k).reshape(-1)[idx] * wts).sum(axis=1)
                    for k, w in self._bracket(t))
 
-    def gradient(self, x, t):
+    def gradient(self, x, t, *, order=2):
+        """The multilinear interpolant of the vertices' gradients (``order``: fd_gradient_at)."""
         idx, wts = _multilinear_stencil(self.grid, x)
-        out = np.zeros((len(idx), self.dim))
-        for k, w in self._bracket(t):
-            g = self._frame_gradient_at(k, idx.reshape(-1)).reshape(idx.shape + (self.dim,))
-            out += w * np.einsum("nc,ncd->nd", wts, g)
-        return out
+        return self._interpolated_gradient(idx, wts, t, order)
 
-    def value_and_gradient(self, x, t):
+    def value_and_gradient(self, x, t, *, order=2):
         idx, wts = _multilinear_stencil(self.grid, x)  # once for both
         F = sum(w * (self.frame(k).reshape(-1)[idx] * wts).sum(axis=1)
                 for k, w in self._bracket(t))
+        return F, self._interpolated_gradient(idx, wts, t, order)
+
+    def _interpolated_gradient(self, idx, wts, t, order):
         out = np.zeros((len(idx), self.dim))
         for k, w in self._bracket(t):
-            g = self._frame_gradient_at(k, idx.reshape(-1)).reshape(idx.shape + (self.dim,))
+            g = self._frame_gradient_at(k, idx.reshape(-1), None, order).reshape(
+                idx.shape + (self.dim,))
             out += w * np.einsum("nc,ncd->nd", wts, g)
-        return F, out
+        return out
 
     def time_derivative(self, x, t):
         idx, wts = _multilinear_stencil(self.grid, x)
@@ -465,7 +467,7 @@ KINK_RATIO = 4.0
 
 
 def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid, *,
-                   kinks: bool = True) -> np.ndarray:
+                   kinks: bool = True, order: int = 2) -> np.ndarray:
     """Finite-difference gradient of grid ``values`` at flat vertex ``index``, ``(n, d)``.
 
     Centred differences, one-sided (first order) on the grid's faces. With
@@ -478,7 +480,22 @@ def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid, *,
     up to |grad F|. Where the one-sided gradient comes out shorter than the
     centred one (next to a corner of the surface, kinked on every side), the
     centred one stays. Smooth data keep the centred difference everywhere.
+
+    ``order=4``: the fourth-order centred difference
+    ``(f_-2 - 8 f_-1 + 8 f_1 - f_2) / 12h`` along every axis where the vertex is
+    two or more vertices from the grid's faces, with no kink test (the
+    second-order result elsewhere). Its error is ``h^4 f5 / 30`` against
+    ``h^2 f3 / 6``: on exact samples of a curved surface (a mesh's signed
+    distance, whose level sets curve on a few cells at ears and legs) the
+    centred difference's directions are off by the curvature, coherently over
+    the band; on a solver's output, whose values carry the scheme's own
+    second-order error, it is the rougher of the two
+    (:func:`isotrack.core.robust.rigid_consistency` decides per frame).
     """
+    if order not in (2, 4):
+        raise ValueError(f"order must be 2 or 4, got {order}")
+    if order == 4:
+        return _fourth_order_gradient(values, index, grid, kinks)
     flat = values.reshape(-1)
     index = np.asarray(index)
     multi = np.unravel_index(index, grid.shape)
@@ -517,6 +534,26 @@ def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid, *,
         # surface, where every side is kinked) the centred one stays
         shorter = np.einsum("nd,nd->n", out, out) < np.einsum("nd,nd->n", central, central)
         out[shorter] = central[shorter]
+    return out
+
+
+def _fourth_order_gradient(values, index, grid, kinks):
+    """:func:`fd_gradient_at` with ``order=4``: the second-order gradient only where some
+    axis lacks the five-point stencil (a vertex within two of the grid's faces)."""
+    flat = values.reshape(-1)
+    index = np.asarray(index)
+    multi = np.unravel_index(index, grid.shape)
+    inner = np.stack([(i >= 2) & (i <= n - 3) for i, n in zip(multi, grid.shape)], axis=1)
+    out = np.empty((len(index), grid.dim))
+    edge = np.flatnonzero(~inner.all(axis=1))
+    if len(edge):
+        out[edge] = fd_gradient_at(values, index[edge], grid, kinks=kinks)
+    for k in range(grid.dim):
+        j = np.flatnonzero(inner[:, k])
+        b = index[j]
+        s, h = grid.strides[k], grid.spacing[k]
+        out[j, k] = (flat[b - 2 * s] - 8 * flat[b - s] + 8 * flat[b + s]
+                     - flat[b + 2 * s]) / (12 * h)
     return out
 
 

@@ -238,7 +238,8 @@ def pack_field(field) -> dict:
                 vertex_values=field.vertex_values, vertices=b.vertices,
                 simplices=flat.astype(np.int32 if n < 2**31 else np.int64),
                 F=b.F, grad=b.grad, dt=b.dt, critical=b.critical,
-                modes=getattr(field, "modes", None))
+                modes=getattr(field, "modes", None),
+                gradient_order=getattr(field, "gradient_order", 2))
 
 
 def unpack_field(payload: dict, grid):
@@ -251,6 +252,7 @@ def unpack_field(payload: dict, grid):
     out = VelocityField(band, payload["vertex_values"], time=payload["time"],
                         info=payload["info"], timings=payload["timings"])
     out.modes = payload.get("modes")  # the continuity summary, where the tracker made one
+    out.gradient_order = payload.get("gradient_order", 2)
     return out
 
 

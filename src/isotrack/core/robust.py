@@ -64,7 +64,8 @@ import scipy.sparse as sp
 __all__ = ["TUKEY_C", "NOISE_FLOOR", "penalty_matrix", "Penalised", "tukey_weights",
            "smoothed_normals",
            "robust_weights_reference", "robust_solve", "speed_noise", "DISCREPANCY",
-           "HARD_ABOVE", "REL_HARD", "SETTLED", "EARLY_HARD", "SPEED_NOISE_FLOOR"]
+           "HARD_ABOVE", "REL_HARD", "SETTLED", "EARLY_HARD", "SPEED_NOISE_FLOOR",
+           "HIGHER_ORDER_GAIN", "rigid_consistency"]
 
 #: Tukey's constant, in robust standard deviations (4.685 gives 95 % efficiency under
 #: Gaussian noise; 3 rejects more readily the medial-axis vertices, whose errors are
@@ -232,6 +233,47 @@ def smoothed_normals(normals: np.ndarray, nbr: np.ndarray, present: np.ndarray) 
     total = np.where(same[:, :, None], other, 0.0).sum(axis=1)
     size = np.linalg.norm(total, axis=1)
     return np.where(size[:, None] > 1e-12, total / np.maximum(size, 1e-300)[:, None], normals)
+
+
+#: The fourth-order gradient (:func:`isotrack.core.levelset.fd_gradient_at`) replaces the
+#: second-order one where its normals leave at most this fraction of the second-order
+#: normals' median residual against the best rigid motion (:func:`rigid_consistency`):
+#: measured 0.76-0.80 on a mesh's exact signed distance with a cell or less of motion a
+#: frame (Spot, 64^3 and 80^3), 0.5 and below on make-scene's rotating ellipsoid; 0.91 on
+#: Spot with 0.6 cells a frame, 1.0 on a shear (no rigid motion tells the two apart),
+#: 1.1-4.8 on solver output (advected, re-distanced), whose values carry the scheme's own
+#: second-order error.
+HIGHER_ORDER_GAIN = 0.85
+
+
+def rigid_consistency(points: np.ndarray, grad: np.ndarray, dt: np.ndarray) -> float:
+    """Median misfit of the normal speeds ``-F_t / |grad F|`` to the best rigid motion.
+
+    ``points`` (nv, d) (centred, for conditioning), ``grad`` (nv, d), ``dt`` (nv,).
+    The rigid motion ``V = omega x + u`` (d (d + 1) / 2 parameters) is fitted to
+    ``n_i . V(x_i) = s_i`` by least squares over the band; returns the median
+    ``|n_i . V(x_i) - s_i|`` over the RMS speed. Two gradients of the same values
+    compare by it: the time differences see the motion exactly, the gradient the
+    shape only to its truncation error, and the one whose normals agree better
+    with a rigid motion is the truer (rigid motions are what the data most often
+    hold; on a far from rigid motion the two misfits come out alike).
+    """
+    gnorm = np.sqrt(np.einsum("nd,nd->n", grad, grad))
+    ok = gnorm > 0
+    if ok.sum() < 8:
+        return np.inf
+    n = grad[ok] / gnorm[ok, None]
+    x = points[ok]
+    s = -dt[ok] / gnorm[ok]
+    if x.shape[1] == 3:
+        A = np.hstack([np.cross(x, n), n])  # omega . (x cross n) + u . n
+    else:
+        A = np.column_stack([x[:, 0] * n[:, 1] - x[:, 1] * n[:, 0], n])
+    p = np.linalg.lstsq(A.T @ A, A.T @ s, rcond=1e-12)[0]
+    rms = float(np.sqrt(np.mean(s**2)))
+    if rms == 0:
+        return 0.0
+    return float(np.median(np.abs(A @ p - s))) / rms
 
 
 def speed_noise(speed: np.ndarray, nbr: np.ndarray, present: np.ndarray) -> float:

@@ -43,7 +43,7 @@ from .killing import (
 )
 from .levelset import _check_times
 from .parallel import default_scheduler, field_stream
-from .robust import robust_solve, speed_noise
+from .robust import HIGHER_ORDER_GAIN, rigid_consistency, robust_solve, speed_noise
 from .solvers import SolveInfo, TwoLevel, check_solver, killing_coarse_space, solve
 from .solvers import aggregate_size as aggregate_size  # kept importable here
 from .solvers import slow_modes as _slow_modes
@@ -54,6 +54,7 @@ __all__ = ["Tracker", "TrackResult", "default_eps", "seed_warning"]
 METHODS = ("akvf", "stam-schmidt", "normal")
 ON_LOST = ("keep", "delete", "spring")
 CONSTRAINTS = ("auto", "hard", "robust")
+GRADIENT_ORDERS = ("auto", 2, 4)
 #: The robust normal constraint (sampled data): smoothing length in grid cells, and
 #: reweighting steps (isotrack.core.robust).
 ROBUST_CELLS = 16.0
@@ -249,6 +250,18 @@ class Tracker:
         are finite differences, "hard" for analytic level sets and data with
         exact derivatives; with ``normal_smoothing`` given, the plain
         penalty of that length (no reweighting).
+    gradient_order : {"auto", 2, 4}
+        Finite-difference gradients of sampled values (values only): 2, centred
+        (one-sided at kinks, :attr:`SampledLevelSet.kink_gradients`); 4,
+        fourth-order centred, the same everywhere; "auto" (default): per frame,
+        the fourth-order one where its normals fit the frame's normal speeds
+        clearly better under the best rigid motion
+        (:func:`isotrack.core.robust.rigid_consistency`, ``HIGHER_ORDER_GAIN``):
+        exact samples of curved shapes (a mesh's signed distance, analytic
+        values) take it, and their error then falls with more frames; solver
+        output, whose values carry the scheme's own second-order error, and
+        non-rigid motions keep the second-order one. Data with stored
+        gradients use those.
     symmetry_rtol : float
         A Killing field whose normal part on a band component is below this
         fraction of its tangential part is treated as a symmetry of the shape
@@ -303,7 +316,7 @@ class Tracker:
     def __init__(self, ls, grid=None, *, eps=None, eps_bar=None, crit_rtol=1e-2,
                  solver="auto", rtol=None, method="akvf", backend="numpy", on_lost="keep",
                  normal_smoothing=None, symmetry_rtol=1e-3, constraint="auto",
-                 temporal_symmetry=True, weak_rtol=0.1, slack=None):
+                 temporal_symmetry=True, weak_rtol=0.1, slack=None, gradient_order="auto"):
         if grid is None:
             grid = getattr(ls, "grid", None)
             if grid is None:
@@ -339,6 +352,10 @@ class Tracker:
         if constraint not in CONSTRAINTS:
             raise ValueError(f"constraint must be one of {CONSTRAINTS}, got {constraint!r}")
         self.constraint = constraint
+        if gradient_order not in GRADIENT_ORDERS:
+            raise ValueError(f"gradient_order must be one of {GRADIENT_ORDERS}, "
+                             f"got {gradient_order!r}")
+        self.gradient_order = gradient_order
         if not (np.isfinite(weak_rtol) and 0 < weak_rtol < 1):
             raise ValueError(f"weak_rtol must be in (0, 1), got {weak_rtol}")
         self.temporal_symmetry, self.weak_rtol = bool(temporal_symmetry), float(weak_rtol)
@@ -401,18 +418,20 @@ class Tracker:
             return VelocityField(band, V, time=t, info=SolveInfo(self.method, 0, 0.0, True),
                                  timings={"band": t1 - t0, "assembly": t2 - t1, "solve": 0.0})
         d = self.grid.dim
+        higher = self._higher_order(band, t)
         gnorm, normals = _unit_normals(band)
         robust = self._robust()
         stiffness = None
         if robust is not None:  # sampled data: a reweighted penalty (isotrack.core.robust)
             out = self._robust_field(band, t, normals, gnorm, robust, t0, t1)
             if isinstance(out, VelocityField):
+                out.gradient_order = 4 if higher else 2
                 return out
             stiffness = out  # (K, nbr, present) of this band: the exact constraint's too
             # clean data, resolved beyond their noise: the exact constraint, with centred
             # differences (one-sided ones are rougher, which only the penalty forgives)
             # (and the critical points that go with them)
-            if getattr(self.ls, "kink_gradients", False):
+            if getattr(self.ls, "kink_gradients", False) and not higher:
                 critical = band.critical
                 band = self._band(t, kinks=False, geometry=geometry, seen=seen)
                 band.geometry = None
@@ -449,7 +468,27 @@ class Tracker:
         out = VelocityField(band, V, time=t, info=info,
                             timings={"band": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2})
         out.modes = modes
+        out.gradient_order = 4 if higher else 2
         return out
+
+    def _higher_order(self, band, t) -> bool:
+        """Whether ``band.grad`` becomes the fourth-order gradient (``gradient_order``);
+        where it does, the band's vertices and critical points stay those of the
+        second-order one."""
+        order = self.gradient_order
+        if order == 2 or not _finite_differences(self.ls) or not hasattr(self.ls,
+                                                                          "vertex_gradient"):
+            return False
+        G4 = self.ls.vertex_gradient(self.grid, t, band.vertices, order=4)
+        if order == "auto":
+            x = band.points - 0.5 * (self.grid.lower + self.grid.upper)
+            G2 = self.ls.vertex_gradient(self.grid, t, band.vertices, kinks=False)
+            second = rigid_consistency(x, G2, band.dt)
+            if not np.isfinite(second) or rigid_consistency(x, G4, band.dt) > (
+                    HIGHER_ORDER_GAIN * second):
+                return False
+        band.grad = G4
+        return True
 
     def _robust(self):
         """``(length, iterations)`` of the robust normal constraint, or None for the hard one.
@@ -694,7 +733,8 @@ class Tracker:
             Vdot = (nxt(p, extend=True, located=at_p) - V) / dt
             stepped = exponential_step(p, V, Vdot, A, dt)
             # two Newton steps: from up to the slack off the surface onto it to round-off
-            xn, gn = project_to_surface(self.ls, stepped, times[m + 1], iterations=2)
+            xn, gn = project_to_surface(self.ls, stepped, times[m + 1], iterations=2,
+                                        order=nxt.gradient_order)
             good = np.isfinite(xn).all(axis=1) & self.grid.contains(xn) & (gn > 0)
             idx = np.flatnonzero(ok)
             x = x.copy()
