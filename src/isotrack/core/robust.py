@@ -61,6 +61,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from ._util import row_norms
+
 __all__ = ["TUKEY_C", "NOISE_FLOOR", "penalty_matrix", "Penalised", "tukey_weights",
            "smoothed_normals",
            "robust_weights_reference", "robust_solve", "speed_noise", "DISCREPANCY",
@@ -258,7 +260,7 @@ def rigid_consistency(points: np.ndarray, grad: np.ndarray, dt: np.ndarray) -> f
     with a rigid motion is the truer (rigid motions are what the data most often
     hold; on a far from rigid motion the two misfits come out alike).
     """
-    gnorm = np.sqrt(np.einsum("nd,nd->n", grad, grad))
+    gnorm = row_norms(grad)
     ok = gnorm > 0
     if ok.sum() < 8:
         return np.inf

@@ -379,14 +379,19 @@ class Tracker:
     def _band(self, t, *, kinks=None, geometry=None, seen=None):
         """:meth:`band`; ``seen`` (a dict) keeps the grid values and the candidates' F and
         dF/dt, and where it holds them already (a band of the same geometry) only grad F is
-        computed anew: the same floats, without reading five frames again."""
+        computed anew, or taken from ``seen[("grad", kinks)]`` where it is there (the
+        centred one that :meth:`_gradient_order` compared): the same floats, without reading
+        five frames again."""
         opts = {} if kinks is None else {"kinks": kinks}
         again = seen is not None and "F" in seen and hasattr(self.ls, "vertex_gradient")
         values = seen["values"] if again else self.ls.grid_values(self.grid, t)
 
         def data(idx):
             if again and idx is seen["index"]:
-                return seen["F"], self.ls.vertex_gradient(self.grid, t, idx, **opts), seen["dt"]
+                G = seen.get(("grad", kinks))
+                if G is None:
+                    G = self.ls.vertex_gradient(self.grid, t, idx, **opts)
+                return seen["F"], G, seen["dt"]
             F, G, D = self.ls.vertex_data(self.grid, t, idx, **opts)
             if seen is not None:
                 seen.update(values=values, index=idx, F=F, dt=D)
@@ -418,20 +423,20 @@ class Tracker:
             return VelocityField(band, V, time=t, info=SolveInfo(self.method, 0, 0.0, True),
                                  timings={"band": t1 - t0, "assembly": t2 - t1, "solve": 0.0})
         d = self.grid.dim
-        higher = self._higher_order(band, t)
+        order = self._gradient_order(band, t, seen)
         gnorm, normals = _unit_normals(band)
         robust = self._robust()
         stiffness = None
         if robust is not None:  # sampled data: a reweighted penalty (isotrack.core.robust)
             out = self._robust_field(band, t, normals, gnorm, robust, t0, t1)
             if isinstance(out, VelocityField):
-                out.gradient_order = 4 if higher else 2
+                out.gradient_order = order
                 return out
             stiffness = out  # (K, nbr, present) of this band: the exact constraint's too
             # clean data, resolved beyond their noise: the exact constraint, with centred
             # differences (one-sided ones are rougher, which only the penalty forgives)
             # (and the critical points that go with them)
-            if getattr(self.ls, "kink_gradients", False) and not higher:
+            if getattr(self.ls, "kink_gradients", False) and order == 2:
                 critical = band.critical
                 band = self._band(t, kinks=False, geometry=geometry, seen=seen)
                 band.geometry = None
@@ -468,27 +473,30 @@ class Tracker:
         out = VelocityField(band, V, time=t, info=info,
                             timings={"band": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2})
         out.modes = modes
-        out.gradient_order = 4 if higher else 2
+        out.gradient_order = order
         return out
 
-    def _higher_order(self, band, t) -> bool:
-        """Whether ``band.grad`` becomes the fourth-order gradient (``gradient_order``);
-        where it does, the band's vertices and critical points stay those of the
-        second-order one."""
-        order = self.gradient_order
-        if order == 2 or not _finite_differences(self.ls) or not hasattr(self.ls,
-                                                                          "vertex_gradient"):
-            return False
+    def _gradient_order(self, band, t, seen) -> int:
+        """The order (2 or 4) of the gradients this frame's field is solved with
+        (``gradient_order``); with 4, ``band.grad`` becomes the fourth-order gradient, and
+        the band's vertices and critical points stay those of the second-order one. The
+        centred gradient compared goes into ``seen`` (:meth:`_band`), for a second band."""
+        choice = self.gradient_order
+        if choice == 2 or not _finite_differences(self.ls) or not hasattr(self.ls,
+                                                                           "vertex_gradient"):
+            return 2
         G4 = self.ls.vertex_gradient(self.grid, t, band.vertices, order=4)
-        if order == "auto":
+        if choice == "auto":
             x = band.points - 0.5 * (self.grid.lower + self.grid.upper)
             G2 = self.ls.vertex_gradient(self.grid, t, band.vertices, kinks=False)
+            if band.vertices is seen.get("index"):  # the candidates: no critical points cut
+                seen[("grad", False)] = G2
             second = rigid_consistency(x, G2, band.dt)
             if not np.isfinite(second) or rigid_consistency(x, G4, band.dt) > (
                     HIGHER_ORDER_GAIN * second):
-                return False
+                return 2
         band.grad = G4
-        return True
+        return 4
 
     def _robust(self):
         """``(length, iterations)`` of the robust normal constraint, or None for the hard one.

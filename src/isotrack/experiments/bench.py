@@ -555,7 +555,7 @@ def _targets(cases, growth, users=()) -> list:
     for u in users:
         found[f"user_{u['scene']}_{u['grid']}"] = u["wall_s_per_frame"]
         if u.get("peak_rss_bytes") is not None:
-            found[f"user_peak_{u['scene']}_{u['grid']}"] = u["peak_rss_bytes"] / 1e9
+            found[f"user_peak_{u['scene']}_{u['grid']}"] = _gb(u["peak_rss_bytes"])
     rigid = {u["grid"]: u["wall_s_per_frame"] for u in users if u["scene"] == "ellipsoid-rotate"}
     for u in users:
         if u["scene"] == "ellipsoid-shear" and u["grid"] == 75 and 75 in rigid:
