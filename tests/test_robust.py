@@ -229,6 +229,35 @@ def test_a_kink_in_time_keeps_three_frames():
             assert got == pytest.approx(0.9 * 9.0 + 100)  # exact (three frames: 108.4)
 
 
+def test_the_ends_time_derivative_is_second_order_where_smooth_else_two_frames():
+    """At the first and last frames dF/dt is one-sided on three frames (exact on quadratics
+    in time, uneven steps too) where it agrees with the four-frame one, else on two: a
+    kink in time next to the end keeps the two-frame difference. Values only, 0.04 rad a
+    frame: the rotating ellipse's dF/dt about its surface at the first and last frames is
+    5.0e-2 and 4.9e-2 wrong in RMS with two frames (first order), 2.1e-3 and 6.3e-3 with
+    this rule (measured)."""
+    g = Grid((3, 3), (0, 0), (1, 1))
+    times = np.array([0.0, 0.1, 0.35, 0.5, 0.9])
+    f = 1.0 + 2 * times - 3 * times**2
+    ls = SampledLevelSet(f[:, None, None] * np.ones((5, 3, 3)), times, g)
+    ends = [ls.vertex_data(g, times[k], np.array([4]))[2][0] for k in (0, 4)]
+    np.testing.assert_allclose(ends, [2.0, 2 - 6 * 0.9], atol=1e-12)
+    kink = np.abs(times - 0.2)  # a kink between frames 1 and 2: two frames at the start
+    ls = SampledLevelSet(kink[:, None, None] * np.ones((5, 3, 3)), times, g)
+    got = ls.vertex_data(g, 0.0, np.array([4]))[2][0]
+    assert got == pytest.approx((kink[1] - kink[0]) / 0.1)
+    times = 0.04 * np.arange(5)
+    g, _, v, _, d = _rotating_ellipse_at(times, 80)
+    ls = SampledLevelSet(v, times, g)
+    for k, j in ((0, 1), (4, 3)):
+        near = np.flatnonzero(np.abs(v[k]).ravel() < 0.3)
+        want = d[k].ravel()[near]
+        got = ls.vertex_data(g, times[k], near)[2]
+        two = (v[j] - v[k]).ravel()[near] / (times[j] - times[k])
+        err, err2 = (np.sqrt(np.mean((e - want) ** 2) / np.mean(want**2)) for e in (got, two))
+        assert err < 0.25 * err2, (err, err2)
+
+
 def test_advected_ellipse_reaches_the_surface_floor():
     """The MacCormack-advected ellipse at 120^2, 26 frames (0.04 rad a frame): the
     three-frame normal speeds made the rotation lag, 0.101 % of the size against a target
@@ -333,12 +362,12 @@ def test_rigid_consistency_is_zero_for_a_rigid_motion_and_grows_with_wrong_norma
 
 def test_fourth_order_gradients_are_taken_for_exact_samples_not_for_solver_output():
     """``gradient_order="auto"``: make-scene's rotating ellipsoid sampled exactly (values
-    only) takes the fourth-order gradients, and its field comes out closer to the motion
-    (40^3, 26 frames: 2.2e-4 against 6.9e-3 relative; with 11 frames, 0.31 rad apart, the
-    time differences' 7 % error hides the gradients' and the centred ones stay: ratio of
-    the misfits 1.10 against 0.34); MacCormack's advected ellipse, whose values carry the
-    scheme's own second-order error, keeps the centred ones (measured at 200^2: 0.047 % of
-    the size with them, 0.10 % with the fourth-order ones)."""
+    only) takes the fourth-order gradients, on every frame, and its field comes out closer
+    to the motion (40^3, 26 frames: 2.2e-4 against 6.9e-3 relative; with 11 frames, 0.31
+    rad apart, the time differences' 7 % error hides the gradients' and the centred ones
+    stay: median ratio of the misfits 0.997 against 0.34); MacCormack's advected ellipse, whose
+    values carry the scheme's own second-order error, keeps the centred ones (measured at
+    200^2: 0.036 % of the size with them, 0.088 % with the fourth-order ones)."""
     from isotrack import scenes
     from isotrack.core.parallel import pack_field, unpack_field
     from isotrack.scenes.advected import advected_scene
@@ -355,8 +384,18 @@ def test_fourth_order_gradients_are_taken_for_exact_samples_not_for_solver_outpu
     assert unpack_field(pack_field(f), sc.grid).gradient_order == 2
     f = Tracker(ls).field(0.5)
     assert unpack_field(pack_field(f), sc.grid).gradient_order == 4
+    tr = Tracker(ls)
+    assert tr.sequence_gradient_order() == 4
+    res = tr.track(sc.seeds(10), sc.times[::5], scheduler="threads")
+    assert res.stats["gradient_order"] == 4
+    assert "fourth-order" in res.summary()
+    assert Tracker(ls, gradient_order=2).sequence_gradient_order() == 2
+    sc = scenes.get("ellipsoid-rotate", grid=40, frames=11)
+    assert Tracker(sc.levelset.sample(sc.grid, sc.times)).sequence_gradient_order() == 2
     adv = advected_scene("ellipse", grid=100, frames=11)
-    assert Tracker(adv.levelset).field(float(adv.times[5])).gradient_order == 2
+    tr = Tracker(adv.levelset)
+    assert tr.sequence_gradient_order() == 2
+    assert tr.field(float(adv.times[5])).gradient_order == 2
 
 
 def _ellipsoid_errors(grid, frames, **options):
@@ -370,11 +409,13 @@ def _ellipsoid_errors(grid, frames, **options):
 
 def test_values_only_error_falls_as_the_grid_is_refined_and_with_more_frames():
     """make-scene's rotating ellipsoid, values only. With second-order gradients the mean
-    final error falls with the grid at order 2.65 (measured 6.5e-3, 2.3e-3, 9.9e-4 of the
-    size at 32^3, 48^3, 64^3 with 26 frames), but grew with the frames (8.5e-3, 3.8e-3,
-    2.0e-3 with 51). The default takes fourth-order gradients on these exact samples
-    (``gradient_order="auto"``): 1.6e-3, 1.1e-3, 7.6e-4 with 26 frames, where the time
-    differences' error is the floor, and 5.7e-4, 2.7e-4, 2.3e-4 with 51."""
+    final error falls with the grid at order 2.1 (measured 7.7e-3, 3.3e-3, 1.7e-3 of the
+    size at 32^3, 48^3, 64^3 with 26 frames), but grows with the frames (2.2e-3 at 64^3
+    with 51). The default takes fourth-order gradients on these exact samples
+    (``gradient_order="auto"``, one order for the sequence): 7.5e-4, 4.0e-4, 3.7e-4 with
+    26 frames, where the time differences' error is the floor, and 5.6e-4, 2.5e-4, 1.5e-4
+    with 51. (Chosen frame by frame, the orders mixed at 64^3 with 26 frames, where the
+    misfit ratios hover about 0.85, and it ended at 9.6e-4, above 48^3's.)"""
     hs = np.log([1 / 31, 1 / 47, 1 / 63])
     second = [_ellipsoid_errors(g, 26, gradient_order=2) for g in (32, 48, 64)]
     assert second[0] > second[1] > second[2], second
@@ -382,7 +423,7 @@ def test_values_only_error_falls_as_the_grid_is_refined_and_with_more_frames():
     auto = [_ellipsoid_errors(g, 26) for g in (32, 48, 64)]
     assert auto[0] > auto[1] > auto[2], auto
     assert all(a < 0.8 * b for a, b in zip(auto, second)), (auto, second)
-    assert _ellipsoid_errors(48, 51) < 0.5 * auto[1]
+    assert _ellipsoid_errors(48, 51) < 0.75 * auto[1]
 
 
 def test_speed_noise_of_linear_speeds_is_the_floor():

@@ -133,8 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "re-distanced shapes (default 1e-3)")
     t.add_argument("--gradient-order", default=None, choices=("auto", "2", "4"),
                    help="finite-difference gradients of a values-only sequence: 2 (centred, "
-                        "one-sided at kinks), 4 (fourth order), or auto (default: per frame, "
-                        "the one whose normals fit the motion better)")
+                        "one-sided at kinks), 4 (fourth order), or auto (default: one for the "
+                        "sequence, the one whose normals fit the motion better)")
     t.add_argument("--no-temporal-symmetry", dest="temporal_symmetry", action="store_false",
                    default=None,
                    help="take every frame's own least-norm field, with no spin along its "

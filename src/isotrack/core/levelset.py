@@ -11,7 +11,8 @@ asks (paper section 3.1, inside negative: Omega_t = {F_t <= 0}):
 
 Missing derivatives come from centered finite differences in space and in
 time (in time of fourth order on five frames, second order on three next to
-the ends), one-sided at the ends of the grid and of the sequence.
+the ends), one-sided at the ends of the grid and of the sequence (in time of
+second order on three frames, where the values are smooth in time).
 """
 
 from __future__ import annotations
@@ -349,9 +350,7 @@ class SampledLevelSet(LevelSet):
         if T == 1:
             return np.zeros(len(index))
         if k == 0 or k == T - 1:  # one-sided at the ends of the sequence
-            a, b = (0, 1) if k == 0 else (T - 2, T - 1)
-            return (self.frame(b).reshape(-1)[index] - self.frame(a).reshape(-1)[index]) / (
-                t[b] - t[a])
+            return self._end_dt_at(k, index)
         five = 2 <= k <= T - 3
         f = {j: self.frame(j).reshape(-1)[index] for j in range(k - 1 - five, k + 2 + five)}
         c = _derivative_weights(t[k - 1:k + 2], t[k])  # centred, second order on three frames
@@ -364,6 +363,29 @@ class SampledLevelSet(LevelSet):
         # smooth in time over five frames (a kink passing, re-distancing noise): three frames
         smooth = np.abs(d4 - d2) <= DT_SMOOTH * 0.5 * (np.abs(d2) + np.abs(d4))
         return np.where(smooth, d4, d2)
+
+    def _end_dt_at(self, k: int, index: np.ndarray) -> np.ndarray:
+        """dF/dt at the first or last frame ``k``: one-sided, of second order on three frames
+        where the values are smooth in time, else of first order on two.
+
+        The two-frame difference's error ``dt f'' / 2`` is first order, and on exact samples
+        it was most of the tracks' error wherever the rest is accurate (make-scene's ellipse
+        at 200^2, 51 frames: 1.8e-4 of the size, 1.5e-5 with this end). Smooth in time: the
+        three-frame and the four-frame (third-order) differences agree to ``DT_SMOOTH``, as
+        in the interior; where they do not (re-distancing noise, a kink passing), two frames.
+        """
+        t, T = self.times, len(self.times)
+        js = [0, 1, 2, 3] if k == 0 else [T - 1, T - 2, T - 3, T - 4]  # nearest first
+        f = [self.frame(j).reshape(-1)[index] for j in js[:min(T, 4)]]
+        d1 = (f[1] - f[0]) / (t[js[1]] - t[js[0]])
+        if T < 4:
+            return d1
+        c = _derivative_weights(t[js[:3]], t[k])
+        d2 = c[0] * f[0] + c[1] * f[1] + c[2] * f[2]
+        c = _derivative_weights(t[js], t[k])
+        d3 = c[0] * f[0] + c[1] * f[1] + c[2] * f[2] + c[3] * f[3]
+        smooth = np.abs(d3 - d2) <= DT_SMOOTH * 0.5 * (np.abs(d2) + np.abs(d3))
+        return np.where(smooth, d2, d1)
 
     def vertex_data(self, grid, t, index, *, kinks=None):
         """``(F, grad F, dF/dt)`` at flat vertex ``index``; ``kinks`` overrides

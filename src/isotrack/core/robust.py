@@ -237,15 +237,18 @@ def smoothed_normals(normals: np.ndarray, nbr: np.ndarray, present: np.ndarray) 
     return np.where(size[:, None] > 1e-12, total / np.maximum(size, 1e-300)[:, None], normals)
 
 
-#: The fourth-order gradient (:func:`isotrack.core.levelset.fd_gradient_at`) replaces the
-#: second-order one where its normals leave at most this fraction of the second-order
-#: normals' median residual against the best rigid motion (:func:`rigid_consistency`):
-#: measured 0.76-0.80 on a mesh's exact signed distance with a cell or less of motion a
-#: frame (Spot, 64^3 and 80^3), 0.5 and below on make-scene's rotating ellipsoid; 0.91 on
-#: Spot with 0.6 cells a frame, 1.0 on a shear (no rigid motion tells the two apart),
-#: 1.1-4.8 on solver output (advected, re-distanced), whose values carry the scheme's own
-#: second-order error.
-HIGHER_ORDER_GAIN = 0.85
+#: A sequence's gradients are of fourth order (:func:`isotrack.core.levelset.fd_gradient_at`)
+#: where the median over a few frames of their normals' misfit to the best rigid motion of
+#: the normal speeds (:func:`rigid_consistency`), over the centred gradient's, is below this
+#: (``Tracker.sequence_gradient_order``). Measured medians (five frames): 0.77-0.85 on a
+#: mesh's exact signed distance (Spot at 64^3), 0.85-0.90 on the bunny's at 64^3 and 96^3;
+#: 0.05-0.13 on make-scene's rotating ellipsoid and ellipse with 51 frames, 0.71-0.93 with
+#: 26 (at 48^3-75^3 the time differences' error dominates both misfits, and fourth order
+#: still ends 2-5 times closer); 1.0 where nothing tells the two apart: a shear (no rigid
+#: motion), frames 0.31 rad apart (11 frames; the two orders end 6.3 % and 6.7 % off at
+#: 40^3); 1.07-5.2 on solver output (advected, re-distanced), whose values carry the
+#: scheme's own second-order error, which its centred normals match.
+HIGHER_ORDER_GAIN = 0.97
 
 
 def rigid_consistency(points: np.ndarray, grad: np.ndarray, dt: np.ndarray) -> float:

@@ -74,6 +74,24 @@ ROBUST_ROUGH_RTOL = 1e-2
 #: projection of the integrator's point, and the default where gradients are exact (the
 #: analytic bar of Fig. 11 moved by +0.6 % at 0.1, for nothing to gain).
 SLACK_CELLS = 0.1
+#: ``gradient_order="auto"`` compares the two gradients on at most this many frames
+#: spread over the sequence (:meth:`Tracker.sequence_gradient_order`).
+ORDER_FRAMES = 5
+#: ... and keeps the centred one on data with kinks in the band (more than ``KINKED_BAND``
+#: of the vertices near the surface where the kink test takes one-sided differences: a
+#: mesh's signed distance, 20-24 % on Spot and the bunny; none on smooth values) whose
+#: surface moves more than ``KINKED_MOTION`` cells a frame (the RMS normal speed times the
+#: frame step over the cell). There, measured on Spot and the bunny, the five-point
+#: stencil's error across kinks outweighs what it gains on the curvature: mean final
+#: error, second / fourth order, Spot (unit box) at 64^3 / 26 frames (0.25 cells a frame)
+#: 0.090 / 0.130 % and at 96^3 / 41 (0.235) 5.05e-4 / 5.93e-4, the bunny at 64^3 / 26
+#: (0.233) 0.115 / 0.195 %; against Spot at 80^3 / 41 (0.198) 6.7e-4 / 5.7e-4, at 64^3 /
+#: 41 (0.161) 1.05e-3 / 7.8e-4, the bunny at 96^3 / 51 (0.176) 0.059 / 0.049 % and at
+#: 64^3 / 51 (0.121) 0.150 / 0.116 %, where fourth order wins. Smooth values take fourth
+#: order at any speed (make-scene's ellipsoid at 64^3, 26 frames, 0.47 cells a frame:
+#: 1.7e-3 / 3.7e-4).
+KINKED_BAND = 0.05
+KINKED_MOTION = 0.22
 
 
 #: The default band's half-width in 3D is at most this many grid cells (:func:`default_eps`).
@@ -136,7 +154,8 @@ class TrackResult:
         starts from the positions, the same within the slack).
     stats : dict
         Per-frame band sizes, timings (s: ``band``, ``assembly``, ``solve`` of each
-        field, ``stepping`` of each step of the particles), solver iterations and residuals.
+        field, ``stepping`` of each step of the particles), solver iterations and residuals,
+        and ``gradient_order``, the order of the fields' gradients (2 or 4).
     """
 
     positions: np.ndarray
@@ -169,6 +188,9 @@ class TrackResult:
             lines.append("time per frame: {:.3f} s (band {:.3f}, assembly {:.3f}, solve {:.3f}, "
                          "stepping {:.3f})".format(total, t.get("band", 0), t.get("assembly", 0),
                                                    t.get("solve", 0), t.get("stepping", 0)))
+        if s.get("gradient_order") == 4:
+            lines.append("gradients: fourth-order differences (they fit this sequence's motion "
+                         "better than centred ones)")
         if s.get("iterations"):
             it = np.asarray(s["iterations"])
             lines.append(f"solver iterations per frame: {it.mean():.0f} (max {it.max()})")
@@ -253,15 +275,15 @@ class Tracker:
     gradient_order : {"auto", 2, 4}
         Finite-difference gradients of sampled values (values only): 2, centred
         (one-sided at kinks, :attr:`SampledLevelSet.kink_gradients`); 4,
-        fourth-order centred, the same everywhere; "auto" (default): per frame,
-        the fourth-order one where its normals fit the frame's normal speeds
-        clearly better under the best rigid motion
+        fourth-order centred, the same everywhere; "auto" (default): one order
+        for the whole sequence, chosen before the first field
+        (:meth:`sequence_gradient_order`): the fourth-order one where its normals
+        fit the normal speeds of a few frames better under the best rigid motion
         (:func:`isotrack.core.robust.rigid_consistency`, ``HIGHER_ORDER_GAIN``):
         exact samples of curved shapes (a mesh's signed distance, analytic
         values) take it, and their error then falls with more frames; solver
-        output, whose values carry the scheme's own second-order error, and
-        non-rigid motions keep the second-order one. Data with stored
-        gradients use those.
+        output, whose values carry the scheme's own second-order error, keeps
+        the second-order one. Data with stored gradients use those.
     symmetry_rtol : float
         A Killing field whose normal part on a band component is below this
         fraction of its tangential part is treated as a symmetry of the shape
@@ -379,19 +401,14 @@ class Tracker:
     def _band(self, t, *, kinks=None, geometry=None, seen=None):
         """:meth:`band`; ``seen`` (a dict) keeps the grid values and the candidates' F and
         dF/dt, and where it holds them already (a band of the same geometry) only grad F is
-        computed anew, or taken from ``seen[("grad", kinks)]`` where it is there (the
-        centred one that :meth:`_gradient_order` compared): the same floats, without reading
-        five frames again."""
+        computed anew: the same floats, without reading five frames again."""
         opts = {} if kinks is None else {"kinks": kinks}
         again = seen is not None and "F" in seen and hasattr(self.ls, "vertex_gradient")
         values = seen["values"] if again else self.ls.grid_values(self.grid, t)
 
         def data(idx):
             if again and idx is seen["index"]:
-                G = seen.get(("grad", kinks))
-                if G is None:
-                    G = self.ls.vertex_gradient(self.grid, t, idx, **opts)
-                return seen["F"], G, seen["dt"]
+                return seen["F"], self.ls.vertex_gradient(self.grid, t, idx, **opts), seen["dt"]
             F, G, D = self.ls.vertex_data(self.grid, t, idx, **opts)
             if seen is not None:
                 seen.update(values=values, index=idx, F=F, dt=D)
@@ -423,7 +440,7 @@ class Tracker:
             return VelocityField(band, V, time=t, info=SolveInfo(self.method, 0, 0.0, True),
                                  timings={"band": t1 - t0, "assembly": t2 - t1, "solve": 0.0})
         d = self.grid.dim
-        order = self._gradient_order(band, t, seen)
+        order = self._gradient_order(band, t)
         gnorm, normals = _unit_normals(band)
         robust = self._robust()
         stiffness = None
@@ -476,27 +493,73 @@ class Tracker:
         out.gradient_order = order
         return out
 
-    def _gradient_order(self, band, t, seen) -> int:
-        """The order (2 or 4) of the gradients this frame's field is solved with
-        (``gradient_order``); with 4, ``band.grad`` becomes the fourth-order gradient, and
-        the band's vertices and critical points stay those of the second-order one. The
-        centred gradient compared goes into ``seen`` (:meth:`_band`), for a second band."""
-        choice = self.gradient_order
-        if choice == 2 or not _finite_differences(self.ls) or not hasattr(self.ls,
-                                                                           "vertex_gradient"):
+    def _gradient_order(self, band, t) -> int:
+        """The order (2 or 4) of the gradients this frame's field is solved with: the
+        sequence's (:meth:`sequence_gradient_order`). With 4, ``band.grad`` becomes the
+        fourth-order gradient; the band's vertices and critical points stay those of the
+        second-order one."""
+        order = self.sequence_gradient_order()
+        if order == 4:
+            band.grad = self.ls.vertex_gradient(self.grid, t, band.vertices, order=4)
+        return order
+
+    def sequence_gradient_order(self) -> int:
+        """The order (2 or 4) of the finite-difference gradients of this sequence's fields.
+
+        ``gradient_order`` 2 or 4: that one (2 where the data have exact gradients or
+        are analytic). "auto": chosen once for the whole sequence, before any field, from
+        up to ``ORDER_FRAMES`` frames spread over it (the ends left out, whose time
+        differences are of lower order): the fourth-order gradient where the median over
+        those frames of its normals' misfit to the best rigid motion of the frame's normal
+        speeds, over the centred gradient's (:func:`isotrack.core.robust.rigid_consistency`
+        at the vertices within ``eps`` of the surface), is below ``HIGHER_ORDER_GAIN``,
+        unless the band holds kinks and the surface moves fast across the grid
+        (``KINKED_BAND``, ``KINKED_MOTION``). One order for all frames: frames that mixed the two orders (chosen per frame, where
+        the ratio hovers about the threshold) ended farther off than either (make-scene's
+        rotating ellipsoid at 64^3, 26 frames: 9.6e-4 of the size, against 1.7e-3 with the
+        centred gradient and 3.7e-4 with fourth order on every frame). The choice depends
+        on the data alone, so every scheduler's fields take the same.
+        """
+        order = self.__dict__.get("_sequence_order")
+        if order is None:
+            order = self._sequence_order = self._choose_gradient_order()
+        return order
+
+    def _choose_gradient_order(self) -> int:
+        choice, ls = self.gradient_order, self.ls
+        if choice == 2 or not _finite_differences(ls) or not hasattr(ls, "vertex_gradient"):
             return 2
-        G4 = self.ls.vertex_gradient(self.grid, t, band.vertices, order=4)
-        if choice == "auto":
-            x = band.points - 0.5 * (self.grid.lower + self.grid.upper)
-            G2 = self.ls.vertex_gradient(self.grid, t, band.vertices, kinks=False)
-            if band.vertices is seen.get("index"):  # the candidates: no critical points cut
-                seen[("grad", False)] = G2
-            second = rigid_consistency(x, G2, band.dt)
-            if not np.isfinite(second) or rigid_consistency(x, G4, band.dt) > (
-                    HIGHER_ORDER_GAIN * second):
-                return 2
-        band.grad = G4
-        return 4
+        if choice == 4:
+            return 4
+        T = 0 if getattr(ls, "times", None) is None else len(ls.times)
+        if T == 0:
+            return 2
+        first, last = (2, T - 3) if T >= 5 else (1, T - 2) if T >= 3 else (0, T - 1)
+        frames = np.unique(np.round(np.linspace(first, last, min(ORDER_FRAMES,
+                                                                  last - first + 1))))
+        centre = 0.5 * (self.grid.lower + self.grid.upper)
+        h = float(self.grid.spacing.max())
+        ratios, kinked, cells = [], [], []
+        for k in frames.astype(int):
+            t = float(ls.times[k])
+            near = np.flatnonzero(np.abs(ls.grid_values(self.grid, t).reshape(-1)) <= self.eps)
+            _, G2, D = ls.vertex_data(self.grid, t, near, kinks=False)
+            x = self.grid.points(near) - centre
+            second = rigid_consistency(x, G2, D)
+            if not (np.isfinite(second) and second > 0):
+                continue
+            ratios.append(rigid_consistency(x, ls.vertex_gradient(self.grid, t, near, order=4),
+                                            D) / second)
+            one_sided = ls.vertex_gradient(self.grid, t, near, kinks=True)
+            kinked.append(float(np.mean(np.any(one_sided != G2, axis=1))))
+            step = np.diff(ls.times[max(k - 1, 0):k + 2]).mean()
+            speed = D / np.maximum(row_norms(G2), 1e-300)
+            cells.append(float(np.sqrt(np.mean(speed**2))) * step / h)
+        if not ratios:
+            return 2
+        if np.median(kinked) > KINKED_BAND and np.median(cells) > KINKED_MOTION:
+            return 2
+        return 4 if np.median(ratios) < HIGHER_ORDER_GAIN else 2
 
     def _robust(self):
         """``(length, iterations)`` of the robust normal constraint, or None for the hard one.
@@ -606,6 +669,8 @@ class Tracker:
         """
         if scheduler == "auto":
             scheduler = default_scheduler(self.grid.dim)
+        if self.method == "akvf":
+            self.sequence_gradient_order()  # once, here, not by every worker
         if scheduler is None:
             stream = (self.field(t) for t in times)
         else:
@@ -680,6 +745,7 @@ class Tracker:
             stats["iterations"].append(f.info.iterations)
             stats["residuals"].append(f.info.residual)
             stats["not_converged"] += int(not f.info.converged)
+            stats["gradient_order"] = f.gradient_order
             for k, v in f.timings.items():
                 stats["timings"][k].append(v)
 
