@@ -120,14 +120,13 @@ def test_spot_rotation_80_cubed_tracks_within_2_5_percent(tmp_path):
 
 @pytest.mark.slow
 def test_spot_rotation_error_falls_with_refinement():
-    """Spot's signed distance (values only), 41 frames: the error falls with the grid.
-    The gradients' order is the sequence's: fourth order at 64^3 and 80^3, second at
-    96^3, where the surface moves 0.235 cells a frame (above ``KINKED_MOTION``) through a
-    band with kinks. Measured mean final error / size, second / fourth order: 1.05e-3 /
-    7.8e-4, 6.7e-4 / 5.7e-4, 5.05e-4 / 5.93e-4 (fourth order everywhere rose at 96^3)."""
+    """Spot's signed distance (values only), 41 frames: the error falls with the grid,
+    with fourth-order gradients on every grid (the surface moves 0.16-0.235 cells a frame,
+    below ``KINKED_MOTION``). Measured mean final error / size: 7.6e-4, 5.1e-4, 3.6e-4
+    (second order: 1.43e-3, 7.7e-4, 5.3e-4)."""
     runs = {n: spot_rotation_error(n, 41) for n in (64, 80, 96)}
     errs = {n: r[3].mean() for n, r in runs.items()}
     print({n: round(float(e), 6) for n, e in errs.items()})
     assert errs[64] > errs[80] > errs[96], errs
-    assert {n: r[2].stats["gradient_order"] for n, r in runs.items()} == {64: 4, 80: 4, 96: 2}
+    assert all(r[2].stats["gradient_order"] == 4 for r in runs.values())
     assert errs[80] < 0.025, errs

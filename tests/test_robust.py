@@ -141,8 +141,9 @@ def _final_error(sc, constraint, seeds, **opts):
 def test_solver_output_is_tracked_to_the_surface_floor(redistance):
     """Zalesak's disk advected by MacCormack steps (and re-distanced): the default ends
     within 2.5 times the data's own surface error plus 2e-4 of the size; the paper's hard
-    constraint ends more than ten times farther (advected: 11.2 % against 1.07 %;
-    measured)."""
+    constraint ends more than five times farther (advected: 8.5 % against 0.98 %,
+    measured; 11.2 % against 1.07 % before the time differences went one-sided where a
+    kink passes a vertex between frames, which helps the hard constraint most)."""
     from isotrack.scenes.advected import advected_scene, surface_floor
 
     sc = advected_scene("zalesak", grid=100, frames=11, redistance=redistance)
@@ -152,7 +153,7 @@ def test_solver_output_is_tracked_to_the_surface_floor(redistance):
     auto = _final_error(sc, "auto", seeds)
     hard = _final_error(sc, "hard", seeds)
     assert auto <= 2.5 * floor + 2e-4 * sc.size, (auto / sc.size, floor / sc.size)
-    assert hard > 10 * auto, (hard / sc.size, auto / sc.size)
+    assert hard > 5 * auto, (hard / sc.size, auto / sc.size)
 
 
 def test_maccormack_step_moves_a_linear_function_exactly():
@@ -227,6 +228,19 @@ def test_a_kink_in_time_keeps_three_frames():
             assert got == pytest.approx(0.5 * (f[4] - f[2]))  # not (f1 - 8 f2 + 8 f4 - f5) / 12
         else:
             assert got == pytest.approx(0.9 * 9.0 + 100)  # exact (three frames: 108.4)
+
+
+def test_a_kink_between_two_frames_takes_the_one_sided_difference():
+    """A kink of F passing a vertex between two of the three frames (a medial axis swept
+    over it): dF/dt from the smoother side, exact for the slope before it, where the centred
+    difference mixes the slopes before and after (here 2 instead of 1); uneven steps too."""
+    g = Grid((3, 3), (0, 0), (1, 1))
+    for times in (np.arange(7.0), np.array([0.0, 0.7, 1.5, 2.0, 3.1, 4.0, 5.2])):
+        tk = 0.5 * (times[3] + times[4])  # the kink, between frames 3 and 4
+        f = np.where(times < tk, times, tk + 5 * (times - tk))
+        ls = SampledLevelSet(f[:, None, None] * np.ones((7, 3, 3)), times, g)
+        assert ls.vertex_data(g, times[3], np.array([4]))[2][0] == pytest.approx(1.0)
+        assert ls.vertex_data(g, times[4], np.array([4]))[2][0] == pytest.approx(5.0)
 
 
 def test_the_ends_time_derivative_is_second_order_where_smooth_else_two_frames():

@@ -11,7 +11,8 @@ asks (paper section 3.1, inside negative: Omega_t = {F_t <= 0}):
 
 Missing derivatives come from centered finite differences in space and in
 time (in time of fourth order on five frames, second order on three next to
-the ends), one-sided at the ends of the grid and of the sequence (in time of
+the ends, one-sided on three where a kink of F passes a vertex between two
+frames), one-sided at the ends of the grid and of the sequence (in time of
 second order on three frames, where the values are smooth in time).
 """
 
@@ -362,7 +363,27 @@ class SampledLevelSet(LevelSet):
         # where the two differ by more than a rotation's curvature error, the values are not
         # smooth in time over five frames (a kink passing, re-distancing noise): three frames
         smooth = np.abs(d4 - d2) <= DT_SMOOTH * 0.5 * (np.abs(d2) + np.abs(d4))
-        return np.where(smooth, d4, d2)
+        out = np.where(smooth, d4, d2)
+        # a kink of F passing the vertex between two of the three frames (a medial axis
+        # swept over it): the centred difference mixes the slopes before and after it; the
+        # one-sided three-frame difference from the smoother side, as fd_gradient_at's
+        # kink test does in space, where that side passes the test itself (re-distanced
+        # values, noisy on both sides, keep the centred one: Zalesak's disk re-distanced at
+        # 100^2, 11 frames, lost 6 of 100 particles and ended 23 % off without this, 1.0 %
+        # with it, 0.9 % with the centred difference everywhere)
+        h = 0.25 * (t[k + 2] - t[k - 2])
+        dc, db, df = (_second_difference(t, f, j) * h * h for j in (k, k - 1, k + 1))
+        slope = h * np.maximum(np.abs(f[k + 1] - f[k]) / (t[k + 1] - t[k]),
+                               np.abs(f[k] - f[k - 1]) / (t[k] - t[k - 1]))
+        side = np.minimum(db, df)
+        kink = (dc > KINK_SLOPE * slope) & (dc > KINK_RATIO * side) & (side <= KINK_SLOPE * slope)
+        if not kink.any():
+            return out
+        c = _derivative_weights(t[k - 2:k + 1], t[k])
+        back = c[0] * f[k - 2] + c[1] * f[k - 1] + c[2] * f[k]
+        c = _derivative_weights(t[k:k + 3], t[k])
+        fwd = c[0] * f[k] + c[1] * f[k + 1] + c[2] * f[k + 2]
+        return np.where(kink, np.where(db <= df, back, fwd), out)
 
     def _end_dt_at(self, k: int, index: np.ndarray) -> np.ndarray:
         """dF/dt at the first or last frame ``k``: one-sided, of second order on three frames
@@ -443,6 +464,14 @@ class SampledLevelSet(LevelSet):
 
 
 # ------------------------------------------------------------------- helpers
+def _second_difference(t, f, j):
+    """|f''| at frame ``j`` from frames ``j - 1, j, j + 1`` (divided differences; ``f`` maps
+    a frame to its values)."""
+    a = (f[j + 1] - f[j]) / (t[j + 1] - t[j])
+    b = (f[j] - f[j - 1]) / (t[j] - t[j - 1])
+    return np.abs(2 * (a - b) / (t[j + 1] - t[j - 1]))
+
+
 def _derivative_weights(nodes, at: float) -> np.ndarray:
     """Weights ``c`` with ``sum c_j f(nodes_j) = f'(at)`` for every polynomial of degree
     ``len(nodes) - 1`` (the derivative of the interpolating polynomial; Fornberg 1988).
@@ -544,7 +573,8 @@ def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid, *,
         db = np.abs(f0 - 2 * fm + fm2)
         df = np.abs(fp2 - 2 * fp + f0)
         slope = np.maximum(np.abs(fp - f0), np.abs(f0 - fm))
-        kink = (dc > KINK_SLOPE * slope) & (dc > KINK_RATIO * np.minimum(db, df))
+        side = np.minimum(db, df)
+        kink = (dc > KINK_SLOPE * slope) & (dc > KINK_RATIO * side) & (side <= KINK_SLOPE * slope)
         if not kink.any():
             continue
         back = (3 * f0 - 4 * fm + fm2) / (2 * h)

@@ -81,17 +81,17 @@ ORDER_FRAMES = 5
 #: of the vertices near the surface where the kink test takes one-sided differences: a
 #: mesh's signed distance, 20-24 % on Spot and the bunny; none on smooth values) whose
 #: surface moves more than ``KINKED_MOTION`` cells a frame (the RMS normal speed times the
-#: frame step over the cell). There, measured on Spot and the bunny, the five-point
-#: stencil's error across kinks outweighs what it gains on the curvature: mean final
-#: error, second / fourth order, Spot (unit box) at 64^3 / 26 frames (0.25 cells a frame)
-#: 0.090 / 0.130 % and at 96^3 / 41 (0.235) 5.05e-4 / 5.93e-4, the bunny at 64^3 / 26
-#: (0.233) 0.115 / 0.195 %; against Spot at 80^3 / 41 (0.198) 6.7e-4 / 5.7e-4, at 64^3 /
-#: 41 (0.161) 1.05e-3 / 7.8e-4, the bunny at 96^3 / 51 (0.176) 0.059 / 0.049 % and at
-#: 64^3 / 51 (0.121) 0.150 / 0.116 %, where fourth order wins. Smooth values take fourth
-#: order at any speed (make-scene's ellipsoid at 64^3, 26 frames, 0.47 cells a frame:
-#: 1.7e-3 / 3.7e-4).
+#: frame step over the cell): there the rigid misfit is mostly the time differences', and
+#: says little about the gradients. Measured (mean final error / size, second / fourth
+#: order): Spot at 80^3 and 96^3 with 26 frames (0.31 and 0.37 cells a frame) 0.059 /
+#: 0.081 % and 0.050 / 0.068 %; Zalesak's disk re-distanced at 100^2 with 11 frames (2.0
+#: cells a frame, misfit ratio 0.9) 1.0 / 23 %, 6 of 100 particles lost. Below it fourth
+#: order wins: Spot at 64^3 / 26 frames (0.25) 0.134 / 0.080 %, at 96^3 / 41 (0.235)
+#: 5.3e-4 / 3.6e-4, the bunny at 64^3 / 51 (0.12) 0.163 / 0.105 %; the bunny at 64^3 / 26
+#: (0.233) is the exception, 0.145 / 0.169 %. Smooth values take fourth order at any
+#: speed (make-scene's ellipsoid at 64^3, 26 frames, 0.47 cells a frame: 1.7e-3 / 3.7e-4).
 KINKED_BAND = 0.05
-KINKED_MOTION = 0.22
+KINKED_MOTION = 0.28
 
 
 #: The default band's half-width in 3D is at most this many grid cells (:func:`default_eps`).
@@ -514,11 +514,12 @@ class Tracker:
         speeds, over the centred gradient's (:func:`isotrack.core.robust.rigid_consistency`
         at the vertices within ``eps`` of the surface), is below ``HIGHER_ORDER_GAIN``,
         unless the band holds kinks and the surface moves fast across the grid
-        (``KINKED_BAND``, ``KINKED_MOTION``). One order for all frames: frames that mixed the two orders (chosen per frame, where
-        the ratio hovers about the threshold) ended farther off than either (make-scene's
-        rotating ellipsoid at 64^3, 26 frames: 9.6e-4 of the size, against 1.7e-3 with the
-        centred gradient and 3.7e-4 with fourth order on every frame). The choice depends
-        on the data alone, so every scheduler's fields take the same.
+        (``KINKED_BAND``, ``KINKED_MOTION``). One order for all frames: frames that mixed
+        the two orders (chosen per frame, where the ratio hovers about the threshold)
+        ended farther off than either (make-scene's rotating ellipsoid at 64^3, 26 frames:
+        9.6e-4 of the size, against 1.7e-3 with the centred gradient and 3.7e-4 with fourth
+        order on every frame). The choice depends on the data alone, so every scheduler's
+        fields take the same.
         """
         order = self.__dict__.get("_sequence_order")
         if order is None:
