@@ -362,12 +362,11 @@ class SampledLevelSet(LevelSet):
         d4 = sum(c[j - k + 2] * f[j] for j in range(k - 2, k + 3))
         # where the two differ by more than a rotation's curvature error, the values are not
         # smooth in time over five frames (a kink passing, re-distancing noise): three frames
-        smooth = np.abs(d4 - d2) <= DT_SMOOTH * 0.5 * (np.abs(d2) + np.abs(d4))
-        out = np.where(smooth, d4, d2)
+        out = np.where(_agree(d2, d4), d4, d2)
         # a kink of F passing the vertex between two of the three frames (a medial axis
         # swept over it): the centred difference mixes the slopes before and after it; the
-        # one-sided three-frame difference from the smoother side, as fd_gradient_at's
-        # kink test does in space, where that side passes the test itself (re-distanced
+        # one-sided three-frame difference from the smoother side, with fd_gradient_at's
+        # kink test (_kinked), which asks that side to pass the test itself (re-distanced
         # values, noisy on both sides, keep the centred one: Zalesak's disk re-distanced at
         # 100^2, 11 frames, lost 6 of 100 particles and ended 23 % off without this, 1.0 %
         # with it, 0.9 % with the centred difference everywhere)
@@ -375,8 +374,7 @@ class SampledLevelSet(LevelSet):
         dc, db, df = (_second_difference(t, f, j) * h * h for j in (k, k - 1, k + 1))
         slope = h * np.maximum(np.abs(f[k + 1] - f[k]) / (t[k + 1] - t[k]),
                                np.abs(f[k] - f[k - 1]) / (t[k] - t[k - 1]))
-        side = np.minimum(db, df)
-        kink = (dc > KINK_SLOPE * slope) & (dc > KINK_RATIO * side) & (side <= KINK_SLOPE * slope)
+        kink = _kinked(dc, db, df, slope)
         if not kink.any():
             return out
         c = _derivative_weights(t[k - 2:k + 1], t[k])
@@ -405,8 +403,7 @@ class SampledLevelSet(LevelSet):
         d2 = c[0] * f[0] + c[1] * f[1] + c[2] * f[2]
         c = _derivative_weights(t[js], t[k])
         d3 = c[0] * f[0] + c[1] * f[1] + c[2] * f[2] + c[3] * f[3]
-        smooth = np.abs(d3 - d2) <= DT_SMOOTH * 0.5 * (np.abs(d2) + np.abs(d3))
-        return np.where(smooth, d2, d1)
+        return np.where(_agree(d2, d3), d2, d1)
 
     def vertex_data(self, grid, t, index, *, kinks=None):
         """``(F, grad F, dF/dt)`` at flat vertex ``index``; ``kinks`` overrides
@@ -464,6 +461,24 @@ class SampledLevelSet(LevelSet):
 
 
 # ------------------------------------------------------------------- helpers
+def _agree(a, b):
+    """Where two time differences of the same values agree to ``DT_SMOOTH`` of their size:
+    the values are smooth in time over both stencils."""
+    return np.abs(b - a) <= DT_SMOOTH * 0.5 * (np.abs(a) + np.abs(b))
+
+
+def _kinked(dc, db, df, slope):
+    """The kink test, in space (:func:`fd_gradient_at`) and in time
+    (:meth:`SampledLevelSet._frame_dt_at`): the centred second difference ``dc`` exceeds
+    ``KINK_SLOPE`` times the larger one-sided first difference ``slope`` and ``KINK_RATIO``
+    times the smaller of the one-sided second differences ``db``, ``df``, and that smaller
+    one passes as smooth itself (at most ``KINK_SLOPE`` times ``slope``): where both sides
+    are rough (noise, a corner), the one-sided difference is no better than the centred one.
+    """
+    side = np.minimum(db, df)
+    return (dc > KINK_SLOPE * slope) & (dc > KINK_RATIO * side) & (side <= KINK_SLOPE * slope)
+
+
 def _second_difference(t, f, j):
     """|f''| at frame ``j`` from frames ``j - 1, j, j + 1`` (divided differences; ``f`` maps
     a frame to its values)."""
@@ -509,10 +524,11 @@ def central_differences(f, x, t: float, h: float) -> np.ndarray:
     return np.stack(cols, axis=-1)
 
 
-#: Kink test of :func:`fd_gradient_at`: the centred second difference is a kink's when it
-#: exceeds KINK_SLOPE times the larger one-sided first difference (a smooth F with radius
-#: of curvature R gives h / R: only R below 4 cells counts) and KINK_RATIO times the
-#: smaller of the one-sided second differences.
+#: Kink test (:func:`_kinked`, in space and in time): the centred second difference is a
+#: kink's when it exceeds KINK_SLOPE times the larger one-sided first difference (a smooth F
+#: with radius of curvature R gives h / R: only R below 4 cells counts) and KINK_RATIO times
+#: the smaller of the one-sided second differences, which itself is below KINK_SLOPE times
+#: that slope.
 KINK_SLOPE = 0.25
 KINK_RATIO = 4.0
 
@@ -528,9 +544,11 @@ def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid, *,
     one-sided difference from the smoother side instead,
     ``(3 f_0 - 4 f_-1 + f_-2) / 2h`` or ``(-3 f_0 + 4 f_1 - f_2) / 2h``: the
     centred difference there mixes the slopes of two sheets and is wrong by
-    up to |grad F|. Where the one-sided gradient comes out shorter than the
-    centred one (next to a corner of the surface, kinked on every side), the
-    centred one stays. Smooth data keep the centred difference everywhere.
+    up to |grad F|. Only where the smoother side passes the test itself
+    (:func:`_kinked`): where both sides are rough, the centred one stays, and so
+    it does where the one-sided gradient comes out shorter than the centred one
+    (next to a corner of the surface, kinked on every side). Smooth data keep the
+    centred difference everywhere.
 
     ``order=4``: the fourth-order centred difference
     ``(f_-2 - 8 f_-1 + 8 f_1 - f_2) / 12h`` along every axis where the vertex is
@@ -540,8 +558,8 @@ def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid, *,
     distance, whose level sets curve on a few cells at ears and legs) the
     centred difference's directions are off by the curvature, coherently over
     the band; on a solver's output, whose values carry the scheme's own
-    second-order error, it is the rougher of the two
-    (:func:`isotrack.core.robust.rigid_consistency` decides per frame).
+    second-order error, it is the rougher of the two (the tracker chooses one for a
+    sequence: ``Tracker.sequence_gradient_order``).
     """
     if order not in (2, 4):
         raise ValueError(f"order must be 2 or 4, got {order}")
@@ -573,8 +591,7 @@ def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid, *,
         db = np.abs(f0 - 2 * fm + fm2)
         df = np.abs(fp2 - 2 * fp + f0)
         slope = np.maximum(np.abs(fp - f0), np.abs(f0 - fm))
-        side = np.minimum(db, df)
-        kink = (dc > KINK_SLOPE * slope) & (dc > KINK_RATIO * side) & (side <= KINK_SLOPE * slope)
+        kink = _kinked(dc, db, df, slope)
         if not kink.any():
             continue
         back = (3 * f0 - 4 * fm + fm2) / (2 * h)
