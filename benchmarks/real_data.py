@@ -8,7 +8,10 @@ Cases (errors: mean final distance to the exactly moved point / the shape's size
   rotation (1 rad about (1, 2, 3)), values only;
 - ``ellipse-mac``, ``zalesak-mac``, ``ellipsoid-mac``: an SDF advected by
   MacCormack steps under a rigid rotation, as a fluid solver writes it;
-- the same with ``-fmm``: each frame re-distanced by fast marching (scikit-fmm).
+- the same with ``-fmm``: each frame re-distanced by fast marching (scikit-fmm);
+- ``spot-field``: the relative RMS error, at Spot's vertices, of the field at t = 0.5
+  from the three frames t - dt, t, t + dt (Spot's SDF at 80^3), for each dt of
+  ``FIELD_DTS``.
 
 For the advected cases the *surface floor* is the mean distance from the
 exactly moved point to the sequence's own surface at the last time: no
@@ -109,6 +112,11 @@ for _s, _g in (("ellipse", 200), ("zalesak", 200), ("ellipsoid", 64)):
     CASES[f"{_s}-fmm"] = _adv_case(_s, _g, 26, True)
 
 
+#: Frame spacings of ``spot-field``: the field must not grow as dt shrinks (the time
+#: difference converges; what is left is the spatial gradient's error, fixed by the grid).
+FIELD_DTS = (0.05, 0.02, 0.01, 0.005, 0.0025, 0.001, 0.0005)
+
+
 def spot_field(opts):
     """Relative RMS of the field at t = 0.5 at Spot's vertices from frames t - dt, t, t + dt."""
     mesh = load_mesh(files("isotrack") / "data" / "spot_triangulated.obj")
@@ -117,7 +125,7 @@ def spot_field(opts):
     sc, _ = spot(80, 2)
     X, F = mesh.welded_vertices, mesh.welded_faces
     out = {}
-    for dt in (0.05, 0.01, 0.005):
+    for dt in FIELD_DTS:
         times = np.array([0.5 - dt, 0.5, 0.5 + dt])
         vals = np.stack([sdf_grid(phi(X, t), F, sc.grid, setup=MeshDistance(phi(X, t), F))
                          for t in times])

@@ -139,6 +139,28 @@ def test_fd_gradient_takes_the_smooth_side_at_a_kink():
     np.testing.assert_allclose(onesided, exact, atol=1e-12)
 
 
+@pytest.mark.parametrize("rough", [False, True])
+def test_fd_gradient_keeps_the_centred_difference_where_both_sides_are_rough(rough):
+    """The kink test's third condition: the smoother side must pass as smooth itself.
+    Along y at the middle vertex: first differences 1 and -0.3 (a kink: centred second
+    difference 1.3, over four times the sides'), one-sided second differences 0.2 (smooth
+    beside a slope of 1: the second-order one-sided difference is taken) or 0.3 (above
+    KINK_SLOPE = 0.25 times the slope: both sides rough, the centred one stays)."""
+    side = 0.3 if rough else 0.2
+    column = np.zeros(9)
+    # f_-2 ... f_2 about j = 4; the forward side a little rougher than the backward one
+    column[2:7] = [-2.0 - side, -1.0, 0.0, -0.3, -0.55 + side]
+    g = Grid((5, 9), (0, 0), (1, 1))
+    h = g.spacing[1]
+    v = np.broadcast_to(column, (5, 9)).copy()
+    mid = np.ravel_multi_index((2, 4), g.shape)
+    got = fd_gradient_at(v, np.array([mid]), g)[0, 1]
+    centred = (-0.3 + 1.0) / (2 * h)
+    backward = (3 * 0.0 + 4 * 1.0 - 2.0 - side) / (2 * h)  # (3 f_0 - 4 f_-1 + f_-2) / 2h
+    assert got == pytest.approx(centred if rough else backward, rel=1e-12)
+    assert abs(backward - centred) > 0.4 / h  # the two differ: the test can fail
+
+
 def test_fd_gradient_is_centred_on_smooth_data():
     g = Grid((61, 61), (0, 0), (1, 1))
     X, Y = g.meshgrid()
