@@ -54,7 +54,12 @@ exact gradient the default gives the straight phase 90%. Weights alone do not
 separate the two scenes: of some 60 choices of h and of the threshold, each
 that gives the straight phase 90% gives the bar 1.47e-2 or more. Dividing each
 frame's value by that response (one more solve per weak direction) reaches
-0.92 at 1.32e-2 for one tuning at 26 frames, but 0.83 at 51 frames. The
+0.92 at 1.32e-2 for one tuning at 26 frames, but 0.83 at 51 frames. One-sided
+differences at the creases (the kink test of sampled data, applied to the scenes'
+analytic F) do not mend the data: the straight phase gets 41% and the paper's bar
+1.58e-2 (50^3, 26 frames) instead of 1.33e-2. The same scene sampled (values only, so
+with the sampled data's derivatives and robust constraint) gets 84% at 26 frames and
+53% at 51. The
 normal data themselves hold the spin: a rigid fit of the field's normal part
 alone sees 0.95 of it at s = 0.041 and 1.0 from s = 0.076. Taken as each weak
 frame's value (``weak_rtol=0.2``), it gives the straight phase 107% (26

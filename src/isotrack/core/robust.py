@@ -51,6 +51,22 @@ noisy: 8-22 % on the re-distanced ellipse, 0.74 % with three frames); normal spe
 measured as the surface's displacement along the normal (root finding on each frame's
 interpolant: a third less noise at 64^3, the same short rotation).
 
+Where the re-distanced ellipse's rotation is lost (200^2, 26 frames; 0.987 of it
+tracked, 0.9951 in the data's surfaces): in the normals' directions. Exact directions
+with the data's |grad F| and speeds track 0.994 of it (0.25 % of the size), exact
+gradients 0.996 (0.17 %). The directions' error (0.02-0.03 rad) is smooth and locked to
+the grid, not noise: their fourth differences give a noise variance of 2e-6 rad^2, where
+an errors-in-variables correction of the penalty (the noise covariance taken out of its
+normal blocks) needs 5e-5 to 2e-4 to give the rotation back, so that correction would be
+a fitted constant. Matching the frames instead of differencing them (Gauss-Newton on
+``F_k+1(x+) = F_k-1(x-)``, ``x+-`` the field's rigid flow from x over a frame) sees
+the data's own rotation in a rigid fit (0.9948, against 0.9906 for the fit to normal
+speeds), but used as the field's data (one or two more solves a frame) or for its rigid
+part it helps the re-distanced sequences (ellipse 0.49 % -> 0.37 % / 0.26 %,
+ellipsoid 1.50 % -> 1.00 % / 0.80 %) and mostly hurts the advected ones (ellipsoid
+0.13 % -> 0.21 % / 0.24 %, Zalesak 0.33 % -> 0.38 % / 0.42 %, the ellipse 0.034 % ->
+0.046 % / 0.026 %; cubic interpolation does not change that).
+
 :func:`penalty_matrix` is the block-diagonal penalty, :func:`tukey_weights`
 the weights; :func:`robust_weights_reference` is the plain loop kept beside
 the vectorised weights for the tests.
