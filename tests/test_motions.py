@@ -122,7 +122,7 @@ def test_spot_rotation_80_cubed_tracks_within_2_5_percent(tmp_path):
 def test_spot_rotation_error_falls_with_refinement():
     """Spot's signed distance (values only), 41 frames: the error falls with the grid,
     with fourth-order gradients on every grid (the surface moves 0.16-0.235 cells a frame,
-    below ``KINKED_MOTION``). Measured mean final error / size: 7.6e-4, 5.1e-4, 3.6e-4
+    below ``KINKED_MOTION``). Measured mean final error / size: 7.6e-4, 5.1e-4, 3.7e-4
     (second order: 1.43e-3, 7.7e-4, 5.3e-4)."""
     runs = {n: spot_rotation_error(n, 41) for n in (64, 80, 96)}
     errs = {n: r[3].mean() for n, r in runs.items()}
