@@ -28,13 +28,15 @@ __all__ = ["AGGREGATE", "AGGREGATE_UP_TO", "aggregate_size", "aggregate", "killi
 # Aggregates of AGGREGATE[d] cells per side while the band has at most AGGREGATE_UP_TO[d]
 # vertices; beyond that they grow as the d-th root of the band, so that the coarse system
 # (and its sparse LU) grows slowly while the iterations grow a little. In 3D the growth
-# starts at 80k vertices (about 140^3 with the default band): from 25k, as before, the
+# starts at 80k vertices (about 115^3 with the default band): from 25k, as before, the
 # coarse system stayed at 2.3k-3.1k unknowns and values-only ellipsoid frames took 20 / 22 /
 # 26 iterations at 160^3 / 200^3 / 256^3; from 80k it has 6k-8k (its LU 0.2-0.3 s) and they
 # take 12 / 16 / 19, each field 6-10 % faster (3.70 -> 3.35 s, 5.67 -> 5.35 s, 12.5 ->
 # 11.6 s, the fastest of three runs), the same at 100^3 and 128^3 (0.89 -> 0.85 s,
 # 1.59 -> 1.65 s: within the machine's noise); from 200k the LU costs more than it saves
-# (1.2 s at 160^3, 12.6k unknowns).
+# (1.2 s at 160^3, 12.6k unknowns). A whole values-only `isotrack track` with two threads,
+# whose iterations share the memory bandwidth, gains more: 8.3 -> 6.7 s a frame at 256^3,
+# 3.6 -> 2.4 s at 160^3 (`isotrack bench --user-runs`).
 AGGREGATE = {2: 8, 3: 5}
 AGGREGATE_UP_TO = {2: 60_000, 3: 80_000}
 
