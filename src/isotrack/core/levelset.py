@@ -354,12 +354,10 @@ class SampledLevelSet(LevelSet):
             return self._end_dt_at(k, index)
         five = 2 <= k <= T - 3
         f = {j: self.frame(j).reshape(-1)[index] for j in range(k - 1 - five, k + 2 + five)}
-        c = _derivative_weights(t[k - 1:k + 2], t[k])  # centred, second order on three frames
-        d2 = sum(c[j - k + 1] * f[j] for j in range(k - 1, k + 2))
+        d2 = _time_difference(t, f, range(k - 1, k + 2), k)  # centred, second order
         if not five:
             return d2
-        c = _derivative_weights(t[k - 2:k + 3], t[k])  # fourth order on five frames
-        d4 = sum(c[j - k + 2] * f[j] for j in range(k - 2, k + 3))
+        d4 = _time_difference(t, f, range(k - 2, k + 3), k)  # fourth order on five frames
         # where the two differ by more than a rotation's curvature error, the values are not
         # smooth in time over five frames (a kink passing, re-distancing noise): three frames
         out = np.where(_agree(d2, d4), d4, d2)
@@ -377,10 +375,8 @@ class SampledLevelSet(LevelSet):
         kink = _kinked(dc, db, df, slope)
         if not kink.any():
             return out
-        c = _derivative_weights(t[k - 2:k + 1], t[k])
-        back = c[0] * f[k - 2] + c[1] * f[k - 1] + c[2] * f[k]
-        c = _derivative_weights(t[k:k + 3], t[k])
-        fwd = c[0] * f[k] + c[1] * f[k + 1] + c[2] * f[k + 2]
+        back = _time_difference(t, f, range(k - 2, k + 1), k)
+        fwd = _time_difference(t, f, range(k, k + 3), k)
         return np.where(kink, np.where(db <= df, back, fwd), out)
 
     def _end_dt_at(self, k: int, index: np.ndarray) -> np.ndarray:
@@ -395,14 +391,11 @@ class SampledLevelSet(LevelSet):
         """
         t, T = self.times, len(self.times)
         js = [0, 1, 2, 3] if k == 0 else [T - 1, T - 2, T - 3, T - 4]  # nearest first
-        f = [self.frame(j).reshape(-1)[index] for j in js[:min(T, 4)]]
-        d1 = (f[1] - f[0]) / (t[js[1]] - t[js[0]])
+        f = {j: self.frame(j).reshape(-1)[index] for j in js[:min(T, 4)]}
+        d1 = (f[js[1]] - f[js[0]]) / (t[js[1]] - t[js[0]])  # first order on two frames
         if T < 4:
             return d1
-        c = _derivative_weights(t[js[:3]], t[k])
-        d2 = c[0] * f[0] + c[1] * f[1] + c[2] * f[2]
-        c = _derivative_weights(t[js], t[k])
-        d3 = c[0] * f[0] + c[1] * f[1] + c[2] * f[2] + c[3] * f[3]
+        d2, d3 = _time_difference(t, f, js[:3], k), _time_difference(t, f, js, k)
         return np.where(_agree(d2, d3), d2, d1)
 
     def vertex_data(self, grid, t, index, *, kinks=None):
@@ -477,6 +470,14 @@ def _kinked(dc, db, df, slope):
     """
     side = np.minimum(db, df)
     return (dc > KINK_SLOPE * slope) & (dc > KINK_RATIO * side) & (side <= KINK_SLOPE * slope)
+
+
+def _time_difference(t, f, frames, at: int):
+    """dF/dt at frame ``at`` from the values ``f[j]`` of ``frames`` (the derivative of their
+    interpolating polynomial in time: :func:`_derivative_weights`)."""
+    frames = list(frames)
+    c = _derivative_weights(t[frames], t[at])
+    return sum(c[i] * f[j] for i, j in enumerate(frames))
 
 
 def _second_difference(t, f, j):

@@ -378,6 +378,7 @@ class Tracker:
             raise ValueError(f"gradient_order must be one of {GRADIENT_ORDERS}, "
                              f"got {gradient_order!r}")
         self.gradient_order = gradient_order
+        self._sequence_order = None  # sequence_gradient_order(), chosen at its first call
         if not (np.isfinite(weak_rtol) and 0 < weak_rtol < 1):
             raise ValueError(f"weak_rtol must be in (0, 1), got {weak_rtol}")
         self.temporal_symmetry, self.weak_rtol = bool(temporal_symmetry), float(weak_rtol)
@@ -521,10 +522,9 @@ class Tracker:
         order on every frame). The choice depends on the data alone, so every scheduler's
         fields take the same.
         """
-        order = self.__dict__.get("_sequence_order")
-        if order is None:
-            order = self._sequence_order = self._choose_gradient_order()
-        return order
+        if self._sequence_order is None:
+            self._sequence_order = self._choose_gradient_order()
+        return self._sequence_order
 
     def _choose_gradient_order(self) -> int:
         choice, ls = self.gradient_order, self.ls
