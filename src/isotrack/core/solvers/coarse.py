@@ -36,7 +36,10 @@ __all__ = ["AGGREGATE", "AGGREGATE_UP_TO", "aggregate_size", "aggregate", "killi
 # 1.59 -> 1.65 s: within the machine's noise); from 200k the LU costs more than it saves
 # (1.2 s at 160^3, 12.6k unknowns). A whole values-only `isotrack track` with two threads,
 # whose iterations share the memory bandwidth, gains more: 8.3 -> 6.7 s a frame at 256^3,
-# 3.6 -> 2.4 s at 160^3 (`isotrack bench --user-runs`).
+# 3.6 -> 2.4 s at 160^3 (`isotrack bench --user-runs`). Exact rigid frames (analytic data),
+# which the coarse correction solves alone, only pay for the larger LU: 0.62 -> 0.73 s at
+# 128^3, 0.94 -> 1.32 s at 160^3, the same at 200^3; an analytic shear gains (3.2 -> 2.8 s
+# at 160^3).
 AGGREGATE = {2: 8, 3: 5}
 AGGREGATE_UP_TO = {2: 60_000, 3: 80_000}
 
