@@ -66,6 +66,28 @@ def test_rigid_frame_is_solved_by_the_coarse_correction():
     assert np.linalg.norm(f.vertex_values - V) / np.linalg.norm(V) < 1e-9
 
 
+def test_exact_frames_keep_the_small_coarse_space(monkeypatch):
+    """Where derivatives are exact a rigid frame is solved by the coarse correction alone, so
+    the aggregates grow from 25k band vertices (3D), not from the 80k of sampled data."""
+    from isotrack.core import tracker as tracker_module
+    from isotrack.core.solvers import aggregate_size
+
+    assert aggregate_size(50_000, 3) == 5 < aggregate_size(50_000, 3, exact=True) == 6
+    assert aggregate_size(400_000, 3) == 9 < aggregate_size(400_000, 3, exact=True) == 13
+    assert aggregate_size(50_000, 2) == aggregate_size(50_000, 2, exact=True) == 8
+    seen = []
+
+    def spy(band, frames, **kw):
+        seen.append(kw.get("exact"))
+        return killing_coarse_space(band, frames, **kw)
+
+    monkeypatch.setattr(tracker_module, "killing_coarse_space", spy)
+    sc = scenes.get("ellipse-rotate", grid=40, frames=3)
+    Tracker(sc.levelset, sc.grid).field(0.4)
+    Tracker(sc.levelset.sample(sc.grid, sc.times), sc.grid).field(0.5)
+    assert seen == [True, False]
+
+
 def test_unknown_solver():
     band, Z, A, b = _system("ellipse-shear", 60)
     with pytest.raises(ValueError, match="solver must be one of"):

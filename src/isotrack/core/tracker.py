@@ -644,7 +644,8 @@ class Tracker:
         """
         D, null = _slow_modes(band.points, normals, frames, nbr, present, self.symmetry_rtol,
                               deflation=self.solver == "deflated")
-        P = killing_coarse_space(band, frames) if self.solver == "auto" else None
+        P = (killing_coarse_space(band, frames, exact=self.ls.exact_derivatives)
+             if self.solver == "auto" else None)
         modules = gpu.array_modules("cupy") if self.backend == "cupy" else None
         return D, null, P, modules
 

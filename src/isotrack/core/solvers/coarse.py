@@ -22,8 +22,9 @@ import scipy.sparse as sp
 
 from .blocks import block_rows_of
 
-__all__ = ["AGGREGATE", "AGGREGATE_UP_TO", "aggregate_size", "aggregate", "killing_candidates",
-           "fit_candidates", "killing_coarse_space", "galerkin_product", "Aggregation"]
+__all__ = ["AGGREGATE", "AGGREGATE_UP_TO", "AGGREGATE_UP_TO_EXACT", "aggregate_size", "aggregate",
+           "killing_candidates", "fit_candidates", "killing_coarse_space", "galerkin_product",
+           "Aggregation"]
 
 # Aggregates of AGGREGATE[d] cells per side while the band has at most AGGREGATE_UP_TO[d]
 # vertices; beyond that they grow as the d-th root of the band, so that the coarse system
@@ -39,14 +40,26 @@ __all__ = ["AGGREGATE", "AGGREGATE_UP_TO", "aggregate_size", "aggregate", "killi
 # 3.6 -> 2.4 s at 160^3 (`isotrack bench --user-runs`). Exact rigid frames (analytic data),
 # which the coarse correction solves alone, only pay for the larger LU: 0.62 -> 0.73 s at
 # 128^3, 0.94 -> 1.32 s at 160^3, the same at 200^3; an analytic shear gains (3.2 -> 2.8 s
-# at 160^3).
+# at 160^3). So where the derivatives are exact (``exact=True``: the tracker's analytic
+# level sets, solved to 1e-10) the growth starts at 25k, as it did before: rigid frames
+# 0.67 / 1.04 / 1.64 / 3.32 s at 128 / 160 / 200 / 256^3 against 0.78 / 1.33 / 1.94 /
+# 3.64 s from 80k; an analytic shear pays 4 % (2.95 against 2.83 s at 160^3, 1.89 against
+# 1.81 s at 128^3; the fastest of three rounds in one process, the fields the same to
+# 1e-11 of max |V|).
 AGGREGATE = {2: 8, 3: 5}
 AGGREGATE_UP_TO = {2: 60_000, 3: 80_000}
+AGGREGATE_UP_TO_EXACT = {2: 60_000, 3: 25_000}
 
 
-def aggregate_size(n_vertices: int, dim: int) -> int:
-    """Aggregate size (grid cells per side) of the two-level solver for a band of ``n_vertices``."""
-    grow = (max(n_vertices, 1) / AGGREGATE_UP_TO[dim]) ** (1.0 / dim)
+def aggregate_size(n_vertices: int, dim: int, *, exact: bool = False) -> int:
+    """Aggregate size (grid cells per side) of the two-level solver for a band of ``n_vertices``.
+
+    ``exact``: the frame's derivatives are exact (an analytic level set), so
+    that a rigid frame is solved by the coarse correction alone and a larger
+    coarse system only costs its factorisation (:data:`AGGREGATE_UP_TO_EXACT`).
+    """
+    up_to = (AGGREGATE_UP_TO_EXACT if exact else AGGREGATE_UP_TO)[dim]
+    grow = (max(n_vertices, 1) / up_to) ** (1.0 / dim)
     return max(AGGREGATE[dim], int(round(AGGREGATE[dim] * grow)))
 
 
@@ -187,7 +200,7 @@ def _blocks_to_csr(arow, bcol, blocks, keep, col_id, m):
     return A
 
 
-def killing_coarse_space(band, frames, *, size: int | None = None):
+def killing_coarse_space(band, frames, *, size: int | None = None, exact: bool = False):
     """Prolongation of the two-level solver: Killing fields on aggregates (the three steps).
 
     Parameters
@@ -197,12 +210,14 @@ def killing_coarse_space(band, frames, *, size: int | None = None):
         Frames of the unknowns (q = d - 1 tangents, or d).
     size : int, optional
         Aggregate size in grid cells per side; default :func:`aggregate_size`.
+    exact : bool
+        The frame's derivatives are exact: the default size's rule for them.
 
     Returns
     -------
     P : (nv q, m) scipy CSR matrix, orthonormal columns
     """
     if size is None:
-        size = aggregate_size(band.n_vertices, band.grid.dim)
+        size = aggregate_size(band.n_vertices, band.grid.dim, exact=exact)
     agg, na = aggregate(band, size=size)
     return fit_candidates(agg, killing_candidates(band, frames, agg, na, size=size), na)
