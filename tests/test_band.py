@@ -107,10 +107,11 @@ def test_fields_on_compact_bands_are_the_same_floats():
 
     sc = scenes.get("ellipsoid-rotate", grid=30, frames=3)
     tr = Tracker(sc.levelset, sc.grid)
-    dense = tr._field(0.5)
+    dense = tr.band(0.5)  # the field's band as assembled (the tracker compacts it then)
     f = tr.field(0.5)
-    assert f.band.is_compact and not dense.band.is_compact
-    g = VelocityField(dense.band, f.vertex_values)
+    assert f.band.is_compact and not dense.is_compact
+    np.testing.assert_array_equal(f.band.vertices, dense.vertices)
+    g = VelocityField(dense, f.vertex_values)
     x = np.random.default_rng(1).uniform(0.1, 0.9, size=(400, 3))
     np.testing.assert_array_equal(f.contains(x), g.contains(x))
     for a, b in zip(f.evaluate(x, extend=True), g.evaluate(x, extend=True)):
@@ -121,4 +122,4 @@ def test_fields_on_compact_bands_are_the_same_floats():
     # the band's memory, not the grid's: 78 KB against 254 KB here (30^3), 0.49 against
     # 2.1 MB at 60^3, 23 against 167 MB at 256^3
     compact = f.band.simplex_mask.indices.nbytes + f.band.local.vertices.nbytes
-    assert compact < (dense.band.simplex_mask.nbytes + dense.band.local.nbytes) / 3
+    assert compact < (dense.simplex_mask.nbytes + dense.local.nbytes) / 3

@@ -145,17 +145,23 @@ class Band:
     def is_compact(self) -> bool:
         return isinstance(self.simplex_mask, SimplexIndex)
 
-    def compact(self) -> Band:
+    def compact(self, *, in_place: bool = False) -> Band:
         """The same band with its grid-sized arrays as index views (:class:`SimplexIndex`,
         :class:`VertexIndex`): what a field needs to be evaluated, in memory of the band's
         size. The tracker's fields carry compact bands; assembling a system needs the
-        dense ones (``np.asarray`` of each)."""
+        dense ones (``np.asarray`` of each). ``in_place``: this band itself becomes
+        compact (with what it has cached, such as its vertex graph), so that every holder
+        of it gives the grid-sized arrays back (the tracker, once a frame is assembled:
+        167 MB a frame at 256^3 for the solve)."""
         if self.is_compact:
             return self
         n_cells, S = self.simplex_mask.shape
-        out = replace(self, simplex_mask=SimplexIndex(np.flatnonzero(self.simplex_mask),
-                                                      (n_cells, S)),
-                      local=VertexIndex(self.vertices, len(self.local)))
+        mask = SimplexIndex(np.flatnonzero(self.simplex_mask), (n_cells, S))
+        local = VertexIndex(self.vertices, len(self.local))
+        if in_place:
+            self.simplex_mask, self.local = mask, local
+            return self
+        out = replace(self, simplex_mask=mask, local=local)
         out.geometry = self.geometry
         return out
 

@@ -405,7 +405,9 @@ class Tracker:
         computed anew: the same floats, without reading five frames again."""
         opts = {} if kinks is None else {"kinks": kinks}
         again = seen is not None and "F" in seen and hasattr(self.ls, "vertex_gradient")
-        values = seen["values"] if again else self.ls.grid_values(self.grid, t)
+        values = seen.get("values") if again else None
+        if values is None:  # (given back during the first band's solves: read again)
+            values = self.ls.grid_values(self.grid, t)
 
         def data(idx):
             if again and idx is seen["index"]:
@@ -446,7 +448,7 @@ class Tracker:
         robust = self._robust()
         stiffness = None
         if robust is not None:  # sampled data: a reweighted penalty (isotrack.core.robust)
-            out = self._robust_field(band, t, normals, gnorm, robust, t0, t1)
+            out = self._robust_field(band, t, normals, gnorm, robust, t0, t1, seen)
             if isinstance(out, VelocityField):
                 out.gradient_order = order
                 return out
@@ -479,6 +481,7 @@ class Tracker:
                                             lumped_mass(band), mu)
             frames = np.broadcast_to(np.eye(d), (band.n_vertices, d, d))
         q = frames.shape[2]
+        _assembled(band, seen)
         D, null, P, modules = self._solve_setup(band, normals, frames, nbr, present)
         t2 = _time.perf_counter()
         a, info = solve(A, rhs, solver=self.solver, rtol=self.rtol, block=q,
@@ -583,16 +586,20 @@ class Tracker:
                   else ROBUST_CELLS * float(self.grid.spacing.max()))
         return length, ROBUST_ITERATIONS
 
-    def _robust_field(self, band, t, normals, gnorm, robust, t0, t1):
+    def _robust_field(self, band, t, normals, gnorm, robust, t0, t1, seen):
         """The field with the reweighted normal penalty (:func:`.robust.robust_solve`), or,
         where it gives way to the exact constraint, ``(K, nbr, present)``: the band's stiffness
-        as it was assembled (geometry only, for the exact constraint's reduced system)."""
+        as it was assembled (geometry only, for the exact constraint's reduced system).
+        ``seen``: what :meth:`_band` kept for a second band (its grid values are given back
+        during the solves)."""
 
         length, iterations = robust
         d = self.grid.dim
         nv = band.n_vertices
         frames = np.ascontiguousarray(np.broadcast_to(np.eye(d), (nv, d, d)))
         K, nbr, present = band_stiffness(band)
+        mass = lumped_mass(band)
+        _assembled(band, seen)
         D, null, P, modules = self._solve_setup(band, normals, frames, nbr, present)
         t2 = _time.perf_counter()
         pre = []  # the two-level preconditioner of the first matrix serves every reweighting
@@ -623,7 +630,7 @@ class Tracker:
 
         speed = -band.dt / gnorm
         noise = speed_noise(speed, nbr, present) if iterations else None
-        V, info, _ = robust_solve(K, normals, speed, lumped_mass(band), 4.0 / length**2,
+        V, info, _ = robust_solve(K, normals, speed, mass, 4.0 / length**2,
                                   solve_one, iterations=iterations, noise=noise,
                                   rough_rtol=ROBUST_ROUGH_RTOL,
                                   first=first if host_two_level else None, overwrite=True)
@@ -841,6 +848,15 @@ class Tracker:
             raise InputError(f"the run to resume has offsets of shape {np.shape(offsets)}, "
                              f"not that of its positions {np.shape(resume.positions)}")
         return n - 1
+
+
+def _assembled(band, seen) -> None:
+    """Give back a frame's grid-sized arrays once its system is assembled: the band's (made
+    compact in place) and the grid values kept for a second band (read again if one is
+    built). At 256^3 that is 300 MB less for each frame in its solve."""
+    band.compact(in_place=True)
+    if seen is not None:
+        seen.pop("values", None)
 
 
 def _finite_differences(ls) -> bool:
