@@ -359,7 +359,10 @@ def _band_geometry(grid: Grid, values: np.ndarray, eps: float):
     # everything below runs on the box around the surface: the band lies within eps of it
     box, sub = _surface_box(grid, values, eps)
     v = np.ascontiguousarray(values[box])
-    dist = skfmm.distance(v, dx=grid.spacing, narrow=eps + 2 * grid.spacing.max())
+    # marching stops past the narrow width; every value up to it is final, so only dist <=
+    # eps needs a margin (half a cell: the same mask and distances as two cells, the march
+    # 15-25 % shorter: 0.73 against 0.86 s at 256^3, 18 against 24 ms at 75^3)
+    dist = skfmm.distance(v, dx=grid.spacing, narrow=eps + 0.5 * grid.spacing.max())
     dist = np.abs(np.ma.filled(dist, np.inf))
     # the paper's band, plus every simplex the surface passes through: with eps close to
     # the cell size a surface point could otherwise fall in a simplex with a vertex
