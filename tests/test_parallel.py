@@ -97,6 +97,41 @@ def test_threads_3d_analytic_same_fields():
 
 
 # ----------------------------------------------------------- process pool
+def test_frames_that_fit():
+    assert parallel.frames_that_fit(8, 2.7e9, 6e9) == 2
+    assert parallel.frames_that_fit(8, 2.7e9, 1e9) == 1  # never none
+    assert parallel.frames_that_fit(2, 1e6, 1e12) == 2  # never more than asked
+    assert parallel.available_memory() is None or parallel.available_memory() > 0
+
+
+def test_auto_runs_as_many_frames_as_fit_in_memory(monkeypatch):
+    """With little memory free, scheduler="auto" runs fewer frames at once (measured from
+    the first band), says so in the summary, and gives the same floats; with plenty it
+    computes nothing and keeps one frame per core."""
+    from isotrack.core import tracker as tracker_module
+
+    sc = scenes.get("ellipsoid-rotate", grid=30, frames=4)
+    tr = Tracker(sc.levelset, sc.grid)
+    frame = parallel.FRAME_BYTES_PER_VERTEX * tr.band(0.0).n_vertices
+    monkeypatch.setattr(parallel, "cpu_count", lambda: 4)
+    free = tracker_module.FRAME_CACHE_BYTES + 2.5 * frame / parallel.MEMORY_SHARE
+    monkeypatch.setattr(tracker_module, "available_memory", lambda: free)
+    assert tr._auto_scheduler(sc.times) == "threads:2"
+    assert "2 at a time, not 4" in tr.memory_note
+    monkeypatch.setattr(tracker_module, "available_memory", lambda: free - 1.5 * frame)
+    assert tr._auto_scheduler(sc.times) is None  # one: in this thread
+    auto = [f.vertex_values for f in tr.fields(sc.times, scheduler="auto")]
+    serial = [f.vertex_values for f in tr.fields(sc.times, scheduler=None)]
+    for a, b in zip(auto, serial):
+        np.testing.assert_array_equal(a, b)
+    res = tr.track(sc.seeds(5), sc.times)
+    assert "memory: frames solved 1 at a time, not 4" in res.summary()
+    monkeypatch.setattr(tracker_module, "available_memory", lambda: 1e15)
+    monkeypatch.setattr(Tracker, "band", lambda *a, **k: pytest.fail("no band needed"))
+    assert tr._auto_scheduler(sc.times) == "threads:4" and tr.memory_note is None
+    assert "memory" not in tr.track(sc.seeds(5), sc.times).summary()
+
+
 def test_pool_same_floats_as_serial(scene, seq_file, serial):
     tr = Tracker(load_sequence(seq_file))
     res = tr.track(scene.seeds(12), scheduler=2)

@@ -56,6 +56,7 @@ from .errors import InputError
 from .field import VelocityField
 
 __all__ = ["field_stream", "parse_scheduler", "default_scheduler", "cpu_count",
+           "available_memory", "frames_that_fit", "FRAME_BYTES_PER_VERTEX", "MEMORY_SHARE",
            "pack_field", "unpack_field"]
 
 
@@ -122,6 +123,40 @@ def default_scheduler(dim: int):
     """
     n = cpu_count()
     return f"threads:{n}" if dim == 3 and n > 1 else None
+
+
+#: Memory one 3D frame takes in its solve, per band vertex, beyond the process and the frames
+#: it reads (measured: a values-only 256^3 ellipsoid frame, 448k band vertices, peaked 1.36 GB
+#: above them: the stiffness 450 MB, the coarse space, the two-level solver, the vectors).
+FRAME_BYTES_PER_VERTEX = 3_000
+#: Share of the memory available at the start that the frames in flight may take by default.
+MEMORY_SHARE = 0.6
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available for new allocations (Linux's MemAvailable), or None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def frames_that_fit(n: int, frame_bytes: float, budget: float) -> int:
+    """How many of ``n`` frames of ``frame_bytes`` each fit in ``budget`` bytes at once (>= 1).
+
+    >>> frames_that_fit(8, 2.7e9, 6e9)
+    2
+    """
+    if frame_bytes <= 0:
+        return int(n)
+    return int(max(1, min(int(n), budget // frame_bytes)))
 
 
 def cpu_count() -> int:

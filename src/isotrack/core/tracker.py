@@ -41,8 +41,16 @@ from .killing import (
     stiffness_system,
     tangent_basis,
 )
-from .levelset import _check_times
-from .parallel import default_scheduler, field_stream
+from .levelset import FRAME_CACHE_BYTES, _check_times
+from .parallel import (
+    FRAME_BYTES_PER_VERTEX,
+    MEMORY_SHARE,
+    available_memory,
+    default_scheduler,
+    field_stream,
+    frames_that_fit,
+    parse_scheduler,
+)
 from .robust import HIGHER_ORDER_GAIN, rigid_consistency, robust_solve, speed_noise
 from .solvers import SolveInfo, TwoLevel, check_solver, killing_coarse_space, solve
 from .solvers import aggregate_size as aggregate_size  # kept importable here
@@ -197,6 +205,8 @@ class TrackResult:
         warn = seed_warning(self)
         if warn:
             lines.append(f"WARNING: {warn}")
+        if s.get("memory_note"):
+            lines.append(f"memory: {s['memory_note']}")
         bad = s.get("not_converged", 0)
         if bad:
             lines.append(f"WARNING: the solver did not converge on {bad} frame(s)")
@@ -379,6 +389,7 @@ class Tracker:
                              f"got {gradient_order!r}")
         self.gradient_order = gradient_order
         self._sequence_order = None  # sequence_gradient_order(), chosen at its first call
+        self.memory_note = None  # why scheduler="auto" ran fewer frames at once (fields())
         if not (np.isfinite(weak_rtol) and 0 < weak_rtol < 1):
             raise ValueError(f"weak_rtol must be in (0, 1), got {weak_rtol}")
         self.temporal_symmetry, self.weak_rtol = bool(temporal_symmetry), float(weak_rtol)
@@ -677,7 +688,7 @@ class Tracker:
         fields are the same floats whichever runs them.
         """
         if scheduler == "auto":
-            scheduler = default_scheduler(self.grid.dim)
+            scheduler = self._auto_scheduler(times)
         if self.method == "akvf":
             self.sequence_gradient_order()  # once, here, not by every worker
         if scheduler is None:
@@ -687,6 +698,38 @@ class Tracker:
         if self.temporal_symmetry and self.method == "akvf":
             stream = carry_stream(stream, self.grid)
         yield from stream
+
+    def _auto_scheduler(self, times):
+        """``scheduler="auto"``: :func:`.parallel.default_scheduler`, with no more frames at
+        once than fit in memory.
+
+        Each frame in flight takes about :data:`.parallel.FRAME_BYTES_PER_VERTEX` per band
+        vertex (1.4 GB at 256^3); one per core would exhaust a laptop's memory on large
+        grids. Where even bands of the whole grid would fit in :data:`.parallel.MEMORY_SHARE`
+        of the available memory (beside the frame cache) nothing is computed; otherwise
+        the first time's band is measured and the threads are as many as its frames fit
+        (one: in this thread). The reason is kept in ``self.memory_note`` (the summary of
+        :meth:`track` says it). Fields are the same floats however many run at once.
+        """
+        self.memory_note = None
+        scheduler = default_scheduler(self.grid.dim)
+        if scheduler is None or len(times) == 0:
+            return scheduler
+        _, n = parse_scheduler(scheduler)
+        available = available_memory()
+        if available is None or n < 2:
+            return scheduler
+        budget = MEMORY_SHARE * max(available - FRAME_CACHE_BYTES, 0)
+        if n * FRAME_BYTES_PER_VERTEX * self.grid.n_vertices <= budget:
+            return scheduler
+        frame = FRAME_BYTES_PER_VERTEX * self.band(float(times[0])).n_vertices
+        m = frames_that_fit(n, frame, budget)
+        if m == n:
+            return scheduler
+        self.memory_note = (f"frames solved {m} at a time, not {n} (one per core): each "
+                            f"takes about {frame / 1e9:.1f} GB and {available / 1e9:.1f} GB "
+                            "is available (--threads N chooses)")
+        return f"threads:{m}" if m > 1 else None
 
     def track(self, seeds, times=None, *, faces=None, scheduler="auto", progress=None,
               on_frame=None, resume=None, max_seed_distance=None) -> TrackResult:
@@ -831,6 +874,8 @@ class Tracker:
                 offsets[m + 1, np.any(x != before, axis=1)] = 0.0  # moved by the springs
             stats["timings"]["stepping"].append(_time.perf_counter() - t_step)
             cur = nxt
+        if getattr(self, "memory_note", None):
+            stats["memory_note"] = self.memory_note
         return TrackResult(pos, alive, times, faces=faces, stats=stats, offsets=offsets)
 
     @staticmethod
