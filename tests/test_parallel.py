@@ -124,11 +124,18 @@ def test_auto_runs_as_many_frames_as_fit_in_memory(monkeypatch):
     serial = [f.vertex_values for f in tr.fields(sc.times, scheduler=None)]
     for a, b in zip(auto, serial):
         np.testing.assert_array_equal(a, b)
+    assert tr._first_band is None  # the measured band was the first field's, then let go
+    bands = []
+    real = Tracker._band
+    monkeypatch.setattr(Tracker, "_band",
+                        lambda self, t, **k: bands.append(t) or real(self, t, **k))
     res = tr.track(sc.seeds(5), sc.times)
     assert "memory: frames solved 1 at a time, not 4" in res.summary()
+    assert sorted(bands) == sorted(sc.times)  # one band a frame: the first one not twice
     monkeypatch.setattr(tracker_module, "available_memory", lambda: 1e15)
-    monkeypatch.setattr(Tracker, "band", lambda *a, **k: pytest.fail("no band needed"))
+    monkeypatch.setattr(Tracker, "_band", lambda *a, **k: pytest.fail("no band needed"))
     assert tr._auto_scheduler(sc.times) == "threads:4" and tr.memory_note is None
+    monkeypatch.setattr(Tracker, "_band", real)
     assert "memory" not in tr.track(sc.seeds(5), sc.times).summary()
 
 

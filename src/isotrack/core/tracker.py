@@ -390,6 +390,7 @@ class Tracker:
         self.gradient_order = gradient_order
         self._sequence_order = None  # sequence_gradient_order(), chosen at its first call
         self.memory_note = None  # why scheduler="auto" ran fewer frames at once (fields())
+        self._first_band = None  # (t, band, seen, seconds) that _auto_scheduler measured
         if not (np.isfinite(weak_rtol) and 0 < weak_rtol < 1):
             raise ValueError(f"weak_rtol must be in (0, 1), got {weak_rtol}")
         self.temporal_symmetry, self.weak_rtol = bool(temporal_symmetry), float(weak_rtol)
@@ -444,8 +445,14 @@ class Tracker:
 
     def _field(self, t: float) -> VelocityField:
         t0 = _time.perf_counter()
-        seen = {}  # F and dF/dt of the candidates, for a second band with other gradients
-        band = self._band(t, seen=seen)
+        first = self._first_band  # the band _auto_scheduler measured, if this is its time
+        if first is not None and first[0] == t:
+            self._first_band = None
+            _, band, seen, spent = first
+            t0 -= spent
+        else:
+            seen = {}  # F and dF/dt of the candidates, for a second band with other gradients
+            band = self._band(t, seen=seen)
         geometry, band.geometry = band.geometry, None  # for a second band only: not shipped
         t1 = _time.perf_counter()
         if self.method != "akvf":
@@ -689,15 +696,18 @@ class Tracker:
         """
         if scheduler == "auto":
             scheduler = self._auto_scheduler(times)
-        if self.method == "akvf":
-            self.sequence_gradient_order()  # once, here, not by every worker
-        if scheduler is None:
-            stream = (self.field(t) for t in times)
-        else:
-            stream = field_stream(self, times, scheduler)
-        if self.temporal_symmetry and self.method == "akvf":
-            stream = carry_stream(stream, self.grid)
-        yield from stream
+        try:
+            if self.method == "akvf":
+                self.sequence_gradient_order()  # once, here, not by every worker
+            if scheduler is None:
+                stream = (self.field(t) for t in times)
+            else:
+                stream = field_stream(self, times, scheduler)
+            if self.temporal_symmetry and self.method == "akvf":
+                stream = carry_stream(stream, self.grid)
+            yield from stream
+        finally:
+            self._first_band = None  # not held (nor shipped to workers) past this run
 
     def _auto_scheduler(self, times):
         """``scheduler="auto"``: :func:`.parallel.default_scheduler`, with no more frames at
@@ -707,8 +717,8 @@ class Tracker:
         vertex (1.4 GB at 256^3); one per core would exhaust a laptop's memory on large
         grids. Where even bands of the whole grid would fit in :data:`.parallel.MEMORY_SHARE`
         of the available memory (beside the frame cache) nothing is computed; otherwise
-        the first time's band is measured and the threads are as many as its frames fit
-        (one: in this thread). The reason is kept in ``self.memory_note`` (the summary of
+        the first time's band is measured (the first field then takes it as its own) and
+        the threads are as many as its frames fit (one: in this thread). The reason is kept in ``self.memory_note`` (the summary of
         :meth:`track` says it). Fields are the same floats however many run at once.
         """
         self.memory_note = None
@@ -722,7 +732,11 @@ class Tracker:
         budget = MEMORY_SHARE * max(available - FRAME_CACHE_BYTES, 0)
         if n * FRAME_BYTES_PER_VERTEX * self.grid.n_vertices <= budget:
             return scheduler
-        frame = FRAME_BYTES_PER_VERTEX * self.band(float(times[0])).n_vertices
+        t0, seen = _time.perf_counter(), {}
+        band = self._band(float(times[0]), seen=seen)
+        # the first field takes this band as its own (the same floats, not computed twice)
+        self._first_band = (float(times[0]), band, seen, _time.perf_counter() - t0)
+        frame = FRAME_BYTES_PER_VERTEX * band.n_vertices
         m = frames_that_fit(n, frame, budget)
         if m == n:
             return scheduler
