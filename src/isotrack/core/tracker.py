@@ -507,6 +507,7 @@ class Tracker:
         V = np.einsum("nda,na->nd", frames, a.reshape(-1, q))
         if hard:
             V += w
+        A = P = D = blocks = None  # the solve's matrices are not held through the modes
         modes = self._modes(band, normals, frames, V, nbr, present)
         t3 = _time.perf_counter()
         out = VelocityField(band, V, time=t, info=info,
@@ -654,6 +655,8 @@ class Tracker:
                                   first=first if host_two_level else None, overwrite=True)
         if V is None:  # K as it was (robust_solve puts it back): for the exact constraint
             return K, nbr, present
+        pre.clear()  # the solve's matrices are not held through the modes (770 MB at 256^3)
+        K = P = D = None
         out = VelocityField(band, V, time=t, info=info, timings={})
         out.modes = self._modes(band, normals, frames, V, nbr, present)
         t3 = _time.perf_counter()
@@ -718,8 +721,9 @@ class Tracker:
         grids. Where even bands of the whole grid would fit in :data:`.parallel.MEMORY_SHARE`
         of the available memory (beside the frame cache) nothing is computed; otherwise
         the first time's band is measured (the first field then takes it as its own) and
-        the threads are as many as its frames fit (one: in this thread). The reason is kept in ``self.memory_note`` (the summary of
-        :meth:`track` says it). Fields are the same floats however many run at once.
+        the threads are as many as its frames fit (one: in this thread). The reason is
+        kept in ``self.memory_note`` (the summary of :meth:`track` says it). Fields are the
+        same floats however many run at once.
         """
         self.memory_note = None
         scheduler = default_scheduler(self.grid.dim)
