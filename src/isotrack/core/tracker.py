@@ -892,7 +892,7 @@ class Tracker:
                 offsets[m + 1, np.any(x != before, axis=1)] = 0.0  # moved by the springs
             stats["timings"]["stepping"].append(_time.perf_counter() - t_step)
             cur = nxt
-        if getattr(self, "memory_note", None):
+        if self.memory_note:
             stats["memory_note"] = self.memory_note
         return TrackResult(pos, alive, times, faces=faces, stats=stats, offsets=offsets)
 

@@ -48,7 +48,7 @@ __all__ = ["AGGREGATE", "AGGREGATE_UP_TO", "AGGREGATE_UP_TO_EXACT", "aggregate_s
 # 1e-11 of max |V|).
 AGGREGATE = {2: 8, 3: 5}
 AGGREGATE_UP_TO = {2: 60_000, 3: 80_000}
-AGGREGATE_UP_TO_EXACT = {2: 60_000, 3: 25_000}
+AGGREGATE_UP_TO_EXACT = {**AGGREGATE_UP_TO, 3: 25_000}  # only 3D differs
 
 
 def aggregate_size(n_vertices: int, dim: int, *, exact: bool = False) -> int:
