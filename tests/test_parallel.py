@@ -132,6 +132,7 @@ def test_auto_runs_as_many_frames_as_fit_in_memory(monkeypatch):
     res = tr.track(sc.seeds(5), sc.times)
     assert "memory: frames solved 1 at a time, not 4" in res.summary()
     assert sorted(bands) == sorted(sc.times)  # one band a frame: the first one not twice
+    assert "memory" not in tr.track(sc.seeds(5), sc.times, scheduler=None).summary()
     monkeypatch.setattr(tracker_module, "available_memory", lambda: 1e15)
     monkeypatch.setattr(Tracker, "_band", lambda *a, **k: pytest.fail("no band needed"))
     assert tr._auto_scheduler(sc.times) == "threads:4" and tr.memory_note is None

@@ -699,6 +699,8 @@ class Tracker:
         """
         if scheduler == "auto":
             scheduler = self._auto_scheduler(times)
+        else:
+            self.memory_note = None  # a chosen scheduler: nothing was cut for memory
         try:
             if self.method == "akvf":
                 self.sequence_gradient_order()  # once, here, not by every worker
