@@ -50,6 +50,8 @@ CASES = {  # key: (scene, grid, frames, spin axis (None: 2D), seeds, Tracker opt
     "spheroid-36": ("ellipsoid-spin-spheroid", 36, 26, AXIS, 60, {}),
     "bar": ("bar-spin", 60, 26, X, 200, {}),
     "bar-0.3": ("bar-spin", 60, 26, X, 200, {"weak_rtol": 0.3}),
+    "bar-51": ("bar-spin", 60, 51, X, 200, {}),
+    "bar-0.3-51": ("bar-spin", 60, 51, X, 200, {"weak_rtol": 0.3}),
     "sphere-spin": ("sphere-spin", 32, 11, AXIS, 40, {}),
 }
 
@@ -172,7 +174,8 @@ def frames_report(grid, n_frames):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--only", default="ellipse,spheroid,bar,bar-0.3,sphere-spin")
+    ap.add_argument("--only", default="ellipse,spheroid,bar,bar-0.3,bar-51,bar-0.3-51,"
+                    "sphere-spin")
     ap.add_argument("--cost", action="store_true", help="time the continuity per frame")
     ap.add_argument("--frames", action="store_true",
                     help="bar-spin frame by frame: visibility, spin seen, response to a spin")

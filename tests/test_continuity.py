@@ -78,6 +78,33 @@ def test_what_a_frame_sees_weighs_by_its_visibility():
     assert 0.0 <= min(lo, mid, hi) and max(lo, mid, hi) <= 1.0  # a weighted mean
 
 
+def test_the_carry_does_not_depend_on_the_frame_count():
+    """One motion at 26, 51 and 101 frames over [0, 1]: a frame spinning at 1 at t = 0, then
+    frames that see spin 0 faintly (s = 0.01). With their times the spin carried to t = 0.2
+    and 0.5 is the same at every frame count (the sums are integrals, the continuous limit
+    a decaying exponential); per frame (no times) it decays faster the more frames there
+    are. 26 frames over [0, 1] at the default time scale are the per-frame weights."""
+    def carried(n, timed):
+        t = np.linspace(0.0, 1.0, n)
+        chain = [_modes([0, 0, 1.0])] + [_modes([0, 0, 0.0], s=[0.01]) for _ in t[1:]]
+        beta = carry(chain, t, 1 / 25) if timed else carry(chain)
+        got = np.array([0.0] + [b[0][0] for b in beta[1:]])
+        return np.interp([0.2, 0.5], t, got)
+
+    timed = np.array([carried(n, True) for n in (26, 51, 101)])
+    assert np.all(timed > 0.1), timed
+    assert np.abs(timed / timed[-1] - 1).max() < 0.01, timed
+    per_frame = np.array([carried(n, False) for n in (26, 51, 101)])
+    assert np.allclose(per_frame[0], timed[0], rtol=1e-9)  # tau is the spacing of 26 frames
+    assert per_frame[2, 0] < 0.5 * per_frame[0, 0], per_frame  # the old frame-count bias
+
+
+def test_carry_checks_its_times():
+    chain = [_modes([0, 0, 1.0]), _modes([0, 0, 0.0], s=[0.0]), _modes([0, 0, 1.0])]
+    with pytest.raises(ValueError, match="times must increase"):
+        carry(chain, [0.0, 0.5, 0.5], 0.04)
+
+
 def test_components_far_apart_do_not_share_spin():
     a = _modes([0, 0, 1.0], centroid=(0.2, 0.2))
     b = _modes([0, 0, 0.0], s=[0.0], centroid=(0.8, 0.8))
@@ -198,10 +225,12 @@ def test_spin_that_stops_is_not_carried_on():
 
 
 @pytest.mark.slow
-def test_bar_spin_before_the_bend_is_recovered_from_later_frames():
+@pytest.mark.parametrize("frames", [26, 51])
+def test_bar_spin_before_the_bend_is_recovered_from_later_frames(frames):
     """Frames with s < 0.3 count as weak here (weak_rtol, default 0.1): the bar's first
-    bent frames show a fraction of its spin (0.4 at s = 0.075, 0.9 at s = 0.2)."""
-    sc = scenes.get("bar-spin", grid=60, frames=26)
+    bent frames show a fraction of its spin (0.4 at s = 0.075, 0.9 at s = 0.2). At 51
+    frames as at 26 (97% both; 70% at 51 frames with weights per frame)."""
+    sc = scenes.get("bar-spin", grid=60, frames=frames)
     P = Tracker(sc.levelset, sc.grid, weak_rtol=0.3).track(sc.seeds(200)).positions
     truth = np.stack([sc.truth(P[0], t) for t in sc.times])
     k = int(np.searchsorted(sc.times, BAR_STRAIGHT_UNTIL + 1e-9)) - 1

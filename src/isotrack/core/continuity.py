@@ -22,13 +22,17 @@ problem with a few unknowns per weak frame), the coefficients ``beta`` of the
 weak directions in a run of consecutive frames that have any are chosen to
 minimise
 
-    sum_k sum_j h(s_kj) beta_kj^2 + sum_k || theta_k+1 - theta_k ||_G^2,
+    sum_k (a_k / tau) sum_j h(s_kj) beta_kj^2 + sum_k (tau / dt_k) || theta_k+1 - theta_k ||_G^2,
     theta_k = theta*_k + D_k beta_k,    h(s) = rho^2 / (1 - rho^2),  rho = s / weak_rtol,
 
 with ``theta*`` the rigid parts of the per-frame fields, ``D`` the rigid
 parts of the weak directions' fields and ``G`` the mean of the Killing
 fields' Gram matrices over the two frames' points (so that both terms are
-mean squared velocities). The frames just before and after a run have no
+mean squared velocities). The time weights make both sums integrals over
+time: ``dt_k`` is the spacing of frames k and k + 1, ``a_k`` a frame's share of
+time (the mean of the spacings beside it) and ``tau`` the time scale that trades
+the two, :data:`CARRY_TIME` of the run's duration, so that the same motion gets
+the same coefficients at 26, 51 or 101 frames. The frames just before and after a run have no
 weak direction: their rigid parts are fixed and join the run's ends, so a
 spin seen on either side (later frames included) is carried into the run.
 The first term keeps what a frame sees in proportion to how well it sees it:
@@ -68,13 +72,20 @@ without continuity) and 1.22e-2 (75^3, 50 frames; 1.20e-2 without, 1.23e-2
 with the default): the bar's error does not follow the whole body's rigid
 part, which for the bar moves its fixed first segment too.
 
-The weights are per frame: the frames' own terms add up with their number
-while first differences shrink with the spacing, so finer frames lean more on
-what each frame shows. At 51 frames ``bar-spin``'s straight phase gets 27%
-(default) and 70% (0.3); scaling the own terms by the squared spacing ratio
-gives back 47% and 97%, but makes the paper's bar at 75^3 and 50 frames (the
-full ``reproduce``) 1.27e-2 where it is 1.23e-2 with the default and 1.20e-2
-without continuity.
+Before, the weights were per frame (as ``carry`` without times still does):
+the frames' own terms added up with their number while first differences
+shrank with the spacing, so finer frames leaned more on what each frame
+shows, and the spin carried fell with the frame count. ``bar-spin``'s
+straight phase at 60^3 got 47% / 27% of its spin at 26 / 51 frames (default),
+97% / 70% with ``weak_rtol=0.3``, 84% / 53% sampled (values only), and with
+the capsules' exact gradients 90% / 80% / 69% at 26 / 51 / 101 frames. With
+the time weights: 47% / 47%, 97% / 97%, 84% / 76% and 90% / 89% / 88%. ``tau``
+is the spacing of 26 frames, at which the weights were chosen, so 26-frame runs
+are unchanged. The paper's bar at 75^3 and 50 frames (the full ``reproduce``)
+moves from 1.23e-2 to 1.27e-2 (1.20e-2 without continuity): at 50 frames it
+had leaned on its own frames. ``tau`` at the spacing of 50 frames instead
+keeps that figure and improves ``reproduce --quick``'s (1.33e-2 -> 1.31e-2), but
+takes ``bar-spin`` with ``weak_rtol=0.3`` to 70% at both frame counts.
 
 The field of a weak frame gets ``sum_j beta_j (K_j - (n . K_j) n)`` at its
 band vertices, K_j the Killing field of direction j: its normal part, the
@@ -103,12 +114,15 @@ from .killing import killing_fields, killing_frame_part
 from .parallel import pack_field, unpack_field
 
 __all__ = ["FrameModes", "frame_modes", "carry", "carry_stream", "apply_correction",
-           "run_start", "MAX_RUN"]
+           "run_start", "MAX_RUN", "CARRY_TIME"]
 
 #: Longest run of weak frames held back before its correction is released (memory bound:
 #: each held frame is kept packed, its band only); a longer run is solved in pieces, each
 #: continuing from the last piece's corrected rigid part.
 MAX_RUN = 64
+#: Time scale of the carry (:func:`carry`'s ``tau``) as a fraction of the run's duration:
+#: the spacing of 26 frames, at which the weights were chosen.
+CARRY_TIME = 1.0 / 25
 #: A direction is determined, whatever its visibility ``s``, where ``s`` exceeds this many
 #: times the field's departure from rigid ``e`` (RMS of V minus its rigid part, relative
 #: to the RMS of V; what a frame shows of a direction is off by about ``e / s``): a rigid
@@ -320,13 +334,35 @@ def _sqrt_psd(G):
     return (U * np.sqrt(np.maximum(lam, 0.0))).T
 
 
-def carry(modes: list) -> list:
+def _time_weights(n: int, times, tau):
+    """Per frame the factor of its own term, per difference that of its rows (see carry)."""
+    if times is None or tau is None or n < 2:
+        return np.ones(n), np.ones(max(n - 1, 0))
+    gap = np.diff(np.asarray(times, dtype=float))
+    if not (len(gap) == n - 1 and np.all(gap > 0) and tau > 0):
+        raise ValueError("carry: times must increase, one per frame, and tau be positive")
+    share = np.empty(n)
+    share[0], share[-1] = gap[0], gap[-1]
+    share[1:-1] = 0.5 * (gap[:-1] + gap[1:])
+    return share / tau, np.sqrt(tau / gap)
+
+
+def carry(modes: list, times=None, tau=None) -> list:
     """The coefficients of the weak directions of consecutive frames (the least squares above).
 
     Parameters
     ----------
     modes : list of FrameModes or None
         Consecutive frames; None breaks the chain (a frame without a summary).
+    times : (len(modes),) float, optional
+        The frames' times. With ``tau``, the two sums become integrals in time: a
+        frame's own term is weighted by its share of time ``a_k`` (the mean of the
+        spacings beside it) over ``tau``, a first difference by ``tau`` over its
+        spacing, so the same motion gives the same coefficients whatever the frame
+        count. Without them every frame and every difference counts once (as if
+        ``tau`` were the spacing).
+    tau : float, optional
+        The time scale that trades the two terms (:data:`CARRY_TIME`).
 
     Returns
     -------
@@ -345,13 +381,14 @@ def carry(modes: list) -> list:
             for m in modes]
     if n == 0:
         return beta
+    own, step = _time_weights(len(modes), times, tau)
     rows, rhs = [], []
     for k, m in enumerate(modes):  # data: what each frame sees, as well as it sees it
         if m is None:
             continue
         for ci, c in enumerate(m.components):
             rho = np.minimum(c.visibility / m.weak_rtol, 1.0 - 1e-12)
-            h = rho**2 / (1.0 - rho**2)  # 0 for a symmetry, fixed as s -> weak_rtol
+            h = own[k] * rho**2 / (1.0 - rho**2)  # 0 for a symmetry, fixed as s -> weak_rtol
             for j in range(len(h)):
                 row = np.zeros(n)
                 row[offs[k][ci] + j] = np.sqrt(h[j])
@@ -365,7 +402,7 @@ def carry(modes: list) -> list:
             ca, cb = a.components[ia], b.components[ib]
             if not (ca.weak.shape[1] or cb.weak.shape[1]):
                 continue
-            L = _sqrt_psd(0.5 * (ca.gram + cb.gram))  # (r, r)
+            L = step[k] * _sqrt_psd(0.5 * (ca.gram + cb.gram))  # (r, r)
             block = np.zeros((L.shape[0], n))
             block[:, offs[k + 1][ib]: offs[k + 1][ib] + cb.weak.shape[1]] = L @ cb.shift
             block[:, offs[k][ia]: offs[k][ia] + ca.weak.shape[1]] = -(L @ ca.shift)
@@ -416,48 +453,59 @@ def _fixed(m: FrameModes, beta) -> FrameModes:
     return FrameModes(m.origin, m.weak_rtol, comps)
 
 
-def _solve_run(before, run, after, grid):
-    """Correct the held frames ``run`` (packed) between boundaries; yield them in order."""
+def _solve_run(before, run, after, grid, tau=None):
+    """Correct the held frames ``run`` (packed) between boundaries ``(modes, time)``; the
+    corrected fields in order and their coefficients."""
 
-    chain = [before] + [p["modes"] for p in run] + [after]
-    beta = carry(chain)[1:-1]
+    chain = [before[0]] + [p["modes"] for p in run] + [after[0]]
+    times = None
+    if tau is not None:
+        inner = [float(p["time"]) for p in run]
+        gap = inner[1] - inner[0] if len(inner) > 1 else 1.0
+        # a missing boundary breaks the chain there: any earlier / later time will do
+        t0 = before[1] if before[1] is not None else inner[0] - gap
+        t1 = after[1] if after[1] is not None else inner[-1] + gap
+        times = [t0] + inner + [t1]
+    beta = carry(chain, times, tau)[1:-1]
     fields = []
     for p, b in zip(run, beta):
         fields.append(apply_correction(unpack_field(p, grid), b))
     return fields, beta
 
 
-def carry_stream(fields, grid, *, max_run: int = MAX_RUN):
+def carry_stream(fields, grid, *, max_run: int = MAX_RUN, tau=None):
     """Fields in time order -> the same fields with weak directions continued in time.
 
     Frames without weak directions pass at once; a run of frames with weak
     directions is held (packed: its band arrays only) until the next frame
     without, then corrected together (:func:`carry`) and released in order.
     Each field must carry ``modes`` (:func:`frame_modes`; None: passed as is,
-    and it breaks the chain).
+    and it breaks the chain). ``tau``: the carry's time scale (:func:`carry`;
+    None: per frame).
     """
 
-    before, run = None, []
+    none = (None, None)
+    before, run = none, []
     for f in fields:
         m = getattr(f, "modes", None)
         if m is None or not m.has_weak:
             if run:
-                out, _ = _solve_run(before, run, m, grid)
+                out, _ = _solve_run(before, run, (m, f.time), grid, tau)
                 yield from out
                 run = []
-            before = m
+            before = (m, f.time)
             yield f
             continue
         p = pack_field(f)
         p["modes"] = m
         run.append(p)
         if len(run) >= max_run:
-            out, beta = _solve_run(before, run, None, grid)
-            before = _fixed(run[-1]["modes"], beta[-1])
+            out, beta = _solve_run(before, run, none, grid, tau)
+            before = (_fixed(run[-1]["modes"], beta[-1]), run[-1]["time"])
             run = []
             yield from out
     if run:
-        yield from _solve_run(before, run, None, grid)[0]
+        yield from _solve_run(before, run, none, grid, tau)[0]
 
 
 def run_start(field_at, times, start: int) -> int:

@@ -27,7 +27,7 @@ from . import formats, gpu
 from ._util import row_norms
 from .band import narrow_band
 from .baselines import baseline_velocity
-from .continuity import carry_stream, frame_modes, run_start
+from .continuity import CARRY_TIME, carry_stream, frame_modes, run_start
 from .errors import InputError
 from .field import VelocityField
 from .integrate import antisymmetric_part, exponential_step, project_to_surface
@@ -686,7 +686,7 @@ class Tracker:
                            weak_rtol=self.weak_rtol)
 
     # --------------------------------------------------------------- tracking
-    def fields(self, times, *, scheduler=None):
+    def fields(self, times, *, scheduler=None, carry_time=None):
         """The fields at ``times``, in order (an iterator).
 
         ``scheduler`` says where the independent per-frame solves run: None
@@ -696,7 +696,14 @@ class Tracker:
         (a local pool), or a dask
         scheduler address: see :func:`isotrack.core.parallel.field_stream`. The
         fields are the same floats whichever runs them.
+
+        ``carry_time``: the time scale of the continuity through symmetric
+        frames (:func:`isotrack.core.continuity.carry`); default
+        :data:`~isotrack.core.continuity.CARRY_TIME` times the duration of ``times``.
         """
+        times = np.asarray(list(times), dtype=float)
+        if carry_time is None and len(times) > 1:
+            carry_time = CARRY_TIME * float(times[-1] - times[0])
         if scheduler == "auto":
             scheduler = self._auto_scheduler(times)
         else:
@@ -709,7 +716,7 @@ class Tracker:
             else:
                 stream = field_stream(self, times, scheduler)
             if self.temporal_symmetry and self.method == "akvf":
-                stream = carry_stream(stream, self.grid)
+                stream = carry_stream(stream, self.grid, tau=carry_time)
             yield from stream
         finally:
             self._first_band = None  # not held (nor shipped to workers) past this run
@@ -841,7 +848,9 @@ class Tracker:
         back = start
         if start and self.temporal_symmetry and self.method == "akvf":
             back = run_start(self.field, times, start)  # the weak run reaching frame start
-        stream = self.fields(times[back:], scheduler=scheduler)
+        # the whole run's time scale, so that a resumed run carries as the whole one does
+        stream = self.fields(times[back:], scheduler=scheduler,
+                             carry_time=CARRY_TIME * float(times[-1] - times[0]) or None)
         for _ in range(start - back):
             next(stream)
         cur = next(stream)
