@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from isotrack import AnalyticLevelSet, Grid, InputError, SampledLevelSet, Tracker, scenes
-from isotrack.core.levelset import fd_gradient_at
+from isotrack.core.levelset import fd_gradient_at, filtered_gradient_at
 
 
 def _quadratic(x, t):
@@ -40,6 +40,24 @@ def test_sampled_fd_gradient_is_second_order_inside():
         errs.append(np.abs(G - ex).max())
     order = np.log2(errs[0] / errs[1]), np.log2(errs[1] / errs[2])
     assert min(order) > 1.8, order  # first-order differences would give ~1
+
+
+def test_filtered_gradient_keeps_linear_functions_and_averages_a_grid_pattern():
+    """A Gaussian filter keeps a linear function (away from the faces) and damps a
+    pattern of the grid's own period: what re-distanced frames carry in their normals."""
+    g = Grid((60, 50), (0, 0), (1, 1))
+    X, Y = g.meshgrid()
+    a = np.array([0.3, -0.7])
+    lin = a[0] * X + a[1] * Y
+    inner = np.flatnonzero(((X > 0.3) & (X < 0.7) & (Y > 0.3) & (Y < 0.7)).ravel())
+    for cells in (1.0, 2.0):
+        got = filtered_gradient_at(lin, inner, g, cells)
+        np.testing.assert_allclose(got, np.broadcast_to(a, got.shape), atol=1e-12)
+    wiggle = lin + 1e-3 * np.cos(np.pi * X / g.spacing[0] / 2)  # a period of 4 cells in x
+    raw = fd_gradient_at(wiggle, inner, g, kinks=False)[:, 0] - a[0]
+    smooth = filtered_gradient_at(wiggle, inner, g, 1.0)[:, 0] - a[0]
+    # damped by the Gaussian's response at a period of 4 cells, exp(-pi^2 / 8) = 0.29
+    assert np.abs(smooth).max() < 0.35 * np.abs(raw).max(), (smooth, raw)
 
 
 def test_fourth_order_gradient_is_exact_for_quartics_inside_and_second_order_at_the_faces():

@@ -283,6 +283,31 @@ def test_defaults_and_normal_smoothing_rescue_redistanced_sequences():
     assert errs["smoothing"] < 0.02 * 0.5, errs  # the explicit smoothing as before
 
 
+def test_redistanced_frames_take_filtered_normals():
+    """Fast-marching distances: their normals carry the scheme's grid-locked error, which
+    the filter of ``sequence_normal_filter`` averages out. The default takes it (the RMS
+    misfit to the best rigid motion says so) and ends 13 times closer than the centred
+    normals (``gradient_order=2``: no filter; measured 0.022 % against 0.28 % of the size).
+    MacCormack output at 26 frames, which filtered normals would take from 0.040 % to
+    0.216 % (measured), and exact samples of an ellipse do not take it."""
+    from isotrack.scenes.advected import advected_scene
+
+    ls, seeds, truth = _redistanced_ellipse_sequence()
+    auto, plain = Tracker(ls), Tracker(ls, gradient_order=2)
+    assert auto.sequence_normal_filter() == 1.0 and plain.sequence_normal_filter() == 0
+    errs = {}
+    for key, tr in (("auto", auto), ("plain", plain)):
+        r = tr.track(seeds)
+        assert r.alive.all()
+        errs[key] = np.linalg.norm(r.positions[-1] - truth(r.positions[0], 1.0), axis=1).mean()
+        assert ("filtered over 1 cell" in r.summary()) == (key == "auto")
+    assert errs["auto"] < 0.25 * errs["plain"], errs
+    adv = advected_scene("ellipse", grid=100, frames=26)
+    assert Tracker(adv.levelset).sequence_normal_filter() == 0
+    sc = scenes.get("ellipse-rotate", grid=100, frames=11)
+    assert Tracker(sc.levelset.sample(sc.grid, sc.times)).sequence_normal_filter() == 0
+
+
 @pytest.mark.parametrize("name", ["ellipse-rotate-translate", "ellipsoid-screw"])
 def test_normal_smoothing_keeps_rigid_motion_exact(name):
     sc = _scene(name, frames=11)

@@ -134,7 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--gradient-order", default=None, choices=("auto", "2", "4"),
                    help="finite-difference gradients of a values-only sequence: 2 (centred, "
                         "one-sided at kinks), 4 (fourth order), or auto (default: one for the "
-                        "sequence, the one whose normals fit the motion better)")
+                        "sequence, the one whose normals fit the motion better; with 2, normals "
+                        "filtered over a cell where they fit better, as re-distanced frames do)")
     t.add_argument("--no-temporal-symmetry", dest="temporal_symmetry", action="store_false",
                    default=None,
                    help="take every frame's own least-norm field, with no spin along its "

@@ -420,6 +420,17 @@ class SampledLevelSet(LevelSet):
             G += w * self._frame_gradient_at(k, index, kinks, order)
         return G
 
+    def vertex_filtered_normals(self, grid, t, index, cells: float) -> np.ndarray:
+        """Unit normals at flat vertex ``index`` from the frames Gaussian-filtered over
+        ``cells`` grid cells (:func:`filtered_gradient_at`), interpolated in time as
+        :meth:`vertex_gradient` is."""
+        self._check_grid(grid)
+        index = np.asarray(index)
+        G = np.zeros((len(index), self.dim))
+        for k, w in self._bracket(t):
+            G += w * filtered_gradient_at(self.frame(k), index, self.grid, cells)
+        return G / np.maximum(np.sqrt(np.einsum("nd,nd->n", G, G)), 1e-300)[:, None]
+
     # ------------------------------------------------------- arbitrary points
     def values(self, x, t):
         idx, wts = _multilinear_stencil(self.grid, x)
@@ -605,6 +616,27 @@ def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid, *,
         shorter = np.einsum("nd,nd->n", out, out) < np.einsum("nd,nd->n", central, central)
         out[shorter] = central[shorter]
     return out
+
+
+def filtered_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid,
+                         cells: float) -> np.ndarray:
+    """Centred-difference gradient at flat vertex ``index`` of ``values`` Gaussian-filtered
+    with a standard deviation of ``cells`` grid cells along each axis, ``(n, d)``.
+
+    What it is for: the directions of a re-distanced frame. Fast marching
+    rebuilds the values off the surface from a first-order upwind scheme,
+    whose normals are off by a few hundredths of a radian in a pattern locked
+    to the grid (the frame as a whole is where it should be); a filter over a
+    cell or two averages that pattern out, and on a smooth surface moves the
+    directions only by the change of curvature over the filter. It rounds
+    corners and thin parts, so the tracker takes it only where its normals fit
+    the sequence's motion better (``Tracker.sequence_normal_filter``).
+    """
+    from scipy.ndimage import gaussian_filter
+
+    smooth = gaussian_filter(np.asarray(values, dtype=float).reshape(grid.shape), float(cells),
+                             mode="nearest")
+    return fd_gradient_at(smooth, index, grid, kinks=False)
 
 
 def _fourth_order_gradient(values, index, grid, kinks):

@@ -267,7 +267,8 @@ def smoothed_normals(normals: np.ndarray, nbr: np.ndarray, present: np.ndarray) 
 HIGHER_ORDER_GAIN = 0.97
 
 
-def rigid_consistency(points: np.ndarray, grad: np.ndarray, dt: np.ndarray) -> float:
+def rigid_consistency(points: np.ndarray, grad: np.ndarray, dt: np.ndarray, *,
+                      rms: bool = False) -> float:
     """Median misfit of the normal speeds ``-F_t / |grad F|`` to the best rigid motion.
 
     ``points`` (nv, d) (centred, for conditioning), ``grad`` (nv, d), ``dt`` (nv,).
@@ -277,7 +278,10 @@ def rigid_consistency(points: np.ndarray, grad: np.ndarray, dt: np.ndarray) -> f
     compare by it: the time differences see the motion exactly, the gradient the
     shape only to its truncation error, and the one whose normals agree better
     with a rigid motion is the truer (rigid motions are what the data most often
-    hold; on a far from rigid motion the two misfits come out alike).
+    hold; on a far from rigid motion the two misfits come out alike). ``rms``: the
+    RMS misfit instead of the median, as the least-squares penalty of the solve
+    weighs it (a grid-locked error of the directions is spread over every vertex;
+    the median sees it less).
     """
     gnorm = row_norms(grad)
     ok = gnorm > 0
@@ -291,10 +295,11 @@ def rigid_consistency(points: np.ndarray, grad: np.ndarray, dt: np.ndarray) -> f
     else:
         A = np.column_stack([x[:, 0] * n[:, 1] - x[:, 1] * n[:, 0], n])
     p = np.linalg.lstsq(A.T @ A, A.T @ s, rcond=1e-12)[0]
-    rms = float(np.sqrt(np.mean(s**2)))
-    if rms == 0:
+    scale = float(np.sqrt(np.mean(s**2)))
+    if scale == 0:
         return 0.0
-    return float(np.median(np.abs(A @ p - s))) / rms
+    r = A @ p - s
+    return float(np.sqrt(np.mean(r**2)) if rms else np.median(np.abs(r))) / scale
 
 
 def speed_noise(speed: np.ndarray, nbr: np.ndarray, present: np.ndarray) -> float:

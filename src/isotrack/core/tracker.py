@@ -82,6 +82,19 @@ ROBUST_ROUGH_RTOL = 1e-2
 #: projection of the integrator's point, and the default where gradients are exact (the
 #: analytic bar of Fig. 11 moved by +0.6 % at 0.1, for nothing to gain).
 SLACK_CELLS = 0.1
+#: The filter (standard deviation in grid cells) whose normals ``gradient_order="auto"``
+#: tries on values-only sequences that keep the centred gradient
+#: (:meth:`Tracker.sequence_normal_filter`, :func:`isotrack.core.levelset.filtered_gradient_at`).
+#: Measured (mean final error / size; RMS misfit ratio in brackets): re-distanced frames
+#: gain, the ellipse of ``benchmarks/real_data.py`` at 200^2 0.495 -> 0.242 % (0.80), its
+#: ellipsoid at 64^3 1.495 -> 0.821 % (0.94), the test suite's rotating and translating
+#: ellipse at 120^2 0.280 -> 0.022 %. Over two cells the first ends at 0.116 % (0.74) but
+#: the last at 0.575 % and the ellipsoid at 1.253 % (0.97): the misfit does not rank the
+#: widths, so one is tried. Where it is not taken its ratio is 1.00 or more and it would
+#: cost: Zalesak's disk re-distanced (1.00) 0.466 -> 1.41 %, the MacCormack ellipse (1.78)
+#: 0.034 -> 0.056 %, the MacCormack ellipsoid 0.130 -> 0.285 %, Spot's SDF at 64^3 (which
+#: takes fourth order) 0.079 -> 0.275 %; a shear (no rigid motion to fit) 1.000.
+NORMAL_FILTER = 1.0
 #: ``gradient_order="auto"`` compares the two gradients on at most this many frames
 #: spread over the sequence (:meth:`Tracker.sequence_gradient_order`).
 ORDER_FRAMES = 5
@@ -163,7 +176,9 @@ class TrackResult:
     stats : dict
         Per-frame band sizes, timings (s: ``band``, ``assembly``, ``solve`` of each
         field, ``stepping`` of each step of the particles), solver iterations and residuals,
-        and ``gradient_order``, the order of the fields' gradients (2 or 4).
+        and ``gradient_order``, the order of the fields' gradients (2 or 4), and
+        ``normal_filter``, the filter of their normals in grid cells (0: none;
+        :meth:`Tracker.sequence_normal_filter`).
     """
 
     positions: np.ndarray
@@ -199,6 +214,9 @@ class TrackResult:
         if s.get("gradient_order") == 4:
             lines.append("gradients: fourth-order differences (they fit this sequence's motion "
                          "better than centred ones)")
+        if s.get("normal_filter"):
+            lines.append(f"normals: from the frames filtered over {s['normal_filter']:g} cell(s) "
+                         "(they fit this sequence's motion better, as re-distanced frames do)")
         if s.get("iterations"):
             it = np.asarray(s["iterations"])
             lines.append(f"solver iterations per frame: {it.mean():.0f} (max {it.max()})")
@@ -389,6 +407,7 @@ class Tracker:
                              f"got {gradient_order!r}")
         self.gradient_order = gradient_order
         self._sequence_order = None  # sequence_gradient_order(), chosen at its first call
+        self._sequence_filter = 0.0  # sequence_normal_filter(), chosen with the order
         self.memory_note = None  # why scheduler="auto" ran fewer frames at once (fields())
         self._first_band = None  # (t, band, seen, seconds) that _auto_scheduler measured
         if not (np.isfinite(weak_rtol) and 0 < weak_rtol < 1):
@@ -478,6 +497,7 @@ class Tracker:
                 critical = band.critical
                 band = self._band(t, kinks=False, geometry=geometry, seen=seen)
                 band.geometry = None
+                self._filter_normals(band, t)
                 gnorm, normals = _unit_normals(band)
                 if not np.array_equal(band.critical, critical):  # other simplices
                     stiffness = None
@@ -524,7 +544,17 @@ class Tracker:
         order = self.sequence_gradient_order()
         if order == 4:
             band.grad = self.ls.vertex_gradient(self.grid, t, band.vertices, order=4)
+        self._filter_normals(band, t)
         return order
+
+    def _filter_normals(self, band, t) -> None:
+        """``band.grad`` in the directions of the filtered frames, where the sequence takes
+        them (:meth:`sequence_normal_filter`); its lengths, and so the normal speeds
+        ``-F_t / |grad F|``, stay the data's own."""
+        cells = self._sequence_filter
+        if cells:
+            n = self.ls.vertex_filtered_normals(self.grid, t, band.vertices, cells)
+            band.grad = n * row_norms(band.grad)[:, None]
 
     def sequence_gradient_order(self) -> int:
         """The order (2 or 4) of the finite-difference gradients of this sequence's fields.
@@ -548,6 +578,23 @@ class Tracker:
             self._sequence_order = self._choose_gradient_order()
         return self._sequence_order
 
+    def sequence_normal_filter(self) -> float:
+        """The filter (grid cells; 0: none) of the frames whose directions this sequence's
+        fields take for their normals (:func:`isotrack.core.levelset.filtered_gradient_at`).
+
+        Chosen with the order (:meth:`sequence_gradient_order`, ``gradient_order="auto"``
+        only), on the same frames: where the centred gradient is kept, the filter of
+        :data:`NORMAL_FILTER` cells where its normals' RMS misfit to the best rigid motion
+        of the normal speeds, over the centred gradient's (median over the frames), is
+        below ``HIGHER_ORDER_GAIN``. Re-distanced frames take one: their
+        directions carry fast marching's grid-locked error, which the misfit shows and the
+        filter averages out; solver output, a mesh's exact distance and analytic samples
+        fit worse filtered (corners and thin parts round off, and smooth values lose
+        curvature), and a motion far from rigid fits alike (ratio 1).
+        """
+        self.sequence_gradient_order()
+        return self._sequence_filter
+
     def _choose_gradient_order(self) -> int:
         choice, ls = self.gradient_order, self.ls
         if choice == 2 or not _finite_differences(ls) or not hasattr(ls, "vertex_gradient"):
@@ -562,7 +609,7 @@ class Tracker:
                                                                   last - first + 1))))
         centre = 0.5 * (self.grid.lower + self.grid.upper)
         h = float(self.grid.spacing.max())
-        ratios, kinked, cells = [], [], []
+        ratios, kinked, cells, filtered = [], [], [], []
         for k in frames.astype(int):
             t = float(ls.times[k])
             near = np.flatnonzero(np.abs(ls.grid_values(self.grid, t).reshape(-1)) <= self.eps)
@@ -573,6 +620,10 @@ class Tracker:
                 continue
             ratios.append(rigid_consistency(x, ls.vertex_gradient(self.grid, t, near, order=4),
                                             D) / second)
+            if hasattr(ls, "vertex_filtered_normals"):
+                n = ls.vertex_filtered_normals(self.grid, t, near, NORMAL_FILTER)
+                filtered.append(rigid_consistency(x, n * row_norms(G2)[:, None], D, rms=True)
+                                / rigid_consistency(x, G2, D, rms=True))
             one_sided = ls.vertex_gradient(self.grid, t, near, kinks=True)
             kinked.append(float(np.mean(np.any(one_sided != G2, axis=1))))
             step = np.diff(ls.times[max(k - 1, 0):k + 2]).mean()
@@ -582,7 +633,11 @@ class Tracker:
             return 2
         if np.median(kinked) > KINKED_BAND and np.median(cells) > KINKED_MOTION:
             return 2
-        return 4 if np.median(ratios) < HIGHER_ORDER_GAIN else 2
+        if np.median(ratios) < HIGHER_ORDER_GAIN:
+            return 4
+        if filtered and np.median(filtered) < HIGHER_ORDER_GAIN:
+            self._sequence_filter = NORMAL_FILTER
+        return 2
 
     def _robust(self):
         """``(length, iterations)`` of the robust normal constraint, or None for the hard one.
@@ -825,6 +880,7 @@ class Tracker:
             stats["residuals"].append(f.info.residual)
             stats["not_converged"] += int(not f.info.converged)
             stats["gradient_order"] = f.gradient_order
+            stats["normal_filter"] = self._sequence_filter
             for k, v in f.timings.items():
                 stats["timings"][k].append(v)
 
