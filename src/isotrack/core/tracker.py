@@ -88,12 +88,14 @@ SLACK_CELLS = 0.1
 #: Measured (mean final error / size; RMS misfit ratio in brackets): re-distanced frames
 #: gain, the ellipse of ``benchmarks/real_data.py`` at 200^2 0.495 -> 0.242 % (0.80), its
 #: ellipsoid at 64^3 1.495 -> 0.821 % (0.94), the test suite's rotating and translating
-#: ellipse at 120^2 0.280 -> 0.022 %. Over two cells the first ends at 0.116 % (0.74) but
-#: the last at 0.575 % and the ellipsoid at 1.253 % (0.97): the misfit does not rank the
-#: widths, so one is tried. Where it is not taken its ratio is 1.00 or more and it would
-#: cost: Zalesak's disk re-distanced (1.00) 0.466 -> 1.41 %, the MacCormack ellipse (1.78)
-#: 0.034 -> 0.056 %, the MacCormack ellipsoid 0.130 -> 0.285 %, Spot's SDF at 64^3 (which
-#: takes fourth order) 0.079 -> 0.275 %; a shear (no rigid motion to fit) 1.000.
+#: ellipse at 120^2 0.280 -> 0.022 %. Wider filters help some and cost others (over 1.25
+#: / 1.5 / 2 cells: the first 0.179 / 0.118 / 0.116 %, the ellipsoid 0.831 / 0.899 / 1.253 %,
+#: the last 0.121 / 0.262 / 0.575 %), and the misfit does not rank the widths (two cells fit
+#: the first and the last better than one), so one is tried. Where it is not taken its
+#: ratio is 1.00 or more and it would cost: Zalesak's disk re-distanced (1.00) 0.466 ->
+#: 1.41 %, the MacCormack ellipse (1.78) 0.034 -> 0.056 %, the MacCormack ellipsoid 0.130 ->
+#: 0.285 %, Spot's SDF at 64^3 (which takes fourth order) 0.079 -> 0.275 %; a shear (no
+#: rigid motion to fit) 1.000.
 NORMAL_FILTER = 1.0
 #: ``gradient_order="auto"`` compares the two gradients on at most this many frames
 #: spread over the sequence (:meth:`Tracker.sequence_gradient_order`).
