@@ -112,3 +112,13 @@ def test_cli_reproduce_exits_1_when_an_experiment_fails(tmp_path, monkeypatch, c
     monkeypatch.setitem(reproduce.EXPERIMENTS, "broken", ("A broken part", broken))
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--only", "broken"]) == 1
     assert "experiment broken failed: RuntimeError: boom" in capsys.readouterr().err
+
+
+def test_cli_help_names_every_experiment(capsys):
+    """``reproduce --help`` lists the keys by hand (the command line does not import the
+    experiments to start): every key of EXPERIMENTS is there."""
+    with pytest.raises(SystemExit):
+        main(["reproduce", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for key in reproduce.EXPERIMENTS:
+        assert key in text, key

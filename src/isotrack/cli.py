@@ -223,7 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--only", default=None, metavar="KEY[,KEY...]",
                    help="run only these experiments (keys: rigid, linear, spot, blob, bar, eps, "
                         "levelset-function, square, table1-space, table1-time, barycenter, mcf, "
-                        "topology)")
+                        "topology, real-data)")
     return p
 
 
