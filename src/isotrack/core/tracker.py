@@ -611,7 +611,7 @@ class Tracker:
                                                                   last - first + 1))))
         centre = 0.5 * (self.grid.lower + self.grid.upper)
         h = float(self.grid.spacing.max())
-        ratios, kinked, cells, filtered = [], [], [], []
+        ratios, kinked, cells, fits = [], [], [], []
         for k in frames.astype(int):
             t = float(ls.times[k])
             near = np.flatnonzero(np.abs(ls.grid_values(self.grid, t).reshape(-1)) <= self.eps)
@@ -622,10 +622,7 @@ class Tracker:
                 continue
             ratios.append(rigid_consistency(x, ls.vertex_gradient(self.grid, t, near, order=4),
                                             D) / second)
-            if hasattr(ls, "vertex_filtered_normals"):
-                n = ls.vertex_filtered_normals(self.grid, t, near, NORMAL_FILTER)
-                filtered.append(rigid_consistency(x, n * row_norms(G2)[:, None], D, rms=True)
-                                / rigid_consistency(x, G2, D, rms=True))
+            fits.append((t, near, x, G2, D))  # for the filtered normals, if it comes to them
             one_sided = ls.vertex_gradient(self.grid, t, near, kinks=True)
             kinked.append(float(np.mean(np.any(one_sided != G2, axis=1))))
             step = np.diff(ls.times[max(k - 1, 0):k + 2]).mean()
@@ -637,8 +634,13 @@ class Tracker:
             return 2
         if np.median(ratios) < HIGHER_ORDER_GAIN:
             return 4
-        if filtered and np.median(filtered) < HIGHER_ORDER_GAIN:
-            self._sequence_filter = NORMAL_FILTER
+        if hasattr(ls, "vertex_filtered_normals"):  # the filter only where second order stays
+            gain = [rigid_consistency(
+                x, ls.vertex_filtered_normals(self.grid, t, near, NORMAL_FILTER)
+                * row_norms(G2)[:, None], D, rms=True) / rigid_consistency(x, G2, D, rms=True)
+                for t, near, x, G2, D in fits]
+            if np.median(gain) < HIGHER_ORDER_GAIN:
+                self._sequence_filter = NORMAL_FILTER
         return 2
 
     def _robust(self):
