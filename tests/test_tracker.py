@@ -302,6 +302,10 @@ def test_redistanced_frames_take_filtered_normals():
         errs[key] = np.linalg.norm(r.positions[-1] - truth(r.positions[0], 1.0), axis=1).mean()
         assert ("filtered over 1 cell" in r.summary()) == (key == "auto")
     assert errs["auto"] < 0.25 * errs["plain"], errs
+    serial = Tracker(ls).track(seeds[:5], ls.times[:8])
+    pooled = Tracker(ls).track(seeds[:5], ls.times[:8], scheduler=2)  # the choice travels
+    assert pooled.stats["normal_filter"] == 1.0
+    assert np.array_equal(serial.positions, pooled.positions)
     adv = advected_scene("ellipse", grid=100, frames=26)
     assert Tracker(adv.levelset).sequence_normal_filter() == 0
     sc = scenes.get("ellipse-rotate", grid=100, frames=11)
