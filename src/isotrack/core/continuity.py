@@ -335,16 +335,22 @@ def _sqrt_psd(G):
 
 
 def _time_weights(n: int, times, tau):
-    """Per frame the factor of its own term, per difference that of its rows (see carry)."""
+    """Per frame the factor of its own term, per difference that of its rows (see carry).
+
+    A time may be None (a missing boundary): the frame beside it takes its share of
+    time from its other side, and the difference to it, which :func:`carry` skips
+    anyway, gets 1."""
     if times is None or tau is None or n < 2:
         return np.ones(n), np.ones(max(n - 1, 0))
-    gap = np.diff(np.asarray(times, dtype=float))
-    if not (len(gap) == n - 1 and np.all(gap > 0) and tau > 0):
+    t = np.array([np.nan if x is None else float(x) for x in times])
+    gap = np.diff(t)
+    if not (len(t) == n and np.all(np.isnan(gap) | (gap > 0)) and tau > 0):
         raise ValueError("carry: times must increase, one per frame, and tau be positive")
-    share = np.empty(n)
-    share[0], share[-1] = gap[0], gap[-1]
-    share[1:-1] = 0.5 * (gap[:-1] + gap[1:])
-    return share / tau, np.sqrt(tau / gap)
+    left, right = np.r_[np.nan, gap], np.r_[gap, np.nan]
+    share = np.where(np.isnan(left), right,
+                     np.where(np.isnan(right), left, 0.5 * (left + right)))
+    share = np.where(np.isnan(share), tau, share)  # no neighbour: nothing to trade against
+    return share / tau, np.sqrt(tau / np.where(np.isnan(gap), tau, gap))
 
 
 def carry(modes: list, times=None, tau=None) -> list:
@@ -355,9 +361,10 @@ def carry(modes: list, times=None, tau=None) -> list:
     modes : list of FrameModes or None
         Consecutive frames; None breaks the chain (a frame without a summary).
     times : (len(modes),) float, optional
-        The frames' times. With ``tau``, the two sums become integrals in time: a
-        frame's own term is weighted by its share of time ``a_k`` (the mean of the
-        spacings beside it) over ``tau``, a first difference by ``tau`` over its
+        The frames' times (None where a frame is missing). With ``tau``, the two
+        sums become integrals in time: a frame's own term is weighted by its share
+        of time ``a_k`` (the mean of the spacings beside it, the one spacing next to
+        a missing time) over ``tau``, a first difference by ``tau`` over its
         spacing, so the same motion gives the same coefficients whatever the frame
         count. Without them every frame and every difference counts once (as if
         ``tau`` were the spacing).
@@ -458,14 +465,7 @@ def _solve_run(before, run, after, grid, tau=None):
     corrected fields in order and their coefficients."""
 
     chain = [before[0]] + [p["modes"] for p in run] + [after[0]]
-    times = None
-    if tau is not None:
-        inner = [float(p["time"]) for p in run]
-        gap = inner[1] - inner[0] if len(inner) > 1 else 1.0
-        # a missing boundary breaks the chain there: any earlier / later time will do
-        t0 = before[1] if before[1] is not None else inner[0] - gap
-        t1 = after[1] if after[1] is not None else inner[-1] + gap
-        times = [t0] + inner + [t1]
+    times = [before[1]] + [float(p["time"]) for p in run] + [after[1]]
     beta = carry(chain, times, tau)[1:-1]
     fields = []
     for p, b in zip(run, beta):

@@ -24,7 +24,7 @@ from collections import OrderedDict
 import numpy as np
 
 from . import formats
-from ._util import release_pages
+from ._util import release_pages, row_norms
 from .errors import InputError
 from .grid import Grid
 
@@ -415,10 +415,8 @@ class SampledLevelSet(LevelSet):
         ``order=4``: fourth-order centred differences (:func:`fd_gradient_at`)."""
         self._check_grid(grid)
         index = np.asarray(index)
-        G = np.zeros((len(index), self.dim))
-        for k, w in self._bracket(t):
-            G += w * self._frame_gradient_at(k, index, kinks, order)
-        return G
+        return self._in_time(t, len(index),
+                             lambda k: self._frame_gradient_at(k, index, kinks, order))
 
     def vertex_filtered_normals(self, grid, t, index, cells: float) -> np.ndarray:
         """Unit normals at flat vertex ``index`` from the frames Gaussian-filtered over
@@ -426,10 +424,16 @@ class SampledLevelSet(LevelSet):
         :meth:`vertex_gradient` is."""
         self._check_grid(grid)
         index = np.asarray(index)
-        G = np.zeros((len(index), self.dim))
+        G = self._in_time(t, len(index),
+                          lambda k: filtered_gradient_at(self.frame(k), index, self.grid, cells))
+        return G / np.maximum(row_norms(G), 1e-300)[:, None]
+
+    def _in_time(self, t, n: int, at_frame) -> np.ndarray:
+        """``sum_k w_k at_frame(k)`` over the frames bracketing t, ``(n, d)``."""
+        G = np.zeros((n, self.dim))
         for k, w in self._bracket(t):
-            G += w * filtered_gradient_at(self.frame(k), index, self.grid, cells)
-        return G / np.maximum(np.sqrt(np.einsum("nd,nd->n", G, G)), 1e-300)[:, None]
+            G += w * at_frame(k)
+        return G
 
     # ------------------------------------------------------- arbitrary points
     def values(self, x, t):

@@ -482,7 +482,7 @@ class Tracker:
             return VelocityField(band, V, time=t, info=SolveInfo(self.method, 0, 0.0, True),
                                  timings={"band": t1 - t0, "assembly": t2 - t1, "solve": 0.0})
         d = self.grid.dim
-        order = self._gradient_order(band, t)
+        order = self._gradient_order(band, t, seen)
         gnorm, normals = _unit_normals(band)
         robust = self._robust()
         stiffness = None
@@ -499,7 +499,7 @@ class Tracker:
                 critical = band.critical
                 band = self._band(t, kinks=False, geometry=geometry, seen=seen)
                 band.geometry = None
-                self._filter_normals(band, t)
+                self._filter_normals(band, t, seen)
                 gnorm, normals = _unit_normals(band)
                 if not np.array_equal(band.critical, critical):  # other simplices
                     stiffness = None
@@ -538,7 +538,7 @@ class Tracker:
         out.gradient_order = order
         return out
 
-    def _gradient_order(self, band, t) -> int:
+    def _gradient_order(self, band, t, seen=None) -> int:
         """The order (2 or 4) of the gradients this frame's field is solved with: the
         sequence's (:meth:`sequence_gradient_order`). With 4, ``band.grad`` becomes the
         fourth-order gradient; the band's vertices and critical points stay those of the
@@ -546,17 +546,25 @@ class Tracker:
         order = self.sequence_gradient_order()
         if order == 4:
             band.grad = self.ls.vertex_gradient(self.grid, t, band.vertices, order=4)
-        self._filter_normals(band, t)
+        self._filter_normals(band, t, seen)
         return order
 
-    def _filter_normals(self, band, t) -> None:
+    def _filter_normals(self, band, t, seen=None) -> None:
         """``band.grad`` in the directions of the filtered frames, where the sequence takes
         them (:meth:`sequence_normal_filter`); its lengths, and so the normal speeds
-        ``-F_t / |grad F|``, stay the data's own."""
+        ``-F_t / |grad F|``, stay the data's own. ``seen`` keeps them for a second band of
+        the same vertices (the frames are filtered once a field)."""
         cells = self._sequence_filter
-        if cells:
+        if not cells:
+            return
+        kept = None if seen is None else seen.get("filtered")
+        if kept is not None and np.array_equal(kept[0], band.vertices):
+            n = kept[1]
+        else:
             n = self.ls.vertex_filtered_normals(self.grid, t, band.vertices, cells)
-            band.grad = n * row_norms(band.grad)[:, None]
+            if seen is not None:
+                seen["filtered"] = (band.vertices, n)
+        band.grad = n * row_norms(band.grad)[:, None]
 
     def sequence_gradient_order(self) -> int:
         """The order (2 or 4) of the finite-difference gradients of this sequence's fields.
@@ -761,8 +769,8 @@ class Tracker:
         :data:`~isotrack.core.continuity.CARRY_TIME` times the duration of ``times``.
         """
         times = np.asarray(list(times), dtype=float)
-        if carry_time is None and len(times) > 1:
-            carry_time = CARRY_TIME * float(times[-1] - times[0])
+        if carry_time is None:
+            carry_time = _carry_time(times)
         if scheduler == "auto":
             scheduler = self._auto_scheduler(times)
         else:
@@ -884,7 +892,6 @@ class Tracker:
             stats["residuals"].append(f.info.residual)
             stats["not_converged"] += int(not f.info.converged)
             stats["gradient_order"] = f.gradient_order
-            stats["normal_filter"] = self._sequence_filter
             for k, v in f.timings.items():
                 stats["timings"][k].append(v)
 
@@ -909,8 +916,7 @@ class Tracker:
         if start and self.temporal_symmetry and self.method == "akvf":
             back = run_start(self.field, times, start)  # the weak run reaching frame start
         # the whole run's time scale, so that a resumed run carries as the whole one does
-        stream = self.fields(times[back:], scheduler=scheduler,
-                             carry_time=CARRY_TIME * float(times[-1] - times[0]) or None)
+        stream = self.fields(times[back:], scheduler=scheduler, carry_time=_carry_time(times))
         for _ in range(start - back):
             next(stream)
         cur = next(stream)
@@ -963,6 +969,7 @@ class Tracker:
                 offsets[m + 1, np.any(x != before, axis=1)] = 0.0  # moved by the springs
             stats["timings"]["stepping"].append(_time.perf_counter() - t_step)
             cur = nxt
+        stats["normal_filter"] = self._sequence_filter  # the sequence's, chosen in fields()
         if self.memory_note:
             stats["memory_note"] = self.memory_note
         return TrackResult(pos, alive, times, faces=faces, stats=stats, offsets=offsets)
@@ -982,6 +989,12 @@ class Tracker:
             raise InputError(f"the run to resume has offsets of shape {np.shape(offsets)}, "
                              f"not that of its positions {np.shape(resume.positions)}")
         return n - 1
+
+
+def _carry_time(times):
+    """The continuity's time scale for a run at ``times``: CARRY_TIME of its duration."""
+    span = float(times[-1] - times[0]) if len(times) > 1 else 0.0
+    return CARRY_TIME * span if span > 0 else None
 
 
 def _assembled(band, seen) -> None:
