@@ -60,6 +60,36 @@ def test_filtered_gradient_keeps_linear_functions_and_averages_a_grid_pattern():
     assert np.abs(smooth).max() < 0.35 * np.abs(raw).max(), (smooth, raw)
 
 
+def test_closest_point_normals_are_the_surfaces():
+    """``vertex_filtered_normals(closest=True)``: the normal at each vertex's closest point
+    on the surface. A plane's distance keeps its normal exactly; on a circle's distance
+    whose values off the surface carry an error that grows with the distance (as fast
+    marching's does, marching outward), the vertices' own normals turn with the error and
+    the closest points' do not, since the surface and the values next to it are exact."""
+    g = Grid((80, 80), (0, 0), (1, 1))
+    X, Y = g.meshgrid()
+    a = np.array([0.6, -0.8])
+    plane = SampledLevelSet((a[0] * X + a[1] * Y + 0.1)[None], np.zeros(1), g)
+    near = np.flatnonzero((np.abs(plane.frame(0)) < 0.05).ravel() & (X > 0.2).ravel()
+                          & (X < 0.8).ravel())
+    n = plane.vertex_filtered_normals(g, 0.0, near, 1.0, closest=True)
+    np.testing.assert_allclose(n, np.broadcast_to(a, n.shape), atol=1e-12)
+    r = np.hypot(X - 0.5, Y - 0.5)
+    d = r - 0.25
+    noisy = d + 0.1 * d**2 * np.sin(40 * np.arctan2(Y - 0.5, X - 0.5))  # zero on the circle
+    ls = SampledLevelSet(noisy[None], np.zeros(1), g)
+    band = np.flatnonzero((np.abs(d) < 0.05).ravel())
+    p = g.points(band) - 0.5
+    exact = p / np.linalg.norm(p, axis=1)[:, None]
+
+    def angle(n):
+        return np.abs(n[:, 0] * exact[:, 1] - n[:, 1] * exact[:, 0]).max()
+
+    at_vertex = angle(ls.vertex_filtered_normals(g, 0.0, band, 1.0))
+    at_surface = angle(ls.vertex_filtered_normals(g, 0.0, band, 1.0, closest=True))
+    assert at_surface < 0.25 * at_vertex, (at_surface, at_vertex)
+
+
 def test_fourth_order_gradient_is_exact_for_quartics_inside_and_second_order_at_the_faces():
     g = Grid((9, 8, 7), (0, -1, 0), (1, 1, 2))
     X, Y, Z = g.meshgrid()

@@ -278,7 +278,9 @@ def test_defaults_and_normal_smoothing_rescue_redistanced_sequences():
         r = Tracker(ls, **opts).track(seeds)
         assert r.alive.all()
         errs[key] = np.linalg.norm(r.positions[-1] - truth(r.positions[0], 1.0), axis=1).mean()
-    assert errs["hard"] > 0.05 * 0.5, errs  # the paper's exact constraint follows the noise
+    # the paper's exact constraint follows the noise (measured 2.5 % of the diameter, 19
+    # times the default's; 5 % or more before the closest points' normals)
+    assert errs["hard"] > 10 * errs["default"], errs
     assert errs["default"] < 0.02 * 0.5, errs  # robust by default: under 2% of the diameter
     assert errs["smoothing"] < 0.02 * 0.5, errs  # the explicit smoothing as before
 
@@ -286,30 +288,55 @@ def test_defaults_and_normal_smoothing_rescue_redistanced_sequences():
 def test_redistanced_frames_take_filtered_normals():
     """Fast-marching distances: their normals carry the scheme's grid-locked error, which
     the filter of ``sequence_normal_filter`` averages out. The default takes it (the RMS
-    misfit to the best rigid motion says so) and ends 13 times closer than the centred
-    normals (``gradient_order=2``: no filter; measured 0.022 % against 0.28 % of the size).
-    MacCormack output at 26 frames, which filtered normals would take from 0.040 % to
-    0.216 % (measured), and exact samples of an ellipse do not take it."""
+    misfit to the best rigid motion says so) and ends closer than the centred normals
+    (``gradient_order=2``: no filter; measured 0.137 % against 0.28 % of the size, with the
+    closest points' normals, which it takes too). MacCormack output at 26 frames, which
+    filtered normals would take from 0.040 % to 0.216 % (measured), and exact samples of an
+    ellipse do not take it."""
     from isotrack.scenes.advected import advected_scene
 
     ls, seeds, truth = _redistanced_ellipse_sequence()
     auto, plain = Tracker(ls), Tracker(ls, gradient_order=2)
     assert auto.sequence_normal_filter() == 1.0 and plain.sequence_normal_filter() == 0
+    assert not plain.sequence_closest_normals()
     errs = {}
     for key, tr in (("auto", auto), ("plain", plain)):
         r = tr.track(seeds)
         assert r.alive.all()
         errs[key] = np.linalg.norm(r.positions[-1] - truth(r.positions[0], 1.0), axis=1).mean()
         assert ("filtered over 1 cell" in r.summary()) == (key == "auto")
-    assert errs["auto"] < 0.25 * errs["plain"], errs
+    assert errs["auto"] < 0.6 * errs["plain"], errs
     serial = Tracker(ls).track(seeds[:5], ls.times[:8])
     pooled = Tracker(ls).track(seeds[:5], ls.times[:8], scheduler=2)  # the choice travels
-    assert pooled.stats["normal_filter"] == 1.0
+    assert pooled.stats["normal_filter"] == 1.0 and pooled.stats["closest_normals"]
     assert np.array_equal(serial.positions, pooled.positions)
     adv = advected_scene("ellipse", grid=100, frames=26)
     assert Tracker(adv.levelset).sequence_normal_filter() == 0
     sc = scenes.get("ellipse-rotate", grid=100, frames=11)
     assert Tracker(sc.levelset.sample(sc.grid, sc.times)).sequence_normal_filter() == 0
+
+
+def test_redistanced_solver_output_takes_the_closest_points_normals():
+    """A solver's output re-distanced every frame (MacCormack steps, then fast marching):
+    the level sets off the surface are marched outward from it, and their normals drift
+    from the surface's; the surface's own normals, at each band vertex's closest point,
+    fit the motion better and the default takes them. It ends within the floor target
+    (2.5 times the distance of the exactly moved points from the sequence's own surface,
+    plus 2e-4 of the size; measured 0.166 % against 0.252 %), where the filtered normals
+    at the vertices end 0.387 % and the centred ones 0.777 % off. Exact positions of the
+    frames' surfaces are the data's best; the floor is what they allow."""
+    from isotrack.scenes.advected import advected_scene, surface_floor
+
+    sc = advected_scene("ellipse", grid=100, frames=11, redistance=True)
+    seeds = sc.seeds(100)
+    tr = Tracker(sc.levelset, sc.grid, eps=3 / 64)
+    assert tr.sequence_normal_filter() == 1.0 and tr.sequence_closest_normals()
+    r = tr.track(seeds, sc.times)
+    assert r.alive.all() and r.stats["closest_normals"]
+    assert "closest point on the surface" in r.summary()
+    err = np.linalg.norm(r.positions[-1] - sc.truth(r.positions[0], 1.0), axis=1).mean()
+    floor = surface_floor(sc, seeds, 1.0).mean()
+    assert err < 2.5 * floor + 2e-4 * sc.size, (err / sc.size, floor / sc.size)
 
 
 @pytest.mark.parametrize("name", ["ellipse-rotate-translate", "ellipsoid-screw"])

@@ -418,14 +418,40 @@ class SampledLevelSet(LevelSet):
         return self._in_time(t, len(index),
                              lambda k: self._frame_gradient_at(k, index, kinks, order))
 
-    def vertex_filtered_normals(self, grid, t, index, cells: float) -> np.ndarray:
+    def vertex_filtered_normals(self, grid, t, index, cells: float, *,
+                                closest: bool = False) -> np.ndarray:
         """Unit normals at flat vertex ``index`` from the frames Gaussian-filtered over
         ``cells`` grid cells (:func:`filtered_gradient_at`), interpolated in time as
-        :meth:`vertex_gradient` is."""
+        :meth:`vertex_gradient` is.
+
+        ``closest``: the normals of the same filtered frames at each vertex's closest
+        point on the surface, ``x - F(x) n(x)`` (one step along the filtered normal
+        ``n``), from the multilinear interpolant of their vertex gradients. On a
+        distance function every level set's normal at ``x`` is the surface's normal
+        there; re-distanced frames build the values off the surface by marching from
+        it, so that their directions near the surface are the truer ones
+        (:meth:`Tracker.sequence_normal_filter` says where a sequence takes them).
+        """
         self._check_grid(grid)
         index = np.asarray(index)
+        smooth = {k: _gaussian_filtered(self.frame(k), self.grid, cells)
+                  for k, _ in self._bracket(t)}  # each frame filtered once
         G = self._in_time(t, len(index),
-                          lambda k: filtered_gradient_at(self.frame(k), index, self.grid, cells))
+                          lambda k: fd_gradient_at(smooth[k], index, self.grid, kinks=False))
+        n = G / np.maximum(row_norms(G), 1e-300)[:, None]
+        if not closest:
+            return n
+        F = np.zeros(len(index))
+        for k, w in self._bracket(t):
+            F += w * self.frame(k).reshape(-1)[index]
+        idx, wts = _multilinear_stencil(self.grid, self.grid.points(index) - F[:, None] * n)
+        corners, inverse = np.unique(idx, return_inverse=True)  # neighbours share corners
+
+        def at_closest(k):
+            g = fd_gradient_at(smooth[k], corners, self.grid, kinks=False)[inverse.reshape(-1)]
+            return np.einsum("nc,ncd->nd", wts, g.reshape(idx.shape + (self.dim,)))
+
+        G = self._in_time(t, len(index), at_closest)
         return G / np.maximum(row_norms(G), 1e-300)[:, None]
 
     def _in_time(self, t, n: int, at_frame) -> np.ndarray:
@@ -636,11 +662,15 @@ def filtered_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid,
     corners and thin parts, so the tracker takes it only where its normals fit
     the sequence's motion better (``Tracker.sequence_normal_filter``).
     """
+    return fd_gradient_at(_gaussian_filtered(values, grid, cells), index, grid, kinks=False)
+
+
+def _gaussian_filtered(values: np.ndarray, grid: Grid, cells: float) -> np.ndarray:
+    """``values`` on ``grid`` after a Gaussian filter of ``cells`` cells' standard deviation."""
     from scipy.ndimage import gaussian_filter
 
-    smooth = gaussian_filter(np.asarray(values, dtype=float).reshape(grid.shape), float(cells),
-                             mode="nearest")
-    return fd_gradient_at(smooth, index, grid, kinks=False)
+    return gaussian_filter(np.asarray(values, dtype=float).reshape(grid.shape), float(cells),
+                           mode="nearest")
 
 
 def _fourth_order_gradient(values, index, grid, kinks):

@@ -95,7 +95,9 @@ SLACK_CELLS = 0.1
 #: ratio is 1.00 or more and it would cost: Zalesak's disk re-distanced (1.00) 0.466 ->
 #: 1.41 %, the MacCormack ellipse (1.78) 0.034 -> 0.056 %, the MacCormack ellipsoid 0.130 ->
 #: 0.285 %, Spot's SDF at 64^3 (which takes fourth order) 0.079 -> 0.275 %; a shear (no
-#: rigid motion to fit) 1.000.
+#: rigid motion to fit) 1.000. Where it is taken, the filtered frames' normals at the
+#: band vertices' closest points on the surface are tried next
+#: (:meth:`Tracker.sequence_closest_normals`).
 NORMAL_FILTER = 1.0
 #: ``gradient_order="auto"`` compares the two gradients on at most this many frames
 #: spread over the sequence (:meth:`Tracker.sequence_gradient_order`).
@@ -180,7 +182,9 @@ class TrackResult:
         field, ``stepping`` of each step of the particles), solver iterations and residuals,
         and ``gradient_order``, the order of the fields' gradients (2 or 4), and
         ``normal_filter``, the filter of their normals in grid cells (0: none;
-        :meth:`Tracker.sequence_normal_filter`).
+        :meth:`Tracker.sequence_normal_filter`), and ``closest_normals``, whether those
+        normals are taken at each band vertex's closest point on the surface
+        (:meth:`Tracker.sequence_closest_normals`).
     """
 
     positions: np.ndarray
@@ -217,8 +221,11 @@ class TrackResult:
             lines.append("gradients: fourth-order differences (they fit this sequence's motion "
                          "better than centred ones)")
         if s.get("normal_filter"):
-            lines.append(f"normals: from the frames filtered over {s['normal_filter']:g} cell(s) "
-                         "(they fit this sequence's motion better, as re-distanced frames do)")
+            where = (", at each vertex's closest point on the surface"
+                     if s.get("closest_normals") else "")
+            lines.append(f"normals: from the frames filtered over {s['normal_filter']:g} cell(s)"
+                         f"{where} (they fit this sequence's motion better, as re-distanced "
+                         "frames do)")
         if s.get("iterations"):
             it = np.asarray(s["iterations"])
             lines.append(f"solver iterations per frame: {it.mean():.0f} (max {it.max()})")
@@ -410,6 +417,7 @@ class Tracker:
         self.gradient_order = gradient_order
         self._sequence_order = None  # sequence_gradient_order(), chosen at its first call
         self._sequence_filter = 0.0  # sequence_normal_filter(), chosen with the order
+        self._sequence_closest = False  # sequence_closest_normals(), chosen with the filter
         self.memory_note = None  # why scheduler="auto" ran fewer frames at once (fields())
         self._first_band = None  # (t, band, seen, seconds) that _auto_scheduler measured
         if not (np.isfinite(weak_rtol) and 0 < weak_rtol < 1):
@@ -561,7 +569,8 @@ class Tracker:
         if kept is not None and np.array_equal(kept[0], band.vertices):
             n = kept[1]
         else:
-            n = self.ls.vertex_filtered_normals(self.grid, t, band.vertices, cells)
+            n = self.ls.vertex_filtered_normals(self.grid, t, band.vertices, cells,
+                                                closest=self._sequence_closest)
             if seen is not None:
                 seen["filtered"] = (band.vertices, n)
         band.grad = n * row_norms(band.grad)[:, None]
@@ -605,6 +614,24 @@ class Tracker:
         self.sequence_gradient_order()
         return self._sequence_filter
 
+    def sequence_closest_normals(self) -> bool:
+        """Whether this sequence's filtered normals (:meth:`sequence_normal_filter`) are
+        taken at each band vertex's closest point on the surface
+        (``SampledLevelSet.vertex_filtered_normals(closest=True)``) instead of at the
+        vertex itself.
+
+        Chosen with the filter, on the same frames: where the filter is taken and the
+        closest points' normals fit the best rigid motion of the normal speeds better
+        (median RMS misfit ratio below ``HIGHER_ORDER_GAIN``). Frames re-distanced by
+        fast marching from a solver's output take them: their values off the surface are
+        marched outward from it, and their level sets' directions there drift from the
+        surface's. Measured (mean final error / size): the re-distanced ellipse of
+        ``benchmarks/real_data.py`` at 200^2, 26 frames, 0.242 -> 0.116 %; at 300^2
+        0.519 -> 0.153 %, so that its error no longer grows with the grid.
+        """
+        self.sequence_gradient_order()
+        return self._sequence_closest
+
     def _choose_gradient_order(self) -> int:
         choice, ls = self.gradient_order, self.ls
         if choice == 2 or not _finite_differences(ls) or not hasattr(ls, "vertex_gradient"):
@@ -643,12 +670,18 @@ class Tracker:
         if np.median(ratios) < HIGHER_ORDER_GAIN:
             return 4
         if hasattr(ls, "vertex_filtered_normals"):  # the filter only where second order stays
-            gain = [rigid_consistency(
-                x, ls.vertex_filtered_normals(self.grid, t, near, NORMAL_FILTER)
-                * row_norms(G2)[:, None], D, rms=True) / rigid_consistency(x, G2, D, rms=True)
-                for t, near, x, G2, D in fits]
-            if np.median(gain) < HIGHER_ORDER_GAIN:
+            def misfit(t, near, x, G2, D, closest):
+                n = ls.vertex_filtered_normals(self.grid, t, near, NORMAL_FILTER,
+                                               closest=closest)
+                return rigid_consistency(x, n * row_norms(G2)[:, None], D, rms=True)
+
+            filtered = [misfit(*fit, False) for fit in fits]
+            plain = [rigid_consistency(x, G2, D, rms=True) for _, _, x, G2, D in fits]
+            if np.median(np.divide(filtered, plain)) < HIGHER_ORDER_GAIN:
                 self._sequence_filter = NORMAL_FILTER
+                closest = [misfit(*fit, True) for fit in fits]
+                if np.median(np.divide(closest, filtered)) < HIGHER_ORDER_GAIN:
+                    self._sequence_closest = True
         return 2
 
     def _robust(self):
@@ -970,6 +1003,7 @@ class Tracker:
             stats["timings"]["stepping"].append(_time.perf_counter() - t_step)
             cur = nxt
         stats["normal_filter"] = self._sequence_filter  # the sequence's, chosen in fields()
+        stats["closest_normals"] = self._sequence_closest
         if self.memory_note:
             stats["memory_note"] = self.memory_note
         return TrackResult(pos, alive, times, faces=faces, stats=stats, offsets=offsets)
