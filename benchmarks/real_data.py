@@ -9,6 +9,8 @@ Cases (errors: mean final distance to the exactly moved point / the shape's size
 - ``ellipse-mac``, ``zalesak-mac``, ``ellipsoid-mac``: an SDF advected by
   MacCormack steps under a rigid rotation, as a fluid solver writes it;
 - the same with ``-fmm``: each frame re-distanced by fast marching (scikit-fmm);
+- ``ellipse-fmm-<grid>-<frames>``: the re-distanced ellipse on other grids and frame
+  counts (only when named: ``--case ellipse-fmm-300-26``);
 - ``spot-field``: the relative RMS error, at Spot's vertices, of the field at t = 0.5
   from the three frames t - dt, t, t + dt (Spot's SDF at 80^3), for each dt of
   ``FIELD_DTS``.
@@ -110,6 +112,10 @@ def _adv_case(shape, grid, frames, redistance):
 for _s, _g in (("ellipse", 200), ("zalesak", 200), ("ellipsoid", 64)):
     CASES[f"{_s}-mac"] = _adv_case(_s, _g, 26, False)
     CASES[f"{_s}-fmm"] = _adv_case(_s, _g, 26, True)
+# the re-distanced ellipse under refinement in space and in time (not in the default run)
+SWEEP = {f"ellipse-fmm-{_g}-{_f}": _adv_case("ellipse", _g, _f, True)
+         for _g, _f in ((100, 11), (100, 26), (150, 26), (300, 26), (200, 51), (300, 51),
+                        (300, 101))}
 
 
 #: Frame spacings of ``spot-field``: the field must not grow as dt shrinks (the time
@@ -148,9 +154,12 @@ def main():
     a = ap.parse_args()
     opts = json.loads(a.options)
     out = {}
+    cases = {**CASES, **SWEEP}
     for name in a.case or list(CASES):
+        if name not in cases:
+            raise SystemExit(f"--case {name!r}: no such case; known: {', '.join(cases)}")
         t0 = time.perf_counter()
-        out[name] = CASES[name](opts)
+        out[name] = cases[name](opts)
         print(name, json.dumps(out[name]), f"({time.perf_counter() - t0:.0f} s)", flush=True)
     if a.json:
         with open(a.json, "w") as fh:
