@@ -11,6 +11,8 @@ Cases (errors: mean final distance to the exactly moved point / the shape's size
 - the same with ``-fmm``: each frame re-distanced by fast marching (scikit-fmm);
 - ``ellipse-fmm-<grid>-<frames>``: the re-distanced ellipse on other grids and frame
   counts (only when named: ``--case ellipse-fmm-300-26``);
+- ``fast-marched-<grid>-<frames>``: an ellipse moved exactly, each frame re-distanced
+  by fast marching from its analytic values (only when named);
 - ``spot-field``: the relative RMS error, at Spot's vertices, of the field at t = 0.5
   from the three frames t - dt, t, t + dt (Spot's SDF at 80^3), for each dt of
   ``FIELD_DTS``.
@@ -29,7 +31,7 @@ import numpy as np
 
 from isotrack import SampledLevelSet, Tracker
 from isotrack.io.mesh import load_mesh
-from isotrack.scenes.advected import advected_scene, surface_floor
+from isotrack.scenes.advected import advected_scene, fast_marched_scene, surface_floor
 from isotrack.scenes.meshsdf import MeshDistance, sdf_grid
 from isotrack.scenes.motions import MeshScene, mesh_scene, motion_map
 
@@ -116,6 +118,21 @@ for _s, _g in (("ellipse", 200), ("zalesak", 200), ("ellipsoid", 64)):
 SWEEP = {f"ellipse-fmm-{_g}-{_f}": _adv_case("ellipse", _g, _f, True)
          for _g, _f in ((100, 11), (100, 26), (150, 26), (300, 26), (200, 51), (300, 51),
                         (300, 101))}
+
+
+def _fast_marched_case(grid, frames):
+    def fn(opts):
+        sc = fast_marched_scene(grid=grid, frames=frames)
+        x0 = sc.seeds(30)
+        out = run_case(sc, x0, **opts)
+        out["floor"] = float(surface_floor(sc, x0, sc.times[-1]).mean() / sc.size)
+        return out
+    return fn
+
+
+# an ellipse moved exactly and fast-marched every frame (not in the default run)
+SWEEP.update({f"fast-marched-{_g}-{_f}": _fast_marched_case(_g, _f)
+              for _g, _f in ((80, 21), (120, 21), (160, 21), (200, 21), (120, 41), (200, 11))})
 
 
 #: Frame spacings of ``spot-field``: the field must not grow as dt shrinks (the time

@@ -244,30 +244,13 @@ def test_coarse_grid_loses_no_particle():
 
 
 def _redistanced_ellipse_sequence(n=120, frames=21):
-    """A rotating, translating ellipse given as fast-marching distances of each frame:
-    the finite-difference F_t of independently re-distanced frames is noisy."""
-    import skfmm
+    """A rotating, translating ellipse given as fast-marching distances of each frame
+    (``fast_marched_scene``): the finite-difference F_t of independently re-distanced
+    frames is noisy."""
+    from isotrack.scenes.advected import fast_marched_scene
 
-    grid = Grid((n, n), (0, 0), (1, 1))
-    X, Y = grid.meshgrid()
-    times = np.linspace(0, 1, frames)
-    c0, v, om = np.array([0.4, 0.45]), np.array([0.15, 0.1]), np.pi / 3
-
-    def frame(t):
-        c, th = c0 + v * t, om * t
-        x, y = X - c[0], Y - c[1]
-        xr, yr = np.cos(th) * x + np.sin(th) * y, -np.sin(th) * x + np.cos(th) * y
-        return skfmm.distance(np.hypot(xr / 0.25, yr / 0.15) - 1, dx=grid.spacing)
-
-    ls = SampledLevelSet(np.stack([frame(t) for t in times]), times, grid)
-    th = np.linspace(0, 2 * np.pi, 30, endpoint=False)
-    seeds = c0 + np.stack([0.25 * np.cos(th), 0.15 * np.sin(th)], 1)
-
-    def truth(x0, t):
-        R = np.array([[np.cos(om * t), -np.sin(om * t)], [np.sin(om * t), np.cos(om * t)]])
-        return (x0 - c0) @ R.T + c0 + v * t
-
-    return ls, seeds, truth
+    sc = fast_marched_scene(grid=n, frames=frames)
+    return sc.levelset, sc.seeds(30), sc.truth
 
 
 def test_defaults_and_normal_smoothing_rescue_redistanced_sequences():

@@ -29,7 +29,8 @@ from ..core.levelset import SampledLevelSet
 from ..core.seeding import surface_points
 from .registry import Scene
 
-__all__ = ["SHAPES", "advected_scene", "maccormack_step", "surface_floor"]
+__all__ = ["SHAPES", "advected_scene", "fast_marched_scene", "maccormack_step",
+           "surface_floor"]
 
 SHAPES = ("ellipse", "zalesak", "ellipsoid")
 
@@ -169,6 +170,46 @@ def advected_scene(shape: str, *, grid: int = 200, frames: int = 26, angle: floa
     return Scene(name=f"{shape}-{'fmm' if redistance else 'mac'}",
                  description=f"{shape}: SDF {kind} by MacCormack steps under a rigid rotation",
                  levelset=ls, grid=g, times=times, size=size, rigid=True, _truth=truth,
+                 _seeds=seeds)
+
+
+def fast_marched_scene(*, grid: int = 120, frames: int = 21) -> Scene:
+    """An ellipse moved exactly (turning by pi/3 and translating by (0.15, 0.1) over t in
+    [0, 1]), each frame re-distanced by fast marching from its analytic values.
+
+    The other kind of re-distanced data: a shape whose every frame is exact
+    (a procedural model, a segmentation of a rigid object) turned into a
+    distance by fast marching. Its surface is within a few thousandths of a
+    cell of the exact one; its values off the surface are not (fast marching
+    from values that are not a distance leaves them off by about 0.05 cells,
+    differently in every frame). Radii 0.25 and 0.15, centred at (0.4, 0.45)
+    at t = 0; ``size`` 0.5; seeds: 30 points on the exact ellipse at t = 0.
+    """
+    import skfmm
+
+    g = Grid((int(grid),) * 2, (0.0, 0.0), (1.0, 1.0))
+    X, Y = g.meshgrid()
+    times = np.linspace(0.0, 1.0, int(frames))
+    c0, v, om = np.array([0.4, 0.45]), np.array([0.15, 0.1]), np.pi / 3
+
+    def frame(t):
+        c, th = c0 + v * t, om * t
+        x, y = X - c[0], Y - c[1]
+        xr, yr = np.cos(th) * x + np.sin(th) * y, -np.sin(th) * x + np.cos(th) * y
+        return skfmm.distance(np.hypot(xr / 0.25, yr / 0.15) - 1, dx=g.spacing)
+
+    ls = SampledLevelSet(np.stack([frame(t) for t in times]), times, g)
+
+    def truth(x0, t):
+        return (np.asarray(x0, float) - c0) @ _rotation(om * t, 2).T + c0 + v * t
+
+    def seeds(n=30):
+        th = np.linspace(0, 2 * np.pi, int(n), endpoint=False)
+        return c0 + np.stack([0.25 * np.cos(th), 0.15 * np.sin(th)], 1)
+
+    return Scene(name="ellipse-fast-marched",
+                 description="ellipse moved exactly, each frame re-distanced by fast marching",
+                 levelset=ls, grid=g, times=times, size=0.5, rigid=True, _truth=truth,
                  _seeds=seeds)
 
 
