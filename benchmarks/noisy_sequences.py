@@ -12,29 +12,16 @@ import numpy as np
 import skfmm
 
 from isotrack import Grid, SampledLevelSet, Tracker
+from isotrack.scenes.advected import fast_marched_scene
 
 
 def ellipse(n=150, frames=21):
-    grid = Grid((n, n), (0, 0), (1, 1))
-    X, Y = grid.meshgrid()
-    times = np.linspace(0, 1, frames)
-    c0, v, om = np.array([0.4, 0.45]), np.array([0.15, 0.1]), np.pi / 3
-
-    def frame(t):
-        c, th = c0 + v * t, om * t
-        x, y = X - c[0], Y - c[1]
-        xr, yr = np.cos(th) * x + np.sin(th) * y, -np.sin(th) * x + np.cos(th) * y
-        return skfmm.distance(np.hypot(xr / 0.25, yr / 0.15) - 1, dx=grid.spacing)
-
-    ls = SampledLevelSet(np.stack([frame(t) for t in times]), times, grid)
-    th = np.linspace(0, 2 * np.pi, 40, endpoint=False)
-    seeds = c0 + np.stack([0.25 * np.cos(th), 0.15 * np.sin(th)], 1)
-    R = np.array([[np.cos(om), -np.sin(om)], [np.sin(om), np.cos(om)]])
-    print("rotating ellipse, fast-marching frames, 150^2, 21 frames")
+    sc = fast_marched_scene(grid=n, frames=frames)
+    seeds = sc.seeds(40)
+    print(f"rotating ellipse, fast-marching frames, {n}^2, {frames} frames")
     for ns in (None, 0.1, 0.2, 0.4):
-        r = Tracker(ls, normal_smoothing=ns).track(seeds)
-        truth = (r.positions[0] - c0) @ R.T + c0 + v
-        e = np.linalg.norm(r.positions[-1] - truth, axis=1) / 0.5
+        r = Tracker(sc.levelset, normal_smoothing=ns).track(seeds)
+        e = np.linalg.norm(r.positions[-1] - sc.truth(r.positions[0], 1.0), axis=1) / sc.size
         print(f"  normal_smoothing={ns}: mean end error {e.mean():.4f}, max {e.max():.4f}")
 
 
