@@ -60,6 +60,24 @@ def test_filtered_gradient_keeps_linear_functions_and_averages_a_grid_pattern():
     assert np.abs(smooth).max() < 0.35 * np.abs(raw).max(), (smooth, raw)
 
 
+def test_filtered_normals_filter_only_the_box_they_read_and_give_the_same_floats():
+    """The filter runs on the box of vertices the gradients read (plus the Gaussian's
+    reach), not on the whole frame: the floats are those of the whole frame's filter, at
+    vertices inside the grid and on its faces."""
+    from scipy.ndimage import gaussian_filter
+
+    g = Grid((30, 25), (0, 0), (1, 1))
+    vals = np.random.default_rng(0).standard_normal((2,) + g.shape)
+    ls = SampledLevelSet(vals, np.array([0.0, 1.0]), g)
+    for index in (np.arange(g.n_vertices)[::7], np.array([40, 41, 65, 66, 90])):
+        whole = [fd_gradient_at(gaussian_filter(v, 1.0, mode="nearest"), index, g, kinks=False)
+                 for v in vals]
+        np.testing.assert_array_equal(filtered_gradient_at(vals[0], index, g, 1.0), whole[0])
+        G = 0.7 * whole[0] + 0.3 * whole[1]
+        np.testing.assert_array_equal(ls.vertex_filtered_normals(g, 0.3, index, 1.0),
+                                      G / np.linalg.norm(G, axis=1)[:, None])
+
+
 def test_closest_point_normals_are_the_surfaces():
     """``vertex_filtered_normals(closest=True)``: the normal at each vertex's closest point
     on the surface. A plane's distance keeps its normal exactly; on a circle's distance

@@ -305,9 +305,10 @@ def test_redistanced_solver_output_takes_the_closest_points_normals():
     from the surface's; the surface's own normals, at each band vertex's closest point,
     fit the motion better and the default takes them. It ends within the floor target
     (2.5 times the distance of the exactly moved points from the sequence's own surface,
-    plus 2e-4 of the size; measured 0.166 % against 0.252 %), where the filtered normals
-    at the vertices end 0.387 % and the centred ones 0.777 % off. Exact positions of the
-    frames' surfaces are the data's best; the floor is what they allow."""
+    plus 2e-4 of the size; measured with these 100 seeds 0.163 % against 0.242 %), where
+    the filtered normals at the vertices end 0.384 % and the centred ones 0.772 % off.
+    Exact positions of the frames' surfaces are the data's best; the floor is what they
+    allow."""
     from isotrack.scenes.advected import advected_scene, surface_floor
 
     sc = advected_scene("ellipse", grid=100, frames=11, redistance=True)

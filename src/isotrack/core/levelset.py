@@ -403,12 +403,18 @@ class SampledLevelSet(LevelSet):
         :attr:`kink_gradients` for this call."""
         self._check_grid(grid)
         index = np.asarray(index)
-        F = np.zeros(len(index))
         D = np.zeros(len(index))
         for k, w in self._bracket(t):
-            F += w * self.frame(k).reshape(-1)[index]
             D += w * self._frame_dt_at(k, index)
-        return F, self.vertex_gradient(grid, t, index, kinks=kinks), D
+        return self._vertex_values(t, index), self.vertex_gradient(grid, t, index,
+                                                                   kinks=kinks), D
+
+    def _vertex_values(self, t, index) -> np.ndarray:
+        """F at flat vertex ``index``, linear in time between the bracketing frames."""
+        F = np.zeros(len(index))
+        for k, w in self._bracket(t):
+            F += w * self.frame(k).reshape(-1)[index]
+        return F
 
     def vertex_gradient(self, grid, t, index, *, kinks=None, order=2):
         """``grad F`` at flat vertex ``index`` alone (:meth:`vertex_data`'s, the same floats);
@@ -419,7 +425,7 @@ class SampledLevelSet(LevelSet):
                              lambda k: self._frame_gradient_at(k, index, kinks, order))
 
     def vertex_filtered_normals(self, grid, t, index, cells: float, *,
-                                closest: bool = False) -> np.ndarray:
+                                closest: bool = False, values=None) -> np.ndarray:
         """Unit normals at flat vertex ``index`` from the frames Gaussian-filtered over
         ``cells`` grid cells (:func:`filtered_gradient_at`), interpolated in time as
         :meth:`vertex_gradient` is.
@@ -431,27 +437,34 @@ class SampledLevelSet(LevelSet):
         there; re-distanced frames build the values off the surface by marching from
         it, so that their directions near the surface are the truer ones
         (:meth:`Tracker.sequence_normal_filter` says where a sequence takes them).
+        ``values``: F at ``index`` (:meth:`vertex_data`'s), where the caller has it.
+
+        Each frame is filtered once a call, and only on the box of vertices that the
+        gradients read (the Gaussian's reach beyond them included): the same floats
+        as filtering the whole frame.
         """
         self._check_grid(grid)
         index = np.asarray(index)
-        smooth = {k: _gaussian_filtered(self.frame(k), self.grid, cells)
-                  for k, _ in self._bracket(t)}  # each frame filtered once
-        G = self._in_time(t, len(index),
-                          lambda k: fd_gradient_at(smooth[k], index, self.grid, kinks=False))
+        if closest and values is None:
+            values = self._vertex_values(t, index)
+        # the closest points lie within |F| of their vertices
+        reach = 0.0 if not closest else float(np.abs(values).max(initial=0.0))
+        box = _filter_box(self.grid, index, cells, reach)
+        smooth = {k: _gaussian_filtered(self.frame(k), self.grid, cells, box)
+                  for k, _ in self._bracket(t)}
+
+        def gradient_at(k, flat):  # the filtered frame's centred gradient at flat vertices
+            return fd_gradient_at(smooth[k], box.local(flat), box.grid, kinks=False)
+
+        G = self._in_time(t, len(index), lambda k: gradient_at(k, index))
         n = G / np.maximum(row_norms(G), 1e-300)[:, None]
         if not closest:
             return n
-        F = np.zeros(len(index))
-        for k, w in self._bracket(t):
-            F += w * self.frame(k).reshape(-1)[index]
-        idx, wts = _multilinear_stencil(self.grid, self.grid.points(index) - F[:, None] * n)
+        idx, wts = _multilinear_stencil(self.grid, self.grid.points(index)
+                                        - values[:, None] * n)
         corners, inverse = np.unique(idx, return_inverse=True)  # neighbours share corners
-
-        def at_closest(k):
-            g = fd_gradient_at(smooth[k], corners, self.grid, kinks=False)[inverse.reshape(-1)]
-            return np.einsum("nc,ncd->nd", wts, g.reshape(idx.shape + (self.dim,)))
-
-        G = self._in_time(t, len(index), at_closest)
+        G = self._interpolated_gradient(
+            idx, wts, t, lambda k, _: gradient_at(k, corners)[inverse.reshape(-1)])
         return G / np.maximum(row_norms(G), 1e-300)[:, None]
 
     def _in_time(self, t, n: int, at_frame) -> np.ndarray:
@@ -470,21 +483,26 @@ class SampledLevelSet(LevelSet):
     def gradient(self, x, t, *, order=2):
         """The multilinear interpolant of the vertices' gradients (``order``: fd_gradient_at)."""
         idx, wts = _multilinear_stencil(self.grid, x)
-        return self._interpolated_gradient(idx, wts, t, order)
+        return self._interpolated_gradient(idx, wts, t, self._order_gradients(order))
 
     def value_and_gradient(self, x, t, *, order=2):
         idx, wts = _multilinear_stencil(self.grid, x)  # once for both
         F = sum(w * (self.frame(k).reshape(-1)[idx] * wts).sum(axis=1)
                 for k, w in self._bracket(t))
-        return F, self._interpolated_gradient(idx, wts, t, order)
+        return F, self._interpolated_gradient(idx, wts, t, self._order_gradients(order))
 
-    def _interpolated_gradient(self, idx, wts, t, order):
-        out = np.zeros((len(idx), self.dim))
-        for k, w in self._bracket(t):
-            g = self._frame_gradient_at(k, idx.reshape(-1), None, order).reshape(
-                idx.shape + (self.dim,))
-            out += w * np.einsum("nc,ncd->nd", wts, g)
-        return out
+    def _order_gradients(self, order):
+        """``(k, flat) -> `` frame k's gradient of ``order`` at flat vertices."""
+        return lambda k, flat: self._frame_gradient_at(k, flat, None, order)
+
+    def _interpolated_gradient(self, idx, wts, t, gradient_at):
+        """The multilinear interpolant, with stencils ``idx`` and weights ``wts``, of the
+        vertex gradients ``gradient_at(k, flat)`` of the frames bracketing t, ``(n, d)``."""
+        def at_frame(k):
+            g = gradient_at(k, idx.reshape(-1)).reshape(idx.shape + (self.dim,))
+            return np.einsum("nc,ncd->nd", wts, g)
+
+        return self._in_time(t, len(idx), at_frame)
 
     def time_derivative(self, x, t):
         idx, wts = _multilinear_stencil(self.grid, x)
@@ -662,15 +680,56 @@ def filtered_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid,
     corners and thin parts, so the tracker takes it only where its normals fit
     the sequence's motion better (``Tracker.sequence_normal_filter``).
     """
-    return fd_gradient_at(_gaussian_filtered(values, grid, cells), index, grid, kinks=False)
+    box = _filter_box(grid, index, cells, 0.0)
+    return fd_gradient_at(_gaussian_filtered(values, grid, cells, box), box.local(index),
+                          box.grid, kinks=False)
 
 
-def _gaussian_filtered(values: np.ndarray, grid: Grid, cells: float) -> np.ndarray:
-    """``values`` on ``grid`` after a Gaussian filter of ``cells`` cells' standard deviation."""
+#: scipy.ndimage.gaussian_filter's reach, in standard deviations (its ``truncate``).
+_GAUSSIAN_TRUNCATE = 4.0
+
+
+class _Box:
+    """A sub-box ``[lo, hi)`` of ``grid``'s vertices: its own grid (the same spacing, to the
+    bit) and the map of flat indices into it."""
+
+    def __init__(self, grid: Grid, lo, hi):
+        self.parent, self.lo, self.hi = grid, np.asarray(lo), np.asarray(hi)
+        shape = tuple(int(v) for v in self.hi - self.lo)
+        self.grid = Grid(shape, grid.lower + self.lo * grid.spacing,
+                         grid.lower + (self.hi - 1) * grid.spacing)
+        self.grid.spacing = grid.spacing  # not (upper - lower) / (n - 1), rounded anew
+        self.slices = tuple(slice(int(a), int(b)) for a, b in zip(self.lo, self.hi))
+
+    def local(self, flat) -> np.ndarray:
+        multi = np.unravel_index(np.asarray(flat), self.parent.shape)
+        return np.ravel_multi_index(tuple(m - a for m, a in zip(multi, self.lo)),
+                                    self.grid.shape)
+
+
+def _filter_box(grid: Grid, index, cells: float, reach: float) -> _Box:
+    """The box of vertices whose filtered values the centred gradients at ``index``, and at
+    points within ``reach`` (domain units) of them, read: their range, one cell for the
+    interpolation and one for the differences, and the Gaussian's own reach beyond."""
+    index = np.asarray(index)
+    if not len(index):
+        return _Box(grid, np.zeros(grid.dim, int), np.asarray(grid.shape))
+    multi = np.stack(np.unravel_index(index, grid.shape), axis=1)
+    pad = (int(_GAUSSIAN_TRUNCATE * float(cells) + 0.5) + 2
+           + np.ceil(reach / grid.spacing).astype(int))
+    lo = np.maximum(multi.min(axis=0) - pad, 0)
+    hi = np.minimum(multi.max(axis=0) + pad + 1, grid.shape)
+    return _Box(grid, lo, hi)
+
+
+def _gaussian_filtered(values: np.ndarray, grid: Grid, cells: float, box: _Box) -> np.ndarray:
+    """``values`` on ``grid`` after a Gaussian filter of ``cells`` cells' standard deviation,
+    on ``box`` only: where the box is inside the grid its faces lie beyond the Gaussian's
+    reach of the vertices it serves, so those get the floats of the whole frame's filter."""
     from scipy.ndimage import gaussian_filter
 
-    return gaussian_filter(np.asarray(values, dtype=float).reshape(grid.shape), float(cells),
-                           mode="nearest")
+    sub = np.asarray(values, dtype=float).reshape(grid.shape)[box.slices]
+    return gaussian_filter(sub, float(cells), mode="nearest", truncate=_GAUSSIAN_TRUNCATE)
 
 
 def _fourth_order_gradient(values, index, grid, kinks):

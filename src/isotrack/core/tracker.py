@@ -570,7 +570,7 @@ class Tracker:
             n = kept[1]
         else:
             n = self.ls.vertex_filtered_normals(self.grid, t, band.vertices, cells,
-                                                closest=self._sequence_closest)
+                                                closest=self._sequence_closest, values=band.F)
             if seen is not None:
                 seen["filtered"] = (band.vertices, n)
         band.grad = n * row_norms(band.grad)[:, None]
@@ -650,14 +650,14 @@ class Tracker:
         for k in frames.astype(int):
             t = float(ls.times[k])
             near = np.flatnonzero(np.abs(ls.grid_values(self.grid, t).reshape(-1)) <= self.eps)
-            _, G2, D = ls.vertex_data(self.grid, t, near, kinks=False)
+            F, G2, D = ls.vertex_data(self.grid, t, near, kinks=False)
             x = self.grid.points(near) - centre
             second = rigid_consistency(x, G2, D)
             if not (np.isfinite(second) and second > 0):
                 continue
             ratios.append(rigid_consistency(x, ls.vertex_gradient(self.grid, t, near, order=4),
                                             D) / second)
-            fits.append((t, near, x, G2, D))  # for the filtered normals, if it comes to them
+            fits.append((t, near, F, x, G2, D))  # for the filtered normals, if it comes to them
             one_sided = ls.vertex_gradient(self.grid, t, near, kinks=True)
             kinked.append(float(np.mean(np.any(one_sided != G2, axis=1))))
             step = np.diff(ls.times[max(k - 1, 0):k + 2]).mean()
@@ -670,13 +670,13 @@ class Tracker:
         if np.median(ratios) < HIGHER_ORDER_GAIN:
             return 4
         if hasattr(ls, "vertex_filtered_normals"):  # the filter only where second order stays
-            def misfit(t, near, x, G2, D, closest):
+            def misfit(t, near, F, x, G2, D, closest):
                 n = ls.vertex_filtered_normals(self.grid, t, near, NORMAL_FILTER,
-                                               closest=closest)
+                                               closest=closest, values=F)
                 return rigid_consistency(x, n * row_norms(G2)[:, None], D, rms=True)
 
             filtered = [misfit(*fit, False) for fit in fits]
-            plain = [rigid_consistency(x, G2, D, rms=True) for _, _, x, G2, D in fits]
+            plain = [rigid_consistency(x, G2, D, rms=True) for *_, x, G2, D in fits]
             if np.median(np.divide(filtered, plain)) < HIGHER_ORDER_GAIN:
                 self._sequence_filter = NORMAL_FILTER
                 closest = [misfit(*fit, True) for fit in fits]
