@@ -149,6 +149,7 @@ def npz_member_map(path, name):
     numeric array (the caller reads it whole instead).
     """
     import struct
+    import tokenize
     import zipfile
 
     try:
@@ -170,7 +171,10 @@ def npz_member_map(path, name):
                 return None
             shape, fortran, dtype = read_header(fh)
             offset = fh.tell()
-    except (KeyError, OSError, ValueError, zipfile.BadZipFile, struct.error):
+    # numpy's header reader tokenizes the header's dict: a flipped byte there raises
+    # SyntaxError or tokenize.TokenError, and the plain read below reports it
+    except (KeyError, OSError, ValueError, SyntaxError, tokenize.TokenError,
+            zipfile.BadZipFile, struct.error):
         return None
     if dtype.kind not in "fiu" or dtype.hasobject or not shape or np.prod(shape) == 0:
         return None
