@@ -56,20 +56,20 @@ def test_non_contiguous_values_give_the_same_band():
 def test_fast_marching_cut_short_of_the_box_gives_the_whole_march_band(monkeypatch, dim):
     """The march stops just past eps (narrow width), where every distance up to eps is final:
     the band is the one of a march over the whole box."""
-    import skfmm
+    from isotrack.core import _kernels
 
     n = 81 if dim == 2 else 41
     grid = Grid.from_spacing((n,) * dim, (0.0,) * dim, 1 / (n - 1))
     x = grid.points()
     v = (np.linalg.norm((x - 0.48) / [0.3, 0.17, 0.22][:dim], axis=1) - 1.0).reshape(grid.shape)
     cut = narrow_band(grid, v, _data(grid, v), eps=3 / 64)
-    whole = skfmm.distance
+    whole = _kernels.narrow_distance
 
     def march_all(phi, dx, narrow=0.0):
         assert 3 / 64 < narrow < 3 / 64 + grid.spacing.max()  # the width cut short
-        return whole(phi, dx=dx)
+        return whole(phi, dx)
 
-    monkeypatch.setattr(skfmm, "distance", march_all)
+    monkeypatch.setattr(_kernels, "narrow_distance", march_all)
     full = narrow_band(grid, v, _data(grid, v), eps=3 / 64)
     np.testing.assert_array_equal(cut.vertices, full.vertices)
     np.testing.assert_array_equal(cut.simplex_mask, full.simplex_mask)

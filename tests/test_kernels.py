@@ -145,7 +145,38 @@ def _cases(name, rng):
             bptr, bind, blocks = K.band_stiffness_bsr(*_reduced_args(b, Z, w)[:5], b.grid.dim)
             out.append((bptr, bind, blocks, np.ascontiguousarray(Z), w))
         return out
+    if name == "narrow_distance":
+        return [args for args, _ in _distance_cases(rng)]
     raise AssertionError(f"no test inputs for kernel {name!r}")
+
+
+def _distance_cases(rng):
+    """``((phi, dx, narrow), what)``: fast marching's inputs, in 1D to 3D."""
+    out = []
+    x = np.linspace(-1.0, 1.0, 41)  # a vertex at 0: exact zeros on the plane and the circle
+    X, Y = np.meshgrid(x, np.linspace(-1.0, 1.0, 33), indexing="ij")
+    for narrow in (0.0, 0.15):
+        out.append(((np.hypot(X / 0.7, Y / 0.4) - 1.0, (0.05, 0.0625), narrow), "ellipse"))
+        out.append(((X - 0.5, (0.05, 0.0625), narrow), "a plane through vertices"))
+        out.append(((np.hypot(X, Y) - 0.5, 0.05, narrow), "a circle: ties"))
+    out.append(((rng.standard_normal((23, 19)), (0.1, 0.07), 0.0), "noise"))
+    out.append(((rng.standard_normal(30), 0.1, 0.25), "1D noise"))
+    g = np.linspace(-1.0, 1.0, 26)
+    X, Y, Z = np.meshgrid(g, g[:22], g[3:], indexing="ij")
+    wavy = np.sqrt(X**2 + (Y / 0.7) ** 2 + (Z / 0.5) ** 2) - 0.7 + 0.05 * np.sin(7 * X) * Y
+    for narrow in (0.0, 0.1, 1e-12):
+        out.append(((wavy, 0.08, narrow), "wavy ellipsoid"))
+    return out
+
+
+def test_narrow_distance_is_scikit_fmms_march_float_for_float(rng):
+    """The compiled march is scikit-fmm's (the band's distances, core/band.py): the same
+    floats, and the same vertices past the narrow width, on every case (zeros on
+    vertices, ties, noise, anisotropic spacing, 1D to 3D)."""
+    for (phi, dx, narrow), what in _distance_cases(rng):
+        got, want = K.narrow_distance(phi, dx, narrow), K.narrow_distance_reference(phi, dx, narrow)
+        assert np.array_equal(got, want), (what, narrow)
+        assert np.isinf(want).any() == (narrow > 0), (what, narrow)  # the cut is exercised
 
 
 def _agree(got, want, where):
@@ -162,6 +193,10 @@ def _agree(got, want, where):
     if want.dtype.kind in "biu":
         np.testing.assert_array_equal(got, want, err_msg=where)
     else:
+        finite = np.isfinite(want)  # inf where a distance is not marched: equal there too
+        np.testing.assert_array_equal(np.isfinite(got), finite, err_msg=where)
+        np.testing.assert_array_equal(got[~finite], want[~finite], err_msg=where)
+        got, want = got[finite], want[finite]
         scale = max(float(np.abs(want).max(initial=0.0)), 1e-300)
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-13 * scale, err_msg=where)
 

@@ -20,7 +20,8 @@ __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_reduced_bsr",
            "band_stiffness_bsr", "components",
            "aggregate_gram", "aggregate_values", "frame_part", "aggregate_keys",
            "aggregate_centroids", "block_diagonal", "block_rows", "block_matvec",
-           "aggregate_galerkin", "project_block_rows", "aggregate_restrict"]
+           "aggregate_galerkin", "project_block_rows", "aggregate_restrict",
+           "narrow_distance"]
 
 def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, present):
     """Slot incidence, stencil neighbours and their presence per band vertex (killing.py).
@@ -977,6 +978,320 @@ def aggregate_galerkin_reference(rows, agg, vals, na):
     return arow, bcol, dense[arow, :, bcol, :]
 
 
+# ----------------------------------------------------------- fast marching
+# The distance of band.py's narrow band (paper 3.10): the fast marching method
+# (Sethian 1996) with second-order upwind updates, the march scikit-fmm runs
+# (``skfmm.distance(phi, dx, narrow=...)``) step for step, so that the floats are
+# its own, but compiled without the GIL: scikit-fmm holds it through the whole
+# march, which left the other frames' threads waiting (24 ms a frame at 75^3).
+# The march is also twice as fast as scikit-fmm's (a 75^3 box, 4 cells wide: 27
+# against 54 ms), most of it in the start, a pass over the box.
+_FAR, _TRIAL, _KNOWN = 0, 1, 2
+
+
+def _fmm_coords_py(i, shape, coord):
+    """``coord[:] =`` the multi-index of flat (C order) index ``i``."""
+    for k in range(shape.shape[0] - 1, -1, -1):
+        coord[k] = i % shape[k]
+        i //= shape[k]
+
+
+_fmm_coords = numba.njit(cache=True, nogil=True, inline="always")(_fmm_coords_py)
+
+
+def _fmm_root(a, b, c, positive):
+    """The upwind root of ``a u^2 + b u + c - 1 = 0`` (NaN: no real root)."""
+    c -= 1.0
+    det = b * b - 4.0 * a * c
+    if det < 0.0:
+        return np.nan
+    if positive:
+        return (-b + np.sqrt(det)) / 2.0 / a
+    return (-b - np.sqrt(det)) / 2.0 / a
+
+
+_fmm_root_jit = numba.njit(cache=True, nogil=True, inline="always")(_fmm_root)
+
+
+def _fmm_update_py(i, phi, dist, flag, shape, shift, idx2, coord):
+    """Vertex ``i``'s distance from its known neighbours: the second-order upwind update
+    (a second known vertex beyond the first, no farther from the surface: one-sided second
+    differences along that axis), else first order, else the first-order quadratic's
+    minimum. The floats of scikit-fmm's ``updatePointOrderTwo``, its choices included (the
+    second vertex of an earlier direction stays where a later one is nearer but has none).
+    ``coord``: scratch for i's multi-index."""
+    _fmm_coords(i, shape, coord)
+    a = b = c = 0.0
+    for dim in range(len(shape)):
+        v1 = np.inf
+        v2 = np.inf
+        for s in range(2):
+            step = 2 * s - 1
+            cc = coord[dim] + step
+            if cc < 0 or cc >= shape[dim]:
+                continue
+            n = i + step * shift[dim]
+            if flag[n] == _KNOWN and abs(dist[n]) < abs(v1):
+                v1 = dist[n]
+                cc += step
+                if cc >= 0 and cc < shape[dim]:
+                    n2 = n + step * shift[dim]
+                    if flag[n2] == _KNOWN and ((dist[n2] <= v1 and v1 >= 0.0)
+                                               or (dist[n2] >= v1 and v1 <= 0.0)):
+                        v2 = dist[n2]
+        if v2 < np.inf:
+            tp = (1.0 / 3.0) * (4.0 * v1 - v2)
+            a += idx2[dim] * 2.25
+            b -= idx2[dim] * 2.0 * 2.25 * tp
+            c += idx2[dim] * 2.25 * (tp * tp)
+        elif v1 < np.inf:
+            a += idx2[dim]
+            b -= idx2[dim] * 2.0 * v1
+            c += idx2[dim] * (v1 * v1)
+    positive = phi[i] > 2.220446049250313e-16
+    u = _fmm_root_jit(a, b, c, positive)
+    if not np.isnan(u):
+        return u
+    a = b = c = 0.0  # first order
+    for dim in range(len(shape)):
+        v1 = np.inf
+        for s in range(2):
+            step = 2 * s - 1
+            cc = coord[dim] + step
+            if cc >= 0 and cc < shape[dim]:
+                n = i + step * shift[dim]
+                if flag[n] == _KNOWN and abs(dist[n]) < abs(v1):
+                    v1 = dist[n]
+        if v1 < np.inf:
+            a += idx2[dim]
+            b -= idx2[dim] * 2.0 * v1
+            c += idx2[dim] * (v1 * v1)
+    u = _fmm_root_jit(a, b, c, positive)
+    return -b / (2.0 * a) if np.isnan(u) else u
+
+
+_fmm_update = numba.njit(cache=True, nogil=True)(_fmm_update_py)
+
+
+def _heap_up(key, node, where, k):
+    """Move heap entry ``k`` towards the root while its key is smaller than its parent's."""
+    while k > 0:
+        p = (k - 1) // 2
+        if key[p] <= key[k]:
+            break
+        key[p], key[k] = key[k], key[p]
+        node[p], node[k] = node[k], node[p]
+        where[node[p]] = p
+        where[node[k]] = k
+        k = p
+
+
+def _heap_down(key, node, where, k, size):
+    """Move heap entry ``k`` away from the root while a child's key is smaller."""
+    while True:
+        m = k
+        for ch in (2 * k + 1, 2 * k + 2):
+            if ch < size and key[ch] < key[m]:
+                m = ch
+        if m == k:
+            break
+        key[m], key[k] = key[k], key[m]
+        node[m], node[k] = node[k], node[m]
+        where[node[m]] = m
+        where[node[k]] = k
+        k = m
+
+
+_heap_up_jit = numba.njit(cache=True, nogil=True)(_heap_up)
+_heap_down_jit = numba.njit(cache=True, nogil=True)(_heap_down)
+
+
+def _heap_set(key, node, where, k, value, size):
+    """Entry ``k``'s key becomes ``value``; the heap is mended."""
+    old = key[k]
+    key[k] = value
+    if value > old:
+        _heap_down_jit(key, node, where, k, size)
+    else:
+        _heap_up_jit(key, node, where, k)
+
+
+_heap_set_jit = numba.njit(cache=True, nogil=True)(_heap_set)
+
+
+def _heap_pop(key, node, where, size):
+    """Remove the root (the smallest key) from a heap of ``size`` entries."""
+    size -= 1
+    key[0], node[0] = key[size], node[size]
+    where[node[0]] = 0
+    _heap_down_jit(key, node, where, 0, size)
+
+
+_heap_pop_jit = numba.njit(cache=True, nogil=True)(_heap_pop)
+
+
+def _narrow_distance_py(phi, shape, dx, narrow, dist):
+    """Unsigned distance from the zero set of ``phi`` (flat, C order) into ``dist``: the
+    fast marching method up to ``narrow`` (0: everywhere); ``inf`` beyond."""
+    n, D = phi.shape[0], shape.shape[0]
+    shift = np.ones(D, dtype=np.int64)
+    for k in range(D - 2, -1, -1):
+        shift[k] = shift[k + 1] * shape[k + 1]
+    idx2 = 1.0 / dx / dx
+    flag = np.zeros(n, dtype=np.int8)
+    coord = np.zeros(D, dtype=np.int64)
+    # known at the start: the zeros, and every vertex with a sign change to a neighbour at
+    # the distance that the linear interpolations along the axes give
+    known = np.empty(64, dtype=np.int64)
+    nk = 0
+    for i in range(n):
+        if i:  # coord of i from i - 1's, an odometer
+            k = D - 1
+            coord[k] += 1
+            while coord[k] == shape[k] and k > 0:
+                coord[k] = 0
+                k -= 1
+                coord[k] += 1
+        if phi[i] == 0.0:
+            flag[i] = _KNOWN
+            dist[i] = 0.0
+            if nk == len(known):
+                grown = np.empty(2 * nk, dtype=np.int64)
+                grown[:nk] = known
+                known = grown
+            known[nk] = i
+            nk += 1
+            continue
+        dsum = 0.0
+        borders = False
+        for dim in range(D):
+            ld = 0.0
+            for s in range(2):
+                step = 2 * s - 1
+                c = coord[dim] + step
+                if c < 0 or c >= shape[dim]:
+                    continue
+                j = i + step * shift[dim]
+                if phi[i] * phi[j] < 0.0:
+                    borders = True
+                    d = dx[dim] * phi[i] / (phi[i] - phi[j])
+                    if ld == 0.0 or ld > d:
+                        ld = d
+            if ld > 0.0:
+                dsum += 1.0 / ld / ld
+        if borders:
+            dist[i] = -np.sqrt(1.0 / dsum) if phi[i] < 0.0 else np.sqrt(1.0 / dsum)
+            flag[i] = _KNOWN
+            if nk == len(known):
+                grown = np.empty(2 * nk, dtype=np.int64)
+                grown[:nk] = known
+                known = grown
+            known[nk] = i
+            nk += 1
+    # the trial vertices (a known neighbour) in a binary heap of |distance|; a trial
+    # vertex's first distance is from the known set above whichever neighbour finds it
+    key = np.empty(n)
+    node = np.empty(n, dtype=np.int64)
+    where = np.empty(n, dtype=np.int64)  # heap position of a trial vertex (only they)
+    size = 0
+    nc = np.zeros(D, dtype=np.int64)
+    for r in range(nk):
+        _fmm_coords(known[r], shape, nc)
+        for dim in range(D):
+            for s in range(2):
+                step = 2 * s - 1
+                c = nc[dim] + step
+                if c < 0 or c >= shape[dim]:
+                    continue
+                j = known[r] + step * shift[dim]
+                if flag[j] == _FAR:
+                    flag[j] = _TRIAL
+                    d = _fmm_update(j, phi, dist, flag, shape, shift, idx2, coord)
+                    dist[j] = d
+                    key[size], node[size], where[j] = abs(d), j, size
+                    size += 1
+                    _heap_up_jit(key, node, where, size - 1)
+    ready = np.empty(16, dtype=np.int64)  # the vertices of one distance, known together
+    while size > 0:
+        value, i = key[0], node[0]
+        _heap_pop_jit(key, node, where, size)
+        size -= 1
+        if narrow != 0.0 and value > narrow:
+            break
+        flag[i] = _KNOWN
+        ready[0] = i
+        nr = 1
+        while size > 0 and key[0] == value:  # ties: known at once, then their neighbours
+            j = node[0]
+            _heap_pop_jit(key, node, where, size)
+            size -= 1
+            flag[j] = _KNOWN
+            if nr == len(ready):
+                grown = np.empty(2 * nr, dtype=np.int64)
+                grown[:nr] = ready
+                ready = grown
+            ready[nr] = j
+            nr += 1
+        for r in range(nr):
+            i = ready[r]
+            _fmm_coords(i, shape, nc)
+            for dim in range(D):
+                for s in range(2):
+                    step = 2 * s - 1
+                    c = nc[dim] + step
+                    if c < 0 or c >= shape[dim]:
+                        continue
+                    j = i + step * shift[dim]
+                    if flag[j] != _KNOWN:
+                        d = _fmm_update(j, phi, dist, flag, shape, shift, idx2, coord)
+                        if d != 0.0:
+                            dist[j] = d
+                            if flag[j] == _TRIAL:
+                                _heap_set_jit(key, node, where, where[j], abs(d), size)
+                            else:
+                                flag[j] = _TRIAL
+                                key[size], node[size], where[j] = abs(d), j, size
+                                size += 1
+                                _heap_up_jit(key, node, where, size - 1)
+                    else:  # the vertex two steps on, past a known one: its second order
+                        c += step
+                        j2 = j + step * shift[dim]
+                        if c >= 0 and c < shape[dim] and flag[j2] == _TRIAL:
+                            d = _fmm_update(j2, phi, dist, flag, shape, shift, idx2, coord)
+                            if d != 0.0:
+                                dist[j2] = d
+                                _heap_set_jit(key, node, where, where[j2], abs(d), size)
+    for i in range(n):
+        dist[i] = abs(dist[i]) if flag[i] == _KNOWN else np.inf
+
+
+_narrow_distance_jit = numba.njit(cache=True, nogil=True)(_narrow_distance_py)
+
+
+def narrow_distance(phi, dx, narrow: float = 0.0):
+    """Unsigned distance from the zero set of ``phi`` (an array of any dimension, grid
+    spacings ``dx``) by fast marching, ``inf`` beyond ``narrow`` (0: no limit).
+
+    The floats of ``abs(skfmm.distance(phi, dx, narrow=narrow))`` with its masked
+    entries as ``inf`` (:func:`narrow_distance_reference`), compiled without the GIL.
+    """
+    phi = np.asarray(phi, dtype=float)
+    dx = np.broadcast_to(np.asarray(dx, dtype=float), (phi.ndim,))
+    out = np.empty(phi.size)
+    _narrow_distance_jit(np.ascontiguousarray(phi).reshape(-1),
+                         np.asarray(phi.shape, dtype=np.int64),
+                         np.ascontiguousarray(dx), float(narrow), out)
+    return out.reshape(phi.shape)
+
+
+def narrow_distance_reference(phi, dx, narrow: float = 0.0):
+    """:func:`narrow_distance` by scikit-fmm."""
+    import skfmm
+
+    d = skfmm.distance(np.asarray(phi, dtype=float), dx=dx, narrow=narrow)
+    return np.abs(np.ma.filled(d, np.inf))
+
+
 #: Every kernel beside its numpy reference: ``name -> (compiled, reference)``.
 KERNELS = {
     "band_stencil": (band_stencil, band_stencil_reference),
@@ -995,4 +1310,5 @@ KERNELS = {
     "aggregate_galerkin": (aggregate_galerkin, aggregate_galerkin_reference),
     "project_block_rows": (project_block_rows, project_block_rows_reference),
     "aggregate_restrict": (aggregate_restrict, aggregate_restrict_reference),
+    "narrow_distance": (narrow_distance, narrow_distance_reference),
 }

@@ -1,10 +1,11 @@
 """The narrow band of one frame (paper sections 3.10 and 4.1).
 
 The band U_eps is the union of Freudenthal simplices whose vertices all lie
-within ``eps`` of the zero level set (distance by fast marching, scikit-fmm)
-and of the simplices the zero level set passes through, minus the simplices
-with a vertex within ``eps_bar`` of a discrete critical point of F, where
-grad F vanishes and the constraint (eq. 8) degenerates.
+within ``eps`` of the zero level set (distance by fast marching: scikit-fmm's
+march, compiled, :func:`isotrack.core._kernels.narrow_distance`) and of the
+simplices the zero level set passes through, minus the simplices with a vertex
+within ``eps_bar`` of a discrete critical point of F, where grad F vanishes and
+the constraint (eq. 8) degenerates.
 
 A vertex is a discrete critical point when its gradient is not finite or
 ``|grad F| <= crit_rtol * median |grad F|`` over the candidate band
@@ -354,16 +355,17 @@ def narrow_band(grid: Grid, values: np.ndarray, vertex_data, *, eps: float,
 
 def _band_geometry(grid: Grid, values: np.ndarray, eps: float):
     """``(box, sub-grid, simplex mask, candidate vertices in the box and on the grid)``."""
-    import skfmm
+    from ._kernels import narrow_distance
 
     # everything below runs on the box around the surface: the band lies within eps of it
     box, sub = _surface_box(grid, values, eps)
     v = np.ascontiguousarray(values[box])
     # marching stops past the narrow width; every value up to it is final, so only dist <=
     # eps needs a margin (half a cell: the same mask and distances as two cells, the march
-    # 15-25 % shorter: 0.73 against 0.86 s at 256^3, 18 against 24 ms at 75^3)
-    dist = skfmm.distance(v, dx=grid.spacing, narrow=eps + 0.5 * grid.spacing.max())
-    dist = np.abs(np.ma.filled(dist, np.inf))
+    # 15-25 % shorter: 0.73 against 0.86 s at 256^3, 18 against 24 ms at 75^3). The march
+    # is scikit-fmm's, float for float, compiled without the GIL (scikit-fmm holds it, so
+    # that frames solved in threads waited for each other's marches)
+    dist = narrow_distance(v, grid.spacing, eps + 0.5 * grid.spacing.max())
     # the paper's band, plus every simplex the surface passes through: with eps close to
     # the cell size a surface point could otherwise fall in a simplex with a vertex
     # farther than eps (a cell diagonal is sqrt(d) cells) and be lost

@@ -9,9 +9,10 @@ bounded however long the sequence is. :meth:`Tracker.fields` (and so
 
 - ``"threads"`` (or ``"threads:N"``): ``N`` threads of this process (default
   one per available core). No start-up and nothing shipped; the compiled
-  kernels, fast marching and sparse products release the GIL, so in 3D two
-  threads give 1.6x on two cores (75^3: 0.177 -> 0.110 s per frame). In 2D
-  the frames are too small for threads to gain;
+  kernels (fast marching among them: scikit-fmm's own march holds the GIL)
+  and sparse products release the GIL, so in 3D two threads give 1.6-1.7x
+  on two cores (a values-only 75^3 sequence, 51 frames: 0.21-0.22 -> 0.12-0.14
+  s per frame). In 2D the frames are too small for threads to gain;
 - ``"processes"`` or an int ``N``: a local pool of ``N`` processes
   (``"processes"``: one per available core), :mod:`concurrent.futures`;
 - ``"tcp://HOST:PORT"`` (or a ``distributed.Client``): an existing
