@@ -27,7 +27,7 @@ def test_python_examples_run(page, tmp_path, monkeypatch, capsys):
 def test_docs_pages_exist_and_readme_links_them():
     readme = (ROOT / "README.md").read_text()
     for page in ("docs/formats.md", "docs/api.md", "docs/architecture.md", "docs/cli.md",
-                 "docs/your-data.md", "docs/choices.md"):
+                 "docs/your-data.md", "docs/choices.md", "docs/performance.md"):
         assert (ROOT / page).is_file(), page
         assert page in readme, f"README does not link {page}"
 
