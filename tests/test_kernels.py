@@ -179,6 +179,17 @@ def test_narrow_distance_is_scikit_fmms_march_float_for_float(rng):
         assert np.isinf(want).any() == (narrow > 0), (what, narrow)  # the cut is exercised
 
 
+def test_narrow_distance_heap_grows_without_changing_a_float(rng, monkeypatch):
+    """The march's heap starts short and doubles: from a length of 1 (grown at every
+    power of two) the distances are the same floats."""
+    for (phi, dx, narrow), what in _distance_cases(rng):
+        want = K.narrow_distance(phi, dx, narrow)
+        monkeypatch.setattr(K, "_HEAP_START", 1)
+        got = K.narrow_distance(phi, dx, narrow)
+        monkeypatch.undo()
+        assert np.array_equal(got, want), what
+
+
 def _agree(got, want, where):
     if want is None or got is None:  # a kernel that declines its input: both must
         assert got is None and want is None, where

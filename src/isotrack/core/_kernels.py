@@ -987,6 +987,7 @@ def aggregate_galerkin_reference(rows, agg, vals, na):
 # The march is also twice as fast as scikit-fmm's (a 75^3 box, 4 cells wide: 27
 # against 54 ms), most of it in the start, a pass over the box.
 _FAR, _TRIAL, _KNOWN = 0, 1, 2
+_HEAP_START = 4096  # the heap's first length (it holds the front: a few % of the box)
 
 
 def _fmm_coords_py(i, shape, coord):
@@ -1130,9 +1131,23 @@ def _heap_pop(key, node, where, size):
 _heap_pop_jit = numba.njit(cache=True, nogil=True)(_heap_pop)
 
 
-def _narrow_distance_py(phi, shape, dx, narrow, dist):
+def _heap_grown(key, node):
+    """The heap's arrays, twice as long (the first entries copied)."""
+    k2 = np.empty(2 * len(key))
+    n2 = np.empty(2 * len(node), dtype=node.dtype)
+    k2[:len(key)] = key
+    n2[:len(node)] = node
+    return k2, n2
+
+
+_heap_grown_jit = numba.njit(cache=True, nogil=True)(_heap_grown)
+
+
+def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
     """Unsigned distance from the zero set of ``phi`` (flat, C order) into ``dist``: the
-    fast marching method up to ``narrow`` (0: everywhere); ``inf`` beyond."""
+    fast marching method up to ``narrow`` (0: everywhere); ``inf`` beyond. ``where``
+    (as long as phi, int32 where that indexes it): scratch, a trial vertex's place in
+    the heap; ``capacity``: the heap's first length."""
     n, D = phi.shape[0], shape.shape[0]
     shift = np.ones(D, dtype=np.int64)
     for k in range(D - 2, -1, -1):
@@ -1190,9 +1205,9 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist):
             nk += 1
     # the trial vertices (a known neighbour) in a binary heap of |distance|; a trial
     # vertex's first distance is from the known set above whichever neighbour finds it
-    key = np.empty(n)
-    node = np.empty(n, dtype=np.int64)
-    where = np.empty(n, dtype=np.int64)  # heap position of a trial vertex (only they)
+    # (the heap holds the front only: it starts small and doubles when full)
+    key = np.empty(max(min(n, capacity), 1))
+    node = np.empty(len(key), dtype=where.dtype)
     size = 0
     nc = np.zeros(D, dtype=np.int64)
     for r in range(nk):
@@ -1208,6 +1223,8 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist):
                     flag[j] = _TRIAL
                     d = _fmm_update(j, phi, dist, flag, shape, shift, idx2, coord)
                     dist[j] = d
+                    if size == len(key):
+                        key, node = _heap_grown_jit(key, node)
                     key[size], node[size], where[j] = abs(d), j, size
                     size += 1
                     _heap_up_jit(key, node, where, size - 1)
@@ -1250,6 +1267,8 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist):
                                 _heap_set_jit(key, node, where, where[j], abs(d), size)
                             else:
                                 flag[j] = _TRIAL
+                                if size == len(key):
+                                    key, node = _heap_grown_jit(key, node)
                                 key[size], node[size], where[j] = abs(d), j, size
                                 size += 1
                                 _heap_up_jit(key, node, where, size - 1)
@@ -1278,9 +1297,10 @@ def narrow_distance(phi, dx, narrow: float = 0.0):
     phi = np.asarray(phi, dtype=float)
     dx = np.broadcast_to(np.asarray(dx, dtype=float), (phi.ndim,))
     out = np.empty(phi.size)
+    where = np.empty(phi.size, dtype=np.int32 if phi.size < 2**31 else np.int64)
     _narrow_distance_jit(np.ascontiguousarray(phi).reshape(-1),
                          np.asarray(phi.shape, dtype=np.int64),
-                         np.ascontiguousarray(dx), float(narrow), out)
+                         np.ascontiguousarray(dx), float(narrow), out, where, _HEAP_START)
     return out.reshape(phi.shape)
 
 
