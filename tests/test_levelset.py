@@ -78,6 +78,29 @@ def test_filtered_normals_filter_only_the_box_they_read_and_give_the_same_floats
                                       G / np.linalg.norm(G, axis=1)[:, None])
 
 
+def test_time_agreement_chooses_between_three_and_five_frames():
+    """dF/dt of values exp(a t) sampled at a dt = 0.5: the three-frame difference is
+    sinh(a dt) / (a dt) - 1 = 4.2 % too large, the five-frame one 0.2 % too small. The two
+    disagree by more than the default 2 % (three frames are kept) and less than 20 %
+    (``time_agreement=DT_SMOOTH_COARSE``: five frames)."""
+    from isotrack.core.levelset import DT_SMOOTH_COARSE
+
+    g = Grid((5, 5), (0, 0), (1, 1))
+    X, _ = g.meshgrid()
+    a, times = 2.0, np.linspace(0.0, 2.5, 11)
+    ls = SampledLevelSet(np.stack([(X - 0.4) * np.exp(a * t) for t in times]), times, g)
+    idx = np.arange(g.n_vertices)
+    t = float(times[5])
+    exact = a * (X.ravel() - 0.4) * np.exp(a * t)
+    scale = np.abs(exact).max()
+    default = ls.vertex_data(g, t, idx)[2]
+    coarse = ls.vertex_data(g, t, idx, time_agreement=DT_SMOOTH_COARSE)[2]
+    assert np.array_equal(coarse, ls.vertex_dt(g, t, idx, time_agreement=DT_SMOOTH_COARSE))
+    np.testing.assert_allclose(np.abs(default - exact).max() / scale,
+                               np.sinh(0.5) / 0.5 - 1, rtol=1e-6)  # three frames, 4.2 %
+    assert np.abs(coarse - exact).max() / scale < 3e-3
+
+
 def test_closest_point_normals_are_the_surfaces():
     """``vertex_filtered_normals(closest=True)``: the normal at each vertex's closest point
     on the surface. A plane's distance keeps its normal exactly; on a circle's distance

@@ -323,6 +323,31 @@ def test_redistanced_solver_output_takes_the_closest_points_normals():
     assert err < 2.5 * floor + 2e-4 * sc.size, (err / sc.size, floor / sc.size)
 
 
+def test_frames_far_apart_take_five_frame_time_differences():
+    """An ellipse turning 0.1 rad and moving about 4 cells a frame (exactly moved, fast-
+    marched every frame, 200^2, 11 frames): the three-frame difference's curvature error
+    (about 1.4 % of the speed at the tips) exceeds the default agreement of the two
+    stencils (2 %, so three frames were taken where five are needed: 0.59 % of the size
+    off); the five-frame differences fit the rigid motion better, the sequence takes them
+    up to 20 %, and ends within the floor target (measured 0.028 % against 0.032 %).
+    Frames close together (the same ellipse at 21 frames) keep the default."""
+    from isotrack.core.levelset import DT_SMOOTH_COARSE
+    from isotrack.scenes.advected import fast_marched_scene, surface_floor
+
+    sc = fast_marched_scene(grid=200, frames=11)
+    seeds = sc.seeds(30)
+    tr = Tracker(sc.levelset, sc.grid)
+    assert tr.sequence_time_agreement() == DT_SMOOTH_COARSE
+    r = tr.track(seeds)
+    assert r.alive.all() and r.stats["time_agreement"] == DT_SMOOTH_COARSE
+    assert "five frames" in r.summary()
+    err = np.linalg.norm(r.positions[-1] - sc.truth(r.positions[0], 1.0), axis=1).mean()
+    floor = surface_floor(sc, seeds, 1.0).mean()
+    assert err < 2.5 * floor + 2e-4 * sc.size, (err / sc.size, floor / sc.size)
+    ls, _, _ = _redistanced_ellipse_sequence()
+    assert Tracker(ls).sequence_time_agreement() is None
+
+
 @pytest.mark.parametrize("name", ["ellipse-rotate-translate", "ellipsoid-screw"])
 def test_normal_smoothing_keeps_rigid_motion_exact(name):
     sc = _scene(name, frames=11)

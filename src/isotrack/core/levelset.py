@@ -28,7 +28,8 @@ from ._util import release_pages, row_norms
 from .errors import InputError
 from .grid import Grid
 
-__all__ = ["AnalyticLevelSet", "SampledLevelSet", "LevelSet", "DT_SMOOTH", "FRAME_CACHE_BYTES"]
+__all__ = ["AnalyticLevelSet", "SampledLevelSet", "LevelSet", "DT_SMOOTH", "DT_SMOOTH_COARSE",
+           "FRAME_CACHE_BYTES"]
 
 #: The frames a sampled sequence keeps in memory (:meth:`SampledLevelSet.frame`): at most
 #: six (the five of a time derivative, and the next), and no more than fit in this many
@@ -48,6 +49,19 @@ FRAME_CACHE_BYTES = 384 * 2**20
 #: robust.SPEED_NOISE_FLOOR, with which it ends at 0.017 %); the re-distanced ellipsoid at
 #: 64^3 1.69 % with three and at 0.02, 1.74 % at 0.05, 2.28 % with five everywhere.
 DT_SMOOTH = 0.02
+#: The same agreement for frames far apart (``time_agreement`` of
+#: :meth:`SampledLevelSet.vertex_data`, where a tracker's sequence takes it:
+#: :meth:`Tracker.sequence_time_agreement`). A surface that moves several cells a frame
+#: makes the three-frame difference's own error, ``dt^2 f3 / 6``, larger than DT_SMOOTH:
+#: at 0.1 rad a frame about 1.4 % of a rotating ellipse's speed at its tips, so that the
+#: test took three frames exactly where five are needed. Measured (mean final error /
+#: size, ``benchmarks/real_data.py``): the MacCormack-advected ellipse at 200^2 with 11
+#: frames 0.198 % -> 0.034 % (0.027 % at 0.1, 0.035 % at 0.35), with 26 frames 0.034 %
+#: -> 0.023 %; an exactly moved ellipse fast-marched every frame, 200^2, 11 frames,
+#: 0.59 % -> 0.028 % (0.042 % at 0.1, 0.029 % at 0.35, 0.047 % with five everywhere);
+#: but the same at 21 frames 0.018 % -> 0.108 % and at 80^2 0.42 % -> 0.49 %, where
+#: re-distancing noise, not the curvature, is the larger error.
+DT_SMOOTH_COARSE = 0.2
 
 
 class LevelSet:
@@ -344,14 +358,17 @@ class SampledLevelSet(LevelSet):
         kinks = self.kink_gradients if kinks is None else kinks
         return fd_gradient_at(self.frame(k), index, self.grid, kinks=kinks, order=order)
 
-    def _frame_dt_at(self, k: int, index: np.ndarray) -> np.ndarray:
+    def _frame_dt_at(self, k: int, index: np.ndarray, agreement=None) -> np.ndarray:
+        """dF/dt at frame ``k``'s flat vertices ``index``; ``agreement``: the relative
+        difference up to which the longer stencil is taken (default :data:`DT_SMOOTH`)."""
         if self._dt is not None:
             return np.asarray(self._dt[k], dtype=float).reshape(-1)[index]
         t, T = self.times, len(self.times)
+        tol = DT_SMOOTH if agreement is None else float(agreement)
         if T == 1:
             return np.zeros(len(index))
         if k == 0 or k == T - 1:  # one-sided at the ends of the sequence
-            return self._end_dt_at(k, index)
+            return self._end_dt_at(k, index, tol)
         five = 2 <= k <= T - 3
         f = {j: self.frame(j).reshape(-1)[index] for j in range(k - 1 - five, k + 2 + five)}
         d2 = _time_difference(t, f, range(k - 1, k + 2), k)  # centred, second order
@@ -360,7 +377,7 @@ class SampledLevelSet(LevelSet):
         d4 = _time_difference(t, f, range(k - 2, k + 3), k)  # fourth order on five frames
         # where the two differ by more than a rotation's curvature error, the values are not
         # smooth in time over five frames (a kink passing, re-distancing noise): three frames
-        out = np.where(_agree(d2, d4), d4, d2)
+        out = np.where(_agree(d2, d4, tol), d4, d2)
         # a kink of F passing the vertex between two of the three frames (a medial axis
         # swept over it): the centred difference mixes the slopes before and after it; the
         # one-sided three-frame difference from the smoother side, with fd_gradient_at's
@@ -379,7 +396,7 @@ class SampledLevelSet(LevelSet):
         fwd = _time_difference(t, f, range(k, k + 3), k)
         return np.where(kink, np.where(db <= df, back, fwd), out)
 
-    def _end_dt_at(self, k: int, index: np.ndarray) -> np.ndarray:
+    def _end_dt_at(self, k: int, index: np.ndarray, tol: float = DT_SMOOTH) -> np.ndarray:
         """dF/dt at the first or last frame ``k``: one-sided, of second order on three frames
         where the values are smooth in time, else of first order on two.
 
@@ -396,18 +413,27 @@ class SampledLevelSet(LevelSet):
         if T < 4:
             return d1
         d2, d3 = _time_difference(t, f, js[:3], k), _time_difference(t, f, js, k)
-        return np.where(_agree(d2, d3), d2, d1)
+        return np.where(_agree(d2, d3, tol), d2, d1)
 
-    def vertex_data(self, grid, t, index, *, kinks=None):
+    def vertex_data(self, grid, t, index, *, kinks=None, time_agreement=None):
         """``(F, grad F, dF/dt)`` at flat vertex ``index``; ``kinks`` overrides
-        :attr:`kink_gradients` for this call."""
+        :attr:`kink_gradients` for this call; ``time_agreement`` the relative
+        difference up to which dF/dt takes five frames instead of three (default
+        :data:`DT_SMOOTH`; :data:`DT_SMOOTH_COARSE` for frames far apart)."""
+        self._check_grid(grid)
+        index = np.asarray(index)
+        return (self._vertex_values(t, index),
+                self.vertex_gradient(grid, t, index, kinks=kinks),
+                self.vertex_dt(grid, t, index, time_agreement=time_agreement))
+
+    def vertex_dt(self, grid, t, index, *, time_agreement=None):
+        """``dF/dt`` at flat vertex ``index`` alone (:meth:`vertex_data`'s, the same floats)."""
         self._check_grid(grid)
         index = np.asarray(index)
         D = np.zeros(len(index))
         for k, w in self._bracket(t):
-            D += w * self._frame_dt_at(k, index)
-        return self._vertex_values(t, index), self.vertex_gradient(grid, t, index,
-                                                                   kinks=kinks), D
+            D += w * self._frame_dt_at(k, index, time_agreement)
+        return D
 
     def _vertex_values(self, t, index) -> np.ndarray:
         """F at flat vertex ``index``, linear in time between the bracketing frames."""
@@ -513,10 +539,10 @@ class SampledLevelSet(LevelSet):
 
 
 # ------------------------------------------------------------------- helpers
-def _agree(a, b):
-    """Where two time differences of the same values agree to ``DT_SMOOTH`` of their size:
-    the values are smooth in time over both stencils."""
-    return np.abs(b - a) <= DT_SMOOTH * 0.5 * (np.abs(a) + np.abs(b))
+def _agree(a, b, tol=DT_SMOOTH):
+    """Where two time differences of the same values agree to ``tol`` of their size: the
+    values are smooth in time over both stencils."""
+    return np.abs(b - a) <= tol * 0.5 * (np.abs(a) + np.abs(b))
 
 
 def _kinked(dc, db, df, slope):

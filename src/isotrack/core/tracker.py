@@ -41,7 +41,7 @@ from .killing import (
     stiffness_system,
     tangent_basis,
 )
-from .levelset import FRAME_CACHE_BYTES, _check_times
+from .levelset import DT_SMOOTH_COARSE, FRAME_CACHE_BYTES, _check_times
 from .parallel import (
     FRAME_BYTES_PER_VERTEX,
     MEMORY_SHARE,
@@ -184,7 +184,9 @@ class TrackResult:
         ``normal_filter``, the filter of their normals in grid cells (0: none;
         :meth:`Tracker.sequence_normal_filter`), and ``closest_normals``, whether those
         normals are taken at each band vertex's closest point on the surface
-        (:meth:`Tracker.sequence_closest_normals`).
+        (:meth:`Tracker.sequence_closest_normals`), and ``time_agreement``, up to which
+        relative difference their time derivatives take five frames (None: the default;
+        :meth:`Tracker.sequence_time_agreement`).
     """
 
     positions: np.ndarray
@@ -226,6 +228,10 @@ class TrackResult:
             lines.append(f"normals: from the frames filtered over {s['normal_filter']:g} cell(s)"
                          f"{where} (they fit this sequence's motion better, as re-distanced "
                          "frames do)")
+        if s.get("time_agreement"):
+            lines.append(f"time derivatives: from five frames wherever they agree with three "
+                         f"to {100 * s['time_agreement']:g} % (that fits this sequence's motion "
+                         "better than the default 2 %)")
         if s.get("iterations"):
             it = np.asarray(s["iterations"])
             lines.append(f"solver iterations per frame: {it.mean():.0f} (max {it.max()})")
@@ -418,6 +424,7 @@ class Tracker:
         self._sequence_order = None  # sequence_gradient_order(), chosen at its first call
         self._sequence_filter = 0.0  # sequence_normal_filter(), chosen with the order
         self._sequence_closest = False  # sequence_closest_normals(), chosen with the filter
+        self._sequence_time_agreement = None  # sequence_time_agreement(), chosen with them
         self.memory_note = None  # why scheduler="auto" ran fewer frames at once (fields())
         self._first_band = None  # (t, band, seen, seconds) that _auto_scheduler measured
         if not (np.isfinite(weak_rtol) and 0 < weak_rtol < 1):
@@ -445,6 +452,9 @@ class Tracker:
         dF/dt, and where it holds them already (a band of the same geometry) only grad F is
         computed anew: the same floats, without reading five frames again."""
         opts = {} if kinks is None else {"kinks": kinks}
+        data_opts = dict(opts)
+        if self.method == "akvf" and self.sequence_time_agreement() is not None:
+            data_opts["time_agreement"] = self._sequence_time_agreement  # before any band
         again = seen is not None and "F" in seen and hasattr(self.ls, "vertex_gradient")
         values = seen.get("values") if again else None
         if values is None:  # (given back during the first band's solves: read again)
@@ -453,7 +463,7 @@ class Tracker:
         def data(idx):
             if again and idx is seen["index"]:
                 return seen["F"], self.ls.vertex_gradient(self.grid, t, idx, **opts), seen["dt"]
-            F, G, D = self.ls.vertex_data(self.grid, t, idx, **opts)
+            F, G, D = self.ls.vertex_data(self.grid, t, idx, **data_opts)
             if seen is not None:
                 seen.update(values=values, index=idx, F=F, dt=D)
             return F, G, D
@@ -632,6 +642,25 @@ class Tracker:
         self.sequence_gradient_order()
         return self._sequence_closest
 
+    def sequence_time_agreement(self) -> float | None:
+        """The relative difference up to which this sequence's time derivatives take five
+        frames instead of three (``SampledLevelSet.vertex_data(time_agreement=)``), or
+        None for the default (:data:`isotrack.core.levelset.DT_SMOOTH`, 2 %).
+
+        Chosen with the gradients (``gradient_order="auto"``), on the same frames and
+        with the normals chosen there: :data:`~isotrack.core.levelset.DT_SMOOTH_COARSE`
+        (20 %) where the normal speeds it gives fit the best rigid motion better (median
+        RMS misfit ratio below ``HIGHER_ORDER_GAIN``). Frames far apart take it: their
+        three-frame differences carry a rotation's curvature error larger than 2 %, so
+        that the default took three frames where five are needed. Measured (mean final
+        error / size): the MacCormack-advected ellipse at 200^2, 11 frames, 0.198 % ->
+        0.034 %; an exactly moved ellipse fast-marched every frame (200^2, 11 frames)
+        0.59 % -> 0.028 %. Re-distanced frames close together keep the default: there
+        noise, not curvature, is what the two stencils disagree by.
+        """
+        self.sequence_gradient_order()
+        return self._sequence_time_agreement
+
     def _choose_gradient_order(self) -> int:
         choice, ls = self.gradient_order, self.ls
         if choice == 2 or not _finite_differences(ls) or not hasattr(ls, "vertex_gradient"):
@@ -646,7 +675,7 @@ class Tracker:
                                                                   last - first + 1))))
         centre = 0.5 * (self.grid.lower + self.grid.upper)
         h = float(self.grid.spacing.max())
-        ratios, kinked, cells, fits = [], [], [], []
+        ratios, kinked, cells, fits, fourth = [], [], [], [], []
         for k in frames.astype(int):
             t = float(ls.times[k])
             near = np.flatnonzero(np.abs(ls.grid_values(self.grid, t).reshape(-1)) <= self.eps)
@@ -655,8 +684,9 @@ class Tracker:
             second = rigid_consistency(x, G2, D)
             if not (np.isfinite(second) and second > 0):
                 continue
-            ratios.append(rigid_consistency(x, ls.vertex_gradient(self.grid, t, near, order=4),
-                                            D) / second)
+            G4 = ls.vertex_gradient(self.grid, t, near, order=4)
+            ratios.append(rigid_consistency(x, G4, D) / second)
+            fourth.append(G4)
             fits.append((t, near, F, x, G2, D))  # for the filtered normals, if it comes to them
             one_sided = ls.vertex_gradient(self.grid, t, near, kinks=True)
             kinked.append(float(np.mean(np.any(one_sided != G2, axis=1))))
@@ -665,24 +695,36 @@ class Tracker:
             cells.append(float(np.sqrt(np.mean(speed**2))) * step / h)
         if not ratios:
             return 2
+        order, normals = 2, [G2 for *_, G2, _ in fits]
         if np.median(kinked) > KINKED_BAND and np.median(cells) > KINKED_MOTION:
-            return 2
-        if np.median(ratios) < HIGHER_ORDER_GAIN:
-            return 4
-        if hasattr(ls, "vertex_filtered_normals"):  # the filter only where second order stays
-            def misfit(t, near, F, x, G2, D, closest):
+            pass
+        elif np.median(ratios) < HIGHER_ORDER_GAIN:
+            order, normals = 4, [G4 for G4 in fourth]
+        elif hasattr(ls, "vertex_filtered_normals"):  # the filter only where second order stays
+            def filtered_normals(t, near, F, x, G2, D, closest):
                 n = ls.vertex_filtered_normals(self.grid, t, near, NORMAL_FILTER,
                                                closest=closest, values=F)
-                return rigid_consistency(x, n * row_norms(G2)[:, None], D, rms=True)
+                return n * row_norms(G2)[:, None]
 
-            filtered = [misfit(*fit, False) for fit in fits]
+            filt = [filtered_normals(*fit, False) for fit in fits]
+            filtered = [rigid_consistency(x, G, D, rms=True)
+                        for (*_, x, _, D), G in zip(fits, filt)]
             plain = [rigid_consistency(x, G2, D, rms=True) for *_, x, G2, D in fits]
             if np.median(np.divide(filtered, plain)) < HIGHER_ORDER_GAIN:
-                self._sequence_filter = NORMAL_FILTER
-                closest = [misfit(*fit, True) for fit in fits]
+                self._sequence_filter, normals = NORMAL_FILTER, filt
+                near_pts = [filtered_normals(*fit, True) for fit in fits]
+                closest = [rigid_consistency(x, G, D, rms=True)
+                           for (*_, x, _, D), G in zip(fits, near_pts)]
                 if np.median(np.divide(closest, filtered)) < HIGHER_ORDER_GAIN:
-                    self._sequence_closest = True
-        return 2
+                    self._sequence_closest, normals = True, near_pts
+        if hasattr(ls, "vertex_dt"):  # frames far apart: five-frame time differences
+            coarse = [rigid_consistency(x, G, ls.vertex_dt(self.grid, t, near,
+                                                           time_agreement=DT_SMOOTH_COARSE),
+                                        rms=True) / rigid_consistency(x, G, D, rms=True)
+                      for (t, near, _, x, _, D), G in zip(fits, normals)]
+            if np.median(coarse) < HIGHER_ORDER_GAIN:
+                self._sequence_time_agreement = DT_SMOOTH_COARSE
+        return order
 
     def _robust(self):
         """``(length, iterations)`` of the robust normal constraint, or None for the hard one.
@@ -1004,6 +1046,7 @@ class Tracker:
             cur = nxt
         stats["normal_filter"] = self._sequence_filter  # the sequence's, chosen in fields()
         stats["closest_normals"] = self._sequence_closest
+        stats["time_agreement"] = self._sequence_time_agreement
         if self.memory_note:
             stats["memory_note"] = self.memory_note
         return TrackResult(pos, alive, times, faces=faces, stats=stats, offsets=offsets)
