@@ -985,7 +985,10 @@ def aggregate_galerkin_reference(rows, agg, vals, na):
 # its own, but compiled without the GIL: scikit-fmm holds it through the whole
 # march, which left the other frames' threads waiting (24 ms a frame at 75^3).
 # The march is also twice as fast as scikit-fmm's (a 75^3 box, 4 cells wide: 27
-# against 54 ms), most of it in the start, a pass over the box.
+# against 54 ms), most of it in the start, a pass over the box. Each loop writes the
+# step to a neighbour out (``c = coord[dim] + step`` checked, then the flat index): a
+# helper returning -1 off the array made such a pass ten times slower (32 against 2.9 ms
+# at 75^3, numba 0.68), as numba could then not tell the index from a negative one.
 _FAR, _TRIAL, _KNOWN = 0, 1, 2
 _HEAP_START = 4096  # the heap's first length (it holds the front: a few % of the box)
 
@@ -1131,6 +1134,29 @@ def _heap_pop(key, node, where, size):
 _heap_pop_jit = numba.njit(cache=True, nogil=True)(_heap_pop)
 
 
+def _appended(arr, n, value):
+    """``arr`` with ``arr[n] = value``, twice as long first where it is full."""
+    if n == len(arr):
+        grown = np.empty(2 * n, dtype=arr.dtype)
+        grown[:n] = arr
+        arr = grown
+    arr[n] = value
+    return arr
+
+
+_appended_jit = numba.njit(cache=True, nogil=True)(_appended)
+
+
+def _heap_push(key, node, where, size, j, value):
+    """Vertex ``j`` into a heap of ``size`` entries with key ``value``; the heap's arrays
+    (twice as long where they were full)."""
+    if size == len(key):
+        key, node = _heap_grown_jit(key, node)
+    key[size], node[size], where[j] = value, j, size
+    _heap_up_jit(key, node, where, size)
+    return key, node
+
+
 def _heap_grown(key, node):
     """The heap's arrays, twice as long (the first entries copied)."""
     k2 = np.empty(2 * len(key))
@@ -1141,6 +1167,7 @@ def _heap_grown(key, node):
 
 
 _heap_grown_jit = numba.njit(cache=True, nogil=True)(_heap_grown)
+_heap_push_jit = numba.njit(cache=True, nogil=True)(_heap_push)
 
 
 def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
@@ -1170,11 +1197,7 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
         if phi[i] == 0.0:
             flag[i] = _KNOWN
             dist[i] = 0.0
-            if nk == len(known):
-                grown = np.empty(2 * nk, dtype=np.int64)
-                grown[:nk] = known
-                known = grown
-            known[nk] = i
+            known = _appended_jit(known, nk, i)
             nk += 1
             continue
         dsum = 0.0
@@ -1197,11 +1220,7 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
         if borders:
             dist[i] = -np.sqrt(1.0 / dsum) if phi[i] < 0.0 else np.sqrt(1.0 / dsum)
             flag[i] = _KNOWN
-            if nk == len(known):
-                grown = np.empty(2 * nk, dtype=np.int64)
-                grown[:nk] = known
-                known = grown
-            known[nk] = i
+            known = _appended_jit(known, nk, i)
             nk += 1
     # the trial vertices (a known neighbour) in a binary heap of |distance|; a trial
     # vertex's first distance is from the known set above whichever neighbour finds it
@@ -1223,11 +1242,8 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
                     flag[j] = _TRIAL
                     d = _fmm_update(j, phi, dist, flag, shape, shift, idx2, coord)
                     dist[j] = d
-                    if size == len(key):
-                        key, node = _heap_grown_jit(key, node)
-                    key[size], node[size], where[j] = abs(d), j, size
+                    key, node = _heap_push_jit(key, node, where, size, j, abs(d))
                     size += 1
-                    _heap_up_jit(key, node, where, size - 1)
     ready = np.empty(16, dtype=np.int64)  # the vertices of one distance, known together
     while size > 0:
         value, i = key[0], node[0]
@@ -1243,11 +1259,7 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
             _heap_pop_jit(key, node, where, size)
             size -= 1
             flag[j] = _KNOWN
-            if nr == len(ready):
-                grown = np.empty(2 * nr, dtype=np.int64)
-                grown[:nr] = ready
-                ready = grown
-            ready[nr] = j
+            ready = _appended_jit(ready, nr, j)
             nr += 1
         for r in range(nr):
             i = ready[r]
@@ -1267,11 +1279,8 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
                                 _heap_set_jit(key, node, where, where[j], abs(d), size)
                             else:
                                 flag[j] = _TRIAL
-                                if size == len(key):
-                                    key, node = _heap_grown_jit(key, node)
-                                key[size], node[size], where[j] = abs(d), j, size
+                                key, node = _heap_push_jit(key, node, where, size, j, abs(d))
                                 size += 1
-                                _heap_up_jit(key, node, where, size - 1)
                     else:  # the vertex two steps on, past a known one: its second order
                         c += step
                         j2 = j + step * shift[dim]
