@@ -11,6 +11,8 @@ Cases (errors: mean final distance to the exactly moved point / the shape's size
 - the same with ``-fmm``: each frame re-distanced by fast marching (scikit-fmm);
 - ``ellipse-fmm-<grid>-<frames>``: the re-distanced ellipse on other grids and frame
   counts (only when named: ``--case ellipse-fmm-300-26``);
+- ``ellipse-mac-200-11``, ``ellipse-mac-100-11``, ``zalesak-mac-200-11``: solver output
+  with 11 frames, 0.1 rad apart (only when named);
 - ``fast-marched-<grid>-<frames>``: an ellipse moved exactly, each frame re-distanced
   by fast marching from its analytic values (only when named);
 - ``spot-field``: the relative RMS error, at Spot's vertices, of the field at t = 0.5
@@ -118,6 +120,9 @@ for _s, _g in (("ellipse", 200), ("zalesak", 200), ("ellipsoid", 64)):
 SWEEP = {f"ellipse-fmm-{_g}-{_f}": _adv_case("ellipse", _g, _f, True)
          for _g, _f in ((100, 11), (100, 26), (150, 26), (300, 26), (200, 51), (300, 51),
                         (300, 101))}
+# solver output with frames far apart (0.1 rad a frame)
+SWEEP.update({f"{_s}-mac-{_g}-11": _adv_case(_s, _g, 11, False)
+              for _s, _g in (("ellipse", 200), ("ellipse", 100), ("zalesak", 200))})
 
 
 def _fast_marched_case(grid, frames):

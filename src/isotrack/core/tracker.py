@@ -675,17 +675,30 @@ class Tracker:
                                                                   last - first + 1))))
         centre = 0.5 * (self.grid.lower + self.grid.upper)
         h = float(self.grid.spacing.max())
-        ratios, kinked, cells, fits, fourth = [], [], [], [], []
+        data = []  # (k, t, near, F, x, G2, D) of the frames whose misfit is finite
         for k in frames.astype(int):
             t = float(ls.times[k])
             near = np.flatnonzero(np.abs(ls.grid_values(self.grid, t).reshape(-1)) <= self.eps)
             F, G2, D = ls.vertex_data(self.grid, t, near, kinks=False)
             x = self.grid.points(near) - centre
             second = rigid_consistency(x, G2, D)
-            if not (np.isfinite(second) and second > 0):
-                continue
+            if np.isfinite(second) and second > 0:
+                data.append((k, t, near, F, x, G2, D))
+        if not data:
+            return 2
+        if hasattr(ls, "vertex_dt"):  # frames far apart: five-frame time differences
+            # first, so that the normals below are chosen with the speeds they will meet
+            coarse = [ls.vertex_dt(self.grid, t, near, time_agreement=DT_SMOOTH_COARSE)
+                      for _, t, near, *_ in data]
+            gain = [rigid_consistency(x, G2, Dc, rms=True) / rigid_consistency(x, G2, D, rms=True)
+                    for (*_, x, G2, D), Dc in zip(data, coarse)]
+            if np.median(gain) < HIGHER_ORDER_GAIN:
+                self._sequence_time_agreement = DT_SMOOTH_COARSE
+                data = [(*d[:6], Dc) for d, Dc in zip(data, coarse)]
+        ratios, kinked, cells, fits, fourth = [], [], [], [], []
+        for k, t, near, F, x, G2, D in data:
             G4 = ls.vertex_gradient(self.grid, t, near, order=4)
-            ratios.append(rigid_consistency(x, G4, D) / second)
+            ratios.append(rigid_consistency(x, G4, D) / rigid_consistency(x, G2, D))
             fourth.append(G4)
             fits.append((t, near, F, x, G2, D))  # for the filtered normals, if it comes to them
             one_sided = ls.vertex_gradient(self.grid, t, near, kinks=True)
@@ -693,13 +706,11 @@ class Tracker:
             step = np.diff(ls.times[max(k - 1, 0):k + 2]).mean()
             speed = D / np.maximum(row_norms(G2), 1e-300)
             cells.append(float(np.sqrt(np.mean(speed**2))) * step / h)
-        if not ratios:
-            return 2
-        order, normals = 2, [G2 for *_, G2, _ in fits]
+        order = 2
         if np.median(kinked) > KINKED_BAND and np.median(cells) > KINKED_MOTION:
             pass
         elif np.median(ratios) < HIGHER_ORDER_GAIN:
-            order, normals = 4, [G4 for G4 in fourth]
+            order = 4
         elif hasattr(ls, "vertex_filtered_normals"):  # the filter only where second order stays
             def filtered_normals(t, near, F, x, G2, D, closest):
                 n = ls.vertex_filtered_normals(self.grid, t, near, NORMAL_FILTER,
@@ -711,19 +722,11 @@ class Tracker:
                         for (*_, x, _, D), G in zip(fits, filt)]
             plain = [rigid_consistency(x, G2, D, rms=True) for *_, x, G2, D in fits]
             if np.median(np.divide(filtered, plain)) < HIGHER_ORDER_GAIN:
-                self._sequence_filter, normals = NORMAL_FILTER, filt
-                near_pts = [filtered_normals(*fit, True) for fit in fits]
-                closest = [rigid_consistency(x, G, D, rms=True)
-                           for (*_, x, _, D), G in zip(fits, near_pts)]
+                self._sequence_filter = NORMAL_FILTER
+                closest = [rigid_consistency(fit[3], filtered_normals(*fit, True), fit[5],
+                                             rms=True) for fit in fits]
                 if np.median(np.divide(closest, filtered)) < HIGHER_ORDER_GAIN:
-                    self._sequence_closest, normals = True, near_pts
-        if hasattr(ls, "vertex_dt"):  # frames far apart: five-frame time differences
-            coarse = [rigid_consistency(x, G, ls.vertex_dt(self.grid, t, near,
-                                                           time_agreement=DT_SMOOTH_COARSE),
-                                        rms=True) / rigid_consistency(x, G, D, rms=True)
-                      for (t, near, _, x, _, D), G in zip(fits, normals)]
-            if np.median(coarse) < HIGHER_ORDER_GAIN:
-                self._sequence_time_agreement = DT_SMOOTH_COARSE
+                    self._sequence_closest = True
         return order
 
     def _robust(self):
