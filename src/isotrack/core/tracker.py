@@ -648,7 +648,8 @@ class Tracker:
         None for the default (:data:`isotrack.core.levelset.DT_SMOOTH`, 2 %).
 
         Chosen with the gradients (``gradient_order="auto"``), on the same frames and
-        with the normals chosen there: :data:`~isotrack.core.levelset.DT_SMOOTH_COARSE`
+        before them (so that the normals are chosen with the speeds the fields will
+        use), with the centred normals: :data:`~isotrack.core.levelset.DT_SMOOTH_COARSE`
         (20 %) where the normal speeds it gives fit the best rigid motion better (median
         RMS misfit ratio below ``HIGHER_ORDER_GAIN``). Frames far apart take it: their
         three-frame differences carry a rotation's curvature error larger than 2 %, so
