@@ -344,6 +344,10 @@ def test_frames_far_apart_take_five_frame_time_differences():
     err = np.linalg.norm(r.positions[-1] - sc.truth(r.positions[0], 1.0), axis=1).mean()
     floor = surface_floor(sc, seeds, 1.0).mean()
     assert err < 2.5 * floor + 2e-4 * sc.size, (err / sc.size, floor / sc.size)
+    pooled = Tracker(sc.levelset, sc.grid).track(seeds[:5], sc.times[:6], scheduler=2)
+    serial = Tracker(sc.levelset, sc.grid).track(seeds[:5], sc.times[:6])
+    assert pooled.stats["time_agreement"] == DT_SMOOTH_COARSE  # the choice travels
+    assert np.array_equal(serial.positions, pooled.positions)
     ls, _, _ = _redistanced_ellipse_sequence()
     assert Tracker(ls).sequence_time_agreement() is None
 
