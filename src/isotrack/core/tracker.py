@@ -696,23 +696,21 @@ class Tracker:
             if np.median(gain) < HIGHER_ORDER_GAIN:
                 self._sequence_time_agreement = DT_SMOOTH_COARSE
                 data = [(*d[:6], Dc) for d, Dc in zip(data, coarse)]
-        ratios, kinked, cells, fits, fourth = [], [], [], [], []
+        ratios, kinked, cells, fits = [], [], [], []
         for k, t, near, F, x, G2, D in data:
-            G4 = ls.vertex_gradient(self.grid, t, near, order=4)
-            ratios.append(rigid_consistency(x, G4, D) / rigid_consistency(x, G2, D))
-            fourth.append(G4)
+            ratios.append(rigid_consistency(x, ls.vertex_gradient(self.grid, t, near, order=4),
+                                            D) / rigid_consistency(x, G2, D))
             fits.append((t, near, F, x, G2, D))  # for the filtered normals, if it comes to them
             one_sided = ls.vertex_gradient(self.grid, t, near, kinks=True)
             kinked.append(float(np.mean(np.any(one_sided != G2, axis=1))))
             step = np.diff(ls.times[max(k - 1, 0):k + 2]).mean()
             speed = D / np.maximum(row_norms(G2), 1e-300)
             cells.append(float(np.sqrt(np.mean(speed**2))) * step / h)
-        order = 2
         if np.median(kinked) > KINKED_BAND and np.median(cells) > KINKED_MOTION:
-            pass
-        elif np.median(ratios) < HIGHER_ORDER_GAIN:
-            order = 4
-        elif hasattr(ls, "vertex_filtered_normals"):  # the filter only where second order stays
+            return 2
+        if np.median(ratios) < HIGHER_ORDER_GAIN:
+            return 4
+        if hasattr(ls, "vertex_filtered_normals"):  # the filter only where second order stays
             def filtered_normals(t, near, F, x, G2, D, closest):
                 n = ls.vertex_filtered_normals(self.grid, t, near, NORMAL_FILTER,
                                                closest=closest, values=F)
@@ -728,7 +726,7 @@ class Tracker:
                                              rms=True) for fit in fits]
                 if np.median(np.divide(closest, filtered)) < HIGHER_ORDER_GAIN:
                     self._sequence_closest = True
-        return order
+        return 2
 
     def _robust(self):
         """``(length, iterations)`` of the robust normal constraint, or None for the hard one.
