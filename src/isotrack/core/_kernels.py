@@ -1017,13 +1017,14 @@ def _fmm_root(a, b, c, positive):
 _fmm_root_jit = numba.njit(cache=True, nogil=True, inline="always")(_fmm_root)
 
 
-def _fmm_update_py(i, phi, dist, flag, shape, shift, idx2, coord):
+def _fmm_update_py(i, phi, dist, flag, shape, shift, idx2, coord, nearest):
     """Vertex ``i``'s distance from its known neighbours: the second-order upwind update
     (a second known vertex beyond the first, no farther from the surface: one-sided second
     differences along that axis), else first order, else the first-order quadratic's
     minimum. The floats of scikit-fmm's ``updatePointOrderTwo``, its choices included (the
     second vertex of an earlier direction stays where a later one is nearer but has none).
-    ``coord``: scratch for i's multi-index."""
+    ``coord``: scratch for i's multi-index; ``nearest``: scratch for the nearest known
+    neighbour's distance along each axis (the first-order update's data)."""
     _fmm_coords(i, shape, coord)
     a = b = c = 0.0
     for dim in range(len(shape)):
@@ -1043,6 +1044,7 @@ def _fmm_update_py(i, phi, dist, flag, shape, shift, idx2, coord):
                     if flag[n2] == _KNOWN and ((dist[n2] <= v1 and v1 >= 0.0)
                                                or (dist[n2] >= v1 and v1 <= 0.0)):
                         v2 = dist[n2]
+        nearest[dim] = v1
         if v2 < np.inf:
             tp = (1.0 / 3.0) * (4.0 * v1 - v2)
             a += idx2[dim] * 2.25
@@ -1056,16 +1058,9 @@ def _fmm_update_py(i, phi, dist, flag, shape, shift, idx2, coord):
     u = _fmm_root_jit(a, b, c, positive)
     if not np.isnan(u):
         return u
-    a = b = c = 0.0  # first order
+    a = b = c = 0.0  # first order, from the same nearest neighbours
     for dim in range(len(shape)):
-        v1 = np.inf
-        for s in range(2):
-            step = 2 * s - 1
-            cc = coord[dim] + step
-            if cc >= 0 and cc < shape[dim]:
-                n = i + step * shift[dim]
-                if flag[n] == _KNOWN and abs(dist[n]) < abs(v1):
-                    v1 = dist[n]
+        v1 = nearest[dim]
         if v1 < np.inf:
             a += idx2[dim]
             b -= idx2[dim] * 2.0 * v1
@@ -1147,16 +1142,6 @@ def _appended(arr, n, value):
 _appended_jit = numba.njit(cache=True, nogil=True)(_appended)
 
 
-def _heap_push(key, node, where, size, j, value):
-    """Vertex ``j`` into a heap of ``size`` entries with key ``value``; the heap's arrays
-    (twice as long where they were full)."""
-    if size == len(key):
-        key, node = _heap_grown_jit(key, node)
-    key[size], node[size], where[j] = value, j, size
-    _heap_up_jit(key, node, where, size)
-    return key, node
-
-
 def _heap_grown(key, node):
     """The heap's arrays, twice as long (the first entries copied)."""
     k2 = np.empty(2 * len(key))
@@ -1167,6 +1152,18 @@ def _heap_grown(key, node):
 
 
 _heap_grown_jit = numba.njit(cache=True, nogil=True)(_heap_grown)
+
+
+def _heap_push(key, node, where, size, j, value):
+    """Vertex ``j`` into a heap of ``size`` entries with key ``value``; the heap's arrays
+    (twice as long where they were full)."""
+    if size == len(key):
+        key, node = _heap_grown_jit(key, node)
+    key[size], node[size], where[j] = value, j, size
+    _heap_up_jit(key, node, where, size)
+    return key, node
+
+
 _heap_push_jit = numba.njit(cache=True, nogil=True)(_heap_push)
 
 
@@ -1182,6 +1179,7 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
     idx2 = 1.0 / dx / dx
     flag = np.zeros(n, dtype=np.int8)
     coord = np.zeros(D, dtype=np.int64)
+    nearest = np.empty(D)
     # known at the start: the zeros, and every vertex with a sign change to a neighbour at
     # the distance that the linear interpolations along the axes give
     known = np.empty(64, dtype=np.int64)
@@ -1240,7 +1238,7 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
                 j = known[r] + step * shift[dim]
                 if flag[j] == _FAR:
                     flag[j] = _TRIAL
-                    d = _fmm_update(j, phi, dist, flag, shape, shift, idx2, coord)
+                    d = _fmm_update(j, phi, dist, flag, shape, shift, idx2, coord, nearest)
                     dist[j] = d
                     key, node = _heap_push_jit(key, node, where, size, j, abs(d))
                     size += 1
@@ -1272,7 +1270,7 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
                         continue
                     j = i + step * shift[dim]
                     if flag[j] != _KNOWN:
-                        d = _fmm_update(j, phi, dist, flag, shape, shift, idx2, coord)
+                        d = _fmm_update(j, phi, dist, flag, shape, shift, idx2, coord, nearest)
                         if d != 0.0:
                             dist[j] = d
                             if flag[j] == _TRIAL:
@@ -1285,7 +1283,7 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
                         c += step
                         j2 = j + step * shift[dim]
                         if c >= 0 and c < shape[dim] and flag[j2] == _TRIAL:
-                            d = _fmm_update(j2, phi, dist, flag, shape, shift, idx2, coord)
+                            d = _fmm_update(j2, phi, dist, flag, shape, shift, idx2, coord, nearest)
                             if d != 0.0:
                                 dist[j2] = d
                                 _heap_set_jit(key, node, where, where[j2], abs(d), size)

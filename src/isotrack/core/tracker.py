@@ -453,8 +453,9 @@ class Tracker:
         computed anew: the same floats, without reading five frames again."""
         opts = {} if kinks is None else {"kinks": kinks}
         data_opts = dict(opts)
-        if self.method == "akvf" and self.sequence_time_agreement() is not None:
-            data_opts["time_agreement"] = self._sequence_time_agreement  # before any band
+        agreement = self.sequence_time_agreement() if self.method == "akvf" else None
+        if agreement is not None:  # chosen before any band
+            data_opts["time_agreement"] = agreement
         again = seen is not None and "F" in seen and hasattr(self.ls, "vertex_gradient")
         values = seen.get("values") if again else None
         if values is None:  # (given back during the first band's solves: read again)
@@ -676,31 +677,34 @@ class Tracker:
                                                                   last - first + 1))))
         centre = 0.5 * (self.grid.lower + self.grid.upper)
         h = float(self.grid.spacing.max())
-        data = []  # (k, t, near, F, x, G2, D) of the frames whose misfit is finite
+        data, second = [], []  # (k, t, near, F, x, G2, D) of the frames whose misfit is finite
         for k in frames.astype(int):
             t = float(ls.times[k])
             near = np.flatnonzero(np.abs(ls.grid_values(self.grid, t).reshape(-1)) <= self.eps)
             F, G2, D = ls.vertex_data(self.grid, t, near, kinks=False)
             x = self.grid.points(near) - centre
-            second = rigid_consistency(x, G2, D)
-            if np.isfinite(second) and second > 0:
+            misfit = rigid_consistency(x, G2, D)
+            if np.isfinite(misfit) and misfit > 0:
                 data.append((k, t, near, F, x, G2, D))
+                second.append(misfit)
         if not data:
             return 2
+        plain = [rigid_consistency(x, G2, D, rms=True) for *_, x, G2, D in data]
         if hasattr(ls, "vertex_dt"):  # frames far apart: five-frame time differences
             # first, so that the normals below are chosen with the speeds they will meet
             coarse = [ls.vertex_dt(self.grid, t, near, time_agreement=DT_SMOOTH_COARSE)
                       for _, t, near, *_ in data]
-            gain = [rigid_consistency(x, G2, Dc, rms=True) / rigid_consistency(x, G2, D, rms=True)
-                    for (*_, x, G2, D), Dc in zip(data, coarse)]
-            if np.median(gain) < HIGHER_ORDER_GAIN:
+            with_coarse = [rigid_consistency(x, G2, Dc, rms=True)
+                           for (*_, x, G2, _), Dc in zip(data, coarse)]
+            if np.median(np.divide(with_coarse, plain)) < HIGHER_ORDER_GAIN:
                 self._sequence_time_agreement = DT_SMOOTH_COARSE
                 data = [(*d[:6], Dc) for d, Dc in zip(data, coarse)]
-        ratios, kinked, cells, fits = [], [], [], []
-        for k, t, near, F, x, G2, D in data:
+                plain = with_coarse
+                second = [rigid_consistency(x, G2, D) for *_, x, G2, D in data]
+        ratios, kinked, cells = [], [], []
+        for (k, t, near, _, x, G2, D), misfit in zip(data, second):
             ratios.append(rigid_consistency(x, ls.vertex_gradient(self.grid, t, near, order=4),
-                                            D) / rigid_consistency(x, G2, D))
-            fits.append((t, near, F, x, G2, D))  # for the filtered normals, if it comes to them
+                                            D) / misfit)
             one_sided = ls.vertex_gradient(self.grid, t, near, kinks=True)
             kinked.append(float(np.mean(np.any(one_sided != G2, axis=1))))
             step = np.diff(ls.times[max(k - 1, 0):k + 2]).mean()
@@ -711,19 +715,15 @@ class Tracker:
         if np.median(ratios) < HIGHER_ORDER_GAIN:
             return 4
         if hasattr(ls, "vertex_filtered_normals"):  # the filter only where second order stays
-            def filtered_normals(t, near, F, x, G2, D, closest):
+            def misfit_filtered(t, near, F, x, G2, D, closest):  # RMS, as `plain`
                 n = ls.vertex_filtered_normals(self.grid, t, near, NORMAL_FILTER,
                                                closest=closest, values=F)
-                return n * row_norms(G2)[:, None]
+                return rigid_consistency(x, n * row_norms(G2)[:, None], D, rms=True)
 
-            filt = [filtered_normals(*fit, False) for fit in fits]
-            filtered = [rigid_consistency(x, G, D, rms=True)
-                        for (*_, x, _, D), G in zip(fits, filt)]
-            plain = [rigid_consistency(x, G2, D, rms=True) for *_, x, G2, D in fits]
+            filtered = [misfit_filtered(*d[1:], False) for d in data]
             if np.median(np.divide(filtered, plain)) < HIGHER_ORDER_GAIN:
                 self._sequence_filter = NORMAL_FILTER
-                closest = [rigid_consistency(fit[3], filtered_normals(*fit, True), fit[5],
-                                             rms=True) for fit in fits]
+                closest = [misfit_filtered(*d[1:], True) for d in data]
                 if np.median(np.divide(closest, filtered)) < HIGHER_ORDER_GAIN:
                     self._sequence_closest = True
         return 2
