@@ -311,6 +311,33 @@ def test_frames_kept_in_memory_are_bounded_in_bytes(monkeypatch):
     assert np.array_equal(a.positions, b.positions)
 
 
+def test_time_derivatives_of_large_mapped_frames_read_their_vertices_alone(tmp_path,
+                                                                           monkeypatch):
+    """Frames too large for the cache to hold five: a time derivative reads the other
+    frames' values at its vertices from the file, not whole frames (the same floats; the
+    tracks too)."""
+    import isotrack.core.levelset as L
+    from isotrack.io import load_sequence, save_sequence
+
+    sc = scenes.get("ellipse-rotate", grid=60, frames=8)
+    save_sequence(tmp_path / "s.npz", sc.levelset.sample(sc.grid, sc.times))
+    ls = load_sequence(tmp_path / "s.npz")
+    assert isinstance(ls._values, np.memmap)
+    idx = np.flatnonzero(np.abs(ls.frame(3).reshape(-1)) < 0.05)
+    want = {k: ls.vertex_dt(sc.grid, sc.times[k], idx) for k in (0, 3, 7)}
+    a = Tracker(ls).track(sc.seeds(20))
+    monkeypatch.setattr(L, "FRAME_CACHE_BYTES", 1)
+    big = load_sequence(tmp_path / "s.npz")
+    read = []
+    frame = big.frame
+    monkeypatch.setattr(big, "frame", lambda k: read.append(int(k)) or frame(k))
+    for k, d in want.items():
+        assert np.array_equal(big.vertex_dt(sc.grid, sc.times[k], idx), d)
+    assert read == []  # five (or four) frames at each time, none read whole
+    monkeypatch.setattr(big, "frame", frame)
+    assert np.array_equal(Tracker(big).track(sc.seeds(20)).positions, a.positions)
+
+
 def test_vertex_gradient_is_vertex_data_s_gradient():
     """grad F alone (the exact fallback's second band) is vertex_data's, float for float."""
     sc = scenes.get("ellipse-rotate", grid=50, frames=6)

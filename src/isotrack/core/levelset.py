@@ -35,7 +35,9 @@ __all__ = ["AnalyticLevelSet", "SampledLevelSet", "LevelSet", "DT_SMOOTH", "DT_S
 #: six (the five of a time derivative, and the next), and no more than fit in this many
 #: bytes, but always two. A 256^3 frame is 134 MB: six of them were 0.8 GB of a run's peak;
 #: a frame read again from the operating system's file cache costs about 30 ms there,
-#: against 10 s for its field.
+#: against 10 s for its field. Where five frames do not fit, a time derivative reads the
+#: other frames at its vertices alone (``SampledLevelSet._frame_values_at``): 0.13 s
+#: against 0.76 s for the five-frame dF/dt of a 256^3 band, cold.
 FRAME_CACHE_BYTES = 384 * 2**20
 
 #: The five-frame time derivative replaces the three-frame one at a vertex where the two
@@ -315,6 +317,26 @@ class SampledLevelSet(LevelSet):
                 self._cache.popitem(last=False)
         return arr
 
+    def _frame_values_at(self, k: int, index: np.ndarray) -> np.ndarray:
+        """Frame ``k``'s values at flat vertex ``index`` (the floats of ``frame(k)[index]``).
+
+        A frame held in memory gives them; a frame on a memory-mapped file too large for
+        the cache to hold the five frames of a time derivative gives them from the file
+        for these vertices alone, without reading (and copying) the whole frame: at 256^3
+        the four other frames of each field's time derivative were 134 MB copies each,
+        evicted again before the next field could use them (a cache of two frames).
+        """
+        k = int(k)
+        with self._lock:
+            arr = self._cache.get(k)
+        if arr is None and isinstance(self._values, np.memmap):
+            view = self._values[k]
+            if 5 * view.nbytes > FRAME_CACHE_BYTES and view.flags.c_contiguous:
+                out = np.array(view.reshape(-1)[index], dtype=float)
+                release_pages(view)
+                return out
+        return (self.frame(k) if arr is None else arr).reshape(-1)[index]
+
     @property
     def _lock(self):
         lock = self.__dict__.get("_frame_lock")
@@ -370,7 +392,7 @@ class SampledLevelSet(LevelSet):
         if k == 0 or k == T - 1:  # one-sided at the ends of the sequence
             return self._end_dt_at(k, index, tol)
         five = 2 <= k <= T - 3
-        f = {j: self.frame(j).reshape(-1)[index] for j in range(k - 1 - five, k + 2 + five)}
+        f = {j: self._frame_values_at(j, index) for j in range(k - 1 - five, k + 2 + five)}
         d2 = _time_difference(t, f, range(k - 1, k + 2), k)  # centred, second order
         if not five:
             return d2
@@ -408,7 +430,7 @@ class SampledLevelSet(LevelSet):
         """
         t, T = self.times, len(self.times)
         js = [0, 1, 2, 3] if k == 0 else [T - 1, T - 2, T - 3, T - 4]  # nearest first
-        f = {j: self.frame(j).reshape(-1)[index] for j in js[:min(T, 4)]}
+        f = {j: self._frame_values_at(j, index) for j in js[:min(T, 4)]}
         d1 = (f[js[1]] - f[js[0]]) / (t[js[1]] - t[js[0]])  # first order on two frames
         if T < 4:
             return d1
