@@ -50,6 +50,15 @@ def _two_bands():
     return narrow_band(g, F, data, eps=0.05)
 
 
+def _penalised_args(rng, d, nv=50, per_row=4):
+    """Random block rows with each vertex's diagonal block among ``per_row`` blocks."""
+    blocks = rng.standard_normal((nv * per_row, d, d))
+    own = np.arange(nv) * per_row + rng.integers(0, per_row, nv)
+    normals = rng.standard_normal((nv, d))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    return blocks, own, blocks[own].copy(), normals, rng.random(nv)
+
+
 def _cases(name, rng):
     """Inputs of kernel ``name`` on 2D and 3D bands (and random ones where that is enough)."""
     bands = [_band("ellipse-shear", 60), _band("ellipsoid-shear", 26)]
@@ -94,6 +103,8 @@ def _cases(name, rng):
         A = sp.random(90, 90, density=0.2, random_state=np.random.default_rng(3), format="csr")
         out.append((A + A.T, 3))  # unsorted, general blocks
         return out
+    if name == "penalised_diagonal":
+        return [_penalised_args(rng, d) for d in (2, 3)]
     if name in ("block_rows", "block_matvec"):
         import scipy.sparse as sp
 
@@ -226,6 +237,22 @@ def test_every_kernel_has_a_reference():
     assert sorted(public) == sorted(K.KERNELS)
     for name, (compiled, reference) in K.KERNELS.items():
         assert compiled.__name__ == name and reference.__name__ == name + "_reference"
+
+
+def test_penalised_diagonal_rewrites_the_diagonal_blocks_alone_float_for_float(rng):
+    """robust.Penalised's reweighting: the same floats as numpy's sum, the other blocks as
+    they were (the pair test above hands the compiled kernel's output to the reference)."""
+    for d in (2, 3):
+        blocks, own, kblocks, normals, w = _penalised_args(rng, d)
+        before = blocks.copy()
+        out = K.penalised_diagonal(blocks, own, kblocks, normals, w)
+        assert out is blocks
+        nn = np.einsum("nk,nl->nkl", normals, normals)
+        want = before.copy()
+        want[own] = kblocks + w[:, None, None] * nn
+        assert np.array_equal(blocks, want)
+        other = np.setdiff1d(np.arange(len(blocks)), own)
+        assert np.array_equal(blocks[other], before[other])
 
 
 def test_components_finds_two_shapes():

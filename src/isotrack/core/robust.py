@@ -169,7 +169,7 @@ class Penalised:
         from .solvers.blocks import BlockOperator, block_rows_of
 
         self.K = K
-        self.nn = np.einsum("nk,nl->nkl", normals, normals)
+        self.normals = np.ascontiguousarray(normals, dtype=float)
         nv, d = normals.shape
         rows = block_rows_of(K, d)
         self.A = None
@@ -190,10 +190,13 @@ class Penalised:
 
     def __call__(self, weights):
         """The penalised matrix for weights ``(nv,)`` (``mu m_i w_i``)."""
-        pen = weights[:, None, None] * self.nn
         if self.A is None:
+            n = self.normals
+            pen = weights[:, None, None] * np.einsum("nk,nl->nkl", n, n)
             return (self.K + _block_diagonal_matrix(pen)).tocsr()
-        self.A.data[self.own] = self.kblocks + pen
+        from ._kernels import penalised_diagonal
+
+        penalised_diagonal(self.A.data, self.own, self.kblocks, self.normals, weights)
         return self.A
 
 
