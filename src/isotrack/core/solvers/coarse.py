@@ -106,7 +106,7 @@ def fit_candidates(agg, candidates, n_aggregates: int):
     -------
     P : (nv q, m) scipy CSR matrix with orthonormal columns; unknown ``i*q + s``.
     """
-    from .._kernels import aggregate_gram, aggregate_values
+    from .._kernels import aggregate_gram, aggregate_prolongation, aggregate_values
 
     nv, q, r = candidates.shape
     na = n_aggregates
@@ -120,11 +120,7 @@ def fit_candidates(agg, candidates, n_aggregates: int):
     col_id = (np.cumsum(keep.ravel()) - 1).reshape(na, r)  # kept (aggregate, k) -> column
     m = int(keep.sum())
     # CSR straight away: row (i, s) holds the kept columns of i's aggregate, increasing
-    mask = np.broadcast_to(keep[agg][:, None, :], (nv, q, r))
-    cols = np.broadcast_to(col_id[agg][:, None, :], (nv, q, r))[mask]
-    indptr = np.zeros(nv * q + 1, dtype=np.int64)
-    np.cumsum(np.repeat(keep.sum(axis=1)[agg], q), out=indptr[1:])
-    P = sp.csr_matrix((vals[mask], cols.astype(np.int32), indptr), shape=(nv * q, m))
+    P = sp.csr_matrix(aggregate_prolongation(agg, vals, keep, col_id), shape=(nv * q, m))
     P.has_sorted_indices = True
     # how P was built, for the compiled Galerkin product (galerkin_product)
     P.aggregation = Aggregation(agg, vals, keep, col_id)
