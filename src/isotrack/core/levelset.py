@@ -324,7 +324,7 @@ class SampledLevelSet(LevelSet):
         the cache to hold the five frames of a time derivative gives them from the file
         for these vertices alone, without reading (and copying) the whole frame: at 256^3
         the four other frames of each field's time derivative were 134 MB copies each,
-        evicted again before the next field could use them (a cache of two frames).
+        evicted again before the next field could use them (a cache of three frames).
         """
         k = int(k)
         with self._lock:
