@@ -374,6 +374,25 @@ def test_rigid_consistency_is_zero_for_a_rigid_motion_and_grows_with_wrong_norma
     assert rigid_consistency(x, tilted, dt) > 1e-3
 
 
+def test_rigid_fit_serves_several_speeds_and_is_a_rigid_motion_in_2d(rng):
+    """One RigidFit per gradient, fitted to several dF/dt (the sequence's choice): the
+    misfits of rigid_consistency for each, to the last bit; a 2D rotation fits exactly,
+    and vanishing gradients are left out (fewer than eight left: no fit)."""
+    from isotrack.core.robust import RigidFit, rigid_consistency
+
+    x = rng.normal(size=(400, 2))
+    n = rng.normal(size=(400, 2))
+    n[::9] = 0.0
+    v = 0.7 * np.column_stack([-x[:, 1], x[:, 0]]) + np.array([0.2, -0.1])
+    exact = -np.einsum("nd,nd->n", v, n)
+    fit = RigidFit(x, n)
+    assert fit.misfit(exact) < 1e-12 and fit.misfit(exact, rms=True) < 1e-12
+    for dt in (exact + 0.01 * rng.normal(size=400), rng.normal(size=400)):
+        for rms in (False, True):
+            assert fit.misfit(dt, rms=rms) == rigid_consistency(x, n, dt, rms=rms) > 1e-4
+    assert RigidFit(x[:7], n[:7] + 1.0).misfit(exact[:7]) == np.inf
+
+
 def test_fourth_order_gradients_are_taken_for_exact_samples_not_for_solver_output():
     """``gradient_order="auto"``: make-scene's rotating ellipsoid sampled exactly (values
     only) takes the fourth-order gradients, on every frame, and its field comes out closer

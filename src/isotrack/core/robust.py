@@ -83,7 +83,7 @@ __all__ = ["TUKEY_C", "NOISE_FLOOR", "penalty_matrix", "Penalised", "tukey_weigh
            "smoothed_normals",
            "robust_weights_reference", "robust_solve", "speed_noise", "DISCREPANCY",
            "HARD_ABOVE", "REL_HARD", "SETTLED", "EARLY_HARD", "SPEED_NOISE_FLOOR",
-           "HIGHER_ORDER_GAIN", "rigid_consistency"]
+           "HIGHER_ORDER_GAIN", "rigid_consistency", "RigidFit"]
 
 #: Tukey's constant, in robust standard deviations (4.685 gives 95 % efficiency under
 #: Gaussian noise; 3 rejects more readily the medial-axis vertices, whose errors are
@@ -286,23 +286,49 @@ def rigid_consistency(points: np.ndarray, grad: np.ndarray, dt: np.ndarray, *,
     weighs it (a grid-locked error of the directions is spread over every vertex;
     the median sees it less).
     """
-    gnorm = row_norms(grad)
-    ok = gnorm > 0
-    if ok.sum() < 8:
-        return np.inf
-    n = grad[ok] / gnorm[ok, None]
-    x = points[ok]
-    s = -dt[ok] / gnorm[ok]
-    if x.shape[1] == 3:
-        A = np.hstack([np.cross(x, n), n])  # omega . (x cross n) + u . n
-    else:
-        A = np.column_stack([x[:, 0] * n[:, 1] - x[:, 1] * n[:, 0], n])
-    p = np.linalg.lstsq(A.T @ A, A.T @ s, rcond=1e-12)[0]
-    scale = float(np.sqrt(np.mean(s**2)))
-    if scale == 0:
-        return 0.0
-    r = A @ p - s
-    return float(np.sqrt(np.mean(r**2)) if rms else np.median(np.abs(r))) / scale
+    return RigidFit(points, grad).misfit(dt, rms=rms)
+
+
+class RigidFit:
+    """:func:`rigid_consistency`'s least-squares problem for one set of points and
+    gradients, built once and fitted to several time derivatives (the same floats).
+
+    ``Tracker.sequence_gradient_order`` fits the speeds of three and five frames to the
+    same normals: at 256^3 (450k vertices) building the problem (the normals, ``x cross
+    n``) is most of a fit's 70 ms.
+    """
+
+    def __init__(self, points: np.ndarray, grad: np.ndarray):
+        gnorm = row_norms(grad)
+        ok = gnorm > 0
+        self.valid = int(ok.sum()) >= 8
+        if not self.valid:
+            return
+        self.ok = None if ok.all() else ok  # every gradient non-zero: no copies
+        if self.ok is not None:
+            grad, points, gnorm = grad[ok], points[ok], gnorm[ok]
+        n = grad / gnorm[:, None]
+        self.gnorm = gnorm
+        A = np.empty((len(n), 6 if n.shape[1] == 3 else 3))
+        if n.shape[1] == 3:
+            A[:, :3] = np.cross(points, n)  # omega . (x cross n) + u . n
+        else:
+            A[:, 0] = points[:, 0] * n[:, 1] - points[:, 1] * n[:, 0]
+        A[:, -n.shape[1]:] = n
+        self.A, self.normal_matrix = A, A.T @ A
+
+    def misfit(self, dt: np.ndarray, *, rms: bool = False) -> float:
+        """:func:`rigid_consistency` of the time derivatives ``dt`` (nv,)."""
+        if not self.valid:
+            return np.inf
+        s = -(dt if self.ok is None else dt[self.ok]) / self.gnorm
+        A = self.A
+        p = np.linalg.lstsq(self.normal_matrix, A.T @ s, rcond=1e-12)[0]
+        scale = float(np.sqrt(np.mean(s**2)))
+        if scale == 0:
+            return 0.0
+        r = A @ p - s
+        return float(np.sqrt(np.mean(r**2)) if rms else np.median(np.abs(r))) / scale
 
 
 def speed_noise(speed: np.ndarray, nbr: np.ndarray, present: np.ndarray) -> float:

@@ -51,7 +51,7 @@ from .parallel import (
     frames_that_fit,
     parse_scheduler,
 )
-from .robust import HIGHER_ORDER_GAIN, rigid_consistency, robust_solve, speed_noise
+from .robust import HIGHER_ORDER_GAIN, RigidFit, rigid_consistency, robust_solve, speed_noise
 from .solvers import SolveInfo, TwoLevel, check_solver, killing_coarse_space, solve
 from .solvers import aggregate_size as aggregate_size  # kept importable here
 from .solvers import slow_modes as _slow_modes
@@ -677,30 +677,33 @@ class Tracker:
                                                                   last - first + 1))))
         centre = 0.5 * (self.grid.lower + self.grid.upper)
         h = float(self.grid.spacing.max())
-        data, second = [], []  # (k, t, near, F, x, G2, D) of the frames whose misfit is finite
+        # (k, t, near, F, x, G2, D) of the frames whose misfit is finite, and each one's
+        # fit to the centred normals (RigidFit: built once for every speed it meets)
+        data, second, fits = [], [], []
         for k in frames.astype(int):
             t = float(ls.times[k])
             near = np.flatnonzero(np.abs(ls.grid_values(self.grid, t).reshape(-1)) <= self.eps)
             F, G2, D = ls.vertex_data(self.grid, t, near, kinks=False)
             x = self.grid.points(near) - centre
-            misfit = rigid_consistency(x, G2, D)
+            fit = RigidFit(x, G2)
+            misfit = fit.misfit(D)
             if np.isfinite(misfit) and misfit > 0:
                 data.append((k, t, near, F, x, G2, D))
                 second.append(misfit)
+                fits.append(fit)
         if not data:
             return 2
-        plain = [rigid_consistency(x, G2, D, rms=True) for *_, x, G2, D in data]
+        plain = [fit.misfit(D, rms=True) for (*_, D), fit in zip(data, fits)]
         if hasattr(ls, "vertex_dt"):  # frames far apart: five-frame time differences
             # first, so that the normals below are chosen with the speeds they will meet
             coarse = [ls.vertex_dt(self.grid, t, near, time_agreement=DT_SMOOTH_COARSE)
                       for _, t, near, *_ in data]
-            with_coarse = [rigid_consistency(x, G2, Dc, rms=True)
-                           for (*_, x, G2, _), Dc in zip(data, coarse)]
+            with_coarse = [fit.misfit(Dc, rms=True) for fit, Dc in zip(fits, coarse)]
             if np.median(np.divide(with_coarse, plain)) < HIGHER_ORDER_GAIN:
                 self._sequence_time_agreement = DT_SMOOTH_COARSE
                 data = [(*d[:6], Dc) for d, Dc in zip(data, coarse)]
                 plain = with_coarse
-                second = [rigid_consistency(x, G2, D) for *_, x, G2, D in data]
+                second = [fit.misfit(D) for (*_, D), fit in zip(data, fits)]
         ratios, kinked, cells = [], [], []
         for (k, t, near, _, x, G2, D), misfit in zip(data, second):
             ratios.append(rigid_consistency(x, ls.vertex_gradient(self.grid, t, near, order=4),
