@@ -37,8 +37,12 @@ __all__ = ["AnalyticLevelSet", "SampledLevelSet", "LevelSet", "DT_SMOOTH", "DT_S
 #: a frame read again from the operating system's file cache costs about 30 ms there,
 #: against 10 s for its field. Where five frames do not fit, a time derivative reads the
 #: other frames at its vertices alone (``SampledLevelSet._frame_values_at``): 0.13 s
-#: against 0.76 s for the five-frame dF/dt of a 256^3 band, cold.
-FRAME_CACHE_BYTES = 384 * 2**20
+#: against 0.76 s for the five-frame dF/dt of a 256^3 band, cold. So large frames need no
+#: more than the two that a field and the points' steps read whole: 256 MiB keeps two at
+#: 256^3 where 384 MiB kept three, one frame (134 MB) off the peak, at the same speed
+#: (21 frames, two runs each: 2.82 and 2.92 against 3.07 and 2.95 GB, 93-98 s against
+#: 90-97 s); six frames are kept up to 180^3.
+FRAME_CACHE_BYTES = 256 * 2**20
 
 #: The five-frame time derivative replaces the three-frame one at a vertex where the two
 #: differ by at most this fraction of their size (:meth:`SampledLevelSet._frame_dt_at`):
