@@ -999,13 +999,13 @@ def aggregate_values_reference(agg, ZR, C):
 
 
 def aggregate_prolongation_reference(agg, vals, keep, col_id):
-    """:func:`aggregate_prolongation` by numpy: the kept entries of the broadcast rows."""
+    """:func:`aggregate_prolongation` by numpy: the kept entries of the broadcast rows, and
+    the rows' lengths counted from the same mask."""
     nv, q, r = vals.shape
     mask = np.broadcast_to(keep[agg][:, None, :], (nv, q, r))
     cols = np.broadcast_to(col_id[agg][:, None, :], (nv, q, r))[mask]
-    indptr = np.zeros(nv * q + 1, dtype=np.int64)
-    np.cumsum(np.repeat(keep.sum(axis=1)[agg], q), out=indptr[1:])
-    return vals[mask], cols.astype(np.int32), indptr
+    indptr = np.concatenate([[0], np.cumsum(mask.reshape(nv * q, r).sum(axis=1))])
+    return vals[mask], cols.astype(np.int32), indptr.astype(np.int64)
 
 
 def frame_part_reference(frames, y):

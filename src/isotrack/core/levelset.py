@@ -314,7 +314,7 @@ class SampledLevelSet(LevelSet):
             release_pages(view)
         elif not isinstance(self._values, np.ndarray):
             _check_finite(arr, f"values[{k}]")
-        keep = min(6, max(2, FRAME_CACHE_BYTES // max(arr.nbytes, 1)))
+        keep = _frames_kept(arr.nbytes)
         with self._lock:
             self._cache[k] = arr
             while len(self._cache) > keep:  # the five frames of a time derivative, if they fit
@@ -333,9 +333,11 @@ class SampledLevelSet(LevelSet):
         k = int(k)
         with self._lock:
             arr = self._cache.get(k)
+            if arr is not None:  # used: the last to be evicted, as frame() keeps it
+                self._cache.move_to_end(k)
         if arr is None and isinstance(self._values, np.memmap):
             view = self._values[k]
-            if 5 * view.nbytes > FRAME_CACHE_BYTES and view.flags.c_contiguous:
+            if _frames_kept(view.nbytes) < 5 and view.flags.c_contiguous:
                 out = np.array(view.reshape(-1)[index], dtype=float)
                 release_pages(view)
                 return out
@@ -465,7 +467,7 @@ class SampledLevelSet(LevelSet):
         """F at flat vertex ``index``, linear in time between the bracketing frames."""
         F = np.zeros(len(index))
         for k, w in self._bracket(t):
-            F += w * self.frame(k).reshape(-1)[index]
+            F += w * self._frame_values_at(k, index)
         return F
 
     def vertex_gradient(self, grid, t, index, *, kinks=None, order=2):
@@ -565,6 +567,11 @@ class SampledLevelSet(LevelSet):
 
 
 # ------------------------------------------------------------------- helpers
+def _frames_kept(nbytes: int) -> int:
+    """How many frames of ``nbytes`` the cache keeps (:data:`FRAME_CACHE_BYTES`)."""
+    return min(6, max(2, FRAME_CACHE_BYTES // max(int(nbytes), 1)))
+
+
 def _agree(a, b, tol=DT_SMOOTH):
     """Where two time differences of the same values agree to ``tol`` of their size: the
     values are smooth in time over both stencils."""

@@ -173,7 +173,9 @@ class Penalised:
         nv, d = normals.shape
         rows = block_rows_of(K, d)
         self.A = None
-        if rows is None:
+        self._blocks = None  # K's own blocks, where the penalty is written into them
+        if rows is None:  # a sparse sum each call, of these outer products
+            self.nn = np.einsum("nk,nl->nkl", self.normals, self.normals)
             return
         bptr, bind, blocks = rows
         own_blocks = overwrite and getattr(K, "format", None) == "bsr"  # K's own, rewritten
@@ -191,9 +193,7 @@ class Penalised:
     def __call__(self, weights):
         """The penalised matrix for weights ``(nv,)`` (``mu m_i w_i``)."""
         if self.A is None:
-            n = self.normals
-            pen = weights[:, None, None] * np.einsum("nk,nl->nkl", n, n)
-            return (self.K + _block_diagonal_matrix(pen)).tocsr()
+            return (self.K + _block_diagonal_matrix(weights[:, None, None] * self.nn)).tocsr()
         from ._kernels import penalised_diagonal
 
         penalised_diagonal(self.A.data, self.own, self.kblocks, self.normals, weights)
