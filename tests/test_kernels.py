@@ -33,6 +33,12 @@ def _reduced_args(band, Z, w):
     return inc, Wo, Wb, nbr, present, Z, w
 
 
+def _shared_args(band):
+    """:func:`band_stiffness_shared`'s inputs for a band."""
+    inc, Wo, Wb, nbr, present, _, _ = _reduced_args(band, None, None)
+    return inc, Wo, Wb, nbr, present, band.grid.dim
+
+
 def _two_bands():
     """Two separate shapes: a band of two components (components' labels)."""
     from isotrack.core.band import narrow_band
@@ -66,7 +72,7 @@ def _cases(name, rng):
         return [_stencil_args(b) for b, _, _ in bands]
     if name in ("band_reduced_csr", "band_reduced_bsr"):
         return [_reduced_args(*b) for b in bands]
-    if name == "band_stiffness_bsr":
+    if name in ("band_stiffness_bsr", "band_stiffness_shared"):
         return [_reduced_args(b, Z, w)[:5] + (b.grid.dim,) for b, Z, w in bands]
     if name == "components":
         out = []
@@ -136,6 +142,10 @@ def _cases(name, rng):
             x = rng.standard_normal(A.shape[0])
             out.append((bptr, bind, blocks, x))
             out.append((bptr, bind, blocks.astype(np.float32), x.astype(np.float32)))
+        for b, _, _ in bands:  # shared blocks: block k is table[kind[k]]
+            bptr, bind, table, kind = K.band_stiffness_shared(*_shared_args(b))
+            x = rng.standard_normal((len(bptr) - 1) * b.grid.dim)
+            out.append((bptr, bind, table, x, None, kind))
         return out
     if name == "aggregate_galerkin":
         import scipy.sparse as sp
@@ -149,6 +159,10 @@ def _cases(name, rng):
             agg, na = aggregate(b, size=size)
             rows = K.block_rows(A, Z.shape[2])
             out.append((rows, agg, killing_candidates(b, Z, agg, na, size=size), na))
+            d = b.grid.dim  # full fields with shared blocks (the robust constraint's K)
+            eye = np.ascontiguousarray(np.broadcast_to(np.eye(d), (b.n_vertices, d, d)))
+            out.append((K.band_stiffness_shared(*_shared_args(b)), agg,
+                        killing_candidates(b, eye, agg, na, size=size), na))
         return out
     if name == "aggregate_restrict":
         from isotrack.core.solvers import killing_coarse_space
@@ -164,6 +178,8 @@ def _cases(name, rng):
         for b, Z, w in bands:
             bptr, bind, blocks = K.band_stiffness_bsr(*_reduced_args(b, Z, w)[:5], b.grid.dim)
             out.append((bptr, bind, blocks, np.ascontiguousarray(Z), w))
+            bptr, bind, table, kind = K.band_stiffness_shared(*_shared_args(b))
+            out.append((bptr, bind, table, np.ascontiguousarray(Z), w, kind))
         return out
     if name == "narrow_distance":
         return [args for args, _ in _distance_cases(rng)]
@@ -246,6 +262,26 @@ def test_every_kernel_has_a_reference():
     assert sorted(public) == sorted(K.KERNELS)
     for name, (compiled, reference) in K.KERNELS.items():
         assert compiled.__name__ == name and reference.__name__ == name + "_reference"
+
+
+def test_shared_stiffness_is_the_block_rows_float_for_float_in_far_less_memory():
+    """Every simplex of a type has the same local blocks, so K's off-diagonal blocks take
+    a few hundred values: the shared table through its kinds gives band_stiffness_bsr's
+    blocks bit for bit, and each vertex's diagonal block is a table row of its own."""
+    for band, _, _ in (_band("ellipse-shear", 60), _band("ellipsoid-shear", 26)):
+        args = _shared_args(band)
+        bptr, bind, table, kind = K.band_stiffness_shared(*args)
+        bptr0, bind0, blocks = K.band_stiffness_bsr(*args)
+        assert np.array_equal(bptr, bptr0) and np.array_equal(bind, bind0)
+        assert np.array_equal(table[kind], blocks)
+        nv = band.n_vertices
+        rows = np.repeat(np.arange(nv), np.diff(bptr))
+        own = kind[bind == rows]
+        assert np.array_equal(own, np.arange(len(table) - nv, len(table)))  # one row each
+        assert not np.isin(kind[bind != rows], own).any()
+        d = band.grid.dim
+        assert len(table) - nv <= (15 * 2**6 if d == 3 else 7 * 2**2)
+        assert table.nbytes + kind.nbytes < blocks.nbytes / (3 if d == 2 else 4)
 
 
 def test_penalised_diagonal_rewrites_the_diagonal_blocks_alone_float_for_float(rng):

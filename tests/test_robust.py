@@ -47,23 +47,30 @@ def test_penalised_matrix_is_k_plus_the_penalty_in_k_s_own_blocks(rng):
     nv, d = band.n_vertices, 3
     frames = np.ascontiguousarray(np.broadcast_to(np.eye(d), (nv, d, d)))
     K, _, _, _ = band_system(band, frames, np.zeros((nv, d)), blocks=False)  # CSR, block layout
-    Kb, _, _ = band_stiffness(band)  # the same matrix in block rows
-    assert Kb.format == "bsr"
+    Kb, _, _ = band_stiffness(band, shared=False)  # the same matrix in block rows
+    Ks, _, _ = band_stiffness(band)  # ... and with shared blocks (the tracker's)
+    assert Kb.format == "bsr" and Ks.format == "shared"
     np.testing.assert_allclose(Kb.toarray(), K.toarray(), rtol=0, atol=1e-13 * abs(K).max())
+    assert np.array_equal(Ks.toarray(), Kb.toarray())
     n = band.grad / np.linalg.norm(band.grad, axis=1, keepdims=True)
-    for M in (K, Kb):
+    for M in (K, Kb, Ks):
         pen = Penalised(M, n)
         for _ in range(2):  # each call rewrites the same matrix
             w = rng.uniform(size=nv)
             want = (K + penalty_matrix(n, w)).toarray()
             A = pen(w)
-            assert A is pen.A and A.format == "bsr"
+            assert A is pen.A and A.format == ("shared" if M is Ks else "bsr")
             np.testing.assert_allclose(A.toarray(), want, rtol=0,
                                        atol=1e-14 * np.abs(want).max())
-    own = band_stiffness(band)[0]  # overwrite: K's own blocks become the penalised matrix
-    A = Penalised(own, n, overwrite=True)(w)
-    assert np.shares_memory(A.data, own.data)
-    np.testing.assert_allclose(A.toarray(), want, rtol=0, atol=1e-14 * np.abs(want).max())
+        assert np.array_equal(M.toarray(), K.toarray() if M is K else Kb.toarray())  # kept
+    for shared in (True, False):  # overwrite: K's own blocks become the penalised matrix
+        own = band_stiffness(band, shared=shared)[0]
+        pen = Penalised(own, n, overwrite=True)
+        A = pen(w)
+        assert np.shares_memory(*((A.blocks, own.blocks) if shared else (A.data, own.data)))
+        np.testing.assert_allclose(A.toarray(), want, rtol=0, atol=1e-14 * np.abs(want).max())
+        pen.restore()
+        assert np.array_equal(own.toarray(), Kb.toarray())
     # a matrix without block rows: scipy's sum, the same matrix
     K2 = sp.csr_matrix(K.multiply(abs(K) > 0))
     K2.eliminate_zeros()
@@ -486,19 +493,19 @@ def test_a_robust_solve_that_gives_way_leaves_k_as_it_was():
     ls = sc.levelset.sample(sc.grid, sc.times)
     band = Tracker(ls).band(sc.times[2])
     K, _, _ = band_stiffness(band)
-    before = K.data.copy()
+    before = K.blocks.copy()
     normals = band.grad / np.linalg.norm(band.grad, axis=1)[:, None]
     speed = -band.dt / np.linalg.norm(band.grad, axis=1)
     calls = []
 
     def first(A, rhs):  # a first solution far from the speeds: give way at once
-        calls.append(np.shares_memory(A.data, K.data))
+        calls.append(np.shares_memory(A.blocks, K.blocks))
         return np.zeros(len(rhs))
 
     V, _, _ = robust_solve(K, normals, speed, lumped_mass(band), 1e3, None, noise=1e-9,
                            first=first, overwrite=True)
     assert V is None and calls == [True]  # the penalty was written into K's blocks ...
-    assert np.array_equal(K.data, before)  # ... and taken out
+    assert np.array_equal(K.blocks, before)  # ... and taken out
 
 
 def test_exact_constraint_after_the_robust_one_reads_k_to_round_off(monkeypatch):

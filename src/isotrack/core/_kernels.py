@@ -17,7 +17,7 @@ import numba
 import numpy as np
 
 __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_reduced_bsr",
-           "band_stiffness_bsr", "components",
+           "band_stiffness_bsr", "band_stiffness_shared", "components",
            "aggregate_gram", "aggregate_values", "aggregate_prolongation", "frame_part",
            "aggregate_keys",
            "aggregate_centroids", "block_diagonal", "penalised_diagonal", "block_rows",
@@ -216,6 +216,138 @@ def band_stiffness_bsr_reference(inc, Wo, Wb, nbr, present, d: int):
 
     A = sp.csr_matrix((data, indices, indptr), shape=(nv * d, nv * d))
     return block_rows_reference(A, d)
+
+
+def _shared_tables(Wo, Wb):
+    """The off-diagonal stiffness blocks that a band can hold, by offset and simplices present.
+
+    For stencil offset o (not the vertex's own), the slots ``slots[o, :nslots[o]]``
+    (in increasing order) are those whose simplex holds the edge from the vertex to
+    its neighbour at o; the block is the sum of their local blocks ``Wb[s, b]`` over
+    the slots whose simplex is in the band. With bit t of ``mask`` set where slot
+    ``slots[o, t]``'s simplex is, ``table[base[o] + mask]`` is that sum, added slot
+    after slot in increasing order as :func:`band_stiffness_bsr`'s kernel adds them
+    (the same floats). Returns ``(slots, nslots, base, table, self_o)``; ``self_o``
+    is the vertex's own offset. Kept per grid's tables (a few ms to build).
+    """
+    key = (Wo.shape, Wo.tobytes(), Wb.tobytes())
+    got = _SHARED_TABLES.get(key)
+    if got is None:
+        got = _SHARED_TABLES[key] = _build_shared_tables(Wo, Wb)
+    return got
+
+
+_SHARED_TABLES: dict = {}
+
+
+def _build_shared_tables(Wo, Wb):
+    ns, n1 = Wo.shape
+    no = int(Wo.max()) + 1
+    d = Wb.shape[-1]
+    self_o = int(Wo[0, 0])  # slot 0 is local vertex 0 of its type: b = a, offset 0
+    lists = [[(s, int(np.flatnonzero(Wo[s] == o)[0])) for s in range(ns) if o in Wo[s]]
+             for o in range(no)]
+    nslots = np.array([0 if o == self_o else len(lists[o]) for o in range(no)], dtype=np.int64)
+    mmax = max(int(nslots.max()), 1)
+    slots = np.full((no, mmax), -1, dtype=np.int64)
+    base = np.zeros(no, dtype=np.int64)
+    tables = []
+    start = 0
+    for o in range(no):
+        base[o] = start
+        if o == self_o:
+            continue
+        for t, (s, _) in enumerate(lists[o]):
+            slots[o, t] = s
+        m = len(lists[o])
+        T = np.zeros((2**m, d, d))
+        masks = np.arange(2**m)
+        for t, (s, b) in enumerate(lists[o]):  # slot after slot, in increasing order
+            T[(masks >> t & 1).astype(bool)] += Wb[s, b]
+        tables.append(T)
+        start += 2**m
+    return slots, nslots, base, np.concatenate(tables), self_o
+
+
+def _band_stiffness_shared_py(inc, Wo, Wb, nbr, present, slots, nslots, base, self_o,
+                              n_table, bptr, bind, kind, table):
+    """Block rows of K whose blocks are table rows: block k is ``table[kind[k]]``."""
+    nv, no = nbr.shape
+    ns, n1 = Wo.shape
+    d = table.shape[1]
+    for i in range(nv):
+        e = bptr[i]
+        for o in range(no):
+            if not present[i, o]:
+                continue
+            bind[e] = nbr[i, o]
+            if o == self_o:
+                kind[e] = n_table + i
+            else:
+                m = 0
+                for t in range(nslots[o]):
+                    if inc[i, slots[o, t]]:
+                        m |= 1 << t
+                kind[e] = base[o] + m
+            e += 1
+        r = n_table + i  # the vertex's own block: every slot of it in the band
+        for k in range(d):
+            for m in range(d):
+                table[r, k, m] = 0.0
+        for s in range(ns):
+            if inc[i, s]:
+                for b in range(n1):
+                    if Wo[s, b] == self_o:
+                        for k in range(d):
+                            for m in range(d):
+                                table[r, k, m] += Wb[s, b, k, m]
+
+
+_band_stiffness_shared_jit = numba.njit(cache=True, nogil=True)(_band_stiffness_shared_py)
+
+
+def band_stiffness_shared(inc, Wo, Wb, nbr, present, d: int):
+    """``(bptr, bind, table, kind)``: :func:`band_stiffness_bsr`'s K with shared blocks.
+
+    Block k of the block rows is ``table[kind[k]]``. Every simplex of a type has the
+    same local blocks (paper section 4.1 on a grid), so an off-diagonal block depends
+    only on its offset and on which simplices around its edge are in the band: the
+    first rows of ``table`` (:func:`_shared_tables`, a few hundred blocks); the row
+    ``len(those) + i`` is vertex i's own block, where the robust penalty is written.
+    The same floats as :func:`band_stiffness_bsr`'s blocks, in 1/12 of the memory in
+    3D (the block indices and a kind per block instead of 72 bytes a block).
+    """
+    slots, nslots, base, off, self_o = _shared_tables(np.asarray(Wo), np.asarray(Wb))
+    nv = nbr.shape[0]
+    bptr = np.zeros(nv + 1, dtype=np.int64)
+    np.cumsum(present.sum(axis=1), out=bptr[1:])
+    nb = int(bptr[-1])
+    bind = np.empty(nb, dtype=np.int32)
+    kind = np.empty(nb, dtype=np.int32)
+    table = np.empty((len(off) + nv, d, d))
+    table[:len(off)] = off
+    _band_stiffness_shared_jit(inc, np.ascontiguousarray(Wo), np.ascontiguousarray(Wb), nbr,
+                               present, slots, nslots, base, self_o, len(off), bptr, bind, kind,
+                               table)
+    return bptr, bind, table, kind
+
+
+def band_stiffness_shared_reference(inc, Wo, Wb, nbr, present, d: int):
+    """:func:`band_stiffness_shared` in numpy: kinds from the slot masks, blocks from the
+    reference stiffness."""
+    slots, nslots, base, off, self_o = _shared_tables(np.asarray(Wo), np.asarray(Wb))
+    bptr, bind, blocks = band_stiffness_bsr_reference(inc, Wo, Wb, nbr, present, d)
+    nv, no = nbr.shape
+    bits = np.zeros((nv, no), dtype=np.int64)
+    for t in range(slots.shape[1]):
+        use = t < nslots
+        bits[:, use] |= inc[:, np.maximum(slots[use, t], 0)].astype(np.int64) << t
+    kinds = np.where(np.arange(no)[None, :] == self_o, len(off) + np.arange(nv)[:, None],
+                     base[None, :] + bits)
+    kind = kinds[present].astype(np.int32)
+    rows = np.repeat(np.arange(nv), np.diff(bptr))
+    table = np.concatenate([off, blocks[bind == rows]])
+    return bptr.astype(np.int64), bind.astype(np.int32), table, kind
 
 
 def band_reduced_bsr(inc, Wo, Wb, nbr, present, Z, w):
@@ -611,13 +743,14 @@ def block_rows_reference(A, q: int):
     return B.indptr.astype(np.int64), B.indices.astype(np.int32), B.data
 
 
-def _make_block_matvec(Q: int):
+def _make_block_matvec(Q: int, SHARED: bool = False):
     """The kernel below for q = Q, a closure constant that numba unrolls; q = 2 and 3 keep
     each row's sums in scalars (the same floats: each sum still adds its terms one by one
     in the same order; at 256^3 44.4-45.4 -> 36.4-41.6 ms a product, at 75^3 1.8-2.2 ms
-    either way, min and median of five rounds)."""
+    either way, min and median of five rounds). ``SHARED``: block k is
+    ``blocks[kind[k]]`` (:func:`band_stiffness_shared`), else ``blocks[k]``."""
 
-    def block_matvec_kernel(bptr, bind, blocks, x, y):
+    def block_matvec_kernel(bptr, bind, blocks, kind, x, y):
         """``y = A x`` for A in block-CSR form (:func:`block_rows`)."""
         q = Q
         acc = np.empty(q, dtype=y.dtype)
@@ -626,65 +759,73 @@ def _make_block_matvec(Q: int):
                 acc[s] = 0.0
             for k in range(bptr[i], bptr[i + 1]):
                 j = bind[k] * q
+                b = kind[k] if SHARED else k
                 for s in range(q):
                     v = acc[s]
                     for t in range(q):
-                        v += blocks[k, s, t] * x[j + t]
+                        v += blocks[b, s, t] * x[j + t]
                     acc[s] = v
             for s in range(q):
                 y[i * q + s] = acc[s]
 
-    def block_matvec_kernel_2(bptr, bind, blocks, x, y):
+    def block_matvec_kernel_2(bptr, bind, blocks, kind, x, y):
         """``y = A x`` for 2 x 2 blocks."""
         zero = y.dtype.type(0)
         for i in range(bptr.shape[0] - 1):
             a0 = a1 = zero
             for k in range(bptr[i], bptr[i + 1]):
                 j = bind[k] * 2
+                b = kind[k] if SHARED else k
                 x0, x1 = x[j], x[j + 1]
-                a0 = (a0 + blocks[k, 0, 0] * x0) + blocks[k, 0, 1] * x1
-                a1 = (a1 + blocks[k, 1, 0] * x0) + blocks[k, 1, 1] * x1
+                a0 = (a0 + blocks[b, 0, 0] * x0) + blocks[b, 0, 1] * x1
+                a1 = (a1 + blocks[b, 1, 0] * x0) + blocks[b, 1, 1] * x1
             y[2 * i], y[2 * i + 1] = a0, a1
 
-    def block_matvec_kernel_3(bptr, bind, blocks, x, y):
+    def block_matvec_kernel_3(bptr, bind, blocks, kind, x, y):
         """``y = A x`` for 3 x 3 blocks."""
         zero = y.dtype.type(0)
         for i in range(bptr.shape[0] - 1):
             a0 = a1 = a2 = zero
             for k in range(bptr[i], bptr[i + 1]):
                 j = bind[k] * 3
+                b = kind[k] if SHARED else k
                 x0, x1, x2 = x[j], x[j + 1], x[j + 2]
-                a0 = ((a0 + blocks[k, 0, 0] * x0) + blocks[k, 0, 1] * x1) + blocks[k, 0, 2] * x2
-                a1 = ((a1 + blocks[k, 1, 0] * x0) + blocks[k, 1, 1] * x1) + blocks[k, 1, 2] * x2
-                a2 = ((a2 + blocks[k, 2, 0] * x0) + blocks[k, 2, 1] * x1) + blocks[k, 2, 2] * x2
+                a0 = ((a0 + blocks[b, 0, 0] * x0) + blocks[b, 0, 1] * x1) + blocks[b, 0, 2] * x2
+                a1 = ((a1 + blocks[b, 1, 0] * x0) + blocks[b, 1, 1] * x1) + blocks[b, 1, 2] * x2
+                a2 = ((a2 + blocks[b, 2, 0] * x0) + blocks[b, 2, 1] * x1) + blocks[b, 2, 2] * x2
             y[3 * i], y[3 * i + 1], y[3 * i + 2] = a0, a1, a2
 
     return {2: block_matvec_kernel_2, 3: block_matvec_kernel_3}.get(Q, block_matvec_kernel)
 
 
 _BLOCK_MATVEC = {}
+_NO_KIND = np.zeros(0, dtype=np.int32)
 
 
-def block_matvec(bptr, bind, blocks, x, out=None):
+def block_matvec(bptr, bind, blocks, x, out=None, kind=None):
     """``A x`` for A in block-CSR form ``(bptr, bind, blocks)`` (:func:`block_rows`).
 
     One column index per block and the q x q products unrolled: 1.4x faster
     than scipy's CSR product at 75^3 (3.2 against 4.6 ms, q = 3), and in
-    float32 blocks (with a float32 ``x``) 2x.
+    float32 blocks (with a float32 ``x``) 2x. ``kind`` given: block k is
+    ``blocks[kind[k]]`` (shared blocks, :func:`band_stiffness_shared`).
     """
     q = blocks.shape[1]
-    kernel = _BLOCK_MATVEC.get(q)
+    shared = kind is not None
+    kernel = _BLOCK_MATVEC.get((q, shared))
     if kernel is None:
-        kernel = _BLOCK_MATVEC[q] = numba.njit(cache=True, nogil=True)(_make_block_matvec(q))
+        kernel = _BLOCK_MATVEC[q, shared] = numba.njit(cache=True, nogil=True)(
+            _make_block_matvec(q, shared))
     y = np.empty(len(x), dtype=np.result_type(blocks.dtype, x.dtype)) if out is None else out
-    kernel(bptr, bind, blocks, x, y)
+    kernel(bptr, bind, blocks, kind if shared else _NO_KIND, x, y)
     return y
 
 
-def block_matvec_reference(bptr, bind, blocks, x, out=None):
-    """:func:`block_matvec` by scipy's BSR product."""
+def block_matvec_reference(bptr, bind, blocks, x, out=None, kind=None):
+    """:func:`block_matvec` by scipy's BSR product (of the blocks ``blocks[kind]``)."""
     import scipy.sparse as sp
 
+    blocks = blocks if kind is None else blocks[kind]
     q = blocks.shape[1]
     n = (len(bptr) - 1) * q
     return sp.bsr_matrix((blocks, bind, bptr), shape=(n, n)) @ x
@@ -734,10 +875,11 @@ def aggregate_restrict_reference(agg, vals, keep, col_id, r, m: int):
     return np.bincount(cols, weights=terms, minlength=m).astype(float)
 
 
-def _make_project_blocks(D: int, Q: int):
-    """The kernel below for d = D and q = Q, closure constants that numba unrolls."""
+def _make_project_blocks(D: int, Q: int, SHARED: bool = False):
+    """The kernel below for d = D and q = Q, closure constants that numba unrolls
+    (``SHARED``: block k is ``blocks[kind[k]]``)."""
 
-    def project_blocks_kernel(bptr, bind, blocks, Z, w, out, rhs):
+    def project_blocks_kernel(bptr, bind, blocks, kind, Z, w, out, rhs):
         """``out[k] = Z_i^T K_k Z_j`` and ``rhs_i = -sum_k Z_i^T K_k w_j`` over row i's blocks."""
         T = np.empty((D, Q))
         Kw = np.empty(D)
@@ -746,15 +888,16 @@ def _make_project_blocks(D: int, Q: int):
                 rhs[i * Q + s] = 0.0
             for k in range(bptr[i], bptr[i + 1]):
                 j = bind[k]
+                kk = kind[k] if SHARED else k
                 for a in range(D):
                     v = 0.0
                     for c in range(D):
-                        v += blocks[k, a, c] * w[j, c]
+                        v += blocks[kk, a, c] * w[j, c]
                     Kw[a] = v
                     for b in range(Q):
                         v = 0.0
                         for c in range(D):
-                            v += blocks[k, a, c] * Z[j, c, b]
+                            v += blocks[kk, a, c] * Z[j, c, b]
                         T[a, b] = v
                 for s in range(Q):
                     v = 0.0
@@ -773,7 +916,7 @@ def _make_project_blocks(D: int, Q: int):
 _PROJECT = {}
 
 
-def project_block_rows(bptr, bind, blocks, Z, w):
+def project_block_rows(bptr, bind, blocks, Z, w, kind=None):
     """The reduced system of eq. 12 from the stiffness K in block rows: ``(blocks, rhs)``.
 
     ``K`` as ``(bptr, bind, blocks)`` with d x d blocks (:func:`band_stiffness_bsr`),
@@ -782,20 +925,25 @@ def project_block_rows(bptr, bind, blocks, Z, w):
     What :func:`band_reduced_bsr` sums from the simplices, to round-off (another
     order of the same sums): where the robust constraint has assembled K and gives
     way to the exact one, the reduced system is read from K, not assembled again.
+    ``kind`` given: K's block k is ``blocks[kind[k]]`` (:func:`band_stiffness_shared`).
     """
     d, q = Z.shape[1], Z.shape[2]
-    kernel = _PROJECT.get((d, q))
+    shared = kind is not None
+    kernel = _PROJECT.get((d, q, shared))
     if kernel is None:
-        kernel = _PROJECT[d, q] = numba.njit(cache=True, nogil=True)(_make_project_blocks(d, q))
+        kernel = _PROJECT[d, q, shared] = numba.njit(cache=True, nogil=True)(
+            _make_project_blocks(d, q, shared))
     out = np.empty((len(bind), q, q))
     rhs = np.empty((len(bptr) - 1) * q)
-    kernel(bptr, bind, np.ascontiguousarray(blocks, dtype=float), np.ascontiguousarray(Z),
+    kernel(bptr, bind, np.ascontiguousarray(blocks, dtype=float),
+           kind if shared else _NO_KIND, np.ascontiguousarray(Z),
            np.ascontiguousarray(w, dtype=float), out, rhs)
     return out, rhs
 
 
-def project_block_rows_reference(bptr, bind, blocks, Z, w):
+def project_block_rows_reference(bptr, bind, blocks, Z, w, kind=None):
     """:func:`project_block_rows` by numpy products over all blocks at once."""
+    blocks = blocks if kind is None else blocks[kind]
     rows = np.repeat(np.arange(len(bptr) - 1), np.diff(bptr))
     out = np.einsum("kas,kac,kcb->ksb", Z[rows], blocks, Z[bind])
     Kw = np.einsum("kac,kc->ka", blocks, w[bind])
@@ -804,11 +952,12 @@ def project_block_rows_reference(bptr, bind, blocks, Z, w):
     return out, rhs.reshape(-1)
 
 
-def _make_aggregate_galerkin(Q: int, R: int):
-    """The kernel below for q = Q and r = R, closure constants that numba unrolls."""
+def _make_aggregate_galerkin(Q: int, R: int, SHARED: bool = False):
+    """The kernel below for q = Q and r = R, closure constants that numba unrolls
+    (``SHARED``: A's block k is ``bblocks[kind[k]]``)."""
 
-    def aggregate_galerkin_kernel(bptr, bind, bblocks, agg, mem_ptr, members, vals, bcol, nb,
-                                  blocks):
+    def aggregate_galerkin_kernel(bptr, bind, bblocks, kind, agg, mem_ptr, members, vals, bcol,
+                                  nb, blocks):
         """``P^T A P`` by aggregate blocks, for A in q x q block rows (see the wrapper).
 
         Aggregate a couples to ``nb[a]`` aggregates ``bcol[a, :nb[a]]`` (increasing)
@@ -844,9 +993,10 @@ def _make_aggregate_galerkin(Q: int, R: int):
                         seen[sl] = i
                         touched[nt] = sl
                         nt += 1
+                    kk = kind[k] if SHARED else k
                     for s in range(q):
                         for t in range(q):
-                            v = bblocks[k, s, t]
+                            v = bblocks[kk, s, t]
                             for m in range(r):
                                 T[sl, s, m] += v * vals[j, t, m]
                 for u in range(nt):
@@ -875,17 +1025,19 @@ def _make_aggregate_galerkin(Q: int, R: int):
             nb[a] = cnt
         return True
 
-    aggregate_galerkin_kernel.__qualname__ = f"aggregate_galerkin_q{Q}_r{R}"
+    aggregate_galerkin_kernel.__qualname__ = (f"aggregate_galerkin_q{Q}_r{R}"
+                                              f"{'_shared' if SHARED else ''}")
     return aggregate_galerkin_kernel
 
 
 _GALERKIN: dict = {}
 
 
-def _galerkin_kernel(Q, R):
-    if (Q, R) not in _GALERKIN:
-        _GALERKIN[Q, R] = numba.njit(cache=True, nogil=True)(_make_aggregate_galerkin(Q, R))
-    return _GALERKIN[Q, R]
+def _galerkin_kernel(Q, R, shared=False):
+    key = (Q, R, bool(shared))
+    if key not in _GALERKIN:
+        _GALERKIN[key] = numba.njit(cache=True, nogil=True)(_make_aggregate_galerkin(*key))
+    return _GALERKIN[key]
 
 
 def aggregate_galerkin(rows, agg, vals, na):
@@ -893,8 +1045,9 @@ def aggregate_galerkin(rows, agg, vals, na):
 
     Parameters
     ----------
-    rows : (bptr, bind, blocks)
-        A (nv q, nv q) in block rows (:func:`block_rows`), unknown ``i*q + s``,
+    rows : (bptr, bind, blocks) or (bptr, bind, blocks, kind)
+        A (nv q, nv q) in block rows (:func:`block_rows`; with ``kind``, block k
+        is ``blocks[kind[k]]``: :func:`band_stiffness_shared`), unknown ``i*q + s``,
         with neighbours at most one aggregate apart on each axis (stencil
         offsets of one cell: at most 3^d aggregates meet).
     agg : (nv,) int array
@@ -911,7 +1064,8 @@ def aggregate_galerkin(rows, agg, vals, na):
         ``blocks[k] = P_a^T A P_b`` (k in increasing a, then increasing b); None
         where more aggregates meet than that.
     """
-    bptr, bind, bblocks = rows
+    bptr, bind, bblocks = rows[:3]
+    kind = rows[3] if len(rows) > 3 else None
     agg = np.ascontiguousarray(agg, dtype=np.int64)
     members = np.argsort(agg, kind="stable")
     mem_ptr = np.zeros(na + 1, dtype=np.int64)
@@ -921,9 +1075,9 @@ def aggregate_galerkin(rows, agg, vals, na):
     bcol = np.full((na, maxb), -1, dtype=np.int64)
     nb = np.zeros(na, dtype=np.int64)
     blocks = np.zeros((na, maxb, r, r))
-    kernel = _galerkin_kernel(int(q), int(r))
-    if not kernel(bptr, bind, bblocks, agg, mem_ptr, members,
-                  np.ascontiguousarray(vals), bcol, nb, blocks):
+    kernel = _galerkin_kernel(int(q), int(r), kind is not None)
+    if not kernel(bptr, bind, bblocks, _NO_KIND if kind is None else kind, agg, mem_ptr,
+                  members, np.ascontiguousarray(vals), bcol, nb, blocks):
         return None
     valid = np.arange(maxb)[None, :] < nb[:, None]  # sorted by b within each a already
     arow = np.broadcast_to(np.arange(na)[:, None], valid.shape)[valid]
@@ -1054,7 +1208,9 @@ def aggregate_galerkin_reference(rows, agg, vals, na):
     """:func:`aggregate_galerkin` by scipy's products with the full prolongation."""
     import scipy.sparse as sp
 
-    bptr, bind, bblocks = rows
+    bptr, bind, bblocks = rows[:3]
+    if len(rows) > 3:  # shared blocks: block k is bblocks[kind[k]]
+        bblocks = bblocks[rows[3]]
     q = bblocks.shape[1]
     A = sp.bsr_matrix((bblocks, bind, bptr), shape=((len(bptr) - 1) * q,) * 2).tocsr()
     nv, q, r = vals.shape
@@ -1418,6 +1574,7 @@ KERNELS = {
     "band_reduced_csr": (band_reduced_csr, band_reduced_csr_reference),
     "band_reduced_bsr": (band_reduced_bsr, band_reduced_bsr_reference),
     "band_stiffness_bsr": (band_stiffness_bsr, band_stiffness_bsr_reference),
+    "band_stiffness_shared": (band_stiffness_shared, band_stiffness_shared_reference),
     "components": (components, components_reference),
     "aggregate_gram": (aggregate_gram, aggregate_gram_reference),
     "aggregate_values": (aggregate_values, aggregate_values_reference),

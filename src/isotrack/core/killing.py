@@ -24,7 +24,10 @@ local blocks are constants. For band vertex i and stencil offset o (one of
 masked by whether that simplex is in the band: one dense product of the
 band's (nv, S(d+1)) incidence matrix with the constant table
 (:func:`stencil_blocks`). :func:`assemble_reference` is the plain COO
-assembly kept beside it; tests assert they agree.
+assembly kept beside it; tests assert they agree. For the same reason K's
+off-diagonal blocks take few values (an offset, and which simplices around
+the edge are in the band): :func:`band_stiffness` keeps each once, in a table
+that its block rows index.
 """
 
 from __future__ import annotations
@@ -259,33 +262,47 @@ def band_system(band: Band, Z: np.ndarray, w: np.ndarray, *, compiled=None, bloc
     return A, rhs, nbr, present
 
 
-def band_stiffness(band: Band):
+def band_stiffness(band: Band, *, shared=True):
     """The stiffness K of full fields (d unknowns per vertex) in block rows, compiled.
 
-    ``band_system(band, identity frames, 0)``'s matrix as scipy BSR with d x d
-    blocks (:func:`isotrack.core._kernels.band_stiffness_bsr`: the reduced
-    system's kernel with no frame products), for the robust constraint.
+    ``band_system(band, identity frames, 0)``'s matrix with d x d blocks, for the
+    robust constraint. Every simplex of a type has the same local blocks
+    (section 4.1 on a grid), so an off-diagonal block of K depends only on its
+    stencil offset and on which simplices around its edge are in the band: with
+    ``shared`` (default) the blocks are rows of one table
+    (:class:`isotrack.core.solvers.blocks.SharedBlocks`,
+    :func:`isotrack.core._kernels.band_stiffness_shared`: at 256^3 a frame's K
+    takes 85 MB instead of 484), else scipy BSR with a copy of each block
+    (:func:`isotrack.core._kernels.band_stiffness_bsr`: the reduced system's
+    kernel with no frame products). The same floats either way.
 
     Returns
     -------
-    K : (nv d, nv d) scipy BSR matrix
+    K : (nv d, nv d) SharedBlocks, or scipy BSR
     nbr, present : (nv, n_off)
         The band's vertex graph, as from :func:`band_system`.
     """
-    from ._kernels import band_stiffness_bsr
+    from ._kernels import band_stiffness_bsr, band_stiffness_shared
 
     d = band.grid.dim
+    n = band.n_vertices * d
     Wo, Wb = _stencil_slots(band.grid)
     inc, nbr, present = _band_graph(band)
+    if shared:
+        from .solvers.blocks import SharedBlocks
+
+        bptr, bind, table, kind = band_stiffness_shared(inc, Wo, Wb, nbr, present, d)
+        diagonal = np.arange(len(table) - band.n_vertices, len(table))
+        return SharedBlocks(bptr, bind, table, kind, (n, n), diagonal), nbr, present
     bptr, bind, blocks = band_stiffness_bsr(inc, Wo, Wb, nbr, present, d)
-    return _bsr(blocks, bind, bptr, band.n_vertices * d), nbr, present
+    return _bsr(blocks, bind, bptr, n), nbr, present
 
 
 def stiffness_system(K, Z: np.ndarray, w: np.ndarray):
     """The reduced system of eq. 12 read from the stiffness of full fields, ``(A, rhs)``.
 
-    ``K`` as from :func:`band_stiffness` (scipy BSR, d x d blocks); ``Z`` (nv, d, q)
-    tangent frames, ``w`` (nv, d) the normal part. The blocks ``Z_i^T K_ij Z_j``
+    ``K`` as from :func:`band_stiffness` (shared blocks or scipy BSR, d x d blocks);
+    ``Z`` (nv, d, q) tangent frames, ``w`` (nv, d) the normal part. The blocks ``Z_i^T K_ij Z_j``
     in K's layout (:func:`isotrack.core._kernels.project_block_rows`):
     :func:`band_system`'s matrix and right-hand side to round-off, without a
     second pass over the simplices (where the robust constraint assembled K and
@@ -295,12 +312,17 @@ def stiffness_system(K, Z: np.ndarray, w: np.ndarray):
 
     q = Z.shape[2]
     n = Z.shape[0] * q
-    blocks, rhs = project_block_rows(K.indptr, K.indices, K.data, Z, w)
+    if getattr(K, "format", None) == "shared":  # SharedBlocks: blocks through their kinds
+        bptr, bind = K.bptr, K.bind
+        blocks, rhs = project_block_rows(bptr, bind, K.blocks, Z, w, kind=K.kind)
+    else:
+        bptr, bind = K.indptr, K.indices
+        blocks, rhs = project_block_rows(bptr, bind, K.data, Z, w)
     if q == 1:
-        A = sp.csr_matrix((blocks.reshape(-1), K.indices, K.indptr), shape=(n, n))
+        A = sp.csr_matrix((blocks.reshape(-1), bind, bptr), shape=(n, n))
         A.has_sorted_indices = True
         return A, rhs
-    return _bsr(blocks, K.indices, K.indptr, n), rhs
+    return _bsr(blocks, bind, bptr, n), rhs
 
 
 def _bsr(blocks, bind, bptr, n):

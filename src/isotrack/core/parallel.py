@@ -127,9 +127,11 @@ def default_scheduler(dim: int):
 
 
 #: Memory one 3D frame takes in its solve, per band vertex, beyond the process and the frames
-#: it reads (measured: a values-only 256^3 ellipsoid frame, 448k band vertices, peaked 1.36 GB
-#: above them: the stiffness 450 MB, the coarse space, the two-level solver, the vectors).
-FRAME_BYTES_PER_VERTEX = 3_000
+#: it reads, with a margin of half as much again (measured: a values-only 256^3 ellipsoid
+#: frame, 448k band vertices, peaks 0.58 GB above them, 1.3 KB a vertex: the coarse space
+#: 160 MB, the stiffness with shared blocks 85 MB, the two-level solver, the vectors; 0.92
+#: GB with a copy of every stiffness block, when this was 3 KB).
+FRAME_BYTES_PER_VERTEX = 2_000
 #: Share of the memory available at the start that the frames in flight may take by default.
 MEMORY_SHARE = 0.6
 

@@ -156,24 +156,34 @@ class Penalised:
     sparse sum would cost a pass over K and, in scipy, drop K's explicit
     zeros and with them the block layout).
 
-    Each call returns *the same* matrix (scipy BSR), rewritten: a matrix from
-    an earlier call is not kept (a preconditioner built from it then applies
-    the latest matrix in its residuals; built from larger weights, it stays
-    symmetric positive definite). Where K has no block rows, each call returns
-    a new matrix, scipy's sum. ``overwrite=True``: a BSR K's own blocks are
-    rewritten instead of a copy (K is then the penalised matrix: half the
-    memory, 1 GB at 256^3).
+    K with shared blocks (:class:`isotrack.core.solvers.blocks.SharedBlocks`, the
+    tracker's) holds each vertex's diagonal block in a table row of its own: the
+    penalty is written there, and the matrix returned has K's shared blocks.
+
+    Each call returns *the same* matrix (scipy BSR, or shared blocks), rewritten:
+    a matrix from an earlier call is not kept (a preconditioner built from it
+    then applies the latest matrix in its residuals; built from larger weights,
+    it stays symmetric positive definite). Where K has no block rows, each call
+    returns a new matrix, scipy's sum. ``overwrite=True``: K's own blocks (or
+    table) are rewritten instead of a copy (K is then the penalised matrix:
+    460 MB saved at 256^3 for a BSR K, 32 MB for shared blocks).
     """
 
     def __init__(self, K, normals, *, overwrite=False):
-        from .solvers.blocks import BlockOperator, block_rows_of
+        from .solvers.blocks import BlockOperator, SharedBlocks, block_rows_of
 
         self.K = K
         self.normals = np.ascontiguousarray(normals, dtype=float)
         nv, d = normals.shape
-        rows = block_rows_of(K, d)
         self.A = None
         self._blocks = None  # K's own blocks, where the penalty is written into them
+        if isinstance(K, SharedBlocks):  # the diagonal blocks are the table's own rows
+            self.A = K if overwrite else K.with_table(K.blocks.copy())
+            self.own = K.diagonal_index
+            self.kblocks = K.blocks[self.own]
+            self._blocks = K.blocks if overwrite else None
+            return
+        rows = block_rows_of(K, d)
         if rows is None:  # a sparse sum each call, of these outer products
             self.nn = np.einsum("nk,nl->nkl", self.normals, self.normals)
             return
@@ -196,7 +206,8 @@ class Penalised:
             return (self.K + _block_diagonal_matrix(weights[:, None, None] * self.nn)).tocsr()
         from ._kernels import penalised_diagonal
 
-        penalised_diagonal(self.A.data, self.own, self.kblocks, self.normals, weights)
+        blocks = self.A.blocks if self.A.format == "shared" else self.A.data
+        penalised_diagonal(blocks, self.own, self.kblocks, self.normals, weights)
         return self.A
 
 

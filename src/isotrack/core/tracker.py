@@ -529,7 +529,7 @@ class Tracker:
             if stiffness is not None:  # K is geometry only: Z^T K Z from its blocks
                 K, nbr, present = stiffness
                 A, rhs = stiffness_system(K, frames, w)
-                stiffness = K = None  # not held through the solve (560 MB at 256^3)
+                stiffness = K = None  # not held through the solve
             else:
                 A, rhs, nbr, present = band_system(band, frames, w)
         else:  # normal part as a penalty: all d components unknown
@@ -802,7 +802,7 @@ class Tracker:
                                   first=first if host_two_level else None, overwrite=True)
         if V is None:  # K as it was (robust_solve puts it back): for the exact constraint
             return K, nbr, present
-        pre.clear()  # the solve's matrices are not held through the modes (770 MB at 256^3)
+        pre.clear()  # the solve's matrices are not held through the modes (330 MB at 256^3)
         K = P = D = None
         out = VelocityField(band, V, time=t, info=info, timings={})
         out.modes = self._modes(band, normals, frames, V, nbr, present)

@@ -92,7 +92,8 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
     Parameters
     ----------
     A : (n, n) sparse matrix
-        Host scipy (transferred where ``modules`` is a device's) or of ``modules``.
+        Host scipy (transferred where ``modules`` is a device's) or of ``modules``,
+        or a host :class:`~isotrack.core.solvers.blocks.BlockOperator`.
     b : (n,) float array
     solver : {"auto", "deflated", "pcg", "cg"}, LinearOperator or callable
         See the module docstring.
@@ -135,7 +136,8 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
         def dot(u, v) -> float:
             return float(xp.dot(u, v))
 
-    A = to_csr(A, xp, xsp) if (xp is not np or not xsp.issparse(A)) else A
+    host_blocks = isinstance(A, BlockOperator) and modules is None  # products as they are
+    A = A if host_blocks or (xp is np and xsp.issparse(A)) else to_csr(A, xp, xsp)
     n = A.shape[0]
     if np.shape(b) != (n,):
         raise ValueError(f"b must have shape ({n},) for A of shape {A.shape}, got {np.shape(b)}")

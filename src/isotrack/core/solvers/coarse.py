@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .blocks import block_rows_of
+from .blocks import BlockOperator, block_rows_of
 
 __all__ = ["AGGREGATE", "AGGREGATE_UP_TO", "AGGREGATE_UP_TO_EXACT", "aggregate_size", "aggregate",
            "killing_candidates", "fit_candidates", "killing_coarse_space", "galerkin_product",
@@ -155,7 +155,8 @@ def galerkin_product(A, P, *, rows=None):
     against scipy's 0.65), those two products.
     """
     ag = getattr(P, "aggregation", None)
-    if ag is not None and sp.issparse(A) and A.nnz >= COMPILED_GALERKIN_FROM:
+    blocky = isinstance(A, BlockOperator)  # host block rows: no scipy product of its own
+    if ag is not None and (blocky or sp.issparse(A)) and A.nnz >= COMPILED_GALERKIN_FROM:
         from .._kernels import aggregate_galerkin
 
         na, r = ag.keep.shape
@@ -163,7 +164,7 @@ def galerkin_product(A, P, *, rows=None):
         out = None if rows is None else aggregate_galerkin(rows, ag.agg, ag.vals, na)
         if out is not None:
             return _blocks_to_csr(*out, ag.keep, ag.col_id, P.shape[1])
-    return P.T.tocsr() @ (A @ P)
+    return P.T.tocsr() @ ((A.tocsr() if blocky else A) @ P)
 
 
 def _blocks_to_csr(arow, bcol, blocks, keep, col_id, m):

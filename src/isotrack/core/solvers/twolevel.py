@@ -17,6 +17,8 @@ __all__ = ["TwoLevel", "block_jacobi", "to_csr"]
 
 def to_csr(M, xp, xsp):
     """``M`` (host scipy or ``xsp`` sparse) as a CSR matrix of ``xsp``."""
+    if isinstance(M, BlockOperator):  # host block rows (shared blocks too): scipy's CSR
+        M = M.tocsr()
     if xsp.issparse(M):
         return M.tocsr()
     import scipy.sparse as sp
