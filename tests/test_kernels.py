@@ -92,15 +92,6 @@ def _cases(name, rng):
             else:
                 out.append((agg, rng.standard_normal((nv, q + 1)), na))
         return out
-    if name == "aggregate_prolongation":
-        out = []
-        for nv, q, r, na in ((500, 1, 3, 37), (400, 2, 6, 20), (300, 3, 6, 11)):
-            agg = rng.permutation(np.arange(nv) % na)
-            keep = rng.random((na, r)) < 0.8  # dropped candidates: shorter rows
-            keep[:, -1] = True
-            col_id = (np.cumsum(keep.ravel()) - 1).reshape(na, r)
-            out.append((agg, rng.standard_normal((nv, q, r)), keep, col_id))
-        return out
     if name == "frame_part":
         return [(Z, rng.standard_normal((len(Z), Z.shape[1]))) for _, Z, _ in bands]
     if name == "aggregate_keys":

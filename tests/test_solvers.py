@@ -139,6 +139,32 @@ def test_fit_candidates_spans_them_with_orthonormal_columns(rng):
             assert np.linalg.norm(v - P @ (P.T @ v)) < 1e-12 * np.linalg.norm(v)
 
 
+@pytest.mark.parametrize("name,grid,size", [("ellipse-rotate", 400, 6), ("ellipsoid-shear", 30, 4)])
+def test_prolongation_shares_its_values_and_is_p_without_the_dropped_candidates(name, grid,
+                                                                                size, rng):
+    """P's data are the aggregation's values themselves; a dropped candidate's zero sits at
+    a column its row already has, so P is the matrix of the kept candidates alone: the same
+    dense matrix, the same pattern, and products equal float for float."""
+    band, Z, _, _ = _system(name, grid)
+    P = killing_coarse_space(band, Z, size=size)
+    ag = P.aggregation
+    assert (~ag.keep).any()  # edge aggregates drop dependent fields: the case is exercised
+    assert np.shares_memory(P.data, ag.vals)
+    nv, q, r = ag.vals.shape
+    keep = np.broadcast_to(ag.keep[ag.agg][:, None, :], (nv, q, r))
+    rows = np.broadcast_to(np.arange(nv * q).reshape(nv, q)[:, :, None], (nv, q, r))[keep]
+    cols = np.broadcast_to(ag.col_id[ag.agg][:, None, :], (nv, q, r))[keep]
+    kept = sp.csr_matrix((ag.vals[keep], (rows, cols)), shape=P.shape)  # one entry each
+    assert P.has_sorted_indices and np.all(np.diff(P.indices.reshape(-1, r), axis=1) >= 0)
+    assert np.array_equal(P.toarray(), kept.toarray())
+    same = sp.csr_matrix((np.ones(P.nnz), P.indices.copy(), P.indptr.copy()), shape=P.shape)
+    same.sum_duplicates()
+    assert np.array_equal(same.indices, kept.indices) and np.array_equal(same.indptr, kept.indptr)
+    x, y = rng.standard_normal(P.shape[1]), rng.standard_normal(P.shape[0])
+    assert np.array_equal(P @ x, kept @ x)
+    assert np.array_equal(P.T @ y, kept.T @ y)
+
+
 # ------------------------------------------- solver= a LinearOperator or a callable
 def test_linear_operator_preconditions_the_same_cg_loop():
     from scipy.sparse.linalg import LinearOperator

@@ -18,7 +18,7 @@ import numpy as np
 
 __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_reduced_bsr",
            "band_stiffness_bsr", "band_stiffness_shared", "components",
-           "aggregate_gram", "aggregate_values", "aggregate_prolongation", "frame_part",
+           "aggregate_gram", "aggregate_values", "frame_part",
            "aggregate_keys",
            "aggregate_centroids", "block_diagonal", "penalised_diagonal", "block_rows",
            "block_matvec", "aggregate_galerkin", "project_block_rows", "aggregate_restrict",
@@ -475,47 +475,6 @@ def aggregate_values(agg, ZR, C):
     _aggregate_values_jit(np.ascontiguousarray(agg, dtype=np.int64), np.ascontiguousarray(ZR),
                           np.ascontiguousarray(C), out)
     return out
-
-
-def _aggregate_prolongation_py(agg, vals, keep, col_id, indptr, data, indices):
-    """Fill the CSR rows of P: row (i, s) holds ``vals[i, s, k]`` at column ``col_id[a, k]``
-    for the candidates k kept in i's aggregate a, in increasing k."""
-    nv, q, r = vals.shape
-    for i in range(nv):
-        a = agg[i]
-        for s in range(q):
-            pos = indptr[i * q + s]
-            for k in range(r):
-                if keep[a, k]:
-                    data[pos] = vals[i, s, k]
-                    indices[pos] = col_id[a, k]
-                    pos += 1
-
-
-_aggregate_prolongation_jit = numba.njit(cache=True, nogil=True)(_aggregate_prolongation_py)
-
-
-def aggregate_prolongation(agg, vals, keep, col_id):
-    """CSR arrays ``(data, indices, indptr)`` of the prolongation of an aggregation.
-
-    ``agg`` (nv,) the aggregate of each vertex, ``vals`` (nv, q, r) P's rows at each
-    vertex over its aggregate's r candidates, ``keep`` (na, r) the candidates kept and
-    ``col_id`` (na, r) their columns (solvers/coarse.py's ``fit_candidates``). One pass:
-    1.6 against 7.0 ms at 75^3 and 42 against 101 ms at 256^3 for numpy's boolean
-    selections of the broadcast masks (:func:`aggregate_prolongation_reference`), the
-    same arrays.
-    """
-    agg = np.ascontiguousarray(agg, dtype=np.int64)
-    nv, q, _ = vals.shape
-    indptr = np.zeros(nv * q + 1, dtype=np.int64)
-    np.cumsum(np.repeat(keep.sum(axis=1)[agg], q), out=indptr[1:])
-    data = np.empty(int(indptr[-1]))
-    indices = np.empty(int(indptr[-1]), dtype=np.int32)
-    _aggregate_prolongation_jit(agg, np.ascontiguousarray(vals, dtype=float),
-                                np.ascontiguousarray(keep), np.ascontiguousarray(col_id,
-                                                                                 dtype=np.int64),
-                                indptr, data, indices)
-    return data, indices, indptr
 
 
 def _frame_part_py(f, y, out):
@@ -1152,16 +1111,6 @@ def aggregate_values_reference(agg, ZR, C):
     return np.matmul(ZR, C[agg])
 
 
-def aggregate_prolongation_reference(agg, vals, keep, col_id):
-    """:func:`aggregate_prolongation` by numpy: the kept entries of the broadcast rows, and
-    the rows' lengths counted from the same mask."""
-    nv, q, r = vals.shape
-    mask = np.broadcast_to(keep[agg][:, None, :], (nv, q, r))
-    cols = np.broadcast_to(col_id[agg][:, None, :], (nv, q, r))[mask]
-    indptr = np.concatenate([[0], np.cumsum(mask.reshape(nv * q, r).sum(axis=1))])
-    return vals[mask], cols.astype(np.int32), indptr.astype(np.int64)
-
-
 def frame_part_reference(frames, y):
     """:func:`frame_part` in numpy: translations are the frames, rotations ``y x t_a``."""
     f = np.asarray(frames, dtype=float).transpose(0, 2, 1)  # (n, q, d)
@@ -1578,7 +1527,6 @@ KERNELS = {
     "components": (components, components_reference),
     "aggregate_gram": (aggregate_gram, aggregate_gram_reference),
     "aggregate_values": (aggregate_values, aggregate_values_reference),
-    "aggregate_prolongation": (aggregate_prolongation, aggregate_prolongation_reference),
     "frame_part": (frame_part, frame_part_reference),
     "aggregate_keys": (aggregate_keys, aggregate_keys_reference),
     "aggregate_centroids": (aggregate_centroids, aggregate_centroids_reference),

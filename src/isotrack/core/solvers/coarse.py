@@ -106,7 +106,7 @@ def fit_candidates(agg, candidates, n_aggregates: int):
     -------
     P : (nv q, m) scipy CSR matrix with orthonormal columns; unknown ``i*q + s``.
     """
-    from .._kernels import aggregate_gram, aggregate_prolongation, aggregate_values
+    from .._kernels import aggregate_gram, aggregate_values
 
     nv, q, r = candidates.shape
     na = n_aggregates
@@ -116,15 +116,36 @@ def fit_candidates(agg, candidates, n_aggregates: int):
     keep = lam > 1e-12 * lam[:, -1:]
     scale = np.where(keep, 1.0 / np.sqrt(np.where(keep, lam, 1.0)), 0.0)
     C = U * scale[:, None, :]  # (na, r, r): columns orthonormalise the aggregate's fields
-    vals = aggregate_values(agg, candidates, C)  # (nv, q, r)
-    col_id = (np.cumsum(keep.ravel()) - 1).reshape(na, r)  # kept (aggregate, k) -> column
+    vals = aggregate_values(agg, candidates, C)  # (nv, q, r), zero where dropped
+    kept = np.cumsum(keep.ravel()).reshape(na, r)
+    col_id = kept - 1  # kept (aggregate, k) -> column
     m = int(keep.sum())
-    # CSR straight away: row (i, s) holds the kept columns of i's aggregate, increasing
-    P = sp.csr_matrix(aggregate_prolongation(agg, vals, keep, col_id), shape=(nv * q, m))
+    P = sp.csr_matrix(_prolongation_rows(agg, vals, keep, kept), shape=(nv * q, m))
     P.has_sorted_indices = True
     # how P was built, for the compiled Galerkin product (galerkin_product)
     P.aggregation = Aggregation(agg, vals, keep, col_id)
     return P
+
+
+def _prolongation_rows(agg, vals, keep, kept):
+    """CSR arrays ``(data, indices, indptr)`` of P whose data are ``vals`` itself.
+
+    Row (i, s) holds the r entries ``vals[i, s, :]`` of i's aggregate a: a kept
+    candidate k at its column, a dropped one (its value is zero) at the column of
+    the last kept candidate before it in a (or a's first kept one), so that the
+    columns stay in increasing order and no row meets a column it did not have. The
+    pattern and every product are those of P without the dropped entries (an added
+    zero changes no sum), and P shares its values with :class:`Aggregation` instead
+    of a second copy (64.5 MB a frame at 256^3).
+    """
+    nv, q, r = vals.shape
+    first = kept[:, :1] - keep[:, :1]  # column of a's first kept candidate
+    fill = np.maximum(kept - 1, first)  # (na, r): last kept <= k, else a's first kept
+    fill = np.minimum(fill, max(int(kept[-1, -1]) - 1, 0))  # (an aggregate keeping none)
+    idx = np.int32 if max(nv * q * r, int(kept[-1, -1])) < np.iinfo(np.int32).max else np.int64
+    indices = np.repeat(fill.astype(idx)[agg], q, axis=0).reshape(-1)  # row (i, s): i's
+    indptr = np.arange(0, nv * q * r + 1, r, dtype=idx)
+    return vals.reshape(-1), indices, indptr
 
 
 #: Non-zeros of A from which :func:`galerkin_product` takes the compiled aggregate product.
