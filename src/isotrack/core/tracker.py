@@ -762,10 +762,10 @@ class Tracker:
         length, iterations = robust
         d = self.grid.dim
         nv = band.n_vertices
-        frames = np.ascontiguousarray(np.broadcast_to(np.eye(d), (nv, d, d)))
-        K, nbr, present = band_stiffness(band)
-        mass = lumped_mass(band)
-        _assembled(band, seen)
+        frames = np.broadcast_to(np.eye(d), (nv, d, d))  # identity: a view (32 MB at 256^3)
+        mass = lumped_mass(band)  # the band's vertex graph, which the stiffness reads too:
+        _assembled(band, seen)  # the grid-sized arrays go back before K is built (300 MB
+        K, nbr, present = band_stiffness(band)  # at 256^3: the frame's peak was here)
         D, null, P, modules = self._solve_setup(band, normals, frames, nbr, present)
         t2 = _time.perf_counter()
         pre = []  # the two-level preconditioner of the first matrix serves every reweighting
