@@ -296,6 +296,39 @@ def test_frames_read_from_a_mapped_file_leave_no_pages_resident(tmp_path, monkey
     np.testing.assert_array_equal(kept.frame(3), ls.frame(3))
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/smaps")
+def test_a_mapped_frame_is_read_a_part_at_a_time(tmp_path, monkeypatch):
+    """While a frame is copied off the file, no more of the file is resident than a part of
+    READ_CHUNK bytes (and the system's read-ahead, up to a 2 MiB page on either side): a
+    16 MiB frame read 4 MiB at a time; read whole, the frame's 16 MiB were. The same
+    floats either way."""
+    import isotrack.core.levelset as L
+    from isotrack.io import load_sequence, save_sequence
+
+    sc = scenes.get("ellipsoid-rotate", grid=128, frames=3)
+    save_sequence(tmp_path / "s.npz", sc.levelset.sample(sc.grid, sc.times))
+    path = (tmp_path / "s.npz").resolve()
+    release, seen = L.release_pages, []
+
+    def watched(part):  # the file's resident pages just before each part is given back
+        seen.append(_mapped_rss(path))
+        release(part)
+
+    monkeypatch.setattr(L, "release_pages", watched)
+    monkeypatch.setattr(L, "READ_CHUNK", 4 * 2**20)
+    ls = load_sequence(path)
+    seen.clear()  # (the check at load reads frame by frame, as before)
+    got = ls.frame(1)
+    assert len(seen) == 4 and max(seen) <= 8 * 2**20, seen
+    monkeypatch.setattr(L, "READ_CHUNK", 2**30)
+    again = load_sequence(path)
+    seen.clear()
+    whole = again.frame(1)
+    assert len(seen) == 1 and max(seen) >= 16 * 2**20, seen
+    assert np.array_equal(got, whole)
+    np.testing.assert_array_equal(got, sc.levelset.sample(sc.grid, sc.times).frame(1))
+
+
 def test_frames_kept_in_memory_are_bounded_in_bytes(monkeypatch):
     """Large frames: two kept (not six); the fields are the same floats."""
     import isotrack.core.levelset as L

@@ -43,6 +43,11 @@ __all__ = ["AnalyticLevelSet", "SampledLevelSet", "LevelSet", "DT_SMOOTH", "DT_S
 #: (21 frames, two runs each: 2.82 and 2.92 against 3.07 and 2.95 GB, 93-98 s against
 #: 90-97 s); six frames are kept up to 180^3.
 FRAME_CACHE_BYTES = 256 * 2**20
+#: A frame is read off a memory-mapped file this many bytes at a time, each part's pages
+#: given back before the next is read: the pages of the file resident while a frame is
+#: read stay this small, where a whole frame's (134 MB at 256^3, two at once in threads)
+#: counted in the process's memory until its copy was made.
+READ_CHUNK = 16 * 2**20
 
 #: The five-frame time derivative replaces the three-frame one at a vertex where the two
 #: differ by at most this fraction of their size (:meth:`SampledLevelSet._frame_dt_at`):
@@ -195,6 +200,23 @@ class AnalyticLevelSet(LevelSet):
 
 
 # ---------------------------------------------------------------------- sampled
+def _read_released(view: np.ndarray) -> np.ndarray:
+    """A float copy of ``view`` (of a memory map), read :data:`READ_CHUNK` bytes at a time,
+    each part's pages given back once copied (the same floats as ``np.array(view, float)``)."""
+    if not view.flags.c_contiguous:
+        arr = np.array(view, dtype=float)
+        release_pages(view)
+        return arr
+    flat = view.reshape(-1)
+    out = np.empty(flat.shape, dtype=float)
+    step = max(READ_CHUNK // max(flat.itemsize, 1), 1)
+    for a in range(0, len(flat), step):  # a few parts a frame: not a per-vertex loop
+        part = flat[a:a + step]
+        out[a:a + step] = part
+        release_pages(part)
+    return out.reshape(view.shape)
+
+
 class SampledLevelSet(LevelSet):
     """A level-set sequence sampled on a regular grid.
 
@@ -308,11 +330,11 @@ class SampledLevelSet(LevelSet):
                 self._cache.move_to_end(k)
                 return arr
         view = self._values[k]
-        arr = np.asarray(view, dtype=float)
         if isinstance(self._values, np.memmap):  # off the file: this frame in memory, and
-            arr = np.array(arr, dtype=float)  # the map's pages out of this process's memory
-            release_pages(view)
-        elif not isinstance(self._values, np.ndarray):
+            arr = _read_released(view)  # the map's pages out of this process's memory
+        else:
+            arr = np.asarray(view, dtype=float)
+        if not isinstance(self._values, np.ndarray):  # (a Zarr array: checked when read)
             _check_finite(arr, f"values[{k}]")
         keep = _frames_kept(arr.nbytes)
         with self._lock:
