@@ -401,3 +401,22 @@ def test_default_tolerance_follows_the_data_and_costs_no_accuracy():
     assert np.linalg.norm(W - exact) > 100 * np.linalg.norm(V - W)
     with pytest.raises(ValueError, match="rtol must be in"):
         Tracker(seq, rtol=0.0)
+
+
+def test_a_field_does_not_keep_the_graph_its_system_was_assembled_from():
+    """The fields held while points step and frames are solved ahead carry their band, not
+    its vertex graph (44 MB a field at 256^3): built again, if asked for, the same."""
+    from isotrack.core.killing import _band_graph, lumped_mass
+
+    sc = scenes.get("ellipsoid-rotate", grid=30, frames=3)
+    ls = sc.levelset.sample(sc.grid, sc.times)
+    tr = Tracker(ls)
+    f = tr.field(sc.times[1])
+    assert "_graph" not in f.band.__dict__
+    band = tr.band(sc.times[1])
+    want = lumped_mass(band)
+    assert np.array_equal(lumped_mass(f.band), want)  # rebuilt from the compact band
+    for a, b in zip(_band_graph(f.band), _band_graph(band)):
+        assert np.array_equal(a, b)
+    x = sc.seeds(20)
+    assert np.isfinite(f(x, extend=True)).all()

@@ -55,6 +55,7 @@ __all__ = [
     "lumped_mass",
     "soft_constraint_system",
     "band_stiffness",
+    "forget_graph",
 ]
 
 
@@ -387,6 +388,12 @@ def _band_graph(band: Band):
                            grid.simplex_offsets, offsets, flat, C)
         band.__dict__["_graph"] = got
     return got
+
+
+def forget_graph(band: Band) -> None:
+    """Drop the vertex graph :func:`_band_graph` keeps on ``band`` (once its system is
+    assembled: a field that is only evaluated does not read it; 44 MB at 256^3)."""
+    band.__dict__.pop("_graph", None)
 
 
 def lumped_mass(band: Band) -> np.ndarray:

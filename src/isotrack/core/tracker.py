@@ -34,6 +34,7 @@ from .integrate import antisymmetric_part, exponential_step, project_to_surface
 from .killing import (
     band_stiffness,
     band_system,
+    forget_graph,
     lumped_mass,
     normal_component,
     soft_constraint_system,
@@ -477,10 +478,13 @@ class Tracker:
 
         The field's band is compact (:meth:`Band.compact`): the fields held while
         points are stepped and frames are solved ahead cost the band's memory, not
-        the grid's (167 MB a field at 256^3 otherwise).
+        the grid's (167 MB a field at 256^3 otherwise), and it no longer holds the
+        vertex graph its system was assembled from (44 MB a field at 256^3; built
+        again if asked for).
         """
         out = self._field(t)
         out.band = out.band.compact()
+        forget_graph(out.band)
         return out
 
     def _field(self, t: float) -> VelocityField:
