@@ -18,8 +18,7 @@ import numpy as np
 
 __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_reduced_bsr",
            "band_stiffness_bsr", "band_stiffness_shared", "components",
-           "aggregate_gram", "aggregate_values", "frame_part",
-           "aggregate_keys",
+           "aggregate_gram", "aggregate_values", "frame_part", "aggregate_keys",
            "aggregate_centroids", "block_diagonal", "penalised_diagonal", "block_rows",
            "block_matvec", "aggregate_galerkin", "project_block_rows", "aggregate_restrict",
            "narrow_distance"]

@@ -310,15 +310,13 @@ def stiffness_system(K, Z: np.ndarray, w: np.ndarray):
     gives way to the exact one). BSR for q >= 2, CSR for q = 1, as there.
     """
     from ._kernels import project_block_rows
+    from .solvers.blocks import host_operator
 
     q = Z.shape[2]
     n = Z.shape[0] * q
-    if getattr(K, "format", None) == "shared":  # SharedBlocks: blocks through their kinds
-        bptr, bind = K.bptr, K.bind
-        blocks, rhs = project_block_rows(bptr, bind, K.blocks, Z, w, kind=K.kind)
-    else:
-        bptr, bind = K.indptr, K.indices
-        blocks, rhs = project_block_rows(bptr, bind, K.data, Z, w)
+    K = host_operator(K, Z.shape[1])  # block rows (shared blocks: read through their kinds)
+    bptr, bind = K.bptr, K.bind
+    blocks, rhs = project_block_rows(bptr, bind, K.blocks, Z, w, kind=K.kind)
     if q == 1:
         A = sp.csr_matrix((blocks.reshape(-1), bind, bptr), shape=(n, n))
         A.has_sorted_indices = True

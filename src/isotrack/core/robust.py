@@ -179,6 +179,7 @@ class Penalised:
         self._blocks = None  # K's own blocks, where the penalty is written into them
         if isinstance(K, SharedBlocks):  # the diagonal blocks are the table's own rows
             self.A = K if overwrite else K.with_table(K.blocks.copy())
+            self._target = self.A.blocks  # where each reweighting writes
             self.own = K.diagonal_index
             self.kblocks = K.blocks[self.own]
             self._blocks = K.blocks if overwrite else None
@@ -191,6 +192,7 @@ class Penalised:
         own_blocks = overwrite and getattr(K, "format", None) == "bsr"  # K's own, rewritten
         self.A = sp.bsr_matrix((blocks if own_blocks else blocks.copy(), bind, bptr),
                                shape=K.shape)
+        self._target = self.A.data
         self.own = BlockOperator(rows, K.shape).own
         self.kblocks = blocks[self.own]
         self._blocks = blocks if own_blocks else None  # K's own, to be put back
@@ -206,8 +208,7 @@ class Penalised:
             return (self.K + _block_diagonal_matrix(weights[:, None, None] * self.nn)).tocsr()
         from ._kernels import penalised_diagonal
 
-        blocks = self.A.blocks if self.A.format == "shared" else self.A.data
-        penalised_diagonal(blocks, self.own, self.kblocks, self.normals, weights)
+        penalised_diagonal(self._target, self.own, self.kblocks, self.normals, weights)
         return self.A
 
 

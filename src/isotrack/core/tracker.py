@@ -806,7 +806,7 @@ class Tracker:
                                   first=first if host_two_level else None, overwrite=True)
         if V is None:  # K as it was (robust_solve puts it back): for the exact constraint
             return K, nbr, present
-        pre.clear()  # the solve's matrices are not held through the modes (330 MB at 256^3)
+        pre.clear()  # the solve's matrices are not held through the modes (230 MB at 256^3)
         K = P = D = None
         out = VelocityField(band, V, time=t, info=info, timings={})
         out.modes = self._modes(band, normals, frames, V, nbr, present)
