@@ -420,3 +420,32 @@ def test_a_field_does_not_keep_the_graph_its_system_was_assembled_from():
         assert np.array_equal(a, b)
     x = sc.seeds(20)
     assert np.isfinite(f(x, extend=True)).all()
+
+
+def test_the_sequence_choice_reads_an_even_sample_of_large_bands(monkeypatch):
+    """The one-time choice of gradients, time derivatives and normals reads at most
+    ``CHOICE_VERTICES`` of each frame's vertices near the surface (every k-th), and
+    chooses as it does from all of them: a re-distanced ellipse (filter and closest
+    points' normals), exact samples of a rotating ellipsoid (fourth order, five-frame
+    time derivatives) and a MacCormack ellipse (neither filter), here from 500 of their
+    1.2k-3.4k vertices (measured: the same down to 300)."""
+    import isotrack.core.tracker as T
+    from isotrack.scenes.advected import advected_scene
+
+    sc = scenes.get("ellipsoid-rotate", grid=40, frames=26)
+    cases = (_redistanced_ellipse_sequence()[0], sc.levelset.sample(sc.grid, sc.times),
+             advected_scene("ellipse", grid=100, frames=11).levelset)
+    expected = ((2, None, 1.0, True), (4, 0.2, 0.0, False), (2, 0.2, 0.0, False))
+    for ls, want in zip(cases, expected):
+        chosen = []
+        for most in (T.CHOICE_VERTICES, 500):
+            monkeypatch.setattr(T, "CHOICE_VERTICES", most)
+            sizes, data = [], ls.vertex_data
+            monkeypatch.setattr(ls, "vertex_data", lambda g, t, i, **kw: sizes.append(len(i))
+                                or data(g, t, i, **kw))
+            tr = Tracker(ls)
+            chosen.append((tr.sequence_gradient_order(), tr.sequence_time_agreement(),
+                           tr.sequence_normal_filter(), tr.sequence_closest_normals()))
+            monkeypatch.undo()
+            assert len(sizes) == 5 and max(sizes) <= most, sizes
+        assert max(sizes) > 250 and chosen == [want, want], (sizes, chosen)

@@ -103,6 +103,13 @@ NORMAL_FILTER = 1.0
 #: ``gradient_order="auto"`` compares the two gradients on at most this many frames
 #: spread over the sequence (:meth:`Tracker.sequence_gradient_order`).
 ORDER_FRAMES = 5
+#: ... and reads at most this many of each frame's vertices near the surface: every k-th
+#: of them, in the grid's order, where there are more (an evenly spread sample: the
+#: choice's statistics are a rigid fit of six unknowns and medians of RMS ratios). At
+#: 256^3 the band holds 426k such vertices, and the whole choice took 8.3 s before the
+#: first field, on one core (0.4 s a frame of a 21-frame run); grids up to about 128^3
+#: (106k) read all of theirs, as before.
+CHOICE_VERTICES = 120_000
 #: ... and keeps the centred one on data with kinks in the band (more than ``KINKED_BAND``
 #: of the vertices near the surface where the kink test takes one-sided differences: a
 #: mesh's signed distance, 20-24 % on Spot and the bunny; none on smooth values) whose
@@ -687,6 +694,7 @@ class Tracker:
         for k in frames.astype(int):
             t = float(ls.times[k])
             near = np.flatnonzero(np.abs(ls.grid_values(self.grid, t).reshape(-1)) <= self.eps)
+            near = near[::-(-len(near) // CHOICE_VERTICES) or 1]  # (CHOICE_VERTICES)
             F, G2, D = ls.vertex_data(self.grid, t, near, kinks=False)
             x = self.grid.points(near) - centre
             fit = RigidFit(x, G2)
