@@ -1,5 +1,7 @@
 """End to end: rigid motions are recovered exactly with analytic derivatives (5.1, Thm. 4-5)."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -420,6 +422,41 @@ def test_a_field_does_not_keep_the_graph_its_system_was_assembled_from():
         assert np.array_equal(a, b)
     x = sc.seeds(20)
     assert np.isfinite(f(x, extend=True)).all()
+
+
+def test_fields_of_large_bands_give_the_heaps_free_memory_back(monkeypatch):
+    """From ``RELEASE_FROM_VERTICES`` band vertices each field returns the C heap's free
+    pages to the system (glibc's malloc_trim), once it is made; below it none. And the call
+    does what it says: interior free chunks of glibc's heap, which no ``free`` returns
+    while a later chunk is held, leave the process's resident memory."""
+    import isotrack.core.tracker as T
+    from isotrack.core import _util
+
+    sc = scenes.get("ellipsoid-rotate", grid=30, frames=3)
+    ls = sc.levelset.sample(sc.grid, sc.times)
+    calls = []
+    monkeypatch.setattr(T, "release_free_memory", lambda: calls.append(1))
+    nv = Tracker(ls).field(sc.times[1]).band.n_vertices
+    assert calls == [] and nv < T.RELEASE_FROM_VERTICES
+    monkeypatch.setattr(T, "RELEASE_FROM_VERTICES", nv)
+    Tracker(ls).field(sc.times[1])
+    assert calls == [1]
+    monkeypatch.undo()
+    _util.release_free_memory()
+    if _util._MALLOC_TRIM[0] is None or not os.path.exists("/proc/self/status"):
+        return  # (not glibc: nothing to measure)
+
+    def resident_anon_mb():
+        with open("/proc/self/status") as fh:
+            return next(int(ln.split()[1]) for ln in fh if ln.startswith("RssAnon")) / 1024
+
+    np.ones(1 << 17).sum()  # a 1 MiB block freed: glibc now keeps blocks this size in its heap
+    held = [np.ones(1 << 17) for _ in range(160)]  # 160 MiB, written (resident)
+    held = held[-1:]  # all but the last freed: interior chunks, below a held one
+    before = resident_anon_mb()
+    _util.release_free_memory()
+    assert before - resident_anon_mb() > 80, before
+    del held
 
 
 def test_the_sequence_choice_reads_an_even_sample_of_large_bands(monkeypatch):

@@ -42,3 +42,32 @@ def release_pages(part: np.ndarray) -> None:
             raw.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
     except (ValueError, OSError, TypeError):  # a closed map, an unaligned one: keep the pages
         pass
+
+
+_MALLOC_TRIM = []
+
+
+def release_free_memory() -> None:
+    """Give the C heap's free pages back to the operating system (glibc's ``malloc_trim``).
+
+    glibc keeps the arrays of up to 32 MB that a frame frees in its heaps for
+    the next allocations, and the arrays of concurrent frames fragment them:
+    at 256^3, with two frames solved at once, a run's memory stood about
+    400 MB above what its frames held (2.10 against 1.68 GB, sampled every
+    50 ms, with this call after each field). Nothing happens on other C
+    libraries.
+    """
+    if not _MALLOC_TRIM:
+        import ctypes
+        import ctypes.util
+
+        trim = None
+        try:
+            name = ctypes.util.find_library("c")
+            trim = getattr(ctypes.CDLL(name), "malloc_trim", None) if name else None
+        except OSError:
+            pass
+        _MALLOC_TRIM.append(trim)
+    trim = _MALLOC_TRIM[0]
+    if trim is not None:
+        trim(0)

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import formats, gpu
-from ._util import row_norms
+from ._util import release_free_memory, row_norms
 from .band import narrow_band
 from .baselines import baseline_velocity
 from .continuity import CARRY_TIME, carry_stream, frame_modes, run_start
@@ -134,6 +134,12 @@ KINKED_MOTION = 0.28
 #: 2.91e-4 and 3.06e-4 of the size off (40, 27, 18 s); at 256^3 (11 frames) 6 cells end
 #: 5.48e-2 off against 5.58e-2 with 12, in 113 s against 186 s and 5.6 against 7.8 GB.
 EPS_CELLS_3D = 6.0
+#: From bands of this many vertices (about 128^3) each field gives the C heap's free
+#: memory back to the system once it is made (:func:`isotrack.core._util.release_free_memory`):
+#: at 256^3 (448k vertices, two frames at once) the run's peak went from 2.10 to 1.68 GB.
+#: Smaller bands keep it for the next frame, which would fault it in again (at 75^3 the
+#: call takes 2-3 ms of a 0.15 s frame).
+RELEASE_FROM_VERTICES = 100_000
 
 
 def default_eps(grid) -> float:
@@ -492,6 +498,8 @@ class Tracker:
         out = self._field(t)
         out.band = out.band.compact()
         forget_graph(out.band)
+        if out.band.n_vertices >= RELEASE_FROM_VERTICES:
+            release_free_memory()
         return out
 
     def _field(self, t: float) -> VelocityField:
