@@ -344,6 +344,36 @@ def test_frames_kept_in_memory_are_bounded_in_bytes(monkeypatch):
     assert np.array_equal(a.positions, b.positions)
 
 
+def test_points_gather_the_vertices_of_large_mapped_frames(tmp_path, monkeypatch):
+    """Frames too large for the cache to hold five: values and gradients at points (the
+    points' steps) gather their vertices off the file, with no whole frame read, and give
+    the same floats; a frame the cache holds is read from memory."""
+    import isotrack.core.levelset as L
+    from isotrack.io import load_sequence, save_sequence
+
+    sc = scenes.get("ellipse-rotate", grid=60, frames=8)
+    save_sequence(tmp_path / "s.npz", sc.levelset.sample(sc.grid, sc.times))
+    ls = load_sequence(tmp_path / "s.npz")
+    x = sc.seeds(30)
+    t = 0.5 * (sc.times[3] + sc.times[4])
+
+    def at_points(seq):
+        (F, G), F2, G4 = seq.value_and_gradient(x, t), seq.values(x, t), seq.gradient(x, t,
+                                                                                   order=4)
+        return np.hstack([F[:, None], G, F2[:, None], G4])
+
+    want = at_points(ls)
+    monkeypatch.setattr(L, "FRAME_CACHE_BYTES", 1)
+    big = load_sequence(tmp_path / "s.npz")
+    reads = []
+    read = L._read_released
+    monkeypatch.setattr(L, "_read_released", lambda v: reads.append(1) or read(v))
+    assert np.array_equal(at_points(big), want) and reads == []
+    big.frame(3)
+    big.frame(4)
+    assert np.array_equal(at_points(big), want) and len(reads) == 2  # from the cache
+
+
 def test_time_derivatives_of_large_mapped_frames_read_their_vertices_alone(tmp_path,
                                                                            monkeypatch):
     """Frames too large for the cache to hold five: a time derivative reads the other

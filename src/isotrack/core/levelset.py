@@ -37,11 +37,11 @@ __all__ = ["AnalyticLevelSet", "SampledLevelSet", "LevelSet", "DT_SMOOTH", "DT_S
 #: a frame read again from the operating system's file cache costs about 30 ms there,
 #: against 10 s for its field. Where five frames do not fit, a time derivative reads the
 #: other frames at its vertices alone (``SampledLevelSet._frame_values_at``): 0.13 s
-#: against 0.76 s for the five-frame dF/dt of a 256^3 band, cold. So large frames need no
-#: more than the two that a field and the points' steps read whole: 256 MiB keeps two at
-#: 256^3 where 384 MiB kept three, one frame (134 MB) off the peak, at the same speed
-#: (21 frames, two runs each: 2.82 and 2.92 against 3.07 and 2.95 GB, 93-98 s against
-#: 90-97 s); six frames are kept up to 180^3.
+#: against 0.76 s for the five-frame dF/dt of a 256^3 band, cold; so do the points' steps
+#: (values and gradients at a few thousand vertices: 0.10 -> 0.04 s a frame at 256^3, where
+#: they read two frames whole). 256 MiB keeps two at 256^3 where 384 MiB kept three, one
+#: frame (134 MB) off the peak, at the same speed (21 frames, two runs each: 2.82 and 2.92
+#: against 3.07 and 2.95 GB, 93-98 s against 90-97 s); six frames are kept up to 180^3.
 FRAME_CACHE_BYTES = 256 * 2**20
 #: A frame is read off a memory-mapped file this many bytes at a time, each part's pages
 #: given back before the next is read: the pages of the file resident while a frame is
@@ -325,9 +325,8 @@ class SampledLevelSet(LevelSet):
         """Values of frame ``k`` as a float array of the grid's shape (cached)."""
         k = int(k)
         with self._lock:  # frames may be asked for from several threads at once
-            arr = self._cache.get(k)
+            arr = self._held(k)
             if arr is not None:
-                self._cache.move_to_end(k)
                 return arr
         view = self._values[k]
         if isinstance(self._values, np.memmap):  # off the file: this frame in memory, and
@@ -352,18 +351,41 @@ class SampledLevelSet(LevelSet):
         the four other frames of each field's time derivative were 134 MB copies each,
         evicted again before the next field could use them (a cache of three frames).
         """
+        arr, view = self._gather_source(k, float)
+        out = np.asarray(arr.reshape(-1)[index], dtype=float)
+        if view is not None:
+            release_pages(view)
+        return out
+
+    def _gather_source(self, k: int, dtype=None):
+        """``(array, view)``: where to gather a few of frame ``k``'s vertices from.
+
+        The frame in memory where the cache holds it; else,
+        on a memory-mapped file too large for the cache to hold the five frames of a
+        time derivative, the map itself (``view``, whose pages the caller gives back with
+        :func:`release_pages`), where its values gather as the frame's floats (``dtype``
+        None: float64 on the file, for arithmetic on the gathered values; ``float``: any,
+        converted once gathered); else :meth:`frame`.
+        """
         k = int(k)
         with self._lock:
-            arr = self._cache.get(k)
-            if arr is not None:  # used: the last to be evicted, as frame() keeps it
-                self._cache.move_to_end(k)
-        if arr is None and isinstance(self._values, np.memmap):
+            arr = self._held(k)
+        if arr is not None:
+            return arr, None
+        if isinstance(self._values, np.memmap):
             view = self._values[k]
-            if _frames_kept(view.nbytes) < 5 and view.flags.c_contiguous:
-                out = np.array(view.reshape(-1)[index], dtype=float)
-                release_pages(view)
-                return out
-        return (self.frame(k) if arr is None else arr).reshape(-1)[index]
+            if (_frames_kept(view.nbytes) < 5 and view.flags.c_contiguous
+                    and (dtype is not None or view.dtype == np.float64)):
+                return view, view
+        return self.frame(k), None
+
+    def _held(self, k: int):
+        """Frame ``k`` where the cache holds it (used: the last to be evicted), else None;
+        under the lock."""
+        arr = self._cache.get(k)
+        if arr is not None:
+            self._cache.move_to_end(k)
+        return arr
 
     @property
     def _lock(self):
@@ -406,7 +428,11 @@ class SampledLevelSet(LevelSet):
             g = np.asarray(self._grad[k], dtype=float).reshape(-1, self.dim)
             return g[index]
         kinks = self.kink_gradients if kinks is None else kinks
-        return fd_gradient_at(self.frame(k), index, self.grid, kinks=kinks, order=order)
+        values, view = self._gather_source(k)
+        out = fd_gradient_at(values, index, self.grid, kinks=kinks, order=order)
+        if view is not None:
+            release_pages(view)
+        return out
 
     def _frame_dt_at(self, k: int, index: np.ndarray, agreement=None) -> np.ndarray:
         """dF/dt at frame ``k``'s flat vertices ``index``; ``agreement``: the relative
@@ -553,7 +579,7 @@ class SampledLevelSet(LevelSet):
     # ------------------------------------------------------- arbitrary points
     def values(self, x, t):
         idx, wts = _multilinear_stencil(self.grid, x)
-        return sum(w * (self.frame(k).reshape(-1)[idx] * wts).sum(axis=1)
+        return sum(w * (self._frame_values_at(k, idx) * wts).sum(axis=1)
                    for k, w in self._bracket(t))
 
     def gradient(self, x, t, *, order=2):
@@ -563,7 +589,7 @@ class SampledLevelSet(LevelSet):
 
     def value_and_gradient(self, x, t, *, order=2):
         idx, wts = _multilinear_stencil(self.grid, x)  # once for both
-        F = sum(w * (self.frame(k).reshape(-1)[idx] * wts).sum(axis=1)
+        F = sum(w * (self._frame_values_at(k, idx) * wts).sum(axis=1)
                 for k, w in self._bracket(t))
         return F, self._interpolated_gradient(idx, wts, t, self._order_gradients(order))
 
