@@ -206,8 +206,12 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
 
         x = x + D @ (Einv @ (D.T @ (b - matvec(x))))
 
+    r0 = b - matvec(x)
     x, it = pcg_iterations(matvec, precond, b, x, bnorm=bnorm, rtol=rtol, maxiter=maxiter,
-                           dot=dot, project=project)
+                           dot=dot, project=project, r0=r0)
+    if it == 0 and perp.trivial:  # x as it came: its residual is r0, one product fewer
+        res = norm(r0) / bnorm  # (the robust constraint's rough solves mostly stop here)
+        return _host(x), SolveInfo(name + suffix, 0, res, res <= 10 * rtol)
     return finish(x, it, name)
 
 

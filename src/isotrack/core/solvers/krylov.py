@@ -24,7 +24,7 @@ def host_dot(u, v) -> float:
     return float(np.einsum("i,i->", u, v))
 
 
-def pcg_iterations(matvec, precond, b, x, *, bnorm, rtol, maxiter, dot, project=None):
+def pcg_iterations(matvec, precond, b, x, *, bnorm, rtol, maxiter, dot, project=None, r0=None):
     """Preconditioned conjugate gradients from ``x`` until ``||r|| <= rtol * bnorm``.
 
     Written against the operators given, so that host (numpy) and device
@@ -43,6 +43,8 @@ def pcg_iterations(matvec, precond, b, x, *, bnorm, rtol, maxiter, dot, project=
     dot : callable ``(u, v) -> float``
     project : callable, optional
         Maps each search direction (deflation); default none.
+    r0 : (n,) array, optional
+        ``b - A x`` where the caller has it already (it is not written to).
 
     Returns
     -------
@@ -50,7 +52,7 @@ def pcg_iterations(matvec, precond, b, x, *, bnorm, rtol, maxiter, dot, project=
     iterations : int
     """
     project = project or (lambda v: v)
-    r = b - matvec(x)
+    r = b - matvec(x) if r0 is None else r0.copy()
     it = 0
     res = np.sqrt(dot(r, r)) / bnorm
     if res > rtol:
