@@ -478,8 +478,8 @@ def test_the_sequence_choice_reads_an_even_sample_of_large_bands(monkeypatch):
         for most in (T.CHOICE_VERTICES, 500):
             monkeypatch.setattr(T, "CHOICE_VERTICES", most)
             sizes, data = [], ls.vertex_data
-            monkeypatch.setattr(ls, "vertex_data", lambda g, t, i, **kw: sizes.append(len(i))
-                                or data(g, t, i, **kw))
+            monkeypatch.setattr(ls, "vertex_data", lambda g, t, i, sizes=sizes, data=data, **kw:
+                                sizes.append(len(i)) or data(g, t, i, **kw))
             tr = Tracker(ls)
             chosen.append((tr.sequence_gradient_order(), tr.sequence_time_agreement(),
                            tr.sequence_normal_filter(), tr.sequence_closest_normals()))
