@@ -56,6 +56,24 @@ def test_two_level_iterations_stay_flat_under_refinement():
     assert its["auto"][1] < its["pcg"][1] / 5, its
 
 
+def test_two_level_cycle_in_place_is_the_cycle_s_formula():
+    """The V(1,1) cycle updates its vectors in place: the floats of
+    ``w S r + C (r - A x)`` then ``+ w S (r - A x)`` as new arrays, on the host's block rows
+    and the scipy product of a device's code."""
+    from isotrack.core.solvers import TwoLevel
+
+    band, Z, A, b = _system("ellipsoid-shear", 24)
+    P = killing_coarse_space(band, Z, size=4)
+    r = np.random.default_rng(3).standard_normal(A.shape[0])
+    for device in (False, True):
+        two = TwoLevel(A, P, block=2, device=device, xla=__import__("scipy.linalg").linalg)
+        w, S = two.omega, two.smooth
+        x = w * S(r)
+        x = x + two.coarse(r - two.A @ x)
+        want = x + w * S(r - two.A @ x)
+        assert np.array_equal(two(r), want)
+
+
 def test_rigid_frame_is_solved_by_the_coarse_correction():
     sc = scenes.get("ellipsoid-rotate-translate", grid=40, frames=3)
     f = Tracker(sc.levelset, sc.grid).field(0.4)

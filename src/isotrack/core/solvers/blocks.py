@@ -45,13 +45,17 @@ class BlockOperator:
     kind = None
 
     def __matmul__(self, x):
-        from .._kernels import block_matvec
-
         x = np.asarray(x)
         if x.ndim == 2:  # a few columns (the deflated solver's slow modes)
             return np.stack([self @ c for c in x.T], axis=1)
+        return self.matvec(x)
+
+    def matvec(self, x, out=None):
+        """``A x`` for a vector ``x``, written into ``out`` where given."""
+        from .._kernels import block_matvec
+
         return block_matvec(self.bptr, self.bind, self.blocks, np.ascontiguousarray(x),
-                            kind=self.kind)
+                            out=out, kind=self.kind)
 
     @property
     def diagonal_index(self) -> np.ndarray:

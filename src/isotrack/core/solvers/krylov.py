@@ -58,21 +58,30 @@ def pcg_iterations(matvec, precond, b, x, *, bnorm, rtol, maxiter, dot, project=
     if res > rtol:
         z = precond(r)
         p = project(z)
+        if p is z:  # p is updated in place below: not the preconditioner's own array
+            p = p.copy()
         rz = dot(r, z)
+        step = r.copy()  # one work vector for the updates (the same floats as new arrays)
     while res > rtol and it < maxiter:
         Ap = matvec(p)
         pAp = dot(p, Ap)
         if pAp <= 0:
             break
         alpha = rz / pAp
-        x += alpha * p
-        r -= alpha * Ap
+        x += _scaled(p, alpha, step)
+        r -= _scaled(Ap, alpha, step)
         it += 1
         res = np.sqrt(dot(r, r)) / bnorm
         if res <= rtol:
             break
         z = precond(r)
         rz_new = dot(r, z)
-        p = project(z) + (rz_new / rz) * p
+        p *= rz_new / rz  # p = project(z) + beta p, in place
+        p += project(z)
         rz = rz_new
     return x, it
+
+
+def _scaled(v, a, out):
+    """``a * v`` written into ``out`` (a work vector: no new array at each iteration)."""
+    return np.multiply(v, a, out=out)  # (CuPy's arrays take numpy's ufuncs too)

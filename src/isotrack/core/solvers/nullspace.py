@@ -37,7 +37,8 @@ class Complement:
         return v if self.U is None else v - self.U @ (self.U.T @ v)
 
 
-def slow_modes(points, normals, Z, nbr, present, symmetry_rtol, *, deflation=True):
+def slow_modes(points, normals, Z, nbr, present, symmetry_rtol, *, deflation=True,
+               components=None):
     """Deflation space and exact null space of the reduced system.
 
     Per connected component of the band, the Killing fields projected onto the
@@ -58,6 +59,10 @@ def slow_modes(points, normals, Z, nbr, present, symmetry_rtol, *, deflation=Tru
         tangential part on a component is a symmetry.
     deflation : bool
         Also return the deflation vectors.
+    components : (n_comp, label), optional
+        The graph's connected components
+        (:func:`isotrack.core._kernels.components`) where the caller has them;
+        ``nbr`` and ``present`` are then not read (None will do).
 
     Returns
     -------
@@ -66,12 +71,12 @@ def slow_modes(points, normals, Z, nbr, present, symmetry_rtol, *, deflation=Tru
     null : (nv q, j) float array
         Orthonormal null-space vectors in reduced coordinates.
     """
-    from .._kernels import components
+    from .._kernels import components as graph_components
     from ..killing import killing_frame_part
 
     nv, d = points.shape
     q = Z.shape[2]
-    n_comp, label = components(nbr, present)
+    n_comp, label = graph_components(nbr, present) if components is None else components
     y = points - points.mean(axis=0)  # the Killing fields about the centroid
     ZR = killing_frame_part(Z, y)  # tangential part, reduced coordinates (nv, q, r)
     NR = killing_frame_part(normals[:, :, None], y)[:, 0, :]  # normal part (nv, r)

@@ -247,7 +247,21 @@ class TwoLevel:
         return self.P @ self._coarse_solve(self.restrict(r))
 
     def __call__(self, r):
-        A, w = self.A, self.omega
-        x = w * self.smooth(r)
-        x = x + self.coarse(r - A @ x)
-        return x + w * self.smooth(r - A @ x)
+        w = self.omega
+        x = self.smooth(r)
+        x *= w
+        t = self._residual(r, x)
+        x += self.coarse(t)
+        t = self._residual(r, x, out=t)
+        t = self.smooth(t)
+        t *= w
+        x += t
+        return x  # the floats of w S r, + C (r - A x), + w S (r - A x), without their copies
+
+    def _residual(self, r, x, out=None):
+        """``r - A x``, in ``out`` where given (and on the host, A's product too)."""
+        if isinstance(self.A, BlockOperator):
+            out = self.A.matvec(x, out=out)
+        else:
+            out = self.A @ x
+        return self.xp.subtract(r, out, out=out)
