@@ -344,10 +344,25 @@ def test_frames_kept_in_memory_are_bounded_in_bytes(monkeypatch):
     assert np.array_equal(a.positions, b.positions)
 
 
+def test_grid_values_on_a_frame_are_the_frame_read_only():
+    """On a frame, grid values are that frame's array, not a copy (134 MB at 256^3), and
+    cannot be written; between frames, the blend is a new array."""
+    sc = scenes.get("ellipse-rotate", grid=40, frames=5)
+    ls = sc.levelset.sample(sc.grid, sc.times)
+    v = ls.grid_values(sc.grid, sc.times[2])
+    assert np.shares_memory(v, ls.frame(2)) and not v.flags.writeable
+    assert np.array_equal(v, ls.frame(2))
+    with pytest.raises(ValueError):
+        v[0, 0] = 1.0
+    mid = ls.grid_values(sc.grid, 0.5 * (sc.times[2] + sc.times[3]))
+    assert mid.flags.writeable and np.allclose(mid, 0.5 * (ls.frame(2) + ls.frame(3)))
+
+
 def test_points_gather_the_vertices_of_large_mapped_frames(tmp_path, monkeypatch):
     """Frames too large for the cache to hold five: values and gradients at points (the
     points' steps) gather their vertices off the file, with no whole frame read, and give
-    the same floats; a frame the cache holds is read from memory."""
+    the same floats. Such frames are not cached; one still held (by a field) is found, not
+    read again."""
     import isotrack.core.levelset as L
     from isotrack.io import load_sequence, save_sequence
 
@@ -369,9 +384,12 @@ def test_points_gather_the_vertices_of_large_mapped_frames(tmp_path, monkeypatch
     read = L._read_released
     monkeypatch.setattr(L, "_read_released", lambda v: reads.append(1) or read(v))
     assert np.array_equal(at_points(big), want) and reads == []
-    big.frame(3)
-    big.frame(4)
-    assert np.array_equal(at_points(big), want) and len(reads) == 2  # from the cache
+    f3, f4 = big.frame(3), big.frame(4)  # such frames are not cached: found while held
+    assert list(big._cache) == [] and big.frame(3) is f3 and len(reads) == 2
+    assert np.array_equal(at_points(big), want) and len(reads) == 2
+    del f3, f4
+    big.frame(3)  # held nowhere now: read again
+    assert len(reads) == 3
 
 
 def test_time_derivatives_of_large_mapped_frames_read_their_vertices_alone(tmp_path,

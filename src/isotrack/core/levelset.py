@@ -19,6 +19,7 @@ second order on three frames, where the values are smooth in time).
 from __future__ import annotations
 
 import threading
+import weakref
 from collections import OrderedDict
 
 import numpy as np
@@ -39,9 +40,12 @@ __all__ = ["AnalyticLevelSet", "SampledLevelSet", "LevelSet", "DT_SMOOTH", "DT_S
 #: other frames at its vertices alone (``SampledLevelSet._frame_values_at``): 0.13 s
 #: against 0.76 s for the five-frame dF/dt of a 256^3 band, cold; so do the points' steps
 #: (values and gradients at a few thousand vertices: 0.10 -> 0.04 s a frame at 256^3, where
-#: they read two frames whole). 256 MiB keeps two at 256^3 where 384 MiB kept three, one
-#: frame (134 MB) off the peak, at the same speed (21 frames, two runs each: 2.82 and 2.92
-#: against 3.07 and 2.95 GB, 93-98 s against 90-97 s); six frames are kept up to 180^3.
+#: they read two frames whole). Off a memory-mapped file, such frames are then not kept at
+#: all: a frame that a field still holds (its band's values) is found there (a weak
+#: reference), and nothing else reads one whole again. At 256^3 the two frames kept were
+#: the largest items at the peak, two frames in their solves (tracemalloc: 134 MB of a
+#: solve's 654 MB each). Up to 180^3 six frames are kept; a Zarr store's or an array's
+#: frames are kept as before (two at 256^3), since their points' values read whole frames.
 FRAME_CACHE_BYTES = 256 * 2**20
 #: A frame is read off a memory-mapped file this many bytes at a time, each part's pages
 #: given back before the next is read: the pages of the file resident while a frame is
@@ -335,12 +339,22 @@ class SampledLevelSet(LevelSet):
             arr = np.asarray(view, dtype=float)
         if not isinstance(self._values, np.ndarray):  # (a Zarr array: checked when read)
             _check_finite(arr, f"values[{k}]")
-        keep = _frames_kept(arr.nbytes)
+        keep = self._kept(arr.nbytes)
         with self._lock:
-            self._cache[k] = arr
+            self._alive[k] = arr
+            if keep:
+                self._cache[k] = arr
             while len(self._cache) > keep:  # the five frames of a time derivative, if they fit
                 self._cache.popitem(last=False)
         return arr
+
+    def _kept(self, nbytes: int) -> int:
+        """How many frames of ``nbytes`` the cache keeps: :func:`_frames_kept`, but none off a
+        memory-mapped file too large for five (what a frame is read for again, a time
+        derivative's and the points' few vertices, is gathered off the file; a frame a field
+        still holds is found through :attr:`_alive`)."""
+        keep = _frames_kept(nbytes)
+        return 0 if keep < 5 and isinstance(self._values, np.memmap) else keep
 
     def _frame_values_at(self, k: int, index: np.ndarray) -> np.ndarray:
         """Frame ``k``'s values at flat vertex ``index`` (the floats of ``frame(k)[index]``).
@@ -360,7 +374,7 @@ class SampledLevelSet(LevelSet):
     def _gather_source(self, k: int, dtype=None):
         """``(array, view)``: where to gather a few of frame ``k``'s vertices from.
 
-        The frame in memory where the cache holds it; else,
+        The frame in memory where it is (:meth:`_held`); else,
         on a memory-mapped file too large for the cache to hold the five frames of a
         time derivative, the map itself (``view``, whose pages the caller gives back with
         :func:`release_pages`), where its values gather as the frame's floats (``dtype``
@@ -380,12 +394,26 @@ class SampledLevelSet(LevelSet):
         return self.frame(k), None
 
     def _held(self, k: int):
-        """Frame ``k`` where the cache holds it (used: the last to be evicted), else None;
-        under the lock."""
+        """Frame ``k`` where it is in memory (the cache, or still held by a field that read
+        it), else None; under the lock."""
         arr = self._cache.get(k)
         if arr is not None:
-            self._cache.move_to_end(k)
+            self._cache.move_to_end(k)  # used: the last to be evicted
+            return arr
+        arr = self._alive.get(k)
+        if arr is not None and self._kept(arr.nbytes):  # evicted but held: cached again
+            self._cache[k] = arr
+            while len(self._cache) > self._kept(arr.nbytes):
+                self._cache.popitem(last=False)
         return arr
+
+    @property
+    def _alive(self):
+        """The frames read whole, while anything holds them (weak references)."""
+        alive = self.__dict__.get("_frames_alive")
+        if alive is None:  # created on first use, as the lock: not pickled
+            alive = self.__dict__.setdefault("_frames_alive", weakref.WeakValueDictionary())
+        return alive
 
     @property
     def _lock(self):
@@ -397,6 +425,7 @@ class SampledLevelSet(LevelSet):
     def __getstate__(self):
         state = dict(self.__dict__)
         state.pop("_frame_lock", None)
+        state.pop("_frames_alive", None)
         return state
 
     def _bracket(self, t: float):
@@ -416,8 +445,16 @@ class SampledLevelSet(LevelSet):
         return [(k, 1.0 - w), (k + 1, w)]
 
     def grid_values(self, grid, t):
+        """F at the grid's vertices at time ``t``: on a frame, that frame itself, read-only (no
+        copy: 134 MB at 256^3, and while it is held a field's other reads of it find it);
+        between frames, the linear blend of the two (a new array)."""
         self._check_grid(grid)
-        return sum(w * self.frame(k) for k, w in self._bracket(t))
+        bracket = self._bracket(t)
+        if len(bracket) == 1:
+            view = self.frame(bracket[0][0]).view()
+            view.flags.writeable = False
+            return view
+        return sum(w * self.frame(k) for k, w in bracket)
 
     def _check_grid(self, grid):
         if grid != self.grid:
