@@ -130,6 +130,16 @@ def test_visibility_is_the_symmetry_test_of_the_solve():
                         origin=np.full(2, 0.5), weak_rtol=0.1)
         (c,) = m.components
         assert null.shape[1] == n_null == int((c.visibility < 1e-3).sum())
+        # the graph's components given instead of the graph (the tracker drops the graph
+        # before its solve): the same floats
+        from isotrack.core._kernels import components
+
+        comps = components(nbr, present)
+        assert np.array_equal(_slow_modes(band.points, nrm, Z, None, None, 1e-3,
+                                          deflation=False, components=comps)[1], null)
+        given = frame_modes(band, nrm, Z, np.zeros_like(band.points), None, None,
+                            origin=np.full(2, 0.5), weak_rtol=0.1, components=comps)
+        assert np.array_equal(given.components[0].weak, c.weak)
         assert c.weak.shape[1] == 1  # also weak at t = 0.3 (aspect ratio 1.07)
         w = c.weak[:, 0] / c.weak[2, 0]
         assert np.abs(w[:2]).max() < 1e-2  # the spin about the centre, not a translation

@@ -459,6 +459,23 @@ def test_fields_of_large_bands_give_the_heaps_free_memory_back(monkeypatch):
     del held
 
 
+def test_a_robust_frame_drops_its_graph_before_its_solve(monkeypatch):
+    """The vertex graph (45 MB a frame at 256^3) is dropped once the stiffness, the speeds'
+    noise and the graph's components are taken from it: the solve, the null space and the
+    continuity's modes read the components alone (the same fields: the other tests)."""
+    import isotrack.core.tracker as T
+
+    sc = scenes.get("ellipsoid-rotate", grid=30, frames=5)
+    ls = sc.levelset.sample(sc.grid, sc.times)
+    events, forget, solve = [], T.forget_graph, T.robust_solve
+    monkeypatch.setattr(T, "forget_graph", lambda band: events.append("forget") or forget(band))
+    monkeypatch.setattr(T, "robust_solve", lambda *a, **k: events.append("solve")
+                        or solve(*a, **k))
+    f = Tracker(ls).field(sc.times[2])
+    assert events[:2] == ["forget", "solve"], events
+    assert f.modes is not None and f.info.converged
+
+
 def test_the_sequence_choice_reads_an_even_sample_of_large_bands(monkeypatch):
     """The one-time choice of gradients, time derivatives and normals reads at most
     ``CHOICE_VERTICES`` of each frame's vertices near the surface (every k-th), and

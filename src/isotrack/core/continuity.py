@@ -235,7 +235,7 @@ def _killing_at(y, C):
 
 
 def frame_modes(band, normals, frames, values, nbr, present, *, origin,
-                weak_rtol) -> FrameModes:
+                weak_rtol, components=None) -> FrameModes:
     """Rigid parts and weakly determined Killing fields of one frame's field, per component.
 
     A Killing direction K (unit RMS velocity) is weak where its visibility ``s``,
@@ -259,18 +259,21 @@ def frame_modes(band, normals, frames, values, nbr, present, *, origin,
         Centre of the Killing coordinates, the same for every frame.
     weak_rtol : float
         Visibility below which a direction is weak.
+    components : (n_comp, label), optional
+        The graph's connected components where the caller has them (``nbr`` and
+        ``present`` are then not read).
 
     Returns
     -------
     FrameModes
     """
-    from ._kernels import components  # numba loads with the first frame, not at import
+    from ._kernels import components as graph_components  # (numba loads with the first frame)
 
 
     points = band.points
     nv, d = points.shape
     origin = np.asarray(origin, float)
-    n_comp, label = components(nbr, present)
+    n_comp, label = graph_components(nbr, present) if components is None else components
     m0 = points.mean(axis=0)
     y = points - m0  # visibility exactly as the tracker's symmetry test measures it
     ZR = killing_frame_part(frames, y)

@@ -529,7 +529,7 @@ class Tracker:
             if isinstance(out, VelocityField):
                 out.gradient_order = order
                 return out
-            stiffness = out  # (K, nbr, present) of this band: the exact constraint's too
+            stiffness = out  # (K, components) of this band: the exact constraint's too
             # clean data, resolved beyond their noise: the exact constraint, with centred
             # differences (one-sided ones are rougher, which only the penalty forgives)
             # (and the critical points that go with them)
@@ -546,21 +546,24 @@ class Tracker:
             w = normal_component(band.grad, band.dt)
             frames = tangent_basis(normals)
             if stiffness is not None:  # K is geometry only: Z^T K Z from its blocks
-                K, nbr, present = stiffness
+                K, comps = stiffness
                 A, rhs = stiffness_system(K, frames, w)
                 stiffness = K = None  # not held through the solve
             else:
                 A, rhs, nbr, present = band_system(band, frames, w)
+                comps = _components(nbr, present)
         else:  # normal part as a penalty: all d components unknown
             blocks, nbr, present = stencil_blocks(band)
             mu = 4.0 / self.normal_smoothing**2
             speed = -band.dt / gnorm
             A, rhs = soft_constraint_system(blocks, nbr, present, normals, speed,
                                             lumped_mass(band), mu)
+            comps = _components(nbr, present)
             frames = np.broadcast_to(np.eye(d), (band.n_vertices, d, d))
         q = frames.shape[2]
         _assembled(band, seen)
-        D, null, P, modules = self._solve_setup(band, normals, frames, nbr, present)
+        nbr = present = None  # (the components are what the rest reads of the graph)
+        D, null, P, modules = self._solve_setup(band, normals, frames, comps)
         t2 = _time.perf_counter()
         a, info = solve(A, rhs, solver=self.solver, rtol=self.rtol, block=q,
                         deflation=D, coarse=P, null_space=null, modules=modules)
@@ -568,7 +571,7 @@ class Tracker:
         if hard:
             V += w
         A = P = D = blocks = None  # the solve's matrices are not held through the modes
-        modes = self._modes(band, normals, frames, V, nbr, present)
+        modes = self._modes(band, normals, frames, V, comps)
         t3 = _time.perf_counter()
         out = VelocityField(band, V, time=t, info=info,
                             timings={"band": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2})
@@ -774,7 +777,7 @@ class Tracker:
 
     def _robust_field(self, band, t, normals, gnorm, robust, t0, t1, seen):
         """The field with the reweighted normal penalty (:func:`.robust.robust_solve`), or,
-        where it gives way to the exact constraint, ``(K, nbr, present)``: the band's stiffness
+        where it gives way to the exact constraint, ``(K, components)``: the band's stiffness
         as it was assembled (geometry only, for the exact constraint's reduced system).
         ``seen``: what :meth:`_band` kept for a second band (its grid values are given back
         during the solves)."""
@@ -786,7 +789,13 @@ class Tracker:
         mass = lumped_mass(band)  # the band's vertex graph, which the stiffness reads too:
         _assembled(band, seen)  # the grid-sized arrays go back before K is built (300 MB
         K, nbr, present = band_stiffness(band)  # at 256^3: the frame's peak was here)
-        D, null, P, modules = self._solve_setup(band, normals, frames, nbr, present)
+        comps = _components(nbr, present)
+        speed = -band.dt / gnorm
+        noise = speed_noise(speed, nbr, present) if iterations else None
+        # the rest reads the components of the graph alone: the graph goes before the solve
+        nbr = present = None  # (45 MB a frame at 256^3, two frames in their solves at once)
+        forget_graph(band)
+        D, null, P, modules = self._solve_setup(band, normals, frames, comps)
         t2 = _time.perf_counter()
         pre = []  # the two-level preconditioner of the first matrix serves every reweighting
         host_two_level = P is not None and modules is None
@@ -814,41 +823,39 @@ class Tracker:
         def first(A, rhs):  # the coarse solution: no iteration (solve_one starts from it)
             return two_level(A)[0].coarse(rhs)
 
-        speed = -band.dt / gnorm
-        noise = speed_noise(speed, nbr, present) if iterations else None
         V, info, _ = robust_solve(K, normals, speed, mass, 4.0 / length**2,
                                   solve_one, iterations=iterations, noise=noise,
                                   rough_rtol=ROBUST_ROUGH_RTOL,
                                   first=first if host_two_level else None, overwrite=True)
         if V is None:  # K as it was (robust_solve puts it back): for the exact constraint
-            return K, nbr, present
+            return K, comps
         pre.clear()  # the solve's matrices are not held through the modes (230 MB at 256^3)
         K = P = D = None
         out = VelocityField(band, V, time=t, info=info, timings={})
-        out.modes = self._modes(band, normals, frames, V, nbr, present)
+        out.modes = self._modes(band, normals, frames, V, comps)
         t3 = _time.perf_counter()
         out.timings.update(band=t1 - t0, assembly=t2 - t1, solve=t3 - t2)
         return out
 
-    def _solve_setup(self, band, normals, frames, nbr, present):
+    def _solve_setup(self, band, normals, frames, comps):
         """``(deflation, null space, coarse space, array modules)`` of one frame's solve.
 
         The exact null space holds the shape's symmetries (Theorem 3); the coarse
         space the Killing fields of aggregates (``solver="auto"``); the array
         modules are CuPy's with ``backend="cupy"`` (isotrack.core.gpu), else None.
         """
-        D, null = _slow_modes(band.points, normals, frames, nbr, present, self.symmetry_rtol,
-                              deflation=self.solver == "deflated")
+        D, null = _slow_modes(band.points, normals, frames, None, None, self.symmetry_rtol,
+                              deflation=self.solver == "deflated", components=comps)
         P = (killing_coarse_space(band, frames, exact=self.ls.exact_derivatives)
              if self.solver == "auto" else None)
         modules = gpu.array_modules("cupy") if self.backend == "cupy" else None
         return D, null, P, modules
 
-    def _modes(self, band, normals, frames, V, nbr, present):
+    def _modes(self, band, normals, frames, V, comps):
         """What the continuity pass needs of a frame (:mod:`isotrack.core.continuity`), or None."""
         if not self.temporal_symmetry:
             return None
-        return frame_modes(band, normals, frames, V, nbr, present,
+        return frame_modes(band, normals, frames, V, None, None, components=comps,
                            origin=0.5 * (self.grid.lower + self.grid.upper),
                            weak_rtol=self.weak_rtol)
 
@@ -1106,6 +1113,14 @@ def _assembled(band, seen) -> None:
     band.compact(in_place=True)
     if seen is not None:
         seen.pop("values", None)
+
+
+def _components(nbr, present):
+    """``(n_comp, label)``: the connected components of a band's vertex graph, which the
+    null space and the continuity's modes read of it (numba loads with the first frame)."""
+    from ._kernels import components
+
+    return components(nbr, present)
 
 
 def _finite_differences(ls) -> bool:
