@@ -164,6 +164,16 @@ def _cases(name, rng):
             r = rng.standard_normal(b.n_vertices * Z.shape[2])
             out.append((ag.agg, ag.vals, ag.keep, ag.col_id, r, int(ag.keep.sum())))
         return out
+    if name == "aggregate_prolong":
+        from isotrack.core.solvers import killing_coarse_space
+
+        out = []
+        for b, Z, _ in bands:
+            P = killing_coarse_space(b, Z)
+            ag = P.aggregation
+            assert not ag.keep.all()  # (dropped candidates: zeros at repeated columns)
+            out.append((ag.agg, ag.vals, ag.fill, rng.standard_normal(P.shape[1])))
+        return out
     if name == "project_block_rows":
         out = []
         for b, Z, w in bands:
@@ -349,3 +359,15 @@ def test_2x2_smoother_is_the_closed_form_float_for_float(rng):
     want[0::2] = (c / det) * r[0::2] + (-o / det) * r[1::2]
     want[1::2] = (-o / det) * r[0::2] + (a / det) * r[1::2]
     assert np.array_equal(got, want)
+
+
+def test_prolongation_by_aggregates_is_p_float_for_float(rng):
+    """The two-level cycle's ``P y`` by aggregates (without P's CSR column indices) is
+    scipy's CSR product bit for bit, dropped candidates' zeros included."""
+    from isotrack.core.solvers import killing_coarse_space
+
+    for band, Z, _ in (_band("ellipse-shear", 60), _band("ellipsoid-shear", 26)):
+        P = killing_coarse_space(band, Z)
+        ag = P.aggregation
+        y = rng.standard_normal(P.shape[1])
+        assert np.array_equal(K.aggregate_prolong(ag.agg, ag.vals, ag.fill, y), P @ y)

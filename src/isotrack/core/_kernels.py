@@ -21,6 +21,7 @@ __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_reduced_bsr",
            "aggregate_gram", "aggregate_values", "frame_part", "aggregate_keys",
            "aggregate_centroids", "block_diagonal", "penalised_diagonal", "block_rows",
            "block_matvec", "aggregate_galerkin", "project_block_rows", "aggregate_restrict",
+           "aggregate_prolong",
            "narrow_distance"]
 
 def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, present):
@@ -824,6 +825,48 @@ def aggregate_restrict(agg, vals, keep, col_id, r, m: int):
     return out
 
 
+def _aggregate_prolong_py(agg, vals, fill, y, out):
+    """``out = P y`` for P of an aggregation: row (i, s) over its aggregate's R columns."""
+    nv, q, R = vals.shape
+    for i in range(nv):
+        a = agg[i]
+        for s in range(q):
+            acc = 0.0  # the terms of the row one by one, in the order of P's CSR row
+            for k in range(R):
+                acc += vals[i, s, k] * y[fill[a, k]]
+            out[i * q + s] = acc
+
+
+_aggregate_prolong_jit = numba.njit(cache=True, nogil=True)(_aggregate_prolong_py)
+
+
+def aggregate_prolong(agg, vals, fill, y):
+    """``P y``, ``(nv q,)``, for the prolongation ``P`` of an aggregation (solvers/coarse.py).
+
+    ``fill`` (na, R) are the columns of P's CSR rows over each aggregate's R entries (a
+    dropped candidate's zero at the column of the last kept one before it): each row's
+    terms are added in the order scipy's CSR product adds them, so the floats are P's
+    product, without P's column indices (32 MB at 256^3).
+    """
+    nv, q, _ = vals.shape
+    out = np.empty(nv * q)
+    _aggregate_prolong_jit(np.ascontiguousarray(agg, dtype=np.int64), np.ascontiguousarray(vals),
+                           np.ascontiguousarray(fill, dtype=np.int64),
+                           np.ascontiguousarray(y, dtype=float), out)
+    return out
+
+
+def aggregate_prolong_reference(agg, vals, fill, y):
+    """:func:`aggregate_prolong` by scipy: the CSR matrix of those rows, times ``y``."""
+    import scipy.sparse as sp
+
+    nv, q, R = vals.shape
+    indices = np.repeat(np.asarray(fill)[agg], q, axis=0).reshape(-1)
+    P = sp.csr_matrix((vals.reshape(-1), indices, np.arange(0, nv * q * R + 1, R)),
+                      shape=(nv * q, len(y)))
+    return P @ np.asarray(y, dtype=float)
+
+
 def aggregate_restrict_reference(agg, vals, keep, col_id, r, m: int):
     """:func:`aggregate_restrict` by numpy: every kept term, summed per column."""
     nv, q, R = vals.shape
@@ -1536,5 +1579,6 @@ KERNELS = {
     "aggregate_galerkin": (aggregate_galerkin, aggregate_galerkin_reference),
     "project_block_rows": (project_block_rows, project_block_rows_reference),
     "aggregate_restrict": (aggregate_restrict, aggregate_restrict_reference),
+    "aggregate_prolong": (aggregate_prolong, aggregate_prolong_reference),
     "narrow_distance": (narrow_distance, narrow_distance_reference),
 }

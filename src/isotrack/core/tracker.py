@@ -799,12 +799,14 @@ class Tracker:
         t2 = _time.perf_counter()
         pre = []  # the two-level preconditioner of the first matrix serves every reweighting
         host_two_level = P is not None and modules is None
+        if host_two_level:  # the preconditioner keeps what it needs of P (its aggregates):
+            coarse, P = [P], None  # P's CSR is not held through the solve (37 MB at 256^3)
 
         def two_level(A):
             if not pre:
                 from scipy.sparse.linalg import LinearOperator
 
-                two = TwoLevel(A, P, block=d, reg=1e-10 if null.shape[1] else 1e-14)
+                two = TwoLevel(A, coarse.pop(), block=d, reg=1e-10 if null.shape[1] else 1e-14)
                 pre.append((two, LinearOperator(A.shape, matvec=two, dtype=float)))
             return pre[0]
 

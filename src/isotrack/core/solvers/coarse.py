@@ -120,15 +120,18 @@ def fit_candidates(agg, candidates, n_aggregates: int):
     kept = np.cumsum(keep.ravel()).reshape(na, r)
     col_id = kept - 1  # kept (aggregate, k) -> column
     m = int(keep.sum())
-    P = sp.csr_matrix(_prolongation_rows(agg, vals, keep, kept), shape=(nv * q, m))
+    data, indices, indptr, fill = _prolongation_rows(agg, vals, keep, kept)
+    P = sp.csr_matrix((data, indices, indptr), shape=(nv * q, m))
     P.has_sorted_indices = True
-    # how P was built, for the compiled Galerkin product (galerkin_product)
-    P.aggregation = Aggregation(agg, vals, keep, col_id)
+    # how P was built, for the compiled Galerkin product (galerkin_product) and the
+    # two-level cycle's products by aggregates
+    P.aggregation = Aggregation(agg, vals, keep, col_id, fill)
     return P
 
 
 def _prolongation_rows(agg, vals, keep, kept):
-    """CSR arrays ``(data, indices, indptr)`` of P whose data are ``vals`` itself.
+    """CSR arrays ``(data, indices, indptr)`` of P whose data are ``vals`` itself, and
+    ``fill`` (na, r), the column of each aggregate's r entries in its rows.
 
     Row (i, s) holds the r entries ``vals[i, s, :]`` of i's aggregate a: a kept
     candidate k at its column, a dropped one (its value is zero) at the column of
@@ -145,7 +148,7 @@ def _prolongation_rows(agg, vals, keep, kept):
     idx = np.int32 if max(nv * q * r, int(kept[-1, -1])) < np.iinfo(np.int32).max else np.int64
     indices = np.repeat(fill.astype(idx)[agg], q, axis=0).reshape(-1)  # row (i, s): i's
     indptr = np.arange(0, nv * q * r + 1, r, dtype=idx)
-    return vals.reshape(-1), indices, indptr
+    return vals.reshape(-1), indices, indptr, fill
 
 
 #: Non-zeros of A from which :func:`galerkin_product` takes the compiled aggregate product.
@@ -157,11 +160,14 @@ class Aggregation:
 
     ``agg`` (nv,): aggregate of each vertex; ``vals`` (nv, q, r): the rows of P
     at each vertex over its aggregate's r candidates (zero where dropped);
-    ``keep`` (na, r): the candidates kept; ``col_id`` (na, r): their columns in P.
+    ``keep`` (na, r): the candidates kept; ``col_id`` (na, r): their columns in P;
+    ``fill`` (na, r): the column of each of the aggregate's r entries in P's rows
+    (:func:`isotrack.core._kernels.aggregate_prolong`), or None.
     """
 
-    def __init__(self, agg, vals, keep, col_id):
+    def __init__(self, agg, vals, keep, col_id, fill=None):
         self.agg, self.vals, self.keep, self.col_id = agg, vals, keep, col_id
+        self.fill = fill
 
 
 def galerkin_product(A, P, *, rows=None):

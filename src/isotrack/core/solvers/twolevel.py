@@ -232,6 +232,10 @@ class TwoLevel:
             # compiled by aggregates for our own prolongations
             Ac = galerkin_product(A, P, rows=self.A.rows if blockwise else None)
             self._coarse_solve = _host_coarse_solver(Ac, reg)
+            if self._aggregation is not None and self._aggregation.fill is not None:
+                # products by aggregates too: P's CSR (its column indices, 32 MB at
+                # 256^3) is not held through the solve
+                self.P = _AggregateProlongation(self._aggregation, self.P.shape)
 
     def restrict(self, r):
         """``P^T r``."""
@@ -265,3 +269,17 @@ class TwoLevel:
         else:
             out = self.A @ x
         return self.xp.subtract(r, out, out=out)
+
+
+class _AggregateProlongation:
+    """``P y`` of an aggregation's prolongation by its aggregates
+    (:func:`isotrack.core._kernels.aggregate_prolong`: P's floats, without its CSR)."""
+
+    def __init__(self, aggregation, shape):
+        self.aggregation, self.shape = aggregation, shape
+
+    def __matmul__(self, y):
+        from .._kernels import aggregate_prolong
+
+        ag = self.aggregation
+        return aggregate_prolong(ag.agg, ag.vals, ag.fill, y)
