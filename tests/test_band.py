@@ -120,6 +120,8 @@ def test_compact_band_answers_every_lookup_as_the_dense_one(rng):
     for a, b in zip(c.simplices(), band.simplices()):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(c.simplex_indices(), np.flatnonzero(band.simplex_mask))
+    assert c.simplex_mask.indices.dtype == np.int32  # (32-bit where every index fits)
+    assert not c.simplex_mask[[-1, g.n_cells, 2**40], [0, 0, 1]].any()  # off the grid
 
 
 def test_fields_on_compact_bands_are_the_same_floats():

@@ -43,22 +43,27 @@ class SimplexIndex:
     dtype = np.dtype(bool)
 
     def __init__(self, indices, shape):
-        self.indices = np.asarray(indices, dtype=np.int64)
         self.shape = (int(shape[0]), int(shape[1]))
+        # 32-bit where every index fits (below 1290^3 cells): half the memory of each
+        # field the tracker holds (10 MB a field at 256^3)
+        small = self.shape[0] * self.shape[1] <= np.iinfo(np.int32).max
+        self.indices = np.asarray(indices, dtype=np.int32 if small else np.int64)
 
     def __getitem__(self, key):
         cells, types = key
         k = np.asarray(cells, dtype=np.int64) * self.shape[1] + np.asarray(types, dtype=np.int64)
         if not len(self.indices):
             return np.zeros(k.shape, dtype=bool)
+        inside = (k >= 0) & (k < self.shape[0] * self.shape[1])
+        k = np.where(inside, k, 0).astype(self.indices.dtype)  # (no 64-bit copy of indices)
         pos = np.minimum(np.searchsorted(self.indices, k), len(self.indices) - 1)
-        return self.indices[pos] == k
+        return (self.indices[pos] == k) & inside
 
     def sum(self) -> int:
         return len(self.indices)
 
     def nonzero(self):
-        return np.divmod(self.indices, self.shape[1])
+        return np.divmod(self.indices.astype(np.int64), self.shape[1])
 
     def __array__(self, dtype=None, copy=None):
         out = np.zeros(self.shape[0] * self.shape[1], dtype=bool)
@@ -169,7 +174,7 @@ class Band:
     def simplex_indices(self) -> np.ndarray:
         """Flat indices ``cell * S + type`` of the band simplices, increasing."""
         if self.is_compact:
-            return self.simplex_mask.indices
+            return self.simplex_mask.indices  # (32-bit where they fit)
         return np.flatnonzero(self.simplex_mask)
 
     def simplices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
