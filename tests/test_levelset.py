@@ -390,6 +390,8 @@ def test_points_gather_the_vertices_of_large_mapped_frames(tmp_path, monkeypatch
     del f3, f4
     big.frame(3)  # held nowhere now: read again
     assert len(reads) == 3
+    v = big.grid_values(sc.grid, sc.times[5])  # a read-only view: it holds the frame
+    assert big._gather_source(5)[1] is None and big.frame(5) is v.base and len(reads) == 4
 
 
 def test_time_derivatives_of_large_mapped_frames_read_their_vertices_alone(tmp_path,

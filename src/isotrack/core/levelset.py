@@ -212,13 +212,14 @@ def _read_released(view: np.ndarray) -> np.ndarray:
         release_pages(view)
         return arr
     flat = view.reshape(-1)
-    out = np.empty(flat.shape, dtype=float)
+    out = np.empty(view.shape, dtype=float)  # the array that owns the copy (what a weak
+    into = out.reshape(-1)  # reference to the frame must hold: a view's base is its owner)
     step = max(READ_CHUNK // max(flat.itemsize, 1), 1)
     for a in range(0, len(flat), step):  # a few parts a frame: not a per-vertex loop
         part = flat[a:a + step]
-        out[a:a + step] = part
+        into[a:a + step] = part
         release_pages(part)
-    return out.reshape(view.shape)
+    return out
 
 
 class SampledLevelSet(LevelSet):
