@@ -40,6 +40,32 @@ def test_track_with_a_number_of_seeds(seq, tmp_path):
     assert load_trajectories(out).positions.shape == (6, 25, 2)
 
 
+def test_track_makes_the_sequence_choice_beside_the_seeds(seq, tmp_path, monkeypatch, capsys):
+    """The one-time choice runs on another thread while the seeds are found (the same
+    choice, off the run's critical path), and what it raises reaches the user as a
+    one-line error."""
+    import threading
+
+    from isotrack import InputError
+    from isotrack.core.tracker import Tracker
+
+    names, choose = [], Tracker._choose_gradient_order
+    monkeypatch.setattr(Tracker, "_choose_gradient_order", lambda self: names.append(
+        threading.current_thread().name) or choose(self))
+    out = tmp_path / "out.npz"
+    assert main(["track", str(seq), "--seeds", "25", "--out", str(out), "--quiet"]) == 0
+    assert names == ["isotrack-choice"]
+
+    def fails(self):
+        raise InputError("no choice")
+
+    monkeypatch.setattr(Tracker, "_choose_gradient_order", fails)
+    capsys.readouterr()
+    assert main(["track", str(seq), "--seeds", "25", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no choice" in err[0], err
+
+
 def _write(path, **arrays):
     np.savez(path, **arrays)
     return path

@@ -348,13 +348,41 @@ def _gradient_order(text):
     return text if text in (None, "auto") else int(text)
 
 
+def _choose_ahead(tr):
+    """Start the tracker's one-time choice for the sequence (its gradients, time
+    derivatives and normals: ``Tracker.sequence_gradient_order``) in a thread; the
+    returned ``wait()`` joins it, raising what it raised. The choice is the same
+    whenever it is made; made beside the seeds' projection, on a second core, it is off
+    the run's critical path (3 s of a 256^3 run's 12 s before its first field)."""
+    import threading
+
+    if tr.method != "akvf":  # (the baselines make no choice)
+        return lambda: None
+    failed = []
+
+    def choose():
+        try:
+            tr.sequence_gradient_order()
+        except BaseException as e:  # re-raised by wait(), in the main thread
+            failed.append(e)
+
+    worker = threading.Thread(target=choose, name="isotrack-choice", daemon=True)
+    worker.start()
+
+    def wait():
+        worker.join()
+        if failed:
+            raise failed[0]
+
+    return wait
+
+
 def _cmd_track(args) -> int:
     from .core.tracker import Tracker
     from .io import load_sequence
     from .io.checkpoint import RunCheckpoint
 
     ls = load_sequence(args.sequence)
-    mesh, seeds, faces = _track_seeds(args, ls)
     # the library owns the defaults: pass on only what the user set
     options = {k: v for k, v in dict(eps=args.eps, solver=args.solver, rtol=args.rtol,
                                      normal_smoothing=args.normal_smoothing,
@@ -363,6 +391,12 @@ def _cmd_track(args) -> int:
                                      temporal_symmetry=args.temporal_symmetry,
                                      gradient_order=_gradient_order(args.gradient_order)).items()
                if v is not None}
+    try:
+        tr = Tracker(ls, **options)
+    except InputError as e:
+        raise InputError(f"{args.sequence}: {e}") from None
+    ahead = _choose_ahead(tr)  # on another core while the seeds are found
+    mesh, seeds, faces = _track_seeds(args, ls)
     run = RunCheckpoint(args.out, seeds, ls.times, options, resume=args.resume)
     if args.threads is not None:
         scheduler = f"threads:{args.threads}" if args.threads > 1 else None
@@ -377,7 +411,7 @@ def _cmd_track(args) -> int:
         saved[0] = k + 1
 
     try:
-        tr = Tracker(ls, **options)
+        ahead()
         res = tr.track(seeds, faces=faces, progress=_progress(args.quiet), scheduler=scheduler,
                        on_frame=on_frame, resume=run.partial,
                        max_seed_distance=args.max_seed_distance)
