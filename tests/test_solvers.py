@@ -56,6 +56,23 @@ def test_two_level_iterations_stay_flat_under_refinement():
     assert its["auto"][1] < its["pcg"][1] / 5, its
 
 
+def test_plain_cg_takes_the_iterations_of_scipys_cg():
+    """The paper's plain CG (``solver="cg"``: no preconditioner, so its first search
+    direction is the residual itself) converges as CG does: within a few iterations of
+    scipy's. Before 53d6bcd its first direction was the residual array, which the loop then
+    updated in place: 2306 iterations instead of 445 on the bench's 200^2 ellipse."""
+    from scipy.sparse.linalg import cg
+
+    _, _, A, b = _system("ellipse-shear", 120)
+    A = A + sp.identity(A.shape[0]) * 1e-6 * abs(A.diagonal()).max()  # SPD
+    x, info = solve(A, b, solver="cg", rtol=1e-8)
+    count = []
+    cg(A, b, rtol=1e-8, maxiter=100_000, callback=lambda xk: count.append(1))
+    assert info.converged and abs(info.iterations - len(count)) <= 0.05 * len(count) + 2, (
+        info.iterations, len(count))
+    assert np.linalg.norm(A @ x - b) <= 1e-7 * np.linalg.norm(b)
+
+
 def test_two_level_cycle_in_place_is_the_cycle_s_formula():
     """The V(1,1) cycle updates its vectors in place: the floats of
     ``w S r + C (r - A x)`` then ``+ w S (r - A x)`` as new arrays, on the host's block rows
