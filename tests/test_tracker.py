@@ -443,7 +443,7 @@ def test_fields_of_large_bands_give_the_heaps_free_memory_back(monkeypatch):
     assert calls == [1]
     monkeypatch.undo()
     _util.release_free_memory()
-    if _util._MALLOC_TRIM[0] is None or not os.path.exists("/proc/self/status"):
+    if _util._malloc_trim() is None or not os.path.exists("/proc/self/status"):
         return  # (not glibc: nothing to measure)
 
     def resident_anon_mb():

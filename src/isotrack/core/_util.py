@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import mmap
 
 import numpy as np
@@ -44,9 +45,6 @@ def release_pages(part: np.ndarray) -> None:
         pass
 
 
-_MALLOC_TRIM = []
-
-
 def release_free_memory() -> None:
     """Give the C heap's free pages back to the operating system (glibc's ``malloc_trim``).
 
@@ -57,17 +55,19 @@ def release_free_memory() -> None:
     50 ms, with this call after each field). Nothing happens on other C
     libraries.
     """
-    if not _MALLOC_TRIM:
-        import ctypes
-        import ctypes.util
-
-        trim = None
-        try:
-            name = ctypes.util.find_library("c")
-            trim = getattr(ctypes.CDLL(name), "malloc_trim", None) if name else None
-        except OSError:
-            pass
-        _MALLOC_TRIM.append(trim)
-    trim = _MALLOC_TRIM[0]
+    trim = _malloc_trim()
     if trim is not None:
         trim(0)
+
+
+@functools.cache
+def _malloc_trim():
+    """glibc's ``malloc_trim``, or None where the C library has none."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        name = ctypes.util.find_library("c")
+        return getattr(ctypes.CDLL(name), "malloc_trim", None) if name else None
+    except OSError:
+        return None

@@ -340,22 +340,27 @@ class SampledLevelSet(LevelSet):
             arr = np.asarray(view, dtype=float)
         if not isinstance(self._values, np.ndarray):  # (a Zarr array: checked when read)
             _check_finite(arr, f"values[{k}]")
-        keep = self._kept(arr.nbytes)
         with self._lock:
             self._alive[k] = arr
-            if keep:
-                self._cache[k] = arr
-            while len(self._cache) > keep:  # the five frames of a time derivative, if they fit
-                self._cache.popitem(last=False)
+            self._keep(k, arr)
         return arr
 
-    def _kept(self, nbytes: int) -> int:
-        """How many frames of ``nbytes`` the cache keeps: :func:`_frames_kept`, but none off a
-        memory-mapped file too large for five (what a frame is read for again, a time
-        derivative's and the points' few vertices, is gathered off the file; a frame a field
-        still holds is found through :attr:`_alive`)."""
-        keep = _frames_kept(nbytes)
-        return 0 if keep < 5 and isinstance(self._values, np.memmap) else keep
+    def _keep(self, k: int, arr: np.ndarray) -> None:
+        """Cache frame ``k``, as the last to be evicted, where frames of its size are cached
+        (:meth:`_gathers_off_file`: none; else the five frames of a time derivative, if they
+        fit); under the lock."""
+        keep = 0 if self._gathers_off_file(arr.nbytes) else _frames_kept(arr.nbytes)
+        if keep:
+            self._cache[k] = arr
+        while len(self._cache) > keep:
+            self._cache.popitem(last=False)
+
+    def _gathers_off_file(self, nbytes: int) -> bool:
+        """Whether frames of ``nbytes`` are read off a memory-mapped file too large for the
+        cache to hold five: what a frame is read for again (a time derivative's and the
+        points' few vertices) is then gathered off the file, such frames are not cached,
+        and a frame a field still holds is found through :attr:`_alive`."""
+        return isinstance(self._values, np.memmap) and _frames_kept(nbytes) < 5
 
     def _frame_values_at(self, k: int, index: np.ndarray) -> np.ndarray:
         """Frame ``k``'s values at flat vertex ``index`` (the floats of ``frame(k)[index]``).
@@ -389,7 +394,7 @@ class SampledLevelSet(LevelSet):
             return arr, None
         if isinstance(self._values, np.memmap):
             view = self._values[k]
-            if (_frames_kept(view.nbytes) < 5 and view.flags.c_contiguous
+            if (self._gathers_off_file(view.nbytes) and view.flags.c_contiguous
                     and (dtype is not None or view.dtype == np.float64)):
                 return view, view
         return self.frame(k), None
@@ -402,10 +407,8 @@ class SampledLevelSet(LevelSet):
             self._cache.move_to_end(k)  # used: the last to be evicted
             return arr
         arr = self._alive.get(k)
-        if arr is not None and self._kept(arr.nbytes):  # evicted but held: cached again
-            self._cache[k] = arr
-            while len(self._cache) > self._kept(arr.nbytes):
-                self._cache.popitem(last=False)
+        if arr is not None:  # evicted but held: cached again, where such frames are
+            self._keep(k, arr)
         return arr
 
     @property

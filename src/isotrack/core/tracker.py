@@ -562,7 +562,8 @@ class Tracker:
             frames = np.broadcast_to(np.eye(d), (band.n_vertices, d, d))
         q = frames.shape[2]
         _assembled(band, seen)
-        nbr = present = None  # (the components are what the rest reads of the graph)
+        nbr = present = None  # the rest reads the graph's components alone: the graph goes
+        forget_graph(band)  # before the solve, as in _robust_field
         D, null, P, modules = self._solve_setup(band, normals, frames, comps)
         t2 = _time.perf_counter()
         a, info = solve(A, rhs, solver=self.solver, rtol=self.rtol, block=q,

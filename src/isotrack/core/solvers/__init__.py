@@ -151,9 +151,12 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
     def norm(v) -> float:  # through dot: numpy's norm calls BLAS, whose threads contend
         return float(np.sqrt(dot(v, v)))
 
-    def finish(x, it, method):
-        x = perp(x)
-        res = norm(b - matvec(x)) / bnorm  # the true residual
+    def finish(x, it, method, r=None):
+        """The answer and its info; ``r``: x's true residual where it is known already."""
+        if r is None:
+            x = perp(x)
+            r = b - matvec(x)
+        res = norm(r) / bnorm  # the true residual
         return _host(x), SolveInfo(method + suffix, it, res, res <= 10 * rtol)
 
     b = perp(xp.asarray(b, dtype=np.float64))
@@ -209,10 +212,9 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
     r0 = b - matvec(x)
     x, it = pcg_iterations(matvec, precond, b, x, bnorm=bnorm, rtol=rtol, maxiter=maxiter,
                            dot=dot, project=project, r0=r0)
-    if it == 0 and perp.trivial:  # x as it came: its residual is r0, one product fewer
-        res = norm(r0) / bnorm  # (the robust constraint's rough solves mostly stop here)
-        return _host(x), SolveInfo(name + suffix, 0, res, res <= 10 * rtol)
-    return finish(x, it, name)
+    # x as it came (the robust constraint's rough solves mostly stop there): its residual
+    # is r0, one product fewer
+    return finish(x, it, name, r=r0 if it == 0 and perp.trivial else None)
 
 
 def _host(a) -> np.ndarray:

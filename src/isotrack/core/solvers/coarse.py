@@ -161,13 +161,27 @@ class Aggregation:
     ``agg`` (nv,): aggregate of each vertex; ``vals`` (nv, q, r): the rows of P
     at each vertex over its aggregate's r candidates (zero where dropped);
     ``keep`` (na, r): the candidates kept; ``col_id`` (na, r): their columns in P;
-    ``fill`` (na, r): the column of each of the aggregate's r entries in P's rows
-    (:func:`isotrack.core._kernels.aggregate_prolong`), or None.
+    ``fill`` (na, r): the column of each of the aggregate's r entries in P's rows.
+    Its products :meth:`prolong` and :meth:`restrict` are P's and P^T's floats,
+    without P's CSR (the two-level cycle's on the host).
     """
 
-    def __init__(self, agg, vals, keep, col_id, fill=None):
+    def __init__(self, agg, vals, keep, col_id, fill):
         self.agg, self.vals, self.keep, self.col_id = agg, vals, keep, col_id
         self.fill = fill
+
+    def prolong(self, y):
+        """``P y`` (:func:`isotrack.core._kernels.aggregate_prolong`)."""
+        from .._kernels import aggregate_prolong
+
+        return aggregate_prolong(self.agg, self.vals, self.fill, y)
+
+    def restrict(self, r):
+        """``P^T r`` (:func:`isotrack.core._kernels.aggregate_restrict`)."""
+        from .._kernels import aggregate_restrict
+
+        return aggregate_restrict(self.agg, self.vals, self.keep, self.col_id, r,
+                                  int(self.keep.sum()))
 
 
 def galerkin_product(A, P, *, rows=None):

@@ -232,23 +232,18 @@ class TwoLevel:
             # compiled by aggregates for our own prolongations
             Ac = galerkin_product(A, P, rows=self.A.rows if blockwise else None)
             self._coarse_solve = _host_coarse_solver(Ac, reg)
-            if self._aggregation is not None and self._aggregation.fill is not None:
-                # products by aggregates too: P's CSR (its column indices, 32 MB at
-                # 256^3) is not held through the solve
-                self.P = _AggregateProlongation(self._aggregation, self.P.shape)
+            if self._aggregation is not None:  # products by aggregates: P's CSR (its
+                self.P = None  # column indices, 32 MB at 256^3) is not held through the solve
 
     def restrict(self, r):
         """``P^T r``."""
         ag = self._aggregation
-        if ag is None:
-            return self.PT @ r
-        from .._kernels import aggregate_restrict
-
-        return aggregate_restrict(ag.agg, ag.vals, ag.keep, ag.col_id, r, self.P.shape[1])
+        return self.PT @ r if ag is None else ag.restrict(r)
 
     def coarse(self, r):
         """The Galerkin coarse correction ``P (P^T A P)^-1 P^T r``."""
-        return self.P @ self._coarse_solve(self.restrict(r))
+        y = self._coarse_solve(self.restrict(r))
+        return self.P @ y if self.P is not None else self._aggregation.prolong(y)
 
     def __call__(self, r):
         w = self.omega
@@ -269,17 +264,3 @@ class TwoLevel:
         else:
             out = self.A @ x
         return self.xp.subtract(r, out, out=out)
-
-
-class _AggregateProlongation:
-    """``P y`` of an aggregation's prolongation by its aggregates
-    (:func:`isotrack.core._kernels.aggregate_prolong`: P's floats, without its CSR)."""
-
-    def __init__(self, aggregation, shape):
-        self.aggregation, self.shape = aggregation, shape
-
-    def __matmul__(self, y):
-        from .._kernels import aggregate_prolong
-
-        ag = self.aggregation
-        return aggregate_prolong(ag.agg, ag.vals, ag.fill, y)
