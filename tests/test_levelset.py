@@ -60,6 +60,40 @@ def test_filtered_gradient_keeps_linear_functions_and_averages_a_grid_pattern():
     assert np.abs(smooth).max() < 0.35 * np.abs(raw).max(), (smooth, raw)
 
 
+def test_unbiased_filtered_gradient_has_no_filter_lean_on_quartics():
+    """A Gaussian of ``s`` cells adds ``s^2 / 2 grad lap F`` to the gradient: on a
+    distance function the change of curvature along the surface, which leans the filtered
+    normals of re-distanced frames one way all round and turns a rigid fit too far (1 %
+    on an ellipse at 80^2). ``unbiased=True`` takes that term off (estimated from a filter
+    twice as wide): the gradient of a quartic is exact to the Gaussian's truncation, where
+    the filter alone is off by the whole term."""
+    from scipy.ndimage import gaussian_filter
+
+    g = Grid((70, 60), (0, 0), (1, 1))
+    X, Y = g.meshgrid()
+    F = X**4 - 2 * X**2 * Y**2 + 3 * Y**3 * X + X * Y
+    exact = np.stack([4 * X**3 - 4 * X * Y**2 + 3 * Y**3 + Y,
+                      -4 * X**2 * Y + 9 * Y**2 * X + X], -1).reshape(-1, 2)[inner := np.flatnonzero(
+                          ((X > 0.3) & (X < 0.7) & (Y > 0.3) & (Y < 0.7)).ravel())]
+    got = filtered_gradient_at(F, inner, g, 1.5, unbiased=True)
+    lean = np.abs(filtered_gradient_at(F, inner, g, 1.5) - exact).max()
+    assert lean > 1e-3 * np.abs(exact).max()  # the filter's term is there
+    assert np.abs(got - exact).max() < 0.01 * lean
+    # the same floats off a box as off the whole frame, and through the sequence
+    ls = SampledLevelSet(F[None], np.zeros(1), g)
+    wide = gaussian_filter(F, 3.0, mode="nearest")
+    term = np.zeros_like(wide)  # second differences in cells: the grid's spacings differ
+    term[1:-1, 1:-1] = (wide[2:, 1:-1] + wide[:-2, 1:-1] + wide[1:-1, 2:] + wide[1:-1, :-2]
+                        - 4 * wide[1:-1, 1:-1])
+    whole = (fd_gradient_at(gaussian_filter(F, 1.5, mode="nearest"), inner, g, kinks=False,
+                            order=4)
+             - 0.5 * 1.5**2 * fd_gradient_at(term, inner, g, kinks=False))
+    np.testing.assert_allclose(got, whole, rtol=0, atol=1e-12)
+    n = ls.vertex_filtered_normals(g, 0.0, inner, 1.5, unbiased=True)
+    np.testing.assert_allclose(n, got / np.linalg.norm(got, axis=1)[:, None], atol=1e-12)
+
+
+
 def test_filtered_normals_filter_only_the_box_they_read_and_give_the_same_floats():
     """The filter runs on the box of vertices the gradients read (plus the Gaussian's
     reach), not on the whole frame: the floats are those of the whole frame's filter, at
@@ -129,6 +163,44 @@ def test_closest_point_normals_are_the_surfaces():
     at_vertex = angle(ls.vertex_filtered_normals(g, 0.0, band, 1.0))
     at_surface = angle(ls.vertex_filtered_normals(g, 0.0, band, 1.0, closest=True))
     assert at_surface < 0.25 * at_vertex, (at_surface, at_vertex)
+
+
+def test_surface_speeds_are_the_surfaces_whatever_the_values_off_it():
+    """``vertex_surface_speeds``: the displacement of each frame's zero set along the
+    normal line, differentiated over five frames. A plane ``m . x = c(t)`` (c a quartic in
+    time) whose values are scaled by a different factor every frame (as re-distancing
+    changes the values off the surface, and not the surface): the surface's speed is
+    ``c'(t)`` exactly, at every frame the ends included, while the values' own
+    ``-F_t / |grad F|`` are off by the factors' change."""
+    g = Grid((40, 40), (0, 0), (1, 1))
+    X, Y = g.meshgrid()
+    m = np.array([0.6, 0.8])
+    times = np.linspace(0.0, 1.0, 9)
+
+    def c(t):
+        return 0.3 + 0.2 * t - 0.1 * t**2 + 0.05 * t**3 + 0.02 * t**4
+
+    def dc(t):
+        return 0.2 - 0.2 * t + 0.15 * t**2 + 0.08 * t**3
+
+    scale = 1.0 + 0.3 * np.random.default_rng(1).standard_normal(len(times))
+    ls = SampledLevelSet(np.stack([a * (m[0] * X + m[1] * Y - c(t))
+                                   for a, t in zip(scale, times)]), times, g)
+    for t in times[[0, 1, 4, 7, 8]]:
+        near = np.flatnonzero(((np.abs(m[0] * X + m[1] * Y - c(t)) < 0.08) & (X > 0.15)
+                               & (X < 0.85) & (Y > 0.15) & (Y < 0.85)).ravel())
+        n = np.broadcast_to(m, (len(near), 2))
+        speed, found = ls.vertex_surface_speeds(g, t, near, n)
+        assert found.all()
+        np.testing.assert_allclose(speed, dc(t), rtol=0, atol=1e-10)
+        F, G, D = ls.vertex_data(g, t, near)
+        off = np.abs(-D / np.linalg.norm(G, axis=1) - dc(t)).max()
+        assert off > 0.01, off  # the values' differences follow the scale factors
+    # lines along the plane, off it, meet no surface: not found
+    off = np.flatnonzero((np.abs(m[0] * X + m[1] * Y - c(0.5) - 0.1) < 0.03).ravel())
+    along = np.broadcast_to([0.8, -0.6], (len(off), 2))
+    _, found = ls.vertex_surface_speeds(g, 0.5, off, along)
+    assert len(off) and not found.any()
 
 
 def test_fourth_order_gradient_is_exact_for_quartics_inside_and_second_order_at_the_faces():

@@ -77,6 +77,16 @@ DT_SMOOTH = 0.02
 #: but the same at 21 frames 0.018 % -> 0.108 % and at 80^2 0.42 % -> 0.49 %, where
 #: re-distancing noise, not the curvature, is the larger error.
 DT_SMOOTH_COARSE = 0.2
+#: Frames of the surface's own normal speeds (:meth:`SampledLevelSet.vertex_surface_speeds`):
+#: the displacement of the surface along each normal line, differentiated over this many
+#: frames centred on the field's (shifted at the ends of the sequence; fourth order).
+#: Three frames leave a rotation's curvature along the line: an ellipse turning 3 degrees a
+#: frame at 80^2 gets 0.996 of its angular velocity from them, 1.000-1.002 from five.
+SURFACE_FRAMES = 5
+#: Newton steps along a normal line, at most; each moves at most four cells, and a root
+#: farther than SURFACE_REACH cells is not taken.
+SURFACE_STEPS = 12
+SURFACE_REACH = 16
 
 
 class LevelSet:
@@ -568,7 +578,8 @@ class SampledLevelSet(LevelSet):
                              lambda k: self._frame_gradient_at(k, index, kinks, order))
 
     def vertex_filtered_normals(self, grid, t, index, cells: float, *,
-                                closest: bool = False, values=None) -> np.ndarray:
+                                closest: bool = False, values=None,
+                                unbiased: bool = False) -> np.ndarray:
         """Unit normals at flat vertex ``index`` from the frames Gaussian-filtered over
         ``cells`` grid cells (:func:`filtered_gradient_at`), interpolated in time as
         :meth:`vertex_gradient` is.
@@ -581,6 +592,7 @@ class SampledLevelSet(LevelSet):
         it, so that their directions near the surface are the truer ones
         (:meth:`Tracker.sequence_normal_filter` says where a sequence takes them).
         ``values``: F at ``index`` (:meth:`vertex_data`'s), where the caller has it.
+        ``unbiased``: without the filter's own lean (``filtered_gradient_at``).
 
         Each frame is filtered once a call, and only on the box of vertices that the
         gradients read (the Gaussian's reach beyond them included): the same floats
@@ -592,12 +604,12 @@ class SampledLevelSet(LevelSet):
             values = self._vertex_values(t, index)
         # the closest points lie within |F| of their vertices
         reach = 0.0 if not closest else float(np.abs(values).max(initial=0.0))
-        box = _filter_box(self.grid, index, cells, reach)
-        smooth = {k: _gaussian_filtered(self.frame(k), self.grid, cells, box)
+        box = _filter_box(self.grid, index, _filter_reach(cells, unbiased), reach)
+        smooth = {k: _filtered_frames(self.frame(k), self.grid, cells, box, unbiased)
                   for k, _ in self._bracket(t)}
 
-        def gradient_at(k, flat):  # the filtered frame's centred gradient at flat vertices
-            return fd_gradient_at(smooth[k], box.local(flat), box.grid, kinks=False)
+        def gradient_at(k, flat):  # the filtered frame's gradient at flat vertices
+            return _filtered_gradient(smooth[k], box.local(flat), box.grid, cells, unbiased)
 
         G = self._in_time(t, len(index), lambda k: gradient_at(k, index))
         n = G / np.maximum(row_norms(G), 1e-300)[:, None]
@@ -609,6 +621,100 @@ class SampledLevelSet(LevelSet):
         G = self._interpolated_gradient(
             idx, wts, t, lambda k, _: gradient_at(k, corners)[inverse.reshape(-1)])
         return G / np.maximum(row_norms(G), 1e-300)[:, None]
+
+    def vertex_surface_speeds(self, grid, t, index, normals, *, values=None):
+        """The surface's own normal speeds at flat vertex ``index``'s closest points,
+        ``(speed (n,), found (n,) bool)``: how far the zero set of each frame's multilinear
+        interpolant lies along the normal line ``p + s n`` through the closest point ``p``,
+        differentiated in time over :data:`SURFACE_FRAMES` frames (Fornberg's weights).
+
+        A difference of values ``-F_t / |grad F|`` is the surface's normal speed only
+        where the values off the surface are a distance that moves with it. Re-distanced
+        frames rebuild those values in every frame (fast marching leaves them off by about
+        0.05 cells, differently each time), and their time differences carry that noise
+        divided by the frame spacing; the surface itself (the frames' zero sets) is where
+        it should be to a few thousandths of a cell. Measured on an ellipse moved exactly
+        and fast-marched every frame (80^2, 21 frames; relative RMS error of the normal
+        speeds at the vertices within ``eps`` of the surface): 5.8-6.9 % from the values,
+        1.1-1.3 % from the surface; at 200^2 2.8-3.5 % against 0.5 %. On the exact distance
+        of the same ellipse they agree (0.4 %; at 200^2 0.07 % against 0.33 %).
+
+        ``normals`` (n, d): the unit normals at the vertices, whose lines are followed;
+        ``p = x - F n``, moved onto the frame's own zero set first. Where a root is not found
+        (Newton's steps on the interpolant do not settle within :data:`SURFACE_STEPS`, the
+        line leaves the grid or meets no surface within a few cells) ``found`` is False.
+        Between frames, the bracketing frames' speeds blended linearly (as
+        :meth:`vertex_dt`).
+        """
+        self._check_grid(grid)
+        index = np.asarray(index)
+        normals = np.asarray(normals, dtype=float)
+        x = self.grid.points(index)
+        T = len(self.times)
+        speed, found = np.zeros(len(index)), np.ones(len(index), dtype=bool)
+        for k, w in self._bracket(t):
+            F = self._frame_values_at(k, index)
+            s0, ok = self._line_roots(k, x - F[:, None] * normals, normals)
+            p = x + (s0 - F)[:, None] * normals
+            m = min(SURFACE_FRAMES, T)
+            lo = min(max(k - m // 2, 0), T - m)
+            frames = list(range(lo, lo + m))
+            c = _derivative_weights(self.times[frames], self.times[k])
+            at_k = np.zeros(len(index))
+            for ci, j in zip(c, frames):
+                if j != k:
+                    sj, okj = self._line_roots(j, p, normals)
+                    at_k += ci * sj
+                    ok &= okj
+            speed += w * at_k
+            found &= ok
+        return speed, found
+
+    def _line_roots(self, k: int, p: np.ndarray, n: np.ndarray):
+        """``(s, found)``: the root nearest 0 of frame ``k``'s multilinear interpolant along
+        the lines ``p + s n`` (Newton's method, steps of at most four cells; each step on
+        the lines still moving)."""
+        h = float(self.grid.spacing.max())
+        s, step = np.zeros(len(p)), np.full(len(p), np.inf)
+        moving = np.arange(len(p))
+        for _ in range(SURFACE_STEPS):
+            F, slope = self._value_and_slope(k, p[moving] + s[moving, None] * n[moving],
+                                             n[moving])
+            # a distance's slope along its normal is 1: far less, the line runs along the
+            # surface (or across a kink), and a unit slope keeps the step bounded
+            dx = np.clip(-F / np.where(slope > 0.25, slope, 1.0), -4 * h, 4 * h)
+            s[moving] += dx
+            step[moving] = dx
+            moving = moving[np.abs(dx) > 1e-9 * h]
+            if not len(moving):
+                break
+        y = p + s[:, None] * n
+        inside = np.all((y >= self.grid.lower) & (y <= self.grid.upper), axis=1)
+        found = inside & (np.abs(step) <= 1e-6 * h) & (np.abs(s) <= SURFACE_REACH * h)
+        return s, found
+
+    def _value_and_slope(self, k: int, y: np.ndarray, n: np.ndarray):
+        """Frame ``k``'s multilinear interpolant at points ``y`` and its derivative along
+        the directions ``n``, ``((m,), (m,))``: axis by axis over the cell's corners."""
+        grid, d = self.grid, self.dim
+        u = (y - grid.lower) / grid.spacing
+        cell = np.clip(np.floor(u), 0, np.asarray(grid.cell_shape) - 1).astype(np.int64)
+        f = np.clip(u - cell, 0.0, 1.0)
+        bits = (np.arange(2**d)[:, None] >> np.arange(d)[::-1][None, :]) & 1
+        idx = (cell @ grid.strides)[:, None] + bits @ grid.strides
+        v = self._frame_values_at(k, idx.reshape(-1)).reshape((len(y),) + (2,) * d)
+
+        def lerp(c, axes):  # c (m, 2, ..., 2) over ``axes``, the first one first
+            for a in axes:
+                c = c[:, 0] + f[:, a].reshape((-1,) + (1,) * (c.ndim - 2)) * (c[:, 1] - c[:, 0])
+            return c
+
+        value = lerp(v, range(d))
+        slope = np.zeros(len(y))
+        for a in range(d):
+            diff = np.take(v, 1, axis=a + 1) - np.take(v, 0, axis=a + 1)
+            slope += n[:, a] / grid.spacing[a] * lerp(diff, [b for b in range(d) if b != a])
+        return value, slope
 
     def _in_time(self, t, n: int, at_frame) -> np.ndarray:
         """``sum_k w_k at_frame(k)`` over the frames bracketing t, ``(n, d)``."""
@@ -815,9 +921,10 @@ def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid, *,
 
 
 def filtered_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid,
-                         cells: float) -> np.ndarray:
+                         cells: float, *, unbiased: bool = False) -> np.ndarray:
     """Centred-difference gradient at flat vertex ``index`` of ``values`` Gaussian-filtered
-    with a standard deviation of ``cells`` grid cells along each axis, ``(n, d)``.
+    with a standard deviation of ``cells`` grid cells along each axis, ``(n, d)``;
+    ``unbiased``: without the filter's own lean (:func:`_unbiased_gradient`).
 
     What it is for: the directions of a re-distanced frame. Fast marching
     rebuilds the values off the surface from a first-order upwind scheme,
@@ -828,9 +935,67 @@ def filtered_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid,
     corners and thin parts, so the tracker takes it only where its normals fit
     the sequence's motion better (``Tracker.sequence_normal_filter``).
     """
-    box = _filter_box(grid, index, cells, 0.0)
-    return fd_gradient_at(_gaussian_filtered(values, grid, cells, box), box.local(index),
-                          box.grid, kinks=False)
+    box = _filter_box(grid, index, _filter_reach(cells, unbiased), 0.0)
+    smooth = _filtered_frames(values, grid, cells, box, unbiased)
+    return _filtered_gradient(smooth, box.local(index), box.grid, cells, unbiased)
+
+
+#: The wider filter of :func:`_unbiased_gradient`, in multiples of the narrow one.
+UNBIASED_WIDE = 2.0
+
+
+def _filter_reach(cells: float, unbiased: bool) -> float:
+    """The widest filter (cells) that a filtered gradient reads."""
+    return cells * UNBIASED_WIDE if unbiased else cells
+
+
+def _filtered_frames(values, grid, cells, box, unbiased):
+    """The filtered values on ``box`` that :func:`_filtered_gradient` reads."""
+    narrow = _gaussian_filtered(values, grid, cells, box)
+    if not unbiased:
+        return (narrow,)
+    return narrow, _gaussian_filtered(values, grid, cells * UNBIASED_WIDE, box)
+
+
+def _filtered_gradient(smooth, local, grid, cells, unbiased) -> np.ndarray:
+    if not unbiased:
+        return fd_gradient_at(smooth[0], local, grid, kinks=False)
+    return _unbiased_gradient(*smooth, local, grid, cells)
+
+
+def _unbiased_gradient(narrow, wide, local, grid, cells) -> np.ndarray:
+    """``grad F_s - s^2 / 2 grad lap F_2s``: the gradient of the frame filtered over
+    ``s = cells`` cells, less the filter's own term, estimated from a filter twice as wide
+    (fourth-order differences for the first, centred ones for the term; on a grid of
+    unequal spacings the Laplacian weighs each axis by its filter's width).
+
+    A Gaussian of standard deviation ``s`` adds ``s^2 / 2`` times the Laplacian to the
+    values (plus ``O(s^4)``), so its gradient adds ``s^2 / 2 grad lap F``. On a distance
+    function the Laplacian is the surface's curvature, and where that changes along the
+    surface (an ellipse's flanks) the filtered normals lean towards the flatter side: not
+    noise, a lean of the same sign all round, which turns a rigid fit, and the tracks, too
+    far. Measured on an ellipse turning at 80^2 (radii 20 and 12 cells), normals at the
+    vertices' closest points, RMS angle to the exact normals and the angular velocity that
+    the exact normal speeds fit with them (fraction of the true one): on its exact signed
+    distance 4.7 mrad and 1.011 filtered, 1.3 mrad and 1.001 unbiased; on the frames fast-
+    marched from its implicit function 5.7 mrad and 1.012 filtered, 3.2 mrad and 1.003
+    unbiased (the filter's noise, not its lean: 22-26 mrad unfiltered). The term taken
+    from the wider filter keeps the narrow one's noise (two frames extrapolated to no
+    filter, ``2 grad F_s - grad F_s sqrt2``, gave 3.6 mrad). The residual lean is
+    ``O(s^4)``: exact for quartics.
+    """
+    # the filter is s cells along every axis, s h_a in its units: the term is
+    # grad sum_a (s h_a)^2 / 2 d_a^2 F, the second differences in cells
+    term = np.zeros_like(wide)
+    inner = (slice(1, -1),) * wide.ndim
+    for a in range(wide.ndim):
+        up, down = list(inner), list(inner)
+        up[a], down[a] = slice(2, None), slice(None, -2)
+        term[inner] += wide[tuple(up)] - 2 * wide[inner] + wide[tuple(down)]
+    return (fd_gradient_at(narrow, local, grid, kinks=False, order=4)
+            - 0.5 * float(cells) ** 2 * fd_gradient_at(term, local, grid, kinks=False))
+    return (2.0 * fd_gradient_at(narrow, local, grid, kinks=False, order=4)
+            - fd_gradient_at(wide, local, grid, kinks=False, order=4))
 
 
 #: scipy.ndimage.gaussian_filter's reach, in standard deviations (its ``truncate``).
@@ -856,14 +1021,15 @@ class _Box:
 
 
 def _filter_box(grid: Grid, index, cells: float, reach: float) -> _Box:
-    """The box of vertices whose filtered values the centred gradients at ``index``, and at
-    points within ``reach`` (domain units) of them, read: their range, one cell for the
-    interpolation and one for the differences, and the Gaussian's own reach beyond."""
+    """The box of vertices whose filtered values the gradients at ``index``, and at points
+    within ``reach`` (domain units) of them, read: their range, one cell for the
+    interpolation and two for the differences (fourth-order ones, or a centred difference
+    of a Laplacian), and the Gaussian's own reach beyond."""
     index = np.asarray(index)
     if not len(index):
         return _Box(grid, np.zeros(grid.dim, int), np.asarray(grid.shape))
     multi = np.stack(np.unravel_index(index, grid.shape), axis=1)
-    pad = (int(_GAUSSIAN_TRUNCATE * float(cells) + 0.5) + 2
+    pad = (int(_GAUSSIAN_TRUNCATE * float(cells) + 0.5) + 3
            + np.ceil(reach / grid.spacing).astype(int))
     lo = np.maximum(multi.min(axis=0) - pad, 0)
     hi = np.minimum(multi.max(axis=0) + pad + 1, grid.shape)
