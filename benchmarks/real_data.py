@@ -21,7 +21,14 @@ Cases (errors: mean final distance to the exactly moved point / the shape's size
 
 For the advected cases the *surface floor* is the mean distance from the
 exactly moved point to the sequence's own surface at the last time: no
-tracker can do better than the data's surface.
+tracker can do better than the data's surface. The *motion floor* is the mean
+distance from the exactly moved point to where the sequence's own rigid motion
+takes it (the rigid motion that best carries the first surface onto the last:
+``isotrack.scenes.advected.motion_floor``); it also sees a surface that lags
+along itself, as a solver's output re-distanced every frame does.
+
+``--options '{"normal_speeds": "surface"}'`` runs the cases with the surface's
+own normal speeds (``Tracker(normal_speeds=)``).
 """
 
 import argparse
@@ -33,7 +40,7 @@ import numpy as np
 
 from isotrack import SampledLevelSet, Tracker
 from isotrack.io.mesh import load_mesh
-from isotrack.scenes.advected import advected_scene, fast_marched_scene, surface_floor
+from isotrack.scenes.advected import advected_scene, fast_marched_scene, motion_floor, surface_floor
 from isotrack.scenes.meshsdf import MeshDistance, sdf_grid
 from isotrack.scenes.motions import MeshScene, mesh_scene, motion_map
 
@@ -109,6 +116,7 @@ def _adv_case(shape, grid, frames, redistance):
         x0 = sc.seeds(200)
         out = run_case(sc, x0, **opts)
         out["floor"] = float(surface_floor(sc, x0, sc.times[-1]).mean() / sc.size)
+        out["motion_floor"] = float(motion_floor(sc, x0, sc.times[-1]).mean() / sc.size)
         return out
     return fn
 
@@ -131,6 +139,7 @@ def _fast_marched_case(grid, frames):
         x0 = sc.seeds(30)
         out = run_case(sc, x0, **opts)
         out["floor"] = float(surface_floor(sc, x0, sc.times[-1]).mean() / sc.size)
+        out["motion_floor"] = float(motion_floor(sc, x0, sc.times[-1]).mean() / sc.size)
         return out
     return fn
 

@@ -293,6 +293,40 @@ def test_advected_ellipse_reaches_the_surface_floor():
     assert err < 6e-4, err
 
 
+def test_motion_floor_sees_a_surface_that_lags_along_itself():
+    """Frames of an ellipse's exact distance turning 0.99 of the way that the scene's
+    truth says: the motion floor is where the frames' own rotation takes the points (1 %
+    of the angle at each point's radius, to the sampling's error), which the surface floor
+    sees only in part (its normal part)."""
+    from isotrack.scenes.advected import motion_floor, surface_floor
+    from isotrack.scenes.registry import Scene
+
+    g = Grid((120, 120), (0, 0), (1, 1))
+    X, Y = g.meshgrid()
+    c, a, b = np.array([0.5, 0.5]), 0.3, 0.15
+
+    def rot(th):
+        return np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+
+    def ellipse(th):  # its implicit function, near a distance close to the surface
+        p = np.stack([X - c[0], Y - c[1]], -1) @ rot(th)
+        return 0.15 * (np.hypot(p[..., 0] / a, p[..., 1] / b) - 1)
+
+    times = np.linspace(0.0, 1.0, 3)
+    ls = SampledLevelSet(np.stack([ellipse(0.99 * t) for t in times]), times, g)
+    sc = Scene(name="lagging", description="", levelset=ls, grid=g, times=times, size=0.6,
+               rigid=True, _truth=lambda x0, t: (np.asarray(x0) - c) @ rot(t).T + c)
+    th = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    x0 = c + np.stack([a * np.cos(th), b * np.sin(th)], 1)
+    want = np.linalg.norm((x0 - c) @ (rot(0.99) - rot(1.0)).T, axis=1)
+    got = motion_floor(sc, x0, 1.0)
+    np.testing.assert_allclose(got, want, atol=2e-2 * want.max())
+    assert surface_floor(sc, x0, 1.0).mean() < 0.7 * got.mean()
+    with pytest.raises(ValueError, match="rigidly"):
+        motion_floor(Scene(name="shear", description="", levelset=ls, grid=g, times=times,
+                           size=0.6), x0, 1.0)
+
+
 def test_values_only_rotating_ellipsoid_keeps_its_accuracy():
     """make-scene's rotating ellipsoid, values only (48^3, 26 frames): the default ends at
     2.3e-3 of the size (measured; 3.1e-3 with the hard constraint). The constraint's normals

@@ -30,7 +30,7 @@ from ..core.seeding import surface_points
 from .registry import Scene
 
 __all__ = ["SHAPES", "advected_scene", "fast_marched_scene", "maccormack_step",
-           "surface_floor"]
+           "motion_floor", "surface_floor"]
 
 SHAPES = ("ellipse", "zalesak", "ellipsoid")
 
@@ -219,3 +219,51 @@ def surface_floor(sc: Scene, x0: np.ndarray, t: float) -> np.ndarray:
     x = sc.truth(x0, t)
     p, _ = project_to_surface(sc.levelset, x, t, iterations=10)
     return np.linalg.norm(p - x, axis=1)
+
+
+def motion_floor(sc: Scene, x0: np.ndarray, t: float, *, surface: np.ndarray | None = None,
+                 moved: bool = False) -> np.ndarray:
+    """Distance ``(n,)`` from the exactly moved points to where the sequence's own rigid
+    motion takes them: the rigid motion that best carries the initial surface onto the
+    sequence's surface at ``t`` (least squares of the values there, Gauss-Newton from the
+    exact motion), applied to ``x0``.
+
+    :func:`surface_floor` sees only the normal part of the data's departure from the exact
+    motion. A solver's surface that lags in its turn (an ellipse advected by MacCormack
+    steps and re-distanced every frame turns 0.9953 of the way, by the second moments of its
+    frames) moves the points along the surface too, which no surface floor shows and a
+    tracker that follows the data cannot avoid: that is this floor. ``surface``: the
+    points of the initial surface fitted (default ``x0``). ``moved``: the points
+    ``(n, d)`` where the sequence's rigid motion takes ``x0`` instead.
+    """
+    if not sc.rigid:
+        raise ValueError(f"scene {sc.name!r} does not move rigidly: it has no motion floor")
+    x0 = np.asarray(x0, float)
+    pts = x0 if surface is None else np.asarray(surface, float)
+    d = pts.shape[1]
+    m = pts.mean(axis=0)
+    # the exact motion as a rotation about m and a translation: start there
+    Q = sc.truth(np.vstack([m, m + np.eye(d)]), t)
+    R, c = (Q[1:] - Q[0]).T, Q[0] - m
+    for _ in range(20):
+        y = (pts - m) @ R.T + m + c
+        F, G = sc.levelset.value_and_gradient(y, t)
+        r = y - m - c  # the lever arms
+        if d == 2:
+            J = np.column_stack([G[:, 1] * r[:, 0] - G[:, 0] * r[:, 1], G])
+        else:
+            J = np.column_stack([np.cross(r, G), G])
+        step = np.linalg.lstsq(J, -F, rcond=None)[0]
+        w = step[: 1 if d == 2 else 3]
+        if d == 2:
+            dR = _rotation(float(w[0]), 2)
+        else:
+            th = float(np.linalg.norm(w))
+            K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+            dR = (np.eye(3) if th == 0 else np.eye(3) + np.sin(th) / th * K
+                  + (1 - np.cos(th)) / th**2 * (K @ K))
+        R, c = dR @ R, c + step[-d:]
+        if np.abs(step).max() < 1e-12:
+            break
+    y = (x0 - m) @ R.T + m + c
+    return y if moved else np.linalg.norm(y - sc.truth(x0, t), axis=1)
