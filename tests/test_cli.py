@@ -101,6 +101,28 @@ def _bad_inputs(tmp_path):
     return cases
 
 
+def test_normal_speeds_surface_reaches_the_tracker(tmp_path, capsys):
+    """``--normal-speeds surface`` on a values-only sequence (a fast-marched ellipse): the
+    run takes the surface's own speeds and says so, and the trajectories are those of
+    ``Tracker(normal_speeds="surface")``."""
+    from isotrack import Tracker
+    from isotrack.core.levelset import SampledLevelSet
+    from isotrack.scenes.advected import fast_marched_scene
+
+    sc = fast_marched_scene(grid=60, frames=7)
+    path = tmp_path / "fm.npz"
+    sc.levelset.save(path)
+    np.save(tmp_path / "seeds.npy", sc.seeds(8))
+    out = tmp_path / "out.npz"
+    assert main(["track", str(path), "--seeds", str(tmp_path / "seeds.npy"), "--out", str(out),
+                 "--normal-speeds", "surface"]) == 0
+    assert "surface's own displacement" in capsys.readouterr().out
+    res = load_trajectories(out)
+    ls = SampledLevelSet.load(path)
+    want = Tracker(ls, normal_speeds="surface").track(res.positions[0], ls.times)
+    np.testing.assert_allclose(res.positions, want.positions, rtol=0, atol=1e-12)
+
+
 def test_bad_input_gives_one_line_and_no_output(tmp_path, capsys):
     for expected, path in _bad_inputs(tmp_path).items():
         out = tmp_path / "never.npz"

@@ -136,6 +136,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "one-sided at kinks), 4 (fourth order), or auto (default: one for the "
                         "sequence, the one whose normals fit the motion better; with 2, normals "
                         "filtered over a cell where they fit better, as re-distanced frames do)")
+    t.add_argument("--normal-speeds", default=None, choices=("values", "surface"),
+                   help="normal speeds of a values-only sequence: values (default: differences "
+                        "of the values in time) or surface (the surface's own displacement "
+                        "along the normals: for exact shapes re-distanced every frame, e.g. a "
+                        "segmentation of a moving object turned into distances)")
     t.add_argument("--no-temporal-symmetry", dest="temporal_symmetry", action="store_false",
                    default=None,
                    help="take every frame's own least-norm field, with no spin along its "
@@ -389,7 +394,8 @@ def _cmd_track(args) -> int:
                                      symmetry_rtol=args.symmetry_rtol,
                                      backend=args.backend,
                                      temporal_symmetry=args.temporal_symmetry,
-                                     gradient_order=_gradient_order(args.gradient_order)).items()
+                                     gradient_order=_gradient_order(args.gradient_order),
+                                     normal_speeds=args.normal_speeds).items()
                if v is not None}
     try:
         tr = Tracker(ls, **options)

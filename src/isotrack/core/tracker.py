@@ -64,6 +64,26 @@ METHODS = ("akvf", "stam-schmidt", "normal")
 ON_LOST = ("keep", "delete", "spring")
 CONSTRAINTS = ("auto", "hard", "robust")
 GRADIENT_ORDERS = ("auto", 2, 4)
+#: ``Tracker(normal_speeds=)``. "surface" measures the surface's displacement along the
+#: normals (root finding on each frame's multilinear interpolant) instead of differencing
+#: the values in time, with the filtered normals at the closest points, less the filter's
+#: lean; both together (either alone is worse than neither). Measured, mean final error /
+#: size (``benchmarks/real_data.py``, "values" -> "surface"; the target 2.5 times the
+#: surface floor plus 2e-4 in brackets): an ellipse moved exactly and fast-marched every
+#: frame, 21 frames, at 80^2 0.423 -> 0.059 % (0.088 %), 120^2 0.137 -> 0.012 % (0.061 %),
+#: 160^2 0.072 -> 0.008 %, 200^2 0.018 -> 0.007 % (0.032 %); 41 frames at 120^2 0.118 ->
+#: 0.017 %; 11 frames at 200^2 0.028 -> 0.021 % (0.032 %). Not the default, because a
+#: solver's output re-distanced every frame ends farther from the exact motion: the
+#: MacCormack ellipse at 200^2 0.116 -> 0.192 % (0.191 %), with 51 frames 0.164 -> 0.298 %
+#: (0.222 %), at 300^2 with 101 frames 0.275 -> 0.348 % (0.259 %). Its surface lags: by the
+#: second moments of its frames it turns 0.9953 of the way, and the rigid motion that best
+#: carries its first surface onto its last takes the points 0.194 % of the size from the
+#: exact motion (``isotrack.scenes.advected.motion_floor``), which "surface" follows (it
+#: ends 0.060 % from where that motion takes them, "values" 0.115 %): the filter's lean
+#: turns "values" 1 % too far, and that made up for the lag. With 51 frames it is farther
+#: from the data's motion too (0.150 % against 0.084 %). Cost: the roots along the normal
+#: lines of four frames a field, 1.5 to 2.4 times the time per frame in 2D.
+NORMAL_SPEEDS = ("values", "surface")
 #: The robust normal constraint (sampled data): smoothing length in grid cells, and
 #: reweighting steps (isotrack.core.robust).
 ROBUST_CELLS = 16.0
@@ -242,6 +262,10 @@ class TrackResult:
             lines.append(f"normals: from the frames filtered over {s['normal_filter']:g} cell(s)"
                          f"{where} (they fit this sequence's motion better, as re-distanced "
                          "frames do)")
+        if s.get("surface_speeds"):
+            lines.append("normal speeds: from the surface's own displacement along the normals "
+                         "(it fits this sequence's motion better than differences of values, "
+                         "as re-distanced frames do)")
         if s.get("time_agreement"):
             lines.append(f"time derivatives: from five frames wherever they agree with three "
                          f"to {100 * s['time_agreement']:g} % (that fits this sequence's motion "
@@ -341,6 +365,17 @@ class Tracker:
         values) take it, and their error then falls with more frames; solver
         output, whose values carry the scheme's own second-order error, keeps
         the second-order one. Data with stored gradients use those.
+    normal_speeds : {"values", "surface"}
+        The normal speeds of values-only data (finite differences): "values"
+        (default), ``-F_t / |grad F|`` from differences of the values in time;
+        "surface", the surface's own displacement along each band vertex's
+        normal line over five frames (:meth:`SampledLevelSet.vertex_surface_speeds`),
+        with the normals of frames filtered over one cell at the vertices'
+        closest points, less the filter's lean (:meth:`sequence_surface_speeds`).
+        For frames whose surfaces are exact and whose values off them are
+        rebuilt every frame (an exactly moved shape, a segmentation of one,
+        fast-marched into distances), where it ends 3 to 20 times closer; see
+        :data:`NORMAL_SPEEDS` for where it does not pay.
     symmetry_rtol : float
         A Killing field whose normal part on a band component is below this
         fraction of its tangential part is treated as a symmetry of the shape
@@ -395,7 +430,8 @@ class Tracker:
     def __init__(self, ls, grid=None, *, eps=None, eps_bar=None, crit_rtol=1e-2,
                  solver="auto", rtol=None, method="akvf", backend="numpy", on_lost="keep",
                  normal_smoothing=None, symmetry_rtol=1e-3, constraint="auto",
-                 temporal_symmetry=True, weak_rtol=0.1, slack=None, gradient_order="auto"):
+                 temporal_symmetry=True, weak_rtol=0.1, slack=None, gradient_order="auto",
+                 normal_speeds="values"):
         if grid is None:
             grid = getattr(ls, "grid", None)
             if grid is None:
@@ -435,9 +471,14 @@ class Tracker:
             raise ValueError(f"gradient_order must be one of {GRADIENT_ORDERS}, "
                              f"got {gradient_order!r}")
         self.gradient_order = gradient_order
+        if normal_speeds not in NORMAL_SPEEDS:
+            raise ValueError(f"normal_speeds must be one of {NORMAL_SPEEDS}, "
+                             f"got {normal_speeds!r}")
+        self.normal_speeds = normal_speeds
         self._sequence_order = None  # sequence_gradient_order(), chosen at its first call
         self._sequence_filter = 0.0  # sequence_normal_filter(), chosen with the order
         self._sequence_closest = False  # sequence_closest_normals(), chosen with the filter
+        self._sequence_surface = False  # sequence_surface_speeds(): normal_speeds="surface"
         self._sequence_time_agreement = None  # sequence_time_agreement(), chosen with them
         self.memory_note = None  # why scheduler="auto" ran fewer frames at once (fields())
         self._first_band = None  # (t, band, seen, seconds) that _auto_scheduler measured
@@ -593,21 +634,29 @@ class Tracker:
 
     def _filter_normals(self, band, t, seen=None) -> None:
         """``band.grad`` in the directions of the filtered frames, where the sequence takes
-        them (:meth:`sequence_normal_filter`); its lengths, and so the normal speeds
-        ``-F_t / |grad F|``, stay the data's own. ``seen`` keeps them for a second band of
+        them (:meth:`sequence_normal_filter`); its lengths stay the data's own. Where the
+        sequence takes the surface's own normal speeds (:meth:`sequence_surface_speeds`),
+        ``band.dt`` becomes ``-|grad F|`` times them (so that ``-F_t / |grad F|`` is the
+        surface's speed), wherever they are found. ``seen`` keeps both for a second band of
         the same vertices (the frames are filtered once a field)."""
         cells = self._sequence_filter
         if not cells:
             return
         kept = None if seen is None else seen.get("filtered")
         if kept is not None and np.array_equal(kept[0], band.vertices):
-            n = kept[1]
+            n, speeds = kept[1:]
         else:
             n = self.ls.vertex_filtered_normals(self.grid, t, band.vertices, cells,
-                                                closest=self._sequence_closest, values=band.F)
+                                                closest=self._sequence_closest, values=band.F,
+                                                unbiased=self._sequence_surface)
+            speeds = (self.ls.vertex_surface_speeds(self.grid, t, band.vertices, n)
+                      if self._sequence_surface else None)
             if seen is not None:
-                seen["filtered"] = (band.vertices, n)
-        band.grad = n * row_norms(band.grad)[:, None]
+                seen["filtered"] = (band.vertices, n, speeds)
+        gnorm = row_norms(band.grad)
+        band.grad = n * gnorm[:, None]
+        if speeds is not None:  # -F_t = |grad F| times the normal speed
+            band.dt = np.where(speeds[1], -speeds[0] * gnorm, band.dt)
 
     def sequence_gradient_order(self) -> int:
         """The order (2 or 4) of the finite-difference gradients of this sequence's fields.
@@ -666,6 +715,19 @@ class Tracker:
         self.sequence_gradient_order()
         return self._sequence_closest
 
+    def sequence_surface_speeds(self) -> bool:
+        """Whether this sequence's fields take the surface's own normal speeds
+        (``SampledLevelSet.vertex_surface_speeds``: the displacement of the frames' zero sets
+        along each band vertex's normal line, over five frames) instead of the differences
+        of values ``-F_t / |grad F|``, with the filtered frames' normals at the closest
+        points, less the filter's lean (``filtered_gradient_at(unbiased=True)``).
+
+        ``normal_speeds="surface"`` on values-only data (finite differences); the default
+        ``"values"`` never. See :data:`NORMAL_SPEEDS` for what it gains and costs.
+        """
+        self.sequence_gradient_order()
+        return self._sequence_surface
+
     def sequence_time_agreement(self) -> float | None:
         """The relative difference up to which this sequence's time derivatives take five
         frames instead of three (``SampledLevelSet.vertex_data(time_agreement=)``), or
@@ -688,6 +750,11 @@ class Tracker:
 
     def _choose_gradient_order(self) -> int:
         choice, ls = self.gradient_order, self.ls
+        if (self.normal_speeds == "surface" and _finite_differences(ls)
+                and hasattr(ls, "vertex_surface_speeds")):
+            self._sequence_filter, self._sequence_closest = NORMAL_FILTER, True
+            self._sequence_surface = True
+            return 4 if choice == 4 else 2
         if choice == 2 or not _finite_differences(ls) or not hasattr(ls, "vertex_gradient"):
             return 2
         if choice == 4:
@@ -1081,6 +1148,7 @@ class Tracker:
             cur = nxt
         stats["normal_filter"] = self._sequence_filter  # the sequence's, chosen in fields()
         stats["closest_normals"] = self._sequence_closest
+        stats["surface_speeds"] = self._sequence_surface
         stats["time_agreement"] = self._sequence_time_agreement
         if self.memory_note:
             stats["memory_note"] = self.memory_note
