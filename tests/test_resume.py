@@ -100,7 +100,14 @@ def test_a_killed_process_resumes_to_the_same_result(tmp_path):
     base = [sys.executable, "-m", "isotrack", "track", str(seq), "--seeds", "50", "--quiet"]
     subprocess.run(base + ["--out", str(tmp_path / "full.npz")], check=True)
     partial = tmp_path / "t.partial.npz"
-    proc = subprocess.Popen(base + ["--out", str(tmp_path / "t.npz")])
+    # the run to be killed rewrites its checkpoint after every frame (not every second), so
+    # that it is killed a few frames in however fast this machine is: with the default
+    # interval a fast run could finish before its first checkpoint had five frames
+    every_frame = [sys.executable, "-c",
+                   "import sys; from isotrack.io.checkpoint import RunCheckpoint; "
+                   "RunCheckpoint.EVERY_S = 0.0; from isotrack.cli import main; "
+                   "sys.exit(main(sys.argv[1:]))"] + base[3:]
+    proc = subprocess.Popen(every_frame + ["--out", str(tmp_path / "t.npz")])
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
         if partial.exists():
