@@ -67,7 +67,9 @@ GRADIENT_ORDERS = ("auto", 2, 4)
 #: ``Tracker(normal_speeds=)``. "surface" measures the surface's displacement along the
 #: normals (root finding on each frame's multilinear interpolant) instead of differencing
 #: the values in time, with the filtered normals at the closest points, less the filter's
-#: lean; both together (either alone is worse than neither). Measured, mean final error /
+#: lean; both together (either alone fails on one grid: at 80^2 / 200^2 the surface's speeds
+#: with the plain filter end 0.482 / 0.119 %, the unbiased normals with the values' speeds
+#: 0.053 / 0.110 %, both 0.059 / 0.007 %). Measured, mean final error /
 #: size (``benchmarks/real_data.py``, "values" -> "surface"; the target 2.5 times the
 #: surface floor plus 2e-4 in brackets): an ellipse moved exactly and fast-marched every
 #: frame, 21 frames, at 80^2 0.423 -> 0.059 % (0.088 %), 120^2 0.137 -> 0.012 % (0.061 %),
