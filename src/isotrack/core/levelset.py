@@ -7,7 +7,10 @@ asks (paper section 3.1, inside negative: Omega_t = {F_t <= 0}):
 - :meth:`vertex_data` - F_t, grad F_t and dF_t/dt at chosen grid vertices
   (the per-frame data of the Killing system, section 4.1);
 - :meth:`values`, :meth:`gradient`, :meth:`time_derivative` - the same at
-  arbitrary points (for the integrator and its projection, section 4.3).
+  arbitrary points (for the integrator and its projection, section 4.3);
+- sampled ones also :meth:`SampledLevelSet.vertex_surface_speeds` - the
+  surface's own normal speeds, from its displacement along the normals
+  (``Tracker(normal_speeds="surface")``).
 
 Missing derivatives come from centered finite differences in space and in
 time (in time of fourth order on five frames, second order on three next to
