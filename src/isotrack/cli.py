@@ -139,8 +139,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--normal-speeds", default=None, choices=("values", "surface"),
                    help="normal speeds of a values-only sequence: values (default: differences "
                         "of the values in time) or surface (the surface's own displacement "
-                        "along the normals: for exact shapes re-distanced every frame, e.g. a "
-                        "segmentation of a moving object turned into distances)")
+                        "along the normals: for exact shapes turned into distances by fast "
+                        "marching every frame, e.g. a procedural model; not for segmentations "
+                        "or a solver's re-distanced output)")
     t.add_argument("--no-temporal-symmetry", dest="temporal_symmetry", action="store_false",
                    default=None,
                    help="take every frame's own least-norm field, with no spin along its "

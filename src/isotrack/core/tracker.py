@@ -84,7 +84,10 @@ GRADIENT_ORDERS = ("auto", 2, 4)
 #: ends 0.060 % from where that motion takes them, "values" 0.115 %): the filter's lean
 #: turns "values" 1 % too far, and that made up for the lag. With 51 frames it is farther
 #: from the data's motion too (0.150 % against 0.084 %). Cost: the roots along the normal
-#: lines of four frames a field, 1.5 to 2.4 times the time per frame in 2D.
+#: lines of four frames a field, 1.4 to 1.6 times the time per frame. Segmentations (label
+#: masks, smoothed and turned into distances) do not gain: a disc of 10 px moving 2.5 px a
+#: frame (tests/test_labels.py's) ends 2.4 px off its translation against 3.9 px by default
+#: with 6 frames, but 4.4 against 3.5 with 11 and 7.7 against 6.1 with 21.
 NORMAL_SPEEDS = ("values", "surface")
 #: The robust normal constraint (sampled data): smoothing length in grid cells, and
 #: reweighting steps (isotrack.core.robust).
@@ -375,9 +378,10 @@ class Tracker:
         with the normals of frames filtered over one cell at the vertices'
         closest points, less the filter's lean (:meth:`sequence_surface_speeds`).
         For frames whose surfaces are exact and whose values off them are
-        rebuilt every frame (an exactly moved shape, a segmentation of one,
+        rebuilt every frame (an exactly moved shape, a procedural model,
         fast-marched into distances), where it ends 3 to 20 times closer; see
-        :data:`NORMAL_SPEEDS` for where it does not pay.
+        :data:`NORMAL_SPEEDS` for where it does not pay (a solver's re-distanced
+        output, segmentations).
     symmetry_rtol : float
         A Killing field whose normal part on a band component is below this
         fraction of its tangential part is treated as a symmetry of the shape
