@@ -36,7 +36,7 @@ from .. import scenes
 from ..core.tracker import Tracker
 from ..io import atomic_write
 from ..io.mesh import load_mesh
-from ..scenes.advected import advected_scene, surface_floor
+from ..scenes.advected import advected_scene, fast_marched_scene, surface_floor
 from ..scenes.motions import mesh_scene
 from ..scenes.paper import BAR_JOINTS, BAR_RADIUS, table1, volume
 from ..viz.plot import plot_textured
@@ -850,8 +850,9 @@ def _exp_topology(ctx) -> list[Row]:
 BEFORE = {"constraint": "hard"}
 
 
-def _real_track(sc, seeds, before: bool):
-    """Track ``seeds`` with today's defaults, or as before them: ``(result, seconds)``."""
+def _real_track(sc, seeds, before: bool, **options):
+    """Track ``seeds`` with today's defaults (and ``options``), or as before them:
+    ``(result, seconds)``."""
 
     ls = sc.levelset
     eps = PAPER_EPS * float((sc.grid.upper - sc.grid.lower).max())
@@ -859,7 +860,7 @@ def _real_track(sc, seeds, before: bool):
     if before and kinks is not None:
         ls.kink_gradients = False  # an instance attribute over the class default
     try:
-        tr = Tracker(ls, sc.grid, eps=eps, **(BEFORE if before else {}))
+        tr = Tracker(ls, sc.grid, eps=eps, **(BEFORE if before else options))
         t0 = time.perf_counter()
         res = tr.track(seeds, sc.times)
         return res, time.perf_counter() - t0
@@ -883,6 +884,10 @@ def _exp_real_data(ctx) -> list[Row]:
                           lambda shape=shape, red=red: advected_scene(
                               shape, grid=s["real_grid2"], frames=s["real_frames"],
                               redistance=red)))
+    # an exact shape fast-marched every frame: the surface's own normal speeds are its
+    # option (Tracker(normal_speeds="surface")), reported beside the default
+    cases.append(("ellipse-fast-marched", lambda: fast_marched_scene(
+        grid=s["real_grid2"], frames=s["real_frames"])))
     for name, make in cases:
         t0 = time.perf_counter()
         sc = make()
@@ -903,6 +908,13 @@ def _exp_real_data(ctx) -> list[Row]:
                         "seconds_before": bsec, "seconds_after": asec}
         target = "" if floor is None else (f"; surface floor {floor:.1e}, target "
                                            f"2.5 floor + 2e-4 = {2.5 * floor + 2e-4:.1e}")
+        if name == "ellipse-fast-marched":
+            sres, ssec = _real_track(sc, seeds, False, normal_speeds="surface")
+            err = np.linalg.norm(sres.positions[-1] - sc.truth(sres.positions[0],
+                                                              float(sc.times[-1])), axis=1)
+            detail[name]["surface_speeds"] = float(err.mean() / sc.size)
+            target += (f"; with normal_speeds='surface' "
+                       f"{detail[name]['surface_speeds']:.2e} in {ssec:.1f} s")
         rows.append(Row("real-data", "-", name, "mean error at the last frame / size", None,
                         a, None, _grid_label(sc.grid), len(sc.times), asec + bsec + made,
                         note=f"before (hard constraint, centred differences): {b:.2e}"
@@ -929,7 +941,9 @@ def _exp_real_data(ctx) -> list[Row]:
         "writes them), then also re-distanced every frame by fast marching. 'Before' is the "
         "paper's hard normal constraint with centred differences; 'ours' today's defaults (a "
         "reweighted normal penalty, one-sided differences at kinks). The surface floor is the "
-        "mean distance from the exactly moved point to the sequence's own surface.")
+        "mean distance from the exactly moved point to the sequence's own surface. The "
+        "ellipse moved exactly and fast-marched every frame also gives the figure of the "
+        "surface's own normal speeds (Tracker(normal_speeds='surface'), not the default).")
     return rows
 
 
