@@ -349,7 +349,13 @@ def test_surface_normal_speeds_reach_the_floor_of_exact_surfaces_re_distanced(n)
         errs[speeds] = np.linalg.norm(r.positions[-1] - sc.truth(r.positions[0], 1.0),
                                       axis=1).mean()
     assert errs["surface"] < 2.5 * floor + 2e-4 * sc.size < errs["values"], (errs, floor)
-    if n == 80:  # analytic data have exact speeds: nothing to take
+    if n == 80:  # the option travels to the workers: the same floats in processes
+        serial = Tracker(sc.levelset, normal_speeds="surface").track(seeds[:5], sc.times[:8])
+        pooled = Tracker(sc.levelset, normal_speeds="surface").track(seeds[:5], sc.times[:8],
+                                                                     scheduler=2)
+        assert pooled.stats["surface_speeds"]
+        assert np.array_equal(serial.positions, pooled.positions)
+        # analytic data have exact speeds: nothing to take
         ex = scenes.get("ellipse-rotate", grid=40, frames=5)
         assert not Tracker(ex.levelset, ex.grid, normal_speeds="surface").sequence_surface_speeds()
         with pytest.raises(ValueError, match="normal_speeds"):
