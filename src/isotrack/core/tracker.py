@@ -64,35 +64,49 @@ METHODS = ("akvf", "stam-schmidt", "normal")
 ON_LOST = ("keep", "delete", "spring")
 CONSTRAINTS = ("auto", "hard", "robust")
 GRADIENT_ORDERS = ("auto", 2, 4)
-#: ``Tracker(normal_speeds=)``. "surface" measures the surface's displacement along the
-#: normals (root finding on each frame's multilinear interpolant) instead of differencing
-#: the values in time, with the filtered normals at the closest points, less the filter's
-#: lean; both together (either alone fails on one grid: at 80^2 / 200^2 the surface's speeds
-#: with the plain filter end 0.482 / 0.119 %, the unbiased normals with the values' speeds
-#: 0.053 / 0.110 %, both 0.059 / 0.007 %). Measured, mean final error /
-#: size (``benchmarks/real_data.py``, "values" -> "surface"; the target 2.5 times the
-#: surface floor plus 2e-4 in brackets): an ellipse moved exactly and fast-marched every
-#: frame, 21 frames, at 80^2 0.423 -> 0.059 % (0.088 %), 120^2 0.137 -> 0.012 % (0.061 %),
-#: 160^2 0.072 -> 0.008 %, 200^2 0.018 -> 0.007 % (0.032 %); 41 frames at 120^2 0.118 ->
-#: 0.017 %; 11 frames at 200^2 0.028 -> 0.021 % (0.032 %). Not the default, because a
-#: solver's output re-distanced every frame ends farther from the exact motion: the
-#: MacCormack ellipse at 200^2 0.116 -> 0.192 % (0.191 %), with 51 frames 0.164 -> 0.298 %
-#: (0.222 %), at 300^2 with 101 frames 0.275 -> 0.348 % (0.259 %). Its surface lags: by the
-#: second moments of its frames it turns 0.9953 of the way, and the rigid motion that best
-#: carries its first surface onto its last takes the points 0.194 % of the size from the
-#: exact motion (``isotrack.scenes.advected.motion_floor``), which "surface" follows (it
-#: ends 0.060 % from where that motion takes them, "values" 0.115 %): the filter's lean
-#: turns "values" 1 % too far, and that made up for the lag. With 51 frames it is farther
-#: from the data's motion too (0.150 % against 0.084 %). Cost: the roots along the normal
-#: lines of four frames a field, 1.4 to 1.6 times the time per frame. Segmentations (label
-#: masks, smoothed and turned into distances) do not gain: a disc of 10 px moving 2.5 px a
-#: frame (tests/test_labels.py's) ends 2.4 px off its translation against 3.9 px by default
-#: with 6 frames, but 4.4 against 3.5 with 11 and 7.7 against 6.1 with 21.
+#: ``Tracker(normal_speeds=)``. "surface" measures the surface's displacement along the normals
+#: (root finding on each frame's multilinear interpolant) instead of differencing the values
+#: in time, with the filtered normals at the closest points, less the filter's lean, and a
+#: penalty that starts smoother (SURFACE_ROBUST_CELLS). Both parts are needed (at 80^2 /
+#: 200^2 the surface's speeds with the plain filter end 0.482 / 0.119 %, the unbiased
+#: normals with the values' speeds 0.053 / 0.110 %). Measured, mean final error / size
+#: (``benchmarks/real_data.py``, "values" -> "surface"; the target 2.5 times the surface
+#: floor plus 2e-4 in brackets): an ellipse moved exactly and fast-marched every frame, 21
+#: frames, at 80^2 0.423 -> 0.041 % (0.088 %), 120^2 0.137 -> 0.013 % (0.061 %), 160^2
+#: 0.072 -> 0.010 % (0.039 %), 200^2 0.018 -> 0.010 % (0.032 %); 41 frames at 120^2 0.118 ->
+#: 0.013 %; 11 frames at 200^2 0.028 -> 0.020 % (0.032 %). The MacCormack ellipse
+#: re-distanced every frame stays within its targets on every grid and frame count, and
+#: gains on the finest: at 300^2 0.153 -> 0.134 % (26 frames), 0.201 -> 0.191 % (51),
+#: 0.275 -> 0.224 % (101; 0.259 %, which the default misses); on the coarser ones it ends
+#: farther from the exact motion (200^2 0.116 -> 0.160 %, 51 frames 0.164 -> 0.215 %,
+#: 100^2 0.210 -> 0.299 %): its surface lags (it turns 0.9953 of the way, by the second
+#: moments of its frames; the rigid motion that best carries its first surface onto its
+#: last takes the points 0.194 % of the size from the exact one at 200^2:
+#: ``isotrack.scenes.advected.motion_floor``), and the default's filter leans its normals
+#: 1 % too far, which makes up for the lag. Not the default, for that and because
+#: segmentations do not gain (a disc of 10 px moving 2.5 px a frame, tests/test_labels.py's,
+#: ends 2.4 px off its translation against 3.9 px by default with 6 frames, but 4.4
+#: against 3.5 with 11 and 7.7 against 6.1 with 21), nor does solver output that is not
+#: re-distanced (the filter rounds it: the MacCormack ellipsoid 0.131 -> 0.313 %). Cost:
+#: the roots along the normal lines of four frames a field, 1.4 to 1.6 times the time per
+#: frame.
 NORMAL_SPEEDS = ("values", "surface")
 #: The robust normal constraint (sampled data): smoothing length in grid cells, and
 #: reweighting steps (isotrack.core.robust).
 ROBUST_CELLS = 16.0
 ROBUST_ITERATIONS = 3
+#: ... and the smoothing length the surface's own normal speeds start from
+#: (``normal_speeds="surface"``), halved as far as ROBUST_CELLS's (to one cell) while the
+#: residual exceeds the speeds' noise. Those speeds are clean (1 % RMS on the fast-marched
+#: ellipse at 80^2, 6 % from the values), and what a shorter length follows of them is the
+#: data's own change of shape, whose Killing completion slips the points along the
+#: surface. Measured (mean final error / size, 16 -> 64 cells): the re-distanced
+#: MacCormack ellipse at 200^2 0.192 -> 0.160 % (26 frames; target 0.191 %), 0.298 ->
+#: 0.215 % (51; 0.222 %), at 300^2 0.348 -> 0.224 % (101; 0.259 %), at 100^2 0.349 ->
+#: 0.299 % (26); the fast-marched ellipse 0.059 -> 0.041 % (80^2), 0.007 -> 0.0095 %
+#: (200^2). 32 cells: 0.168 / 0.237 / 0.312 / 0.045 / 0.011 %; 128: 0.154 / 0.206 / 0.212 /
+#: 0.294 / 0.040 / 0.0097 % (as 64's, the 100^2 ellipse and the 300^2 one in between).
+SURFACE_ROBUST_CELLS = 64.0
 ROBUST_ROUGH_RTOL = 1e-2
 #: How far (in grid cells) the integrator's own point may sit off the projected one
 #: (``Tracker(slack=...)``): each step projects onto F = 0 (section 4.3) for the
@@ -376,12 +390,13 @@ class Tracker:
         "surface", the surface's own displacement along each band vertex's
         normal line over five frames (:meth:`SampledLevelSet.vertex_surface_speeds`),
         with the normals of frames filtered over one cell at the vertices'
-        closest points, less the filter's lean (:meth:`sequence_surface_speeds`).
+        closest points, less the filter's lean (:meth:`sequence_surface_speeds`),
+        and a penalty that starts smoother (:data:`SURFACE_ROBUST_CELLS`).
         For frames whose surfaces are exact and whose values off them are
         rebuilt every frame (an exactly moved shape, a procedural model,
-        fast-marched into distances), where it ends 3 to 20 times closer; see
-        :data:`NORMAL_SPEEDS` for where it does not pay (a solver's re-distanced
-        output, segmentations).
+        fast-marched into distances), where it ends up to 10 times closer; see
+        :data:`NORMAL_SPEEDS` for where it pays less (a solver's re-distanced
+        output on coarse grids) or not at all (segmentations).
     symmetry_rtol : float
         A Killing field whose normal part on a band component is below this
         fraction of its tangential part is treated as a symmetry of the shape
@@ -845,8 +860,9 @@ class Tracker:
             return self.normal_smoothing, 0
         if mode == "auto" and not sampled:
             return None
+        cells = SURFACE_ROBUST_CELLS if self._sequence_surface else ROBUST_CELLS
         length = (self.normal_smoothing if self.normal_smoothing is not None
-                  else ROBUST_CELLS * float(self.grid.spacing.max()))
+                  else cells * float(self.grid.spacing.max()))
         return length, ROBUST_ITERATIONS
 
     def _robust_field(self, band, t, normals, gnorm, robust, t0, t1, seen):
@@ -899,9 +915,11 @@ class Tracker:
         def first(A, rhs):  # the coarse solution: no iteration (solve_one starts from it)
             return two_level(A)[0].coarse(rhs)
 
+        # halved down to the same shortest length (one cell) from either start
+        halvings = 4 + (2 if self._sequence_surface and self.normal_smoothing is None else 0)
         V, info, _ = robust_solve(K, normals, speed, mass, 4.0 / length**2,
                                   solve_one, iterations=iterations, noise=noise,
-                                  rough_rtol=ROBUST_ROUGH_RTOL,
+                                  halvings=halvings, rough_rtol=ROBUST_ROUGH_RTOL,
                                   first=first if host_two_level else None, overwrite=True)
         if V is None:  # K as it was (robust_solve puts it back): for the exact constraint
             return K, comps
