@@ -231,8 +231,9 @@ def motion_floor(sc: Scene, x0: np.ndarray, t: float, *, surface: np.ndarray | N
     :func:`surface_floor` sees only the normal part of the data's departure from the exact
     motion. A solver's surface that lags in its turn (an ellipse advected by MacCormack
     steps and re-distanced every frame turns 0.9953 of the way, by the second moments of its
-    frames) moves the points along the surface too, which no surface floor shows and a
-    tracker that follows the data cannot avoid: that is this floor. ``surface``: the
+    frames) moves the points along the surface too, which no surface floor shows: where
+    the sequence's own rigid motion takes them is this floor (a fit, not a bound: a tracker
+    may end nearer the exact motion). ``surface``: the
     points of the initial surface fitted (default ``x0``). ``moved``: the points
     ``(n, d)`` where the sequence's rigid motion takes ``x0`` instead.
     """
