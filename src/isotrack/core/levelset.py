@@ -982,7 +982,7 @@ def _unbiased_gradient(narrow, wide, local, grid, cells) -> np.ndarray:
     the exact normal speeds fit with them (fraction of the true one): on its exact signed
     distance 4.7 mrad and 1.011 filtered, 1.3 mrad and 1.001 unbiased; on the frames fast-
     marched from its implicit function 5.7 mrad and 1.012 filtered, 3.2 mrad and 1.003
-    unbiased (the filter's noise, not its lean: 22-26 mrad unfiltered). The term taken
+    unbiased (what is left is the frames' noise; 22-26 mrad unfiltered). The term taken
     from the wider filter keeps the narrow one's noise (two frames extrapolated to no
     filter, ``2 grad F_s - grad F_s sqrt2``, gave 3.6 mrad). The residual lean is
     ``O(s^4)``: exact for quartics.
@@ -997,8 +997,6 @@ def _unbiased_gradient(narrow, wide, local, grid, cells) -> np.ndarray:
         term[inner] += wide[tuple(up)] - 2 * wide[inner] + wide[tuple(down)]
     return (fd_gradient_at(narrow, local, grid, kinks=False, order=4)
             - 0.5 * float(cells) ** 2 * fd_gradient_at(term, local, grid, kinks=False))
-    return (2.0 * fd_gradient_at(narrow, local, grid, kinks=False, order=4)
-            - fd_gradient_at(wide, local, grid, kinks=False, order=4))
 
 
 #: scipy.ndimage.gaussian_filter's reach, in standard deviations (its ``truncate``).
