@@ -237,9 +237,10 @@ class TrackResult:
         ``normal_filter``, the filter of their normals in grid cells (0: none;
         :meth:`Tracker.sequence_normal_filter`), and ``closest_normals``, whether those
         normals are taken at each band vertex's closest point on the surface
-        (:meth:`Tracker.sequence_closest_normals`), and ``time_agreement``, up to which
-        relative difference their time derivatives take five frames (None: the default;
-        :meth:`Tracker.sequence_time_agreement`).
+        (:meth:`Tracker.sequence_closest_normals`), and ``surface_speeds``, whether their
+        normal speeds are the surface's own (:meth:`Tracker.sequence_surface_speeds`), and
+        ``time_agreement``, up to which relative difference their time derivatives take
+        five frames (None: the default; :meth:`Tracker.sequence_time_agreement`).
     """
 
     positions: np.ndarray
@@ -282,9 +283,8 @@ class TrackResult:
                          f"{where} (they fit this sequence's motion better, as re-distanced "
                          "frames do)")
         if s.get("surface_speeds"):
-            lines.append("normal speeds: from the surface's own displacement along the normals "
-                         "(it fits this sequence's motion better than differences of values, "
-                         "as re-distanced frames do)")
+            lines.append("normal speeds: from the surface's own displacement along the normals, "
+                         "with unbiased filtered normals (normal_speeds='surface')")
         if s.get("time_agreement"):
             lines.append(f"time derivatives: from five frames wherever they agree with three "
                          f"to {100 * s['time_agreement']:g} % (that fits this sequence's motion "
