@@ -346,6 +346,7 @@ def test_surface_normal_speeds_reach_the_floor_of_exact_surfaces_re_distanced(n)
         r = tr.track(seeds)
         assert r.alive.all() and r.stats["surface_speeds"] == (speeds == "surface")
         assert ("surface's own displacement" in r.summary()) == (speeds == "surface")
+        assert ("--normal-speeds surface" in r.summary()) == (speeds == "values")
         errs[speeds] = np.linalg.norm(r.positions[-1] - sc.truth(r.positions[0], 1.0),
                                       axis=1).mean()
     assert errs["surface"] < 2.5 * floor + 2e-4 * sc.size < errs["values"], (errs, floor)

@@ -285,6 +285,10 @@ class TrackResult:
         if s.get("surface_speeds"):
             lines.append("normal speeds: from the surface's own displacement along the normals, "
                          "with unbiased filtered normals (normal_speeds='surface')")
+        elif s.get("normal_filter"):  # re-distanced frames: say what may serve them better
+            lines.append("  if every frame's surface is exact (a shape moved exactly, then "
+                         "fast-marched), normal_speeds='surface' (--normal-speeds surface) "
+                         "measures the speeds on it")
         if s.get("time_agreement"):
             lines.append(f"time derivatives: from five frames wherever they agree with three "
                          f"to {100 * s['time_agreement']:g} % (that fits this sequence's motion "
