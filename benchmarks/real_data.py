@@ -89,6 +89,13 @@ def field_rms(sc, t, **options):
     return float(np.sqrt(np.mean(np.sum((got - v) ** 2, 1)) / np.mean(np.sum(v**2, 1))))
 
 
+def floors(sc, x0):
+    """The surface floor and the motion floor of seeds ``x0`` at the last time, / size."""
+    t = sc.times[-1]
+    return {"floor": float(surface_floor(sc, x0, t).mean() / sc.size),
+            "motion_floor": float(motion_floor(sc, x0, t).mean() / sc.size)}
+
+
 CASES = {}
 
 
@@ -115,9 +122,7 @@ def _adv_case(shape, grid, frames, redistance):
         sc = advected(shape, grid, frames, redistance)
         x0 = sc.seeds(200)
         out = run_case(sc, x0, **opts)
-        out["floor"] = float(surface_floor(sc, x0, sc.times[-1]).mean() / sc.size)
-        out["motion_floor"] = float(motion_floor(sc, x0, sc.times[-1]).mean() / sc.size)
-        return out
+        return {**out, **floors(sc, x0)}
     return fn
 
 
@@ -138,9 +143,7 @@ def _fast_marched_case(grid, frames):
         sc = fast_marched_scene(grid=grid, frames=frames)
         x0 = sc.seeds(30)
         out = run_case(sc, x0, **opts)
-        out["floor"] = float(surface_floor(sc, x0, sc.times[-1]).mean() / sc.size)
-        out["motion_floor"] = float(motion_floor(sc, x0, sc.times[-1]).mean() / sc.size)
-        return out
+        return {**out, **floors(sc, x0)}
     return fn
 
 

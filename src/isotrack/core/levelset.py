@@ -643,7 +643,9 @@ class SampledLevelSet(LevelSet):
         of the same ellipse they agree (0.4 %; at 200^2 0.07 % against 0.33 %).
 
         ``normals`` (n, d): the unit normals at the vertices, whose lines are followed;
-        ``p = x - F n``, moved onto the frame's own zero set first. Where a root is not found
+        ``p = x - F n``, moved onto the frame's own zero set first. ``values``: F at
+        ``index`` at time ``t`` (:meth:`vertex_data`'s), where the caller has it (on a
+        frame, its values: not read again). Where a root is not found
         (Newton's steps on the interpolant do not settle within :data:`SURFACE_STEPS`, the
         line leaves the grid or meets no surface within a few cells) ``found`` is False.
         Between frames, the bracketing frames' speeds blended linearly (as
@@ -655,8 +657,10 @@ class SampledLevelSet(LevelSet):
         x = self.grid.points(index)
         T = len(self.times)
         speed, found = np.zeros(len(index)), np.ones(len(index), dtype=bool)
-        for k, w in self._bracket(t):
-            F = self._frame_values_at(k, index)
+        bracket = self._bracket(t)
+        for k, w in bracket:
+            F = (values if values is not None and len(bracket) == 1
+                 else self._frame_values_at(k, index))
             s0, ok = self._line_roots(k, x - F[:, None] * normals, normals)
             p = x + (s0 - F)[:, None] * normals
             m = min(SURFACE_FRAMES, T)
@@ -700,11 +704,7 @@ class SampledLevelSet(LevelSet):
         """Frame ``k``'s multilinear interpolant at points ``y`` and its derivative along
         the directions ``n``, ``((m,), (m,))``: axis by axis over the cell's corners."""
         grid, d = self.grid, self.dim
-        u = (y - grid.lower) / grid.spacing
-        cell = np.clip(np.floor(u), 0, np.asarray(grid.cell_shape) - 1).astype(np.int64)
-        f = np.clip(u - cell, 0.0, 1.0)
-        bits = (np.arange(2**d)[:, None] >> np.arange(d)[::-1][None, :]) & 1
-        idx = (cell @ grid.strides)[:, None] + bits @ grid.strides
+        idx, f, _ = _multilinear_cells(grid, y)
         v = self._frame_values_at(k, idx.reshape(-1)).reshape((len(y),) + (2,) * d)
 
         def lerp(c, axes):  # c (m, 2, ..., 2) over ``axes``, the first one first
@@ -1067,17 +1067,23 @@ def _fourth_order_gradient(values, index, grid, kinks):
     return out
 
 
-def _multilinear_stencil(grid: Grid, x):
-    """Corner vertices and weights of multilinear interpolation: (n, 2^d) int, (n, 2^d)."""
+def _multilinear_cells(grid: Grid, x):
+    """The cells of points ``x``: their corner vertices (n, 2^d) int, the points' fractions
+    of a cell along each axis (n, d), and each corner's side along each axis (2^d, d), the
+    first axis the slowest."""
     x = np.asarray(x, dtype=float)
     u = (x - grid.lower) / grid.spacing
     cshape = np.asarray(grid.cell_shape)
     cell = np.clip(np.floor(u), 0, cshape - 1).astype(np.int64)
     f = np.clip(u - cell, 0.0, 1.0)
-    base = cell @ grid.strides
     d = grid.dim
     bits = (np.arange(2**d)[:, None] >> np.arange(d)[::-1][None, :]) & 1  # (2^d, d)
-    idx = base[:, None] + bits @ grid.strides
+    return (cell @ grid.strides)[:, None] + bits @ grid.strides, f, bits
+
+
+def _multilinear_stencil(grid: Grid, x):
+    """Corner vertices and weights of multilinear interpolation: (n, 2^d) int, (n, 2^d)."""
+    idx, f, bits = _multilinear_cells(grid, x)
     wts = np.prod(np.where(bits[None, :, :] == 1, f[:, None, :], 1.0 - f[:, None, :]), axis=2)
     return idx, wts
 

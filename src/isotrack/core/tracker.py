@@ -95,6 +95,9 @@ NORMAL_SPEEDS = ("values", "surface")
 #: reweighting steps (isotrack.core.robust).
 ROBUST_CELLS = 16.0
 ROBUST_ITERATIONS = 3
+#: ... and how often a smoothing length the user gives may be halved (the default lengths are
+#: halved down to one cell: ``Tracker._robust``).
+ROBUST_HALVINGS = 4
 #: ... and the smoothing length the surface's own normal speeds start from
 #: (``normal_speeds="surface"``), halved as far as ROBUST_CELLS's (to one cell) while the
 #: residual exceeds the speeds' noise. Those speeds are clean (1 % RMS on the fast-marched
@@ -674,7 +677,8 @@ class Tracker:
             n = self.ls.vertex_filtered_normals(self.grid, t, band.vertices, cells,
                                                 closest=self._sequence_closest, values=band.F,
                                                 unbiased=self._sequence_surface)
-            speeds = (self.ls.vertex_surface_speeds(self.grid, t, band.vertices, n)
+            speeds = (self.ls.vertex_surface_speeds(self.grid, t, band.vertices, n,
+                                                    values=band.F)
                       if self._sequence_surface else None)
             if seen is not None:
                 seen["filtered"] = (band.vertices, n, speeds)
@@ -848,26 +852,31 @@ class Tracker:
         return 2
 
     def _robust(self):
-        """``(length, iterations)`` of the robust normal constraint, or None for the hard one.
+        """``(length, iterations, halvings)`` of the robust normal constraint, or None for the
+        hard one.
 
         ``constraint="auto"``: robust on sampled data whose derivatives are finite
         differences (``not ls.exact_derivatives`` and a grid of samples), with the
-        smoothing length ``ROBUST_CELLS`` cells; the paper's hard constraint on
-        analytic data and on data with exact derivatives. ``normal_smoothing``
-        given: that length, and no reweighting unless ``constraint="robust"``.
+        smoothing length ``ROBUST_CELLS`` cells (``SURFACE_ROBUST_CELLS`` with the
+        surface's own speeds), which the solve may halve down to one cell; the paper's
+        hard constraint on analytic data and on data with exact derivatives.
+        ``normal_smoothing`` given: that length, halved at most ``ROBUST_HALVINGS`` times,
+        and no reweighting unless ``constraint="robust"``.
         """
         mode = self.constraint
         if mode == "hard":
             return None
         sampled = _finite_differences(self.ls)
         if mode == "auto" and self.normal_smoothing is not None:
-            return self.normal_smoothing, 0
+            return self.normal_smoothing, 0, ROBUST_HALVINGS
         if mode == "auto" and not sampled:
             return None
+        if self.normal_smoothing is not None:
+            return self.normal_smoothing, ROBUST_ITERATIONS, ROBUST_HALVINGS
         cells = SURFACE_ROBUST_CELLS if self._sequence_surface else ROBUST_CELLS
-        length = (self.normal_smoothing if self.normal_smoothing is not None
-                  else cells * float(self.grid.spacing.max()))
-        return length, ROBUST_ITERATIONS
+        # halved down to one cell from either start (16 cells: 4 times, 64: 6)
+        return (cells * float(self.grid.spacing.max()), ROBUST_ITERATIONS,
+                int(round(np.log2(cells))))
 
     def _robust_field(self, band, t, normals, gnorm, robust, t0, t1, seen):
         """The field with the reweighted normal penalty (:func:`.robust.robust_solve`), or,
@@ -876,7 +885,7 @@ class Tracker:
         ``seen``: what :meth:`_band` kept for a second band (its grid values are given back
         during the solves)."""
 
-        length, iterations = robust
+        length, iterations, halvings = robust
         d = self.grid.dim
         nv = band.n_vertices
         frames = np.broadcast_to(np.eye(d), (nv, d, d))  # identity: a view (32 MB at 256^3)
@@ -919,8 +928,6 @@ class Tracker:
         def first(A, rhs):  # the coarse solution: no iteration (solve_one starts from it)
             return two_level(A)[0].coarse(rhs)
 
-        # halved down to the same shortest length (one cell) from either start
-        halvings = 4 + (2 if self._sequence_surface and self.normal_smoothing is None else 0)
         V, info, _ = robust_solve(K, normals, speed, mass, 4.0 / length**2,
                                   solve_one, iterations=iterations, noise=noise,
                                   halvings=halvings, rough_rtol=ROBUST_ROUGH_RTOL,

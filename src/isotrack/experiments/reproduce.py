@@ -869,6 +869,13 @@ def _real_track(sc, seeds, before: bool, **options):
             del ls.kink_gradients
 
 
+def _real_error(sc, res) -> float:
+    """Mean distance at the last frame from the exactly moved seeds, over the scene's size."""
+    err = np.linalg.norm(res.positions[-1] - sc.truth(res.positions[0], float(sc.times[-1])),
+                         axis=1)
+    return float(err.mean() / sc.size)
+
+
 def _exp_real_data(ctx) -> list[Row]:
     """Sampled data as users bring it: a mesh SDF, solver output, re-distanced frames."""
 
@@ -896,9 +903,7 @@ def _exp_real_data(ctx) -> list[Row]:
         out = {}
         for before in (True, False):
             res, sec = _real_track(sc, seeds, before)
-            err = np.linalg.norm(res.positions[-1] - sc.truth(res.positions[0],
-                                                             float(sc.times[-1])), axis=1)
-            out[before] = (float(err.mean() / sc.size), sec, res)
+            out[before] = (_real_error(sc, res), sec, res)
         floor = None
         if not name.startswith("spot"):
             floor = float(surface_floor(sc, seeds, float(sc.times[-1])).mean() / sc.size)
@@ -910,9 +915,7 @@ def _exp_real_data(ctx) -> list[Row]:
                                            f"2.5 floor + 2e-4 = {2.5 * floor + 2e-4:.1e}")
         if name == "ellipse-fast-marched":
             sres, ssec = _real_track(sc, seeds, False, normal_speeds="surface")
-            err = np.linalg.norm(sres.positions[-1] - sc.truth(sres.positions[0],
-                                                              float(sc.times[-1])), axis=1)
-            detail[name]["surface_speeds"] = float(err.mean() / sc.size)
+            detail[name]["surface_speeds"] = _real_error(sc, sres)
             target += (f"; with normal_speeds='surface' "
                        f"{detail[name]['surface_speeds']:.2e} in {ssec:.1f} s")
         rows.append(Row("real-data", "-", name, "mean error at the last frame / size", None,

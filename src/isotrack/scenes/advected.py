@@ -221,8 +221,7 @@ def surface_floor(sc: Scene, x0: np.ndarray, t: float) -> np.ndarray:
     return np.linalg.norm(p - x, axis=1)
 
 
-def motion_floor(sc: Scene, x0: np.ndarray, t: float, *, surface: np.ndarray | None = None,
-                 moved: bool = False) -> np.ndarray:
+def motion_floor(sc: Scene, x0: np.ndarray, t: float, *, moved: bool = False) -> np.ndarray:
     """Distance ``(n,)`` from the exactly moved points to where the sequence's own rigid
     motion takes them: the rigid motion that best carries the initial surface onto the
     sequence's surface at ``t`` (least squares of the values there, Gauss-Newton from the
@@ -233,21 +232,21 @@ def motion_floor(sc: Scene, x0: np.ndarray, t: float, *, surface: np.ndarray | N
     steps and re-distanced every frame turns 0.9953 of the way, by the second moments of its
     frames) moves the points along the surface too, which no surface floor shows: where
     the sequence's own rigid motion takes them is this floor (a fit, not a bound: a tracker
-    may end nearer the exact motion). ``surface``: the
-    points of the initial surface fitted (default ``x0``). ``moved``: the points
-    ``(n, d)`` where the sequence's rigid motion takes ``x0`` instead.
+    may end nearer the exact motion). ``x0`` are the points of the initial surface fitted.
+    ``moved``: the points ``(n, d)`` where the sequence's rigid motion takes ``x0`` instead.
     """
     if not sc.rigid:
         raise ValueError(f"scene {sc.name!r} does not move rigidly: it has no motion floor")
+    from scipy.spatial.transform import Rotation
+
     x0 = np.asarray(x0, float)
-    pts = x0 if surface is None else np.asarray(surface, float)
-    d = pts.shape[1]
-    m = pts.mean(axis=0)
+    d = x0.shape[1]
+    m = x0.mean(axis=0)
     # the exact motion as a rotation about m and a translation: start there
     Q = sc.truth(np.vstack([m, m + np.eye(d)]), t)
     R, c = (Q[1:] - Q[0]).T, Q[0] - m
     for _ in range(20):
-        y = (pts - m) @ R.T + m + c
+        y = (x0 - m) @ R.T + m + c
         F, G = sc.levelset.value_and_gradient(y, t)
         r = y - m - c  # the lever arms
         if d == 2:
@@ -255,14 +254,8 @@ def motion_floor(sc: Scene, x0: np.ndarray, t: float, *, surface: np.ndarray | N
         else:
             J = np.column_stack([np.cross(r, G), G])
         step = np.linalg.lstsq(J, -F, rcond=None)[0]
-        w = step[: 1 if d == 2 else 3]
-        if d == 2:
-            dR = _rotation(float(w[0]), 2)
-        else:
-            th = float(np.linalg.norm(w))
-            K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
-            dR = (np.eye(3) if th == 0 else np.eye(3) + np.sin(th) / th * K
-                  + (1 - np.cos(th)) / th**2 * (K @ K))
+        dR = (_rotation(float(step[0]), 2) if d == 2
+              else Rotation.from_rotvec(step[:3]).as_matrix())
         R, c = dR @ R, c + step[-d:]
         if np.abs(step).max() < 1e-12:
             break

@@ -242,8 +242,9 @@ class TwoLevel:
 
     def coarse(self, r):
         """The Galerkin coarse correction ``P (P^T A P)^-1 P^T r``."""
+        ag = self._aggregation
         y = self._coarse_solve(self.restrict(r))
-        return self.P @ y if self.P is not None else self._aggregation.prolong(y)
+        return self.P @ y if ag is None else ag.prolong(y)
 
     def __call__(self, r):
         w = self.omega
