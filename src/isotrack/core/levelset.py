@@ -639,7 +639,7 @@ class SampledLevelSet(LevelSet):
         it should be to a few thousandths of a cell. Measured on an ellipse moved exactly
         and fast-marched every frame (80^2, 21 frames; relative RMS error of the normal
         speeds at the vertices within ``eps`` of the surface): 5.8-6.9 % from the values,
-        1.1-1.3 % from the surface; at 200^2 2.8-3.5 % against 0.5 %. On the exact distance
+        1.3 % from the surface; at 200^2 2.8-3.5 % against 0.5 %. On the exact distance
         of the same ellipse they agree (0.4 %; at 200^2 0.07 % against 0.33 %).
 
         ``normals`` (n, d): the unit normals at the vertices, whose lines are followed;
@@ -981,7 +981,7 @@ def _unbiased_gradient(narrow, wide, local, grid, cells) -> np.ndarray:
     vertices' closest points, RMS angle to the exact normals and the angular velocity that
     the exact normal speeds fit with them (fraction of the true one): on its exact signed
     distance 4.7 mrad and 1.011 filtered, 1.3 mrad and 1.001 unbiased; on the frames fast-
-    marched from its implicit function 5.7 mrad and 1.012 filtered, 3.2 mrad and 1.003
+    marched from its implicit function 5.5-5.8 mrad and 1.012 filtered, 2.9-3.4 mrad and 1.003
     unbiased (what is left is the frames' noise; 22-26 mrad unfiltered). The term taken
     from the wider filter keeps the narrow one's noise (two frames extrapolated to no
     filter, ``2 grad F_s - grad F_s sqrt2``, gave 3.6 mrad). The residual lean is
