@@ -88,8 +88,8 @@ GRADIENT_ORDERS = ("auto", 2, 4)
 #: ends 2.4 px off its translation against 3.9 px by default with 6 frames, but 4.4
 #: against 3.5 with 11 and 7.7 against 6.1 with 21), nor does solver output that is not
 #: re-distanced (the filter rounds it: the MacCormack ellipsoid 0.131 -> 0.313 %). Cost:
-#: the roots along the normal lines of four frames a field, 1.4 to 1.6 times the time per
-#: frame.
+#: the roots along the normal lines of four frames a field, and the longer length's extra
+#: halvings: 1.5 to 1.7 times the time per frame (docs/choices.md).
 NORMAL_SPEEDS = ("values", "surface")
 #: The robust normal constraint (sampled data): smoothing length in grid cells, and
 #: reweighting steps (isotrack.core.robust).
