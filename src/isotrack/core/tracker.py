@@ -68,8 +68,9 @@ GRADIENT_ORDERS = ("auto", 2, 4)
 #: (root finding on each frame's multilinear interpolant) instead of differencing the values
 #: in time, with the filtered normals at the closest points, less the filter's lean, and a
 #: penalty that starts smoother (SURFACE_ROBUST_CELLS). Both parts are needed (at 80^2 /
-#: 200^2 the surface's speeds with the plain filter end 0.482 / 0.119 %, the unbiased
-#: normals with the values' speeds 0.053 / 0.110 %). Measured, mean final error / size
+#: 200^2 the surface's speeds with the plain filter end 0.370 / 0.072 %, the unbiased
+#: normals with the values' speeds 0.057 / 0.062 %, both 0.041 / 0.0095 %). Measured, mean
+#: final error / size
 #: (``benchmarks/real_data.py``, "values" -> "surface"; the target 2.5 times the surface
 #: floor plus 2e-4 in brackets): an ellipse moved exactly and fast-marched every frame, 21
 #: frames, at 80^2 0.423 -> 0.041 % (0.088 %), 120^2 0.137 -> 0.013 % (0.061 %), 160^2
@@ -82,8 +83,9 @@ GRADIENT_ORDERS = ("auto", 2, 4)
 #: 100^2 0.210 -> 0.299 %): its surface lags (it turns 0.9953 of the way, by the second
 #: moments of its frames; the rigid motion that best carries its first surface onto its
 #: last takes the points 0.194 % of the size from the exact one at 200^2:
-#: ``isotrack.scenes.advected.motion_floor``), and the default's filter leans its normals
-#: 1 % too far, which makes up for the lag. Not the default, for that and because
+#: ``isotrack.scenes.advected.motion_floor``), and the default's filtered normals lean so
+#: that its data turn 1.003 of the frames' own rotation (1.006 at 100^2), which makes up
+#: for part of the lag. Not the default, for that and because
 #: segmentations do not gain (a disc of 10 px moving 2.5 px a frame, tests/test_labels.py's,
 #: ends 2.4 px off its translation against 3.9 px by default with 6 frames, but 4.4
 #: against 3.5 with 11 and 7.7 against 6.1 with 21), nor does solver output that is not
