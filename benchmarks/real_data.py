@@ -27,8 +27,10 @@ takes it (the rigid motion that best carries the first surface onto the last:
 ``isotrack.scenes.advected.motion_floor``); it also sees a surface that lags
 along itself, as a solver's output re-distanced every frame does.
 
-``--options '{"normal_speeds": "surface"}'`` runs the cases with the surface's
-own normal speeds (``Tracker(normal_speeds=)``).
+``--options '{"normal_speeds": "values"}'`` runs the cases with the differences of
+the values for the normal speeds, ``"surface"`` with the surface's own everywhere
+(``Tracker(normal_speeds=)``; the default ``"auto"`` takes the surface's on the
+re-distanced frames where they fit the motion better).
 """
 
 import argparse

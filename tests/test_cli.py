@@ -101,10 +101,11 @@ def _bad_inputs(tmp_path):
     return cases
 
 
-def test_normal_speeds_surface_reaches_the_tracker(tmp_path, capsys):
-    """``--normal-speeds surface`` on a values-only sequence (a fast-marched ellipse): the
-    run takes the surface's own speeds and says so, and the trajectories are those of
-    ``Tracker(normal_speeds="surface")``."""
+@pytest.mark.parametrize("speeds", ["values", "surface"])
+def test_normal_speeds_reach_the_tracker(tmp_path, capsys, speeds):
+    """``--normal-speeds`` on a values-only sequence (a fast-marched ellipse): the run takes
+    the speeds asked for and says which, and the trajectories are those of
+    ``Tracker(normal_speeds=...)``."""
     from isotrack import Tracker
     from isotrack.core.levelset import SampledLevelSet
     from isotrack.scenes.advected import fast_marched_scene
@@ -115,11 +116,11 @@ def test_normal_speeds_surface_reaches_the_tracker(tmp_path, capsys):
     np.save(tmp_path / "seeds.npy", sc.seeds(8))
     out = tmp_path / "out.npz"
     assert main(["track", str(path), "--seeds", str(tmp_path / "seeds.npy"), "--out", str(out),
-                 "--normal-speeds", "surface"]) == 0
-    assert "surface's own displacement" in capsys.readouterr().out
+                 "--normal-speeds", speeds]) == 0
+    assert ("surface's own displacement" in capsys.readouterr().out) == (speeds == "surface")
     res = load_trajectories(out)
     ls = SampledLevelSet.load(path)
-    want = Tracker(ls, normal_speeds="surface").track(res.positions[0], ls.times)
+    want = Tracker(ls, normal_speeds=speeds).track(res.positions[0], ls.times)
     np.testing.assert_allclose(res.positions, want.positions, rtol=0, atol=1e-12)
 
 

@@ -330,35 +330,39 @@ def test_surface_normal_speeds_reach_the_floor_of_exact_surfaces_re_distanced(n)
     """An ellipse moved exactly and fast-marched every frame (21 frames): the values off
     the surface are rebuilt each frame, and their time differences are 6-7 % off the
     normal speeds at 80^2, the surface's displacement along the normals 1.1-1.3 %.
-    ``normal_speeds="surface"`` ends within the floor target (2.5 times the distance of
+    The default (``normal_speeds="auto"``) takes the surface's speeds here, the same
+    floats as ``"surface"``, and ends within the floor target (2.5 times the distance of
     the exactly moved points from the sequence's own surface, plus 2e-4 of the size),
-    which the default misses here (measured 0.42 % / 0.14 % of the size at 80^2 / 120^2
-    against targets of 0.088 % / 0.061 %), and the default is as it was."""
+    which ``"values"`` misses (measured 0.42 % / 0.14 % of the size at 80^2 / 120^2
+    against targets of 0.088 % / 0.061 %)."""
     from isotrack.scenes.advected import fast_marched_scene, surface_floor
 
     sc = fast_marched_scene(grid=n, frames=21)
     seeds = sc.seeds(30)
     floor = surface_floor(sc, seeds, 1.0).mean()
-    errs = {}
-    for speeds in ("values", "surface"):
+    errs, runs = {}, {}
+    for speeds in ("values", "auto", "surface"):
         tr = Tracker(sc.levelset, sc.grid, eps=3 / 64, normal_speeds=speeds)
-        assert tr.sequence_surface_speeds() == (speeds == "surface")
-        r = tr.track(seeds)
-        assert r.alive.all() and r.stats["surface_speeds"] == (speeds == "surface")
-        assert ("surface's own displacement" in r.summary()) == (speeds == "surface")
-        assert ("--normal-speeds surface" in r.summary()) == (speeds == "values")
+        assert tr.sequence_surface_speeds() == (speeds != "values")
+        r = runs[speeds] = tr.track(seeds)
+        assert r.alive.all() and r.stats["surface_speeds"] == (speeds != "values")
+        assert ("surface's own displacement" in r.summary()) == (speeds != "values")
         errs[speeds] = np.linalg.norm(r.positions[-1] - sc.truth(r.positions[0], 1.0),
                                       axis=1).mean()
-    assert errs["surface"] < 2.5 * floor + 2e-4 * sc.size < errs["values"], (errs, floor)
-    if n == 80:  # the option travels to the workers: the same floats in processes
-        serial = Tracker(sc.levelset, normal_speeds="surface").track(seeds[:5], sc.times[:8])
-        pooled = Tracker(sc.levelset, normal_speeds="surface").track(seeds[:5], sc.times[:8],
-                                                                     scheduler=2)
+        if speeds == "surface":
+            break
+        assert tr.sequence_time_agreement() is None  # nothing else differs from "surface"
+    assert np.array_equal(runs["auto"].positions, runs["surface"].positions)
+    assert errs["auto"] < 2.5 * floor + 2e-4 * sc.size < errs["values"], (errs, floor)
+    if n == 80:  # the choice travels to the workers: the same floats in processes
+        serial = Tracker(sc.levelset).track(seeds[:5], sc.times[:8])
+        pooled = Tracker(sc.levelset).track(seeds[:5], sc.times[:8], scheduler=2)
         assert pooled.stats["surface_speeds"]
         assert np.array_equal(serial.positions, pooled.positions)
         # analytic data have exact speeds: nothing to take
         ex = scenes.get("ellipse-rotate", grid=40, frames=5)
         assert not Tracker(ex.levelset, ex.grid, normal_speeds="surface").sequence_surface_speeds()
+        assert not Tracker(ex.levelset, ex.grid).sequence_surface_speeds()
         with pytest.raises(ValueError, match="normal_speeds"):
             Tracker(ex.levelset, ex.grid, normal_speeds="fast")
 

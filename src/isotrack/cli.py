@@ -136,12 +136,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "one-sided at kinks), 4 (fourth order), or auto (default: one for the "
                         "sequence, the one whose normals fit the motion better; with 2, normals "
                         "filtered over a cell where they fit better, as re-distanced frames do)")
-    t.add_argument("--normal-speeds", default=None, choices=("values", "surface"),
-                   help="normal speeds of a values-only sequence: values (default: differences "
-                        "of the values in time) or surface (the surface's own displacement "
-                        "along the normals: for exact shapes turned into distances by fast "
-                        "marching every frame, e.g. a procedural model; not for segmentations "
-                        "or a solver's re-distanced output)")
+    t.add_argument("--normal-speeds", default=None, choices=("auto", "values", "surface"),
+                   help="normal speeds of a values-only sequence: values (differences of the "
+                        "values in time), surface (the surface's own displacement along the "
+                        "normals: for exact shapes turned into distances by fast marching every "
+                        "frame, e.g. a procedural model; not for segmentations) or auto "
+                        "(default: surface on re-distanced frames where it fits the motion "
+                        "better, values elsewhere)")
     t.add_argument("--no-temporal-symmetry", dest="temporal_symmetry", action="store_false",
                    default=None,
                    help="take every frame's own least-norm field, with no spin along its "

@@ -69,8 +69,10 @@ GRADIENT_ORDERS = ("auto", 2, 4)
 #: in time, with the filtered normals at the closest points, less the filter's lean, and a
 #: penalty that starts smoother (SURFACE_ROBUST_CELLS). Both parts are needed (at 80^2 /
 #: 200^2 the surface's speeds with the plain filter end 0.370 / 0.072 %, the unbiased
-#: normals with the values' speeds 0.057 / 0.062 %, both 0.041 / 0.0095 %). Measured, mean
-#: final error / size
+#: normals with the values' speeds 0.057 / 0.062 %, both 0.041 / 0.0095 %). "auto" (the
+#: default) takes it on the sequences that take the filter (re-distanced frames) where the
+#: choice's frames say it fits (:meth:`Tracker._choose_surface_speeds`), "values" elsewhere.
+#: Measured, mean final error / size
 #: (``benchmarks/real_data.py``, "values" -> "surface"; the target 2.5 times the surface
 #: floor plus 2e-4 in brackets): an ellipse moved exactly and fast-marched every frame, 21
 #: frames, at 80^2 0.423 -> 0.041 % (0.088 %), 120^2 0.137 -> 0.013 % (0.061 %), 160^2
@@ -78,21 +80,27 @@ GRADIENT_ORDERS = ("auto", 2, 4)
 #: 0.013 %; 11 frames at 200^2 0.028 -> 0.020 % (0.032 %). The MacCormack ellipse
 #: re-distanced every frame stays within its targets on every grid and frame count, and
 #: gains on the finest: at 300^2 0.153 -> 0.134 % (26 frames), 0.201 -> 0.191 % (51),
-#: 0.275 -> 0.224 % (101; 0.259 %, which the default misses); on the coarser ones it ends
+#: 0.275 -> 0.224 % (101; 0.259 %, which "values" misses); on the coarser ones it ends
 #: farther from the exact motion (200^2 0.116 -> 0.160 %, 51 frames 0.164 -> 0.215 %,
-#: 100^2 0.210 -> 0.299 %): its surface lags (it turns 0.9953 of the way, by the second
+#: 100^2 0.210 -> 0.299 %) but nearer the data's own (0.115 -> 0.070 % at 200^2): its
+#: surface lags (it turns 0.9953 of the way, by the second
 #: moments of its frames; the rigid motion that best carries its first surface onto its
 #: last takes the points 0.194 % of the size from the exact one at 200^2:
-#: ``isotrack.scenes.advected.motion_floor``), and the default's filtered normals lean so
+#: ``isotrack.scenes.advected.motion_floor``), and the values' filtered normals lean so
 #: that its data turn 1.003 of the frames' own rotation (1.006 at 100^2), which makes up
-#: for part of the lag. Not the default, for that and because
-#: segmentations do not gain (a disc of 10 px moving 2.5 px a frame, tests/test_labels.py's,
-#: ends 2.4 px off its translation against 3.9 px by default with 6 frames, but 4.4
-#: against 3.5 with 11 and 7.7 against 6.1 with 21), nor does solver output that is not
-#: re-distanced (the filter rounds it: the MacCormack ellipsoid 0.131 -> 0.313 %). Cost:
+#: for part of the lag. "auto" leaves segmentations with "values" (their surfaces move 7
+#: cells a frame, and the speeds are found at a quarter of the vertices: a disc of 10 px
+#: moving 2.5 px a frame, tests/test_labels.py's, ends 2.4 px off its translation with
+#: "surface" against 3.9 px with "values" at 6 frames, but 4.4 against 3.5 with 11 and 7.7
+#: against 6.1 with 21), and solver output that is not re-distanced (no filter: the
+#: MacCormack ellipsoid would go 0.131 -> 0.313 %). Cost:
 #: the roots along the normal lines of four frames a field, and the longer length's extra
 #: halvings: 1.5 to 1.7 times the time per frame (docs/choices.md).
-NORMAL_SPEEDS = ("values", "surface")
+NORMAL_SPEEDS = ("auto", "values", "surface")
+#: ... "auto" takes them where they are found at at least this share of the vertices near
+#: the surface (median over the choice's frames): 0.98-1.0 on re-distanced frames,
+#: 0.23-0.25 on the segmented disc, whose surface moves 7.4 cells a frame.
+SURFACE_FOUND = 0.9
 #: The robust normal constraint (sampled data): smoothing length in grid cells, and
 #: reweighting steps (isotrack.core.robust).
 ROBUST_CELLS = 16.0
@@ -101,7 +109,7 @@ ROBUST_ITERATIONS = 3
 #: halved down to one cell: ``Tracker._robust``).
 ROBUST_HALVINGS = 4
 #: ... and the smoothing length the surface's own normal speeds start from
-#: (``normal_speeds="surface"``), halved as far as ROBUST_CELLS's (to one cell) while the
+#: (the surface's own normal speeds), halved as far as ROBUST_CELLS's (to one cell) while the
 #: residual exceeds the speeds' noise. Those speeds are clean (1 % RMS on the fast-marched
 #: ellipse at 80^2, 6 % from the values), and what a shorter length follows of them is the
 #: data's own change of shape, whose Killing completion slips the points along the
@@ -289,11 +297,8 @@ class TrackResult:
                          "frames do)")
         if s.get("surface_speeds"):
             lines.append("normal speeds: from the surface's own displacement along the normals, "
-                         "with unbiased filtered normals (normal_speeds='surface')")
-        elif s.get("normal_filter"):  # re-distanced frames: say what may serve them better
-            lines.append("  if every frame's surface is exact (a shape moved exactly, then "
-                         "fast-marched), normal_speeds='surface' (--normal-speeds surface) "
-                         "measures the speeds on it")
+                         "with unbiased filtered normals (they fit this sequence's motion "
+                         "better; --normal-speeds values for the differences of the values)")
         if s.get("time_agreement"):
             lines.append(f"time derivatives: from five frames wherever they agree with three "
                          f"to {100 * s['time_agreement']:g} % (that fits this sequence's motion "
@@ -393,9 +398,9 @@ class Tracker:
         values) take it, and their error then falls with more frames; solver
         output, whose values carry the scheme's own second-order error, keeps
         the second-order one. Data with stored gradients use those.
-    normal_speeds : {"values", "surface"}
-        The normal speeds of values-only data (finite differences): "values"
-        (default), ``-F_t / |grad F|`` from differences of the values in time;
+    normal_speeds : {"auto", "values", "surface"}
+        The normal speeds of values-only data (finite differences): "values",
+        ``-F_t / |grad F|`` from differences of the values in time;
         "surface", the surface's own displacement along each band vertex's
         normal line over five frames (:meth:`SampledLevelSet.vertex_surface_speeds`),
         with the normals of frames filtered over one cell at the vertices'
@@ -405,7 +410,11 @@ class Tracker:
         rebuilt every frame (an exactly moved shape, a procedural model,
         fast-marched into distances), where it ends up to 10 times closer; see
         :data:`NORMAL_SPEEDS` for where it pays less (a solver's re-distanced
-        output on coarse grids) or not at all (segmentations).
+        output on coarse grids) or not at all (segmentations). "auto" (default):
+        "surface" on sequences that take filtered normals (re-distanced frames,
+        :meth:`sequence_normal_filter`) where, on the same few frames, its
+        speeds are found at nearly every vertex and fit the best rigid motion
+        better (:meth:`sequence_surface_speeds`); "values" elsewhere.
     symmetry_rtol : float
         A Killing field whose normal part on a band component is below this
         fraction of its tangential part is treated as a symmetry of the shape
@@ -461,7 +470,7 @@ class Tracker:
                  solver="auto", rtol=None, method="akvf", backend="numpy", on_lost="keep",
                  normal_smoothing=None, symmetry_rtol=1e-3, constraint="auto",
                  temporal_symmetry=True, weak_rtol=0.1, slack=None, gradient_order="auto",
-                 normal_speeds="values"):
+                 normal_speeds="auto"):
         if grid is None:
             grid = getattr(ls, "grid", None)
             if grid is None:
@@ -508,7 +517,7 @@ class Tracker:
         self._sequence_order = None  # sequence_gradient_order(), chosen at its first call
         self._sequence_filter = 0.0  # sequence_normal_filter(), chosen with the order
         self._sequence_closest = False  # sequence_closest_normals(), chosen with the filter
-        self._sequence_surface = False  # sequence_surface_speeds(): normal_speeds="surface"
+        self._sequence_surface = False  # sequence_surface_speeds(): the surface's own speeds
         self._sequence_time_agreement = None  # sequence_time_agreement(), chosen with them
         self.memory_note = None  # why scheduler="auto" ran fewer frames at once (fields())
         self._first_band = None  # (t, band, seen, seconds) that _auto_scheduler measured
@@ -753,8 +762,11 @@ class Tracker:
         of values ``-F_t / |grad F|``, with the filtered frames' normals at the closest
         points, less the filter's lean (``filtered_gradient_at(unbiased=True)``).
 
-        ``normal_speeds="surface"`` on values-only data (finite differences); the default
-        ``"values"`` never. See :data:`NORMAL_SPEEDS` for what it gains and costs.
+        ``normal_speeds="surface"`` on values-only data (finite differences), ``"values"``
+        never; ``"auto"`` (default) where the filter is taken and the speeds are found at
+        ``SURFACE_FOUND`` of the vertices near the surface and fit the best rigid motion
+        better than the values' (:meth:`_choose_surface_speeds`). See
+        :data:`NORMAL_SPEEDS` for what it gains and costs.
         """
         self.sequence_gradient_order()
         return self._sequence_surface
@@ -851,7 +863,31 @@ class Tracker:
                 closest = [misfit_filtered(*d[1:], True) for d in data]
                 if np.median(np.divide(closest, filtered)) < HIGHER_ORDER_GAIN:
                     self._sequence_closest = True
+                    filtered = closest
+                if self.normal_speeds == "auto" and hasattr(ls, "vertex_surface_speeds"):
+                    self._choose_surface_speeds(data, filtered)
         return 2
+
+    def _choose_surface_speeds(self, data, filtered) -> None:
+        """``normal_speeds="auto"`` on filtered frames: the surface's own speeds
+        (:meth:`sequence_surface_speeds`) where, on the choice's frames, they are found
+        at nearly every vertex (median share at least ``SURFACE_FOUND``) and, with the
+        unbiased normals at the closest points, fit the best rigid motion better than the
+        chosen normals with the values' speeds (median RMS misfit ratio below
+        ``HIGHER_ORDER_GAIN``). ``data``, ``filtered``: the frames' data and those
+        misfits (:meth:`_choose_gradient_order`)."""
+        ls, ratios, found = self.ls, [], []
+        for (_, t, near, F, x, G2, D), before in zip(data, filtered):
+            n = ls.vertex_filtered_normals(self.grid, t, near, NORMAL_FILTER, closest=True,
+                                           values=F, unbiased=True)
+            speed, ok = ls.vertex_surface_speeds(self.grid, t, near, n, values=F)
+            g = row_norms(G2)
+            surface = rigid_consistency(x, n * g[:, None], np.where(ok, -speed * g, D),
+                                        rms=True)
+            ratios.append(surface / before)
+            found.append(float(np.mean(ok)))
+        if np.median(found) >= SURFACE_FOUND and np.median(ratios) < HIGHER_ORDER_GAIN:
+            self._sequence_closest = self._sequence_surface = True
 
     def _robust(self):
         """``(length, iterations, halvings)`` of the robust normal constraint, or None for the

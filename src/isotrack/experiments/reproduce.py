@@ -891,8 +891,8 @@ def _exp_real_data(ctx) -> list[Row]:
                           lambda shape=shape, red=red: advected_scene(
                               shape, grid=s["real_grid2"], frames=s["real_frames"],
                               redistance=red)))
-    # an exact shape fast-marched every frame: the surface's own normal speeds are its
-    # option (Tracker(normal_speeds="surface")), reported beside the default
+    # an exact shape fast-marched every frame: re-distanced frames whose surface's own normal
+    # speeds the default takes (normal_speeds="auto"); the values' speeds reported beside
     cases.append(("ellipse-fast-marched", lambda: fast_marched_scene(
         grid=s["real_grid2"], frames=s["real_frames"])))
     for name, make in cases:
@@ -913,11 +913,12 @@ def _exp_real_data(ctx) -> list[Row]:
                         "seconds_before": bsec, "seconds_after": asec}
         target = "" if floor is None else (f"; surface floor {floor:.1e}, target "
                                            f"2.5 floor + 2e-4 = {2.5 * floor + 2e-4:.1e}")
-        if name == "ellipse-fast-marched":
-            sres, ssec = _real_track(sc, seeds, False, normal_speeds="surface")
-            detail[name]["surface_speeds"] = _real_error(sc, sres)
-            target += (f"; with normal_speeds='surface' "
-                       f"{detail[name]['surface_speeds']:.2e} in {ssec:.1f} s")
+        detail[name]["surface_speeds"] = bool(res.stats.get("surface_speeds"))
+        if res.stats.get("surface_speeds"):  # what the differences of the values give
+            vres, vsec = _real_track(sc, seeds, False, normal_speeds="values")
+            detail[name]["values_speeds"] = _real_error(sc, vres)
+            target += (f"; the surface's own normal speeds (with normal_speeds='values' "
+                       f"{detail[name]['values_speeds']:.2e} in {vsec:.1f} s)")
         rows.append(Row("real-data", "-", name, "mean error at the last frame / size", None,
                         a, None, _grid_label(sc.grid), len(sc.times), asec + bsec + made,
                         note=f"before (hard constraint, centred differences): {b:.2e}"
@@ -944,9 +945,11 @@ def _exp_real_data(ctx) -> list[Row]:
         "writes them), then also re-distanced every frame by fast marching. 'Before' is the "
         "paper's hard normal constraint with centred differences; 'ours' today's defaults (a "
         "reweighted normal penalty, one-sided differences at kinks). The surface floor is the "
-        "mean distance from the exactly moved point to the sequence's own surface. The "
-        "ellipse moved exactly and fast-marched every frame also gives the figure of the "
-        "surface's own normal speeds (Tracker(normal_speeds='surface'), not the default).")
+        "mean distance from the exactly moved point to the sequence's own surface. Where the "
+        "defaults take the surface's own normal speeds (re-distanced frames: the ellipse "
+        "moved exactly and fast-marched every frame, the re-distanced MacCormack ellipse), "
+        "the figure with the differences of the values (Tracker(normal_speeds='values')) "
+        "is given beside.")
     return rows
 
 
