@@ -184,7 +184,31 @@ def _cases(name, rng):
         return out
     if name == "narrow_distance":
         return [args for args, _ in _distance_cases(rng)]
+    if name == "line_roots":
+        return _line_cases(rng)
     raise AssertionError(f"no test inputs for kernel {name!r}")
+
+
+def _line_cases(rng):
+    """:func:`line_roots`'s inputs: lines through points near a wavy ellipse (2D) and
+    ellipsoid (3D, float32 values) along random directions (some along the surface, some
+    leaving the grid), on grids of unequal spacings."""
+    from isotrack.core.grid import Grid
+
+    out = []
+    for shape, lower, upper in (((41, 33), (-1.0, -1.0), (1.0, 1.0)),
+                                ((26, 22, 19), (-1.0, -0.9, -0.8), (1.0, 0.9, 0.8))):
+        g = Grid(shape, lower, upper)
+        x = g.meshgrid()
+        r = np.sqrt(sum((xi / (0.7 - 0.15 * i)) ** 2 for i, xi in enumerate(x)))
+        F = (r - 1.0) * 0.5 + 0.03 * np.sin(7 * x[0]) * x[1]
+        if g.dim == 3:
+            F = F.astype(np.float32)
+        p = rng.uniform(0.8 * g.lower, 0.8 * g.upper, (300, g.dim))
+        n = rng.standard_normal((300, g.dim))
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        out.append((F.reshape(-1), p, n, g.lower, g.spacing, g.cell_shape, g.strides, 12))
+    return out
 
 
 def _distance_cases(rng):

@@ -373,7 +373,8 @@ def test_frames_far_apart_take_five_frame_time_differences():
     (about 1.4 % of the speed at the tips) exceeds the default agreement of the two
     stencils (2 %, so three frames were taken where five are needed: 0.59 % of the size
     off); the five-frame differences fit the rigid motion better, the sequence takes them
-    up to 20 %, and ends within the floor target (measured 0.028 % against 0.032 %).
+    up to 20 %, and ends within the floor target (measured 0.026 % against 0.032 %, with
+    the surface's own normal speeds, which it also takes; 0.028 % with the values').
     Frames close together (the same ellipse at 21 frames) keep the default."""
     from isotrack.core.levelset import DT_SMOOTH_COARSE
     from isotrack.scenes.advected import fast_marched_scene, surface_floor

@@ -22,7 +22,7 @@ __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_reduced_bsr",
            "aggregate_centroids", "block_diagonal", "penalised_diagonal", "block_rows",
            "block_matvec", "aggregate_galerkin", "project_block_rows", "aggregate_restrict",
            "aggregate_prolong",
-           "narrow_distance"]
+           "narrow_distance", "line_roots"]
 
 def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, present):
     """Slot incidence, stencil neighbours and their presence per band vertex (killing.py).
@@ -1559,6 +1559,129 @@ def narrow_distance_reference(phi, dx, narrow: float = 0.0):
     return np.abs(np.ma.filled(d, np.inf))
 
 
+def _make_line_roots(D: int):
+    """The kernel below for d = D (a closure constant, so that numba unrolls the loops over
+    axes and corners: 2.4 times faster at 64^3 than with run-time sizes, 11.7 against 27.5
+    ms for the 9.5k lines of a band)."""
+    NC = 1 << D
+
+    def line_roots_d(values, p, n, lower, spacing, cshape, strides, steps, s_out, step_out):
+        """Newton's method for the root of a frame's multilinear interpolant along each
+        line ``p_i + s n_i`` (levelset.py, the surface's own normal speeds): per line, at
+        most ``steps`` steps of at most four cells, a unit slope where the slope along the
+        line is under 0.25; it stops once a step is under 1e-9 cells."""
+        m = p.shape[0]
+        h = 0.0
+        for a in range(D):
+            h = max(h, spacing[a])
+        lim, tol = 4.0 * h, 1e-9 * h
+        f = np.empty(D)
+        for i in range(m):
+            s, dx = 0.0, np.inf
+            for _ in range(steps):
+                base = 0
+                for a in range(D):
+                    u = (p[i, a] + s * n[i, a] - lower[a]) / spacing[a]
+                    c = min(max(np.floor(u), 0.0), cshape[a] - 1.0)
+                    f[a] = min(max(u - c, 0.0), 1.0)
+                    base += int(c) * strides[a]
+                value, slope = 0.0, 0.0
+                for c in range(NC):
+                    idx, w = base, 1.0
+                    for a in range(D):
+                        if (c >> (D - 1 - a)) & 1:
+                            idx += strides[a]
+                            w *= f[a]
+                        else:
+                            w *= 1.0 - f[a]
+                    v = float(values[idx])
+                    value += w * v
+                    for a in range(D):  # the weight's derivative along axis a
+                        dw = 1.0 / spacing[a] if (c >> (D - 1 - a)) & 1 else -1.0 / spacing[a]
+                        for b in range(D):
+                            if b != a:
+                                dw *= f[b] if (c >> (D - 1 - b)) & 1 else 1.0 - f[b]
+                        slope += n[i, a] * dw * v
+                dx = -value / (slope if slope > 0.25 else 1.0)
+                dx = min(max(dx, -lim), lim)
+                s += dx
+                if abs(dx) <= tol:
+                    break
+            s_out[i] = s
+            step_out[i] = dx
+
+    return line_roots_d
+
+
+_LINE_ROOTS = {}
+
+
+def _line_roots_kernel(d: int):
+    if d not in _LINE_ROOTS:
+        _LINE_ROOTS[d] = numba.njit(cache=True, nogil=True)(_make_line_roots(d))
+    return _LINE_ROOTS[d]
+
+
+def line_roots(values, p, n, lower, spacing, cell_shape, strides, steps: int):
+    """``(s, step)``: the root nearest 0 of the multilinear interpolant of a frame's
+    ``values`` (flat, any float type; a memory map is read at the cells visited only)
+    along the lines ``p + s n`` (``(m, d)`` each) on a grid of origin ``lower``,
+    ``spacing``, ``cell_shape`` cells and flat ``strides``, by at most ``steps`` Newton
+    steps of at most four cells; ``step`` is each line's last step (the caller's test
+    that it settled). :func:`line_roots_reference` in numpy."""
+    p = np.ascontiguousarray(p, dtype=float)
+    s, step = np.empty(len(p)), np.empty(len(p))
+    values = np.asarray(values).reshape(-1)
+    if len(p):
+        _line_roots_kernel(p.shape[1])(values, p, np.ascontiguousarray(n, dtype=float),
+                        np.asarray(lower, dtype=float), np.asarray(spacing, dtype=float),
+                        np.asarray(cell_shape, dtype=np.int64),
+                        np.asarray(strides, dtype=np.int64), int(steps), s, step)
+    return s, step
+
+
+def line_roots_reference(values, p, n, lower, spacing, cell_shape, strides, steps: int):
+    """:func:`line_roots` in numpy: every step on the lines still moving, the interpolant
+    and its slope along the line axis by axis over each cell's corners."""
+    from types import SimpleNamespace
+
+    from .grid import multilinear_cells
+
+    values = np.asarray(values).reshape(-1)
+    p, n = np.asarray(p, dtype=float), np.asarray(n, dtype=float)
+    d = p.shape[1]
+    grid = SimpleNamespace(lower=np.asarray(lower, dtype=float),
+                           spacing=np.asarray(spacing, dtype=float),
+                           cell_shape=tuple(cell_shape), strides=np.asarray(strides), dim=d)
+    h = float(grid.spacing.max())
+
+    def lerp(c, f, axes):  # c (m, 2, ..., 2) over ``axes``, the first one first
+        for a in axes:
+            c = c[:, 0] + f[:, a].reshape((-1,) + (1,) * (c.ndim - 2)) * (c[:, 1] - c[:, 0])
+        return c
+
+    s, step = np.zeros(len(p)), np.full(len(p), np.inf)
+    moving = np.arange(len(p))
+    for _ in range(steps):
+        idx, f, _ = multilinear_cells(grid, p[moving] + s[moving, None] * n[moving])
+        v = values[idx.reshape(-1)].astype(float).reshape((len(idx),) + (2,) * d)
+        F = lerp(v, f, range(d))
+        slope = np.zeros(len(idx))
+        for a in range(d):
+            diff = np.take(v, 1, axis=a + 1) - np.take(v, 0, axis=a + 1)
+            slope += n[moving, a] / grid.spacing[a] * lerp(diff, f, [b for b in range(d)
+                                                                   if b != a])
+        # a distance's slope along its normal is 1: far less, the line runs along the
+        # surface (or across a kink), and a unit slope keeps the step bounded
+        dx = np.clip(-F / np.where(slope > 0.25, slope, 1.0), -4 * h, 4 * h)
+        s[moving] += dx
+        step[moving] = dx
+        moving = moving[np.abs(dx) > 1e-9 * h]
+        if not len(moving):
+            break
+    return s, step
+
+
 #: Every kernel beside its numpy reference: ``name -> (compiled, reference)``.
 KERNELS = {
     "band_stencil": (band_stencil, band_stencil_reference),
@@ -1581,4 +1704,5 @@ KERNELS = {
     "aggregate_restrict": (aggregate_restrict, aggregate_restrict_reference),
     "aggregate_prolong": (aggregate_prolong, aggregate_prolong_reference),
     "narrow_distance": (narrow_distance, narrow_distance_reference),
+    "line_roots": (line_roots, line_roots_reference),
 }

@@ -258,3 +258,24 @@ class Grid:
         x = np.asarray(x, dtype=float)
         return np.all((x >= self.lower - 1e-12 * self.spacing) &
                       (x <= self.upper + 1e-12 * self.spacing), axis=1)
+
+
+def multilinear_cells(grid: Grid, x):
+    """The cells of points ``x``: their corner vertices (n, 2^d) int, the points' fractions
+    of a cell along each axis (n, d), and each corner's side along each axis (2^d, d), the
+    first axis the slowest."""
+    x = np.asarray(x, dtype=float)
+    u = (x - grid.lower) / grid.spacing
+    cshape = np.asarray(grid.cell_shape)
+    cell = np.clip(np.floor(u), 0, cshape - 1).astype(np.int64)
+    f = np.clip(u - cell, 0.0, 1.0)
+    d = grid.dim
+    bits = (np.arange(2**d)[:, None] >> np.arange(d)[::-1][None, :]) & 1  # (2^d, d)
+    return (cell @ grid.strides)[:, None] + bits @ grid.strides, f, bits
+
+
+def multilinear_stencil(grid: Grid, x):
+    """Corner vertices and weights of multilinear interpolation: (n, 2^d) int, (n, 2^d)."""
+    idx, f, bits = multilinear_cells(grid, x)
+    wts = np.prod(np.where(bits[None, :, :] == 1, f[:, None, :], 1.0 - f[:, None, :]), axis=2)
+    return idx, wts

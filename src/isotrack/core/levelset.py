@@ -30,7 +30,7 @@ import numpy as np
 from . import formats
 from ._util import release_pages, row_norms
 from .errors import InputError
-from .grid import Grid
+from .grid import Grid, multilinear_stencil
 
 __all__ = ["AnalyticLevelSet", "SampledLevelSet", "LevelSet", "DT_SMOOTH", "DT_SMOOTH_COARSE",
            "FRAME_CACHE_BYTES"]
@@ -618,7 +618,7 @@ class SampledLevelSet(LevelSet):
         n = G / np.maximum(row_norms(G), 1e-300)[:, None]
         if not closest:
             return n
-        idx, wts = _multilinear_stencil(self.grid, self.grid.points(index)
+        idx, wts = multilinear_stencil(self.grid, self.grid.points(index)
                                         - values[:, None] * n)
         corners, inverse = np.unique(idx, return_inverse=True)  # neighbours share corners
         G = self._interpolated_gradient(
@@ -679,45 +679,23 @@ class SampledLevelSet(LevelSet):
 
     def _line_roots(self, k: int, p: np.ndarray, n: np.ndarray):
         """``(s, found)``: the root nearest 0 of frame ``k``'s multilinear interpolant along
-        the lines ``p + s n`` (Newton's method, steps of at most four cells; each step on
-        the lines still moving)."""
-        h = float(self.grid.spacing.max())
-        s, step = np.zeros(len(p)), np.full(len(p), np.inf)
-        moving = np.arange(len(p))
-        for _ in range(SURFACE_STEPS):
-            F, slope = self._value_and_slope(k, p[moving] + s[moving, None] * n[moving],
-                                             n[moving])
-            # a distance's slope along its normal is 1: far less, the line runs along the
-            # surface (or across a kink), and a unit slope keeps the step bounded
-            dx = np.clip(-F / np.where(slope > 0.25, slope, 1.0), -4 * h, 4 * h)
-            s[moving] += dx
-            step[moving] = dx
-            moving = moving[np.abs(dx) > 1e-9 * h]
-            if not len(moving):
-                break
+        the lines ``p + s n`` (Newton's method, steps of at most four cells, compiled:
+        :func:`isotrack.core._kernels.line_roots`; the frame read at the cells visited)."""
+        from ._kernels import line_roots
+
+        grid = self.grid
+        h = float(grid.spacing.max())
+        arr, view = self._gather_source(k, float)
+        try:
+            s, step = line_roots(arr, p, n, grid.lower, grid.spacing, grid.cell_shape,
+                                 grid.strides, SURFACE_STEPS)
+        finally:
+            if view is not None:
+                release_pages(view)
         y = p + s[:, None] * n
-        inside = np.all((y >= self.grid.lower) & (y <= self.grid.upper), axis=1)
+        inside = np.all((y >= grid.lower) & (y <= grid.upper), axis=1)
         found = inside & (np.abs(step) <= 1e-6 * h) & (np.abs(s) <= SURFACE_REACH * h)
         return s, found
-
-    def _value_and_slope(self, k: int, y: np.ndarray, n: np.ndarray):
-        """Frame ``k``'s multilinear interpolant at points ``y`` and its derivative along
-        the directions ``n``, ``((m,), (m,))``: axis by axis over the cell's corners."""
-        grid, d = self.grid, self.dim
-        idx, f, _ = _multilinear_cells(grid, y)
-        v = self._frame_values_at(k, idx.reshape(-1)).reshape((len(y),) + (2,) * d)
-
-        def lerp(c, axes):  # c (m, 2, ..., 2) over ``axes``, the first one first
-            for a in axes:
-                c = c[:, 0] + f[:, a].reshape((-1,) + (1,) * (c.ndim - 2)) * (c[:, 1] - c[:, 0])
-            return c
-
-        value = lerp(v, range(d))
-        slope = np.zeros(len(y))
-        for a in range(d):
-            diff = np.take(v, 1, axis=a + 1) - np.take(v, 0, axis=a + 1)
-            slope += n[:, a] / grid.spacing[a] * lerp(diff, [b for b in range(d) if b != a])
-        return value, slope
 
     def _in_time(self, t, n: int, at_frame) -> np.ndarray:
         """``sum_k w_k at_frame(k)`` over the frames bracketing t, ``(n, d)``."""
@@ -728,17 +706,17 @@ class SampledLevelSet(LevelSet):
 
     # ------------------------------------------------------- arbitrary points
     def values(self, x, t):
-        idx, wts = _multilinear_stencil(self.grid, x)
+        idx, wts = multilinear_stencil(self.grid, x)
         return sum(w * (self._frame_values_at(k, idx) * wts).sum(axis=1)
                    for k, w in self._bracket(t))
 
     def gradient(self, x, t, *, order=2):
         """The multilinear interpolant of the vertices' gradients (``order``: fd_gradient_at)."""
-        idx, wts = _multilinear_stencil(self.grid, x)
+        idx, wts = multilinear_stencil(self.grid, x)
         return self._interpolated_gradient(idx, wts, t, self._order_gradients(order))
 
     def value_and_gradient(self, x, t, *, order=2):
-        idx, wts = _multilinear_stencil(self.grid, x)  # once for both
+        idx, wts = multilinear_stencil(self.grid, x)  # once for both
         F = sum(w * (self._frame_values_at(k, idx) * wts).sum(axis=1)
                 for k, w in self._bracket(t))
         return F, self._interpolated_gradient(idx, wts, t, self._order_gradients(order))
@@ -757,7 +735,7 @@ class SampledLevelSet(LevelSet):
         return self._in_time(t, len(idx), at_frame)
 
     def time_derivative(self, x, t):
-        idx, wts = _multilinear_stencil(self.grid, x)
+        idx, wts = multilinear_stencil(self.grid, x)
         out = np.zeros(len(idx))
         for k, w in self._bracket(t):
             out += w * (self._frame_dt_at(k, idx.reshape(-1)).reshape(idx.shape) * wts).sum(1)
@@ -1065,27 +1043,6 @@ def _fourth_order_gradient(values, index, grid, kinks):
         out[j, k] = (flat[b - 2 * s] - 8 * flat[b - s] + 8 * flat[b + s]
                      - flat[b + 2 * s]) / (12 * h)
     return out
-
-
-def _multilinear_cells(grid: Grid, x):
-    """The cells of points ``x``: their corner vertices (n, 2^d) int, the points' fractions
-    of a cell along each axis (n, d), and each corner's side along each axis (2^d, d), the
-    first axis the slowest."""
-    x = np.asarray(x, dtype=float)
-    u = (x - grid.lower) / grid.spacing
-    cshape = np.asarray(grid.cell_shape)
-    cell = np.clip(np.floor(u), 0, cshape - 1).astype(np.int64)
-    f = np.clip(u - cell, 0.0, 1.0)
-    d = grid.dim
-    bits = (np.arange(2**d)[:, None] >> np.arange(d)[::-1][None, :]) & 1  # (2^d, d)
-    return (cell @ grid.strides)[:, None] + bits @ grid.strides, f, bits
-
-
-def _multilinear_stencil(grid: Grid, x):
-    """Corner vertices and weights of multilinear interpolation: (n, 2^d) int, (n, 2^d)."""
-    idx, f, bits = _multilinear_cells(grid, x)
-    wts = np.prod(np.where(bits[None, :, :] == 1, f[:, None, :], 1.0 - f[:, None, :]), axis=2)
-    return idx, wts
 
 
 def _check_times(times: np.ndarray, name: str) -> np.ndarray:

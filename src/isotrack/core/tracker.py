@@ -95,7 +95,7 @@ GRADIENT_ORDERS = ("auto", 2, 4)
 #: against 6.1 with 21), and solver output that is not re-distanced (no filter: the
 #: MacCormack ellipsoid would go 0.131 -> 0.313 %). Cost:
 #: the roots along the normal lines of four frames a field, and the longer length's extra
-#: halvings: 1.5 to 1.7 times the time per frame (docs/choices.md).
+#: halvings: 1.1 to 1.2 times the time per frame of "values" (docs/choices.md).
 NORMAL_SPEEDS = ("auto", "values", "surface")
 #: ... "auto" takes them where they are found at at least this share of the vertices near
 #: the surface (median over the choice's frames): 0.98-1.0 on re-distanced frames,
