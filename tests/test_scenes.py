@@ -43,3 +43,27 @@ def test_blob_returns_to_itself_turned_and_raised():
 def test_unknown_scene():
     with pytest.raises(ValueError, match="unknown scene 'nope'"):
         scenes.get("nope")
+
+
+@pytest.mark.parametrize("name", ["maccormack-ellipse", "maccormack-zalesak-redistanced",
+                                  "fast-marched-ellipse"])
+def test_data_like_scenes_are_values_only_with_their_exact_motion(name, tmp_path):
+    """``make-scene`` writes solver-like and re-distanced sequences as users bring them:
+    values only, with the exact motion, whose moved seeds lie on the sequence's own
+    surface to within a quarter of a cell for most of them (the scheme's error; Zalesak's
+    slot corners, three cells apart at 60^2, round off by about a cell)."""
+    from isotrack.cli import main
+    from isotrack.io import load_sequence
+
+    out = tmp_path / "seq.npz"
+    assert main(["make-scene", name, "--grid", "60", "--frames", "4", "--out", str(out)]) == 0
+    ls = load_sequence(out)
+    assert ls.exact_grad is None and ls.exact_dt is None
+    assert ls.exact_motion.shape == (4, 2, 3)
+    sc = scenes.get(name, grid=60, frames=4)
+    x0 = sc.seeds(20)
+    A = ls.exact_motion[-1]
+    moved = x0 @ A[:, :2].T + A[:, 2]
+    np.testing.assert_allclose(moved, sc.truth(x0, 1.0), atol=1e-12)
+    off = np.abs(ls.values(moved, 1.0)) / ls.grid.spacing.max()
+    assert np.median(off) < 0.25 and off.max() < 1.5, (np.median(off), off.max())

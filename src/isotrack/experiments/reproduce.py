@@ -846,8 +846,9 @@ def _exp_topology(ctx) -> list[Row]:
 
 
 #: Tracker options of the pipeline before the robust defaults, for the real-data comparison:
-#: the paper's hard normal constraint and centred differences across kinks.
-BEFORE = {"constraint": "hard"}
+#: the paper's hard normal constraint, centred differences across kinks and the values' time
+#: differences for the normal speeds.
+BEFORE = {"constraint": "hard", "normal_speeds": "values"}
 
 
 def _real_track(sc, seeds, before: bool, **options):
@@ -921,7 +922,8 @@ def _exp_real_data(ctx) -> list[Row]:
                        f"{detail[name]['values_speeds']:.2e} in {vsec:.1f} s)")
         rows.append(Row("real-data", "-", name, "mean error at the last frame / size", None,
                         a, None, _grid_label(sc.grid), len(sc.times), asec + bsec + made,
-                        note=f"before (hard constraint, centred differences): {b:.2e}"
+                        note="before (hard constraint, centred differences, values' speeds): "
+                             f"{b:.2e}"
                              + target + f"; tracking {bsec:.1f} s before, {asec:.1f} s after"))
         ctx.say(f"  {name}: before {b:.2e}, after {a:.2e}"
                 + ("" if floor is None else f", floor {floor:.1e}"))
@@ -943,8 +945,10 @@ def _exp_real_data(ctx) -> list[Row]:
         "Sampled level sets whose derivatives are finite differences: Spot's signed distance "
         "under a rigid rotation, and SDFs advected by MacCormack steps (as a fluid solver "
         "writes them), then also re-distanced every frame by fast marching. 'Before' is the "
-        "paper's hard normal constraint with centred differences; 'ours' today's defaults (a "
-        "reweighted normal penalty, one-sided differences at kinks). The surface floor is the "
+        "paper's hard normal constraint with centred differences and the values' time "
+        "differences; 'ours' today's defaults (a reweighted normal penalty, one-sided "
+        "differences at kinks, the surface's own normal speeds on re-distanced frames). The "
+        "surface floor is the "
         "mean distance from the exactly moved point to the sequence's own surface. Where the "
         "defaults take the surface's own normal speeds (re-distanced frames: the ellipse "
         "moved exactly and fast-marched every frame, the re-distanced MacCormack ellipse), "

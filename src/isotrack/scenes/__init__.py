@@ -5,7 +5,7 @@
 True
 """
 
-from . import affine, paper, spin  # noqa: F401  (each registers its scenes)
+from . import advected, affine, paper, spin  # noqa: F401  (each registers its scenes)
 from .registry import Scene, describe, get, is_experiment, names, register
 
 __all__ = ["Scene", "get", "names", "describe", "is_experiment", "register"]

@@ -27,7 +27,7 @@ from ..core.grid import Grid
 from ..core.integrate import project_to_surface
 from ..core.levelset import SampledLevelSet
 from ..core.seeding import surface_points
-from .registry import Scene
+from .registry import Scene, register
 
 __all__ = ["SHAPES", "advected_scene", "fast_marched_scene", "maccormack_step",
            "motion_floor", "surface_floor"]
@@ -167,7 +167,7 @@ def advected_scene(shape: str, *, grid: int = 200, frames: int = 26, angle: floa
         return surface_points(SampledLevelSet(values[:1], times[:1], g), g, 0.0, n)
 
     kind = "re-distanced" if redistance else "advected"
-    return Scene(name=f"{shape}-{'fmm' if redistance else 'mac'}",
+    return Scene(name=f"maccormack-{shape}{'-redistanced' if redistance else ''}",
                  description=f"{shape}: SDF {kind} by MacCormack steps under a rigid rotation",
                  levelset=ls, grid=g, times=times, size=size, rigid=True, _truth=truth,
                  _seeds=seeds)
@@ -207,10 +207,30 @@ def fast_marched_scene(*, grid: int = 120, frames: int = 21) -> Scene:
         th = np.linspace(0, 2 * np.pi, int(n), endpoint=False)
         return c0 + np.stack([0.25 * np.cos(th), 0.15 * np.sin(th)], 1)
 
-    return Scene(name="ellipse-fast-marched",
+    return Scene(name="fast-marched-ellipse",
                  description="ellipse moved exactly, each frame re-distanced by fast marching",
                  levelset=ls, grid=g, times=times, size=0.5, rigid=True, _truth=truth,
                  _seeds=seeds)
+
+
+#: Built-in scenes of this module (``isotrack make-scene NAME``): data as users bring them,
+#: values only. ``grid`` None: the scene's default (200^2, 64^3, the fast-marched 120^2).
+_DEFAULT_GRID = {"ellipse": 200, "zalesak": 200, "ellipsoid": 64}
+for _shape, _what in (("ellipse", "2D ellipse"), ("zalesak", "2D Zalesak's slotted disk"),
+                      ("ellipsoid", "3D ellipsoid")):
+    register(f"maccormack-{_shape}",
+             f"{_what} rotated 1 rad by MacCormack advection, as a fluid solver writes it "
+             f"(values only)")(
+        lambda grid, frames, shape=_shape: advected_scene(
+            shape, grid=grid or _DEFAULT_GRID[shape], frames=frames))
+    register(f"maccormack-{_shape}-redistanced",
+             f"{_what} rotated 1 rad by MacCormack advection, re-distanced every frame by "
+             f"fast marching (values only)")(
+        lambda grid, frames, shape=_shape: advected_scene(
+            shape, grid=grid or _DEFAULT_GRID[shape], frames=frames, redistance=True))
+register("fast-marched-ellipse", "2D ellipse moved exactly (turning pi/3 and translating), "
+         "re-distanced every frame by fast marching (values only)")(
+    lambda grid, frames: fast_marched_scene(grid=grid or 120, frames=frames))
 
 
 def surface_floor(sc: Scene, x0: np.ndarray, t: float) -> np.ndarray:
