@@ -631,12 +631,13 @@ def format_report(rep: dict) -> str:
                      "split = per-frame means of the same run in this process")
         lines.append("  peak GB = that process's largest resident memory (as /usr/bin/time "
                      "reports it)")
-        lines.append(f"  {'case':24s} {'wall':>7s} {'band':>7s} {'assem':>7s} {'solve':>7s} "
+        labels = [f"{u['scene']} {u['grid']}^{u['dim']}" for u in rep["user_runs"]]
+        width = max([24] + [len(x) for x in labels])  # the case column fits every name
+        lines.append(f"  {'case':{width}s} {'wall':>7s} {'band':>7s} {'assem':>7s} {'solve':>7s} "
                      f"{'step':>7s} {'iters':>6s} {'error':>8s} {'peak GB':>8s}   "
                      "paper config per frame")
-        for u in rep["user_runs"]:
+        for u, label in zip(rep["user_runs"], labels):
             sp_ = u["split"]
-            label = f"{u['scene']} {u['grid']}^{u['dim']}"
             paper = "-"
             if u["paper"]:
                 pm = u["paper"]["mean"]
@@ -644,7 +645,8 @@ def format_report(rep: dict) -> str:
                          f"assembly {pm['assembly']:.3f}, solve {pm['solve']:.3f}; "
                          f"{u['paper']['iterations']:.0f} CG iterations; "
                          f"{u['paper']['time_per_frame'] / u['wall_s_per_frame']:.0f}x)")
-            lines.append(f"  {label:24s} {u['wall_s_per_frame']:7.4f} {sp_.get('band', 0):7.4f} "
+            lines.append(f"  {label:{width}s} {u['wall_s_per_frame']:7.4f} "
+                         f"{sp_.get('band', 0):7.4f} "
                          f"{sp_.get('assembly', 0):7.4f} {sp_.get('solve', 0):7.4f} "
                          f"{sp_.get('stepping', 0):7.4f} {u['iterations']:6.1f} "
                          f"{_num(u['error'], '8.1e')} "
