@@ -11,10 +11,14 @@ Cases (errors: mean final distance to the exactly moved point / the shape's size
 - the same with ``-fmm``: each frame re-distanced by fast marching (scikit-fmm);
 - ``ellipse-fmm-<grid>-<frames>``: the re-distanced ellipse on other grids and frame
   counts (only when named: ``--case ellipse-fmm-300-26``);
+- ``spot-mac-<grid>``, ``spot-fmm-<grid>``: Spot's signed distance advected by MacCormack
+  steps (1 rad about (1, 2, 3)), and re-distanced, 26 frames; its mesh vertices tracked
+  (only when named);
 - ``ellipse-mac-200-11``, ``ellipse-mac-100-11``, ``zalesak-mac-200-11``: solver output
   with 11 frames, 0.1 rad apart (only when named);
 - ``fast-marched-<grid>-<frames>``: an ellipse moved exactly, each frame re-distanced
   by fast marching from its analytic values (only when named);
+  ``fast-marched-ellipsoid-<grid>-<frames>`` the same in 3D;
 - ``spot-field``: the relative RMS error, at Spot's vertices, of the field at t = 0.5
   from the three frames t - dt, t, t + dt (Spot's SDF at 80^3), for each dt of
   ``FIELD_DTS``.
@@ -64,7 +68,11 @@ def spot(grid, frames):
 def advected(shape, grid, frames, redistance):
     key = (shape, grid, frames, redistance)
     if key not in _SCENES:
-        _SCENES[key] = advected_scene(shape, grid=grid, frames=frames, redistance=redistance)
+        mesh = None
+        if shape == "spot":  # the mesh's signed distance as a solver carries it
+            shape, mesh = "mesh", load_mesh(files("isotrack") / "data" / "spot_triangulated.obj")
+        _SCENES[key] = advected_scene(shape, grid=grid, frames=frames, redistance=redistance,
+                                      mesh=mesh)
     return _SCENES[key]
 
 
@@ -135,15 +143,18 @@ for _s, _g in (("ellipse", 200), ("zalesak", 200), ("ellipsoid", 64)):
 SWEEP = {f"ellipse-fmm-{_g}-{_f}": _adv_case("ellipse", _g, _f, True)
          for _g, _f in ((100, 11), (100, 26), (150, 26), (300, 26), (200, 51), (300, 51),
                         (300, 101))}
+# Spot's signed distance as a solver carries it, and re-distanced (its mesh vertices tracked)
+SWEEP.update({f"spot-{'fmm' if _r else 'mac'}-{_g}": _adv_case("spot", _g, 26, _r)
+              for _g in (64, 80) for _r in (False, True)})
 # solver output with frames far apart (0.1 rad a frame)
 SWEEP.update({f"{_s}-mac-{_g}-11": _adv_case(_s, _g, 11, False)
               for _s, _g in (("ellipse", 200), ("ellipse", 100), ("zalesak", 200))})
 
 
-def _fast_marched_case(grid, frames):
+def _fast_marched_case(grid, frames, dim=2):
     def fn(opts):
-        sc = fast_marched_scene(grid=grid, frames=frames)
-        x0 = sc.seeds(30)
+        sc = fast_marched_scene(grid=grid, frames=frames, dim=dim)
+        x0 = sc.seeds(30 if dim == 2 else 200)
         out = run_case(sc, x0, **opts)
         return {**out, **floors(sc, x0)}
     return fn
@@ -152,6 +163,9 @@ def _fast_marched_case(grid, frames):
 # an ellipse moved exactly and fast-marched every frame (not in the default run)
 SWEEP.update({f"fast-marched-{_g}-{_f}": _fast_marched_case(_g, _f)
               for _g, _f in ((80, 21), (120, 21), (160, 21), (200, 21), (120, 41), (200, 11))})
+# ... and an ellipsoid (not in the default run)
+SWEEP.update({f"fast-marched-ellipsoid-{_g}-{_f}": _fast_marched_case(_g, _f, 3)
+              for _g, _f in ((48, 21), (64, 21), (80, 21), (64, 41))})
 
 
 #: Frame spacings of ``spot-field``: the field must not grow as dt shrinks (the time

@@ -367,6 +367,28 @@ def test_surface_normal_speeds_reach_the_floor_of_exact_surfaces_re_distanced(n)
             Tracker(ex.levelset, ex.grid, normal_speeds="fast")
 
 
+def test_fast_marched_ellipsoid_takes_the_surface_speeds_through_the_kink_test():
+    """An ellipsoid moved exactly and fast-marched every frame (48^3, 11 frames): fast
+    marching's noise sets off the kink test (13 % of the vertices near the surface) and
+    the surface moves 0.36 cells a frame, which keeps the centred gradient as for a mesh's
+    signed distance; the filter and the surface's own speeds are still tried, and taken,
+    and the tracks end 2.5 times closer than with the values' speeds (measured 0.27 %
+    against 0.67 % of the size; the floor is 0.09 %)."""
+    from isotrack.scenes.advected import fast_marched_scene
+
+    sc = fast_marched_scene(grid=48, frames=11, dim=3)
+    seeds = sc.seeds(100)
+    errs = {}
+    for speeds in ("values", "auto"):
+        tr = Tracker(sc.levelset, sc.grid, eps=3 / 64, normal_speeds=speeds)
+        assert tr.sequence_gradient_order() == 2
+        assert tr.sequence_surface_speeds() == (speeds == "auto")
+        r = tr.track(seeds)
+        errs[speeds] = np.linalg.norm(r.positions[-1] - sc.truth(r.positions[0], 1.0),
+                                      axis=1).mean() / sc.size
+    assert errs["auto"] < 0.5 * errs["values"], errs
+
+
 def test_frames_far_apart_take_five_frame_time_differences():
     """An ellipse turning 0.1 rad and moving about 4 cells a frame (exactly moved, fast-
     marched every frame, 200^2, 11 frames): the three-frame difference's curvature error

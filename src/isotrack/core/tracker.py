@@ -175,6 +175,10 @@ CHOICE_VERTICES = 120_000
 #: 5.3e-4 / 3.6e-4, the bunny at 64^3 / 51 (0.12) 0.163 / 0.105 %; the bunny at 64^3 / 26
 #: (0.233) is the exception, 0.145 / 0.169 %. Smooth values take fourth order at any
 #: speed (make-scene's ellipsoid at 64^3, 26 frames, 0.47 cells a frame: 1.7e-3 / 3.7e-4).
+#: The filter is still tried on such data: fast marching's noise sets off the kink test
+#: too (6.6-13 % on an ellipsoid moved exactly and fast-marched, 48^3-80^3), and at 80^3
+#: (0.30 cells a frame) that took it back to the values' speeds, 0.064 -> 0.488 %. Spot
+#: at 80^3 and 96^3 (26 frames) and Zalesak's disk above do not take the filter.
 KINKED_BAND = 0.05
 KINKED_MOTION = 0.28
 
@@ -847,9 +851,11 @@ class Tracker:
             step = np.diff(ls.times[max(k - 1, 0):k + 2]).mean()
             speed = D / np.maximum(row_norms(G2), 1e-300)
             cells.append(float(np.sqrt(np.mean(speed**2))) * step / h)
-        if np.median(kinked) > KINKED_BAND and np.median(cells) > KINKED_MOTION:
-            return 2
-        if np.median(ratios) < HIGHER_ORDER_GAIN:
+        # kinks and fast motion keep the centred gradient; the filter is still tried (fast
+        # marching's noise sets off the kink test: 6.6-9.3 % of the vertices near an exactly
+        # moved ellipsoid fast-marched at 64^3-80^3)
+        fourth = not (np.median(kinked) > KINKED_BAND and np.median(cells) > KINKED_MOTION)
+        if fourth and np.median(ratios) < HIGHER_ORDER_GAIN:
             return 4
         if hasattr(ls, "vertex_filtered_normals"):  # the filter only where second order stays
             def misfit_filtered(t, near, F, x, G2, D, closest):  # RMS, as `plain`

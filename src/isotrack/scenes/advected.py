@@ -112,12 +112,15 @@ def maccormack_step(values: np.ndarray, grid: Grid, R: np.ndarray, centre) -> np
 
 
 def advected_scene(shape: str, *, grid: int = 200, frames: int = 26, angle: float = 1.0,
-                   redistance: bool = False, cfl: float = 0.5) -> Scene:
+                   redistance: bool = False, cfl: float = 0.5, mesh=None) -> Scene:
     """The sequence of an SDF of ``shape`` advected by a rigid rotation (see module docstring).
 
     Parameters
     ----------
-    shape : {"ellipse", "zalesak", "ellipsoid"}
+    shape : {"ellipse", "zalesak", "ellipsoid", "mesh"}
+        "mesh": the signed distance of ``mesh`` (a closed :class:`isotrack.io.mesh.Mesh`),
+        scaled so that its longest side is 0.5 and centred in the unit box; its seeds
+        are the mesh's (welded) vertices, so moved.
     grid : int
         Vertices per axis of the unit box.
     frames : int
@@ -137,13 +140,24 @@ def advected_scene(shape: str, *, grid: int = 200, frames: int = 26, angle: floa
     """
     import skfmm
 
-    if shape not in SHAPES:
-        raise ValueError(f"shape must be one of {SHAPES}, got {shape!r}")
-    dim = 3 if shape == "ellipsoid" else 2
+    if shape not in SHAPES + ("mesh",) or (shape == "mesh") != (mesh is not None):
+        raise ValueError(f"shape must be one of {SHAPES}, or 'mesh' with a mesh; got "
+                         f"{shape!r}{' and a mesh' if mesh is not None else ''}")
+    dim = 3 if shape in ("ellipsoid", "mesh") else 2
     g = Grid((int(grid),) * dim, (0.0,) * dim, (1.0,) * dim)
     centre = np.full(dim, 0.5)
     times = np.linspace(0.0, 1.0, int(frames))
-    phi = skfmm.distance(_initial(shape, g.points()).reshape(g.shape), dx=g.spacing)
+    if shape == "mesh":
+        from .meshsdf import MeshDistance, sdf_grid
+
+        lo, hi = mesh.bounds
+        scale = 0.5 / float(np.max(hi - lo))
+        V = (mesh.welded_vertices - (lo + hi) / 2) * scale + centre
+        phi = sdf_grid(V, mesh.welded_faces, g, setup=MeshDistance(V, mesh.welded_faces))
+        size = float(mesh.diameter) * scale
+    else:
+        phi = skfmm.distance(_initial(shape, g.points()).reshape(g.shape), dx=g.spacing)
+        size = {"ellipse": 0.5, "zalesak": 0.3, "ellipsoid": 0.5}[shape]
     reach = np.sqrt(dim) * 0.5  # largest distance of a vertex from the centre
     values = np.empty((len(times),) + g.shape)
     values[0] = phi
@@ -157,13 +171,13 @@ def advected_scene(shape: str, *, grid: int = 200, frames: int = 26, angle: floa
             phi = np.asarray(skfmm.distance(phi, dx=g.spacing))
         values[k] = phi
     ls = SampledLevelSet(values, times, g)
-    size = {"ellipse": 0.5, "zalesak": 0.3, "ellipsoid": 0.5}[shape]
 
     def truth(x0, t):
         return (x0 - centre) @ _rotation(angle * t, dim).T + centre
 
-
     def seeds(n):
+        if shape == "mesh":  # the mesh's own vertices: every n-th of them (n 0: all)
+            return V[::max(1, len(V) // n) if n else 1]
         return surface_points(SampledLevelSet(values[:1], times[:1], g), g, 0.0, n)
 
     kind = "re-distanced" if redistance else "advected"
@@ -173,48 +187,57 @@ def advected_scene(shape: str, *, grid: int = 200, frames: int = 26, angle: floa
                  _seeds=seeds)
 
 
-def fast_marched_scene(*, grid: int = 120, frames: int = 21) -> Scene:
-    """An ellipse moved exactly (turning by pi/3 and translating by (0.15, 0.1) over t in
-    [0, 1]), each frame re-distanced by fast marching from its analytic values.
+def fast_marched_scene(*, grid: int = 120, frames: int = 21, dim: int = 2) -> Scene:
+    """An ellipse (``dim`` 3: an ellipsoid) moved exactly, each frame re-distanced by fast
+    marching from its analytic values.
 
     The other kind of re-distanced data: a shape whose every frame is exact
     (a procedural model, a segmentation of a rigid object) turned into a
     distance by fast marching. Its surface is within a few thousandths of a
     cell of the exact one; its values off the surface are not (fast marching
     from values that are not a distance leaves them off by about 0.05 cells,
-    differently in every frame). Radii 0.25 and 0.15, centred at (0.4, 0.45)
-    at t = 0; ``size`` 0.5; seeds: 30 points on the exact ellipse at t = 0.
+    differently in every frame). 2D: radii 0.25 and 0.15, centred at (0.4, 0.45)
+    at t = 0, turning by pi/3 and translating by (0.15, 0.1) over t in [0, 1];
+    ``size`` 0.5; seeds: points on the exact ellipse at t = 0. 3D: radii 0.25, 0.18,
+    0.12 centred at (0.45, 0.45, 0.48), turning by 1 rad about (1, 2, 3) and
+    translating by (0.1, 0.05, 0.04); seeds spread on its first frame's surface.
     """
     import skfmm
 
-    g = Grid((int(grid),) * 2, (0.0, 0.0), (1.0, 1.0))
-    X, Y = g.meshgrid()
+    if dim not in (2, 3):
+        raise ValueError(f"dim must be 2 or 3, got {dim}")
+    g = Grid((int(grid),) * dim, (0.0,) * dim, (1.0,) * dim)
+    x = g.points()
     times = np.linspace(0.0, 1.0, int(frames))
-    c0, v, om = np.array([0.4, 0.45]), np.array([0.15, 0.1]), np.pi / 3
+    if dim == 2:
+        c0, v, om, radii = np.array([0.4, 0.45]), np.array([0.15, 0.1]), np.pi / 3, (0.25, 0.15)
+    else:
+        c0, v, om = np.array([0.45, 0.45, 0.48]), np.array([0.1, 0.05, 0.04]), 1.0
+        radii = (0.25, 0.18, 0.12)
 
-    def frame(t):
-        c, th = c0 + v * t, om * t
-        x, y = X - c[0], Y - c[1]
-        xr, yr = np.cos(th) * x + np.sin(th) * y, -np.sin(th) * x + np.cos(th) * y
-        return skfmm.distance(np.hypot(xr / 0.25, yr / 0.15) - 1, dx=g.spacing)
+    def frame(t):  # the body frame's coordinates of every vertex: R(t)^T (x - c(t))
+        y = (x - c0 - v * t) @ _rotation(om * t, dim) / radii
+        return skfmm.distance((np.linalg.norm(y, axis=1) - 1).reshape(g.shape), dx=g.spacing)
 
     ls = SampledLevelSet(np.stack([frame(t) for t in times]), times, g)
 
     def truth(x0, t):
-        return (np.asarray(x0, float) - c0) @ _rotation(om * t, 2).T + c0 + v * t
+        return (np.asarray(x0, float) - c0) @ _rotation(om * t, dim).T + c0 + v * t
 
     def seeds(n=30):
+        if dim == 3:
+            return surface_points(SampledLevelSet(ls.frame(0)[None], times[:1], g), g, 0.0, n)
         th = np.linspace(0, 2 * np.pi, int(n), endpoint=False)
         return c0 + np.stack([0.25 * np.cos(th), 0.15 * np.sin(th)], 1)
 
-    return Scene(name="fast-marched-ellipse",
-                 description="ellipse moved exactly, each frame re-distanced by fast marching",
-                 levelset=ls, grid=g, times=times, size=0.5, rigid=True, _truth=truth,
-                 _seeds=seeds)
+    name = "fast-marched-ellipse" if dim == 2 else "fast-marched-ellipsoid"
+    return Scene(name=name, description=f"{name[13:]} moved exactly, each frame re-distanced "
+                 "by fast marching", levelset=ls, grid=g, times=times, size=0.5, rigid=True,
+                 _truth=truth, _seeds=seeds)
 
 
 #: Built-in scenes of this module (``isotrack make-scene NAME``): data as users bring them,
-#: values only. ``grid`` None: the scene's default (200^2, 64^3, the fast-marched 120^2).
+#: values only. ``grid`` None: the scene's default (200^2, 64^3; fast-marched 120^2, 64^3).
 _DEFAULT_GRID = {"ellipse": 200, "zalesak": 200, "ellipsoid": 64}
 for _shape, _what in (("ellipse", "2D ellipse"), ("zalesak", "2D Zalesak's slotted disk"),
                       ("ellipsoid", "3D ellipsoid")):
@@ -231,6 +254,9 @@ for _shape, _what in (("ellipse", "2D ellipse"), ("zalesak", "2D Zalesak's slott
 register("fast-marched-ellipse", "2D ellipse moved exactly (turning pi/3 and translating), "
          "re-distanced every frame by fast marching (values only)")(
     lambda grid, frames: fast_marched_scene(grid=grid or 120, frames=frames))
+register("fast-marched-ellipsoid", "3D ellipsoid moved exactly (turning 1 rad and "
+         "translating), re-distanced every frame by fast marching (values only)")(
+    lambda grid, frames: fast_marched_scene(grid=grid or 64, frames=frames, dim=3))
 
 
 def surface_floor(sc: Scene, x0: np.ndarray, t: float) -> np.ndarray:
