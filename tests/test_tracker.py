@@ -278,10 +278,13 @@ def test_redistanced_frames_take_filtered_normals():
     closest points' normals, which it takes too). MacCormack output at 26 frames, which
     filtered normals would take from 0.040 % to 0.216 % (measured), and exact samples of an
     ellipse do not take it."""
+    from isotrack.core.tracker import SURFACE_FILTER
     from isotrack.scenes.advected import advected_scene
 
     ls, seeds, truth = _redistanced_ellipse_sequence()
-    auto, plain = Tracker(ls), Tracker(ls, gradient_order=2)
+    # the values' speeds (the default takes the surface's here, with a narrower filter)
+    auto, plain = Tracker(ls, normal_speeds="values"), Tracker(ls, gradient_order=2)
+    assert Tracker(ls).sequence_normal_filter() == SURFACE_FILTER
     assert auto.sequence_normal_filter() == 1.0 and plain.sequence_normal_filter() == 0
     assert not plain.sequence_closest_normals()
     errs = {}
@@ -291,8 +294,9 @@ def test_redistanced_frames_take_filtered_normals():
         errs[key] = np.linalg.norm(r.positions[-1] - truth(r.positions[0], 1.0), axis=1).mean()
         assert ("filtered over 1 cell" in r.summary()) == (key == "auto")
     assert errs["auto"] < 0.6 * errs["plain"], errs
-    serial = Tracker(ls).track(seeds[:5], ls.times[:8])
-    pooled = Tracker(ls).track(seeds[:5], ls.times[:8], scheduler=2)  # the choice travels
+    serial = Tracker(ls, normal_speeds="values").track(seeds[:5], ls.times[:8])
+    pooled = Tracker(ls, normal_speeds="values").track(seeds[:5], ls.times[:8],
+                                                        scheduler=2)  # the choice travels
     assert pooled.stats["normal_filter"] == 1.0 and pooled.stats["closest_normals"]
     assert np.array_equal(serial.positions, pooled.positions)
     adv = advected_scene("ellipse", grid=100, frames=26)
@@ -310,12 +314,12 @@ def test_redistanced_solver_output_takes_the_closest_points_normals():
     plus 2e-4 of the size; measured with these 100 seeds 0.163 % against 0.242 %), where
     the filtered normals at the vertices end 0.384 % and the centred ones 0.772 % off.
     Exact positions of the frames' surfaces are the data's best; the floor is what they
-    allow."""
+    allow. With the values' speeds (the default takes the surface's own here)."""
     from isotrack.scenes.advected import advected_scene, surface_floor
 
     sc = advected_scene("ellipse", grid=100, frames=11, redistance=True)
     seeds = sc.seeds(100)
-    tr = Tracker(sc.levelset, sc.grid, eps=3 / 64)
+    tr = Tracker(sc.levelset, sc.grid, eps=3 / 64, normal_speeds="values")
     assert tr.sequence_normal_filter() == 1.0 and tr.sequence_closest_normals()
     r = tr.track(seeds, sc.times)
     assert r.alive.all() and r.stats["closest_normals"]
@@ -554,7 +558,7 @@ def test_the_sequence_choice_reads_an_even_sample_of_large_bands(monkeypatch):
     sc = scenes.get("ellipsoid-rotate", grid=40, frames=26)
     cases = (_redistanced_ellipse_sequence()[0], sc.levelset.sample(sc.grid, sc.times),
              advected_scene("ellipse", grid=100, frames=11).levelset)
-    expected = ((2, None, 1.0, True), (4, 0.2, 0.0, False), (2, 0.2, 0.0, False))
+    expected = ((2, None, T.SURFACE_FILTER, True), (4, 0.2, 0.0, False), (2, 0.2, 0.0, False))
     for ls, want in zip(cases, expected):
         chosen = []
         for most in (T.CHOICE_VERTICES, 500):

@@ -152,6 +152,18 @@ SLACK_CELLS = 0.1
 #: band vertices' closest points on the surface are tried next
 #: (:meth:`Tracker.sequence_closest_normals`).
 NORMAL_FILTER = 1.0
+#: ... and the filter (grid cells) of the unbiased normals that go with the surface's own
+#: normal speeds (:meth:`Tracker.sequence_surface_speeds`): their lean is taken off, so a
+#: narrower filter loses less of the shape's curvature to what is left of it. Measured
+#: (mean final error / size, 1 -> 0.75 cells): an ellipsoid moved exactly and fast-marched
+#: every frame (21 frames) 0.347 -> 0.188 % at 48^3, 0.136 -> 0.082 % at 64^3, 0.064 ->
+#: 0.044 % at 80^3 (targets 0.229 / 0.134 / 0.105 %, 2.5 times the surface floor plus
+#: 2e-4); the ellipse 0.041 -> 0.036 % (80^2), 0.0095 -> 0.0088 % (200^2); the re-distanced
+#: MacCormack ellipse 0.160 -> 0.153 % (200^2), 0.224 -> 0.215 % (300^2, 101 frames),
+#: 0.299 -> 0.297 % and 0.183 -> 0.187 % (100^2, 26 and 11 frames), its ellipsoid 0.709 ->
+#: 0.722 % (64^3). Half a cell: 0.029 / 0.0096 / 0.157 / 0.205 / 0.305 / 0.199 / 0.756 %
+#: on the 2D and 64^3 rows.
+SURFACE_FILTER = 0.75
 #: ``gradient_order="auto"`` compares the two gradients on at most this many frames
 #: spread over the sequence (:meth:`Tracker.sequence_gradient_order`).
 ORDER_FRAMES = 5
@@ -407,7 +419,7 @@ class Tracker:
         ``-F_t / |grad F|`` from differences of the values in time;
         "surface", the surface's own displacement along each band vertex's
         normal line over five frames (:meth:`SampledLevelSet.vertex_surface_speeds`),
-        with the normals of frames filtered over one cell at the vertices'
+        with the normals of frames filtered over 3/4 cell at the vertices'
         closest points, less the filter's lean (:meth:`sequence_surface_speeds`),
         and a penalty that starts smoother (:data:`SURFACE_ROBUST_CELLS`).
         For frames whose surfaces are exact and whose values off them are
@@ -799,7 +811,7 @@ class Tracker:
         choice, ls = self.gradient_order, self.ls
         if (self.normal_speeds == "surface" and _finite_differences(ls)
                 and hasattr(ls, "vertex_surface_speeds")):
-            self._sequence_filter, self._sequence_closest = NORMAL_FILTER, True
+            self._sequence_filter, self._sequence_closest = SURFACE_FILTER, True
             self._sequence_surface = True
             return 4 if choice == 4 else 2
         if choice == 2 or not _finite_differences(ls) or not hasattr(ls, "vertex_gradient"):
@@ -884,7 +896,7 @@ class Tracker:
         misfits (:meth:`_choose_gradient_order`)."""
         ls, ratios, found = self.ls, [], []
         for (_, t, near, F, x, G2, D), before in zip(data, filtered):
-            n = ls.vertex_filtered_normals(self.grid, t, near, NORMAL_FILTER, closest=True,
+            n = ls.vertex_filtered_normals(self.grid, t, near, SURFACE_FILTER, closest=True,
                                            values=F, unbiased=True)
             speed, ok = ls.vertex_surface_speeds(self.grid, t, near, n, values=F)
             g = row_norms(G2)
@@ -894,6 +906,7 @@ class Tracker:
             found.append(float(np.mean(ok)))
         if np.median(found) >= SURFACE_FOUND and np.median(ratios) < HIGHER_ORDER_GAIN:
             self._sequence_closest = self._sequence_surface = True
+            self._sequence_filter = SURFACE_FILTER
 
     def _robust(self):
         """``(length, iterations, halvings)`` of the robust normal constraint, or None for the
