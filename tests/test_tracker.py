@@ -399,8 +399,8 @@ def test_frames_far_apart_take_five_frame_time_differences():
     (about 1.4 % of the speed at the tips) exceeds the default agreement of the two
     stencils (2 %, so three frames were taken where five are needed: 0.59 % of the size
     off); the five-frame differences fit the rigid motion better, the sequence takes them
-    up to 20 %, and ends within the floor target (measured 0.026 % against 0.032 %, with
-    the surface's own normal speeds, which it also takes; 0.028 % with the values').
+    up to 20 %, and ends within the floor target (measured 0.027 % against 0.032 %; frames
+    this far apart keep the values' speeds, not the surface's).
     Frames close together (the same ellipse at 21 frames) keep the default."""
     from isotrack.core.levelset import DT_SMOOTH_COARSE
     from isotrack.scenes.advected import fast_marched_scene, surface_floor
@@ -411,7 +411,7 @@ def test_frames_far_apart_take_five_frame_time_differences():
     assert tr.sequence_time_agreement() == DT_SMOOTH_COARSE
     r = tr.track(seeds)
     assert r.alive.all() and r.stats["time_agreement"] == DT_SMOOTH_COARSE
-    assert "five frames" in r.summary()
+    assert "five frames" in r.summary() and not tr.sequence_surface_speeds()
     err = np.linalg.norm(r.positions[-1] - sc.truth(r.positions[0], 1.0), axis=1).mean()
     floor = surface_floor(sc, seeds, 1.0).mean()
     assert err < 2.5 * floor + 2e-4 * sc.size, (err / sc.size, floor / sc.size)

@@ -73,22 +73,30 @@ GRADIENT_ORDERS = ("auto", 2, 4)
 #: default) takes it on the sequences that take the filter (re-distanced frames) where the
 #: choice's frames say it fits (:meth:`Tracker._choose_surface_speeds`), "values" elsewhere.
 #: Measured, mean final error / size
-#: (``benchmarks/real_data.py``, "values" -> "surface"; the target 2.5 times the surface
-#: floor plus 2e-4 in brackets): an ellipse moved exactly and fast-marched every frame, 21
-#: frames, at 80^2 0.423 -> 0.041 % (0.088 %), 120^2 0.137 -> 0.013 % (0.061 %), 160^2
-#: 0.072 -> 0.010 % (0.039 %), 200^2 0.018 -> 0.010 % (0.032 %); 41 frames at 120^2 0.118 ->
-#: 0.013 %; 11 frames at 200^2 0.028 -> 0.020 % (0.032 %). The MacCormack ellipse
+#: (``benchmarks/real_data.py``, "values" -> "auto", which takes "surface" on these, with
+#: SURFACE_FILTER; the target 2.5 times the surface floor plus 2e-4 in brackets): an
+#: ellipse moved exactly and fast-marched every frame, 21 frames, at 80^2 0.423 -> 0.036 %
+#: (0.088 %), 120^2 0.137 -> 0.013 % (0.061 %), 160^2 0.072 -> 0.010 % (0.039 %), 200^2
+#: 0.018 -> 0.0088 % (0.032 %); 41 frames at 120^2 0.118 -> 0.013 % (11 frames at 200^2,
+#: far apart, keep "values": 0.027 %, 0.026 % forced); the same with an ellipsoid (21
+#: frames) 0.870 -> 0.188 %
+#: at 48^3 (0.229 %), 0.471 -> 0.082 % at 64^3 (0.134 %), 0.044 % at 80^3 (0.105 %;
+#: 0.488 % while the kink test kept it from the filter: KINKED_MOTION). The MacCormack
+#: ellipse
 #: re-distanced every frame stays within its targets on every grid and frame count, and
-#: gains on the finest: at 300^2 0.153 -> 0.134 % (26 frames), 0.201 -> 0.191 % (51),
-#: 0.275 -> 0.224 % (101; 0.259 %, which "values" misses); on the coarser ones it ends
-#: farther from the exact motion (200^2 0.116 -> 0.160 %, 51 frames 0.164 -> 0.215 %,
-#: 100^2 0.210 -> 0.299 %) but nearer the data's own (0.115 -> 0.070 % at 200^2): its
+#: gains on the finest: at 300^2 0.153 -> 0.136 % (26 frames), 0.201 -> 0.185 % (51),
+#: 0.275 -> 0.215 % (101; 0.259 %, which "values" misses); on the coarser ones it ends
+#: farther from the exact motion (200^2 0.116 -> 0.153 %, 51 frames 0.164 -> 0.208 %,
+#: 100^2 0.210 -> 0.297 %) but nearer the data's own (0.115 -> 0.070 % at 200^2, with one
+#: cell's filter): its
 #: surface lags (it turns 0.9953 of the way, by the second
 #: moments of its frames; the rigid motion that best carries its first surface onto its
 #: last takes the points 0.194 % of the size from the exact one at 200^2:
 #: ``isotrack.scenes.advected.motion_floor``), and the values' filtered normals lean so
 #: that its data turn 1.003 of the frames' own rotation (1.006 at 100^2), which makes up
-#: for part of the lag. "auto" leaves segmentations with "values" (their surfaces move 7
+#: for part of the lag. "auto" leaves frames far apart with "values" (those that take the
+#: five-frame differences of DT_SMOOTH_COARSE: MacCormack's ellipse at 200^2 with 11
+#: frames, 0.034 %, would go to 0.046 %), and segmentations (their surfaces move 7
 #: cells a frame, and the speeds are found at a quarter of the vertices: a disc of 10 px
 #: moving 2.5 px a frame, tests/test_labels.py's, ends 2.4 px off its translation with
 #: "surface" against 3.9 px with "values" at 6 frames, but 4.4 against 3.5 with 11 and 7.7
@@ -779,7 +787,8 @@ class Tracker:
         points, less the filter's lean (``filtered_gradient_at(unbiased=True)``).
 
         ``normal_speeds="surface"`` on values-only data (finite differences), ``"values"``
-        never; ``"auto"`` (default) where the filter is taken and the speeds are found at
+        never; ``"auto"`` (default) where the filter is taken, the frames are not far apart
+        (:meth:`sequence_time_agreement` keeps the default), and the speeds are found at
         ``SURFACE_FOUND`` of the vertices near the surface and fit the best rigid motion
         better than the values' (:meth:`_choose_surface_speeds`). See
         :data:`NORMAL_SPEEDS` for what it gains and costs.
@@ -882,7 +891,12 @@ class Tracker:
                 if np.median(np.divide(closest, filtered)) < HIGHER_ORDER_GAIN:
                     self._sequence_closest = True
                     filtered = closest
-                if self.normal_speeds == "auto" and hasattr(ls, "vertex_surface_speeds"):
+                # frames far apart keep the values' (five-frame) differences: there the
+                # surface's displacement along a normal line over five frames spans many
+                # cells of a turning surface (MacCormack's ellipse at 200^2, 11 frames:
+                # 0.034 % with the values', 0.046 % with the surface's)
+                if (self.normal_speeds == "auto" and hasattr(ls, "vertex_surface_speeds")
+                        and self._sequence_time_agreement is None):
                     self._choose_surface_speeds(data, filtered)
         return 2
 
