@@ -127,13 +127,17 @@ for _g, _f in ((64, 26), (64, 51), (64, 101), (80, 51), (96, 51)):
     CASES[f"spot-{_g}-{_f}"] = _spot_case(_g, _f)
 
 
-def _adv_case(shape, grid, frames, redistance):
+def _floor_case(make, seeds):
+    """A case of a scene ``make()`` with its floors, from ``seeds`` seeds."""
     def fn(opts):
-        sc = advected(shape, grid, frames, redistance)
-        x0 = sc.seeds(200)
-        out = run_case(sc, x0, **opts)
-        return {**out, **floors(sc, x0)}
+        sc = make()
+        x0 = sc.seeds(seeds)
+        return {**run_case(sc, x0, **opts), **floors(sc, x0)}
     return fn
+
+
+def _adv_case(shape, grid, frames, redistance):
+    return _floor_case(lambda: advected(shape, grid, frames, redistance), 200)
 
 
 for _s, _g in (("ellipse", 200), ("zalesak", 200), ("ellipsoid", 64)):
@@ -152,12 +156,8 @@ SWEEP.update({f"{_s}-mac-{_g}-11": _adv_case(_s, _g, 11, False)
 
 
 def _fast_marched_case(grid, frames, dim=2):
-    def fn(opts):
-        sc = fast_marched_scene(grid=grid, frames=frames, dim=dim)
-        x0 = sc.seeds(30 if dim == 2 else 200)
-        out = run_case(sc, x0, **opts)
-        return {**out, **floors(sc, x0)}
-    return fn
+    return _floor_case(lambda: fast_marched_scene(grid=grid, frames=frames, dim=dim),
+                       30 if dim == 2 else 200)
 
 
 # an ellipse moved exactly and fast-marched every frame (not in the default run)

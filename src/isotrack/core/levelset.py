@@ -656,6 +656,7 @@ class SampledLevelSet(LevelSet):
         normals = np.asarray(normals, dtype=float)
         x = self.grid.points(index)
         T = len(self.times)
+        m = min(SURFACE_FRAMES, T)
         speed, found = np.zeros(len(index)), np.ones(len(index), dtype=bool)
         bracket = self._bracket(t)
         for k, w in bracket:
@@ -663,7 +664,6 @@ class SampledLevelSet(LevelSet):
                  else self._frame_values_at(k, index))
             s0, ok = self._line_roots(k, x - F[:, None] * normals, normals)
             p = x + (s0 - F)[:, None] * normals
-            m = min(SURFACE_FRAMES, T)
             lo = min(max(k - m // 2, 0), T - m)
             frames = list(range(lo, lo + m))
             c = _derivative_weights(self.times[frames], self.times[k])

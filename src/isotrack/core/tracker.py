@@ -820,8 +820,7 @@ class Tracker:
         choice, ls = self.gradient_order, self.ls
         if (self.normal_speeds == "surface" and _finite_differences(ls)
                 and hasattr(ls, "vertex_surface_speeds")):
-            self._sequence_filter, self._sequence_closest = SURFACE_FILTER, True
-            self._sequence_surface = True
+            self._take_surface_speeds()
             return 4 if choice == 4 else 2
         if choice == 2 or not _finite_differences(ls) or not hasattr(ls, "vertex_gradient"):
             return 2
@@ -919,8 +918,13 @@ class Tracker:
             ratios.append(surface / before)
             found.append(float(np.mean(ok)))
         if np.median(found) >= SURFACE_FOUND and np.median(ratios) < HIGHER_ORDER_GAIN:
-            self._sequence_closest = self._sequence_surface = True
-            self._sequence_filter = SURFACE_FILTER
+            self._take_surface_speeds()
+
+    def _take_surface_speeds(self) -> None:
+        """The sequence takes the surface's own speeds, with the unbiased normals at the
+        closest points of the frames filtered over ``SURFACE_FILTER`` cells."""
+        self._sequence_filter, self._sequence_closest = SURFACE_FILTER, True
+        self._sequence_surface = True
 
     def _robust(self):
         """``(length, iterations, halvings)`` of the robust normal constraint, or None for the

@@ -148,12 +148,12 @@ def advected_scene(shape: str, *, grid: int = 200, frames: int = 26, angle: floa
     centre = np.full(dim, 0.5)
     times = np.linspace(0.0, 1.0, int(frames))
     if shape == "mesh":
-        from .meshsdf import MeshDistance, sdf_grid
+        from .meshsdf import sdf_grid
 
         lo, hi = mesh.bounds
         scale = 0.5 / float(np.max(hi - lo))
         V = (mesh.welded_vertices - (lo + hi) / 2) * scale + centre
-        phi = sdf_grid(V, mesh.welded_faces, g, setup=MeshDistance(V, mesh.welded_faces))
+        phi = sdf_grid(V, mesh.welded_faces, g)
         size = float(mesh.diameter) * scale
     else:
         phi = skfmm.distance(_initial(shape, g.points()).reshape(g.shape), dx=g.spacing)
@@ -226,14 +226,14 @@ def fast_marched_scene(*, grid: int = 120, frames: int = 21, dim: int = 2) -> Sc
 
     def seeds(n=30):
         if dim == 3:
-            return surface_points(SampledLevelSet(ls.frame(0)[None], times[:1], g), g, 0.0, n)
+            return surface_points(ls, g, 0.0, n)
         th = np.linspace(0, 2 * np.pi, int(n), endpoint=False)
         return c0 + np.stack([0.25 * np.cos(th), 0.15 * np.sin(th)], 1)
 
-    name = "fast-marched-ellipse" if dim == 2 else "fast-marched-ellipsoid"
-    return Scene(name=name, description=f"{name[13:]} moved exactly, each frame re-distanced "
-                 "by fast marching", levelset=ls, grid=g, times=times, size=0.5, rigid=True,
-                 _truth=truth, _seeds=seeds)
+    shape = "ellipse" if dim == 2 else "ellipsoid"
+    return Scene(name=f"fast-marched-{shape}", description=f"{shape} moved exactly, each frame "
+                 "re-distanced by fast marching", levelset=ls, grid=g, times=times, size=0.5,
+                 rigid=True, _truth=truth, _seeds=seeds)
 
 
 #: Built-in scenes of this module (``isotrack make-scene NAME``): data as users bring them,
