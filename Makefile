@@ -13,6 +13,10 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e .
+	@# an editable install leaves the package's bytecode to the first import, which cannot
+	@# write it where PYTHONDONTWRITEBYTECODE is set: compiled here, each run starts about 0.1 s
+	@# sooner (a plain `pip install` compiles it the same way)
+	$(BIN)/python -m compileall -q src/isotrack
 	touch $(STAMP)
 
 $(TEST_STAMP): $(STAMP)

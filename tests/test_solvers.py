@@ -103,11 +103,13 @@ def test_rigid_frame_is_solved_by_the_coarse_correction():
 
 def test_exact_frames_keep_the_small_coarse_space(monkeypatch):
     """Where derivatives are exact a rigid frame is solved by the coarse correction alone, so
-    the aggregates grow from 25k band vertices (3D), not from the 80k of sampled data."""
+    the aggregates grow from 25k band vertices (3D), not from the 80k of sampled data, and
+    start at 5 cells, not the 7 of sampled data (solved to 1e-4)."""
     from isotrack.core import tracker as tracker_module
     from isotrack.core.solvers import aggregate_size
 
-    assert aggregate_size(50_000, 3) == 5 < aggregate_size(50_000, 3, exact=True) == 6
+    assert aggregate_size(50_000, 3, exact=True) == 6 < aggregate_size(50_000, 3) == 7
+    assert aggregate_size(20_000, 3, exact=True) == 5 < aggregate_size(20_000, 3) == 7
     assert aggregate_size(400_000, 3) == 9 < aggregate_size(400_000, 3, exact=True) == 13
     assert aggregate_size(50_000, 2) == aggregate_size(50_000, 2, exact=True) == 8
     seen = []
@@ -259,7 +261,7 @@ def test_compiled_galerkin_product_equals_the_sparse_products(monkeypatch):
 
     for name, grid in (("ellipse-shear", 80), ("ellipsoid-shear", 26)):
         band, Z, A, b = _system(name, grid)
-        P = killing_coarse_space(band, Z)
+        P = killing_coarse_space(band, Z, size=5)  # small aggregates: a sparse coarse matrix
         assert P.aggregation is not None  # the compiled path is taken
         want = (P.T @ (A @ P)).toarray()
         got = galerkin_product(A, P)

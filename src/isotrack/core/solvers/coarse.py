@@ -22,9 +22,9 @@ import scipy.sparse as sp
 
 from .blocks import BlockOperator, block_rows_of
 
-__all__ = ["AGGREGATE", "AGGREGATE_UP_TO", "AGGREGATE_UP_TO_EXACT", "aggregate_size", "aggregate",
-           "killing_candidates", "fit_candidates", "killing_coarse_space", "galerkin_product",
-           "Aggregation"]
+__all__ = ["AGGREGATE", "AGGREGATE_SAMPLED", "AGGREGATE_UP_TO", "AGGREGATE_UP_TO_EXACT",
+           "aggregate_size", "aggregate", "killing_candidates", "fit_candidates",
+           "killing_coarse_space", "galerkin_product", "Aggregation"]
 
 # Aggregates of AGGREGATE[d] cells per side while the band has at most AGGREGATE_UP_TO[d]
 # vertices; beyond that they grow as the d-th root of the band, so that the coarse system
@@ -46,7 +46,20 @@ __all__ = ["AGGREGATE", "AGGREGATE_UP_TO", "AGGREGATE_UP_TO_EXACT", "aggregate_s
 # 3.64 s from 80k; an analytic shear pays 4 % (2.95 against 2.83 s at 160^3, 1.89 against
 # 1.81 s at 128^3; the fastest of three rounds in one process, the fields the same to
 # 1e-11 of max |V|).
+#
+# Sampled data (``exact=False``) take at least AGGREGATE_SAMPLED[d] cells per side: in 3D
+# aggregates of 7, not 5, while the growth from 80k stays below 7 (up to about 220k band
+# vertices). Their values-only frames are solved to 1e-4, which one more iteration reaches
+# (3 -> 4 at 75^3, 7 -> 9 at 100^3, 8 -> 10 at 128^3), while the coarse system has
+# half the unknowns and its sparse LU a quarter of the time (2014 -> 919 unknowns, 23 -> 6
+# ms at 75^3). Fields of make-scene's rotating ellipsoid, serial, the median of 12 in
+# one process with the two sizes alternating: 0.168 -> 0.148 s at 75^3, 0.521 -> 0.435 s
+# at 100^3, 1.04 -> 0.99 s at 128^3 (6 cells: 0.152, 0.451, 0.985 s); a whole 51-frame
+# track at 75^3 with two threads 0.123 -> 0.109 s a frame, its positions 8e-7 apart (6e-5
+# cells). Exact data keep 5: a rigid frame is solved by the coarse correction alone, whose
+# smaller aggregates cost only a larger LU.
 AGGREGATE = {2: 8, 3: 5}
+AGGREGATE_SAMPLED = {2: 8, 3: 7}
 AGGREGATE_UP_TO = {2: 60_000, 3: 80_000}
 AGGREGATE_UP_TO_EXACT = {**AGGREGATE_UP_TO, 3: 25_000}  # only 3D differs
 
@@ -60,7 +73,8 @@ def aggregate_size(n_vertices: int, dim: int, *, exact: bool = False) -> int:
     """
     up_to = (AGGREGATE_UP_TO_EXACT if exact else AGGREGATE_UP_TO)[dim]
     grow = (max(n_vertices, 1) / up_to) ** (1.0 / dim)
-    return max(AGGREGATE[dim], int(round(AGGREGATE[dim] * grow)))
+    least = AGGREGATE[dim] if exact else AGGREGATE_SAMPLED[dim]
+    return max(least, int(round(AGGREGATE[dim] * grow)))
 
 
 def aggregate(band, *, size: int):
