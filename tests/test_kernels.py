@@ -186,6 +186,10 @@ def _cases(name, rng):
         return [args for args, _ in _distance_cases(rng)]
     if name == "line_roots":
         return _line_cases(rng)
+    if name == "farthest_points":  # 2D and 3D; with ties (a lattice) and more asked than there are
+        lattice = np.stack(np.meshgrid(np.arange(6.0), np.arange(5.0), indexing="ij"), -1)
+        return [(rng.standard_normal((400, 3)), 60, 7), (rng.uniform(size=(300, 2)), 300, 0),
+                (lattice.reshape(-1, 2), 12, 3), (rng.standard_normal((5, 3)), 9, 4)]
     raise AssertionError(f"no test inputs for kernel {name!r}")
 
 

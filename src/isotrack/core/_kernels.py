@@ -22,7 +22,7 @@ __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_reduced_bsr",
            "aggregate_centroids", "block_diagonal", "penalised_diagonal", "block_rows",
            "block_matvec", "aggregate_galerkin", "project_block_rows", "aggregate_restrict",
            "aggregate_prolong",
-           "narrow_distance", "line_roots"]
+           "narrow_distance", "line_roots", "farthest_points"]
 
 def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, present):
     """Slot incidence, stencil neighbours and their presence per band vertex (killing.py).
@@ -1683,6 +1683,66 @@ def line_roots_reference(values, p, n, lower, spacing, cell_shape, strides, step
 
 
 #: Every kernel beside its numpy reference: ``name -> (compiled, reference)``.
+# ------------------------------------------------------- farthest points
+def _farthest_points_py(x, first, out):
+    """Farthest-point sampling (seeding.py): ``out[0] = first``, then each next point the
+    candidate farthest from those chosen (the first such, as ``np.argmax``). Distances
+    are ``np.linalg.norm(x - x[k], axis=1)``'s floats: the squares summed axis by axis
+    from the first, then the root; the nearest so far kept as ``np.minimum`` does."""
+    m, d = x.shape
+    dist = np.empty(m)
+    for i in range(m):
+        v = x[i, 0] - x[first, 0]
+        acc = v * v
+        for a in range(1, d):
+            v = x[i, a] - x[first, a]
+            acc += v * v
+        dist[i] = np.sqrt(acc)
+    out[0] = first
+    for c in range(1, out.shape[0]):
+        k = 0
+        for i in range(1, m):
+            if dist[i] > dist[k]:
+                k = i
+        out[c] = k
+        for i in range(m):
+            v = x[i, 0] - x[k, 0]
+            acc = v * v
+            for a in range(1, d):
+                v = x[i, a] - x[k, a]
+                acc += v * v
+            r = np.sqrt(acc)
+            if r < dist[i]:
+                dist[i] = r
+
+
+_farthest_points_jit = numba.njit(cache=True, nogil=True)(_farthest_points_py)
+
+
+def farthest_points(x, n: int, first: int):
+    """Indices of ``min(n, len(x))`` points of ``x`` (m, d) by farthest-point sampling from
+    ``first``: each next one the farthest from those chosen. One compiled pass over the
+    candidates per point (:func:`farthest_points_reference`'s numpy passes took 1.5 s for
+    500 of the 64k candidates of a 256^3 ellipsoid); the same indices."""
+    x = np.ascontiguousarray(x, dtype=float)
+    out = np.empty(min(int(n), len(x)), dtype=np.int64)
+    if len(out):
+        _farthest_points_jit(x, int(first), out)
+    return out
+
+
+def farthest_points_reference(x, n: int, first: int):
+    """:func:`farthest_points` by numpy: a vectorised pass over the candidates per point."""
+    x = np.asarray(x, dtype=float)
+    chosen = [int(first)]
+    dist = np.linalg.norm(x - x[chosen[0]], axis=1)
+    for _ in range(min(int(n), len(x)) - 1):
+        k = int(np.argmax(dist))
+        chosen.append(k)
+        dist = np.minimum(dist, np.linalg.norm(x - x[k], axis=1))
+    return np.asarray(chosen[:min(int(n), len(x))], dtype=np.int64)
+
+
 KERNELS = {
     "band_stencil": (band_stencil, band_stencil_reference),
     "band_reduced_csr": (band_reduced_csr, band_reduced_csr_reference),
@@ -1705,4 +1765,5 @@ KERNELS = {
     "aggregate_prolong": (aggregate_prolong, aggregate_prolong_reference),
     "narrow_distance": (narrow_distance, narrow_distance_reference),
     "line_roots": (line_roots, line_roots_reference),
+    "farthest_points": (farthest_points, farthest_points_reference),
 }

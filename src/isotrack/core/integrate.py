@@ -102,6 +102,8 @@ def project_to_surface(ls, x, t: float, *, iterations: int = 1, order: int = 2):
     ``order=4``: a sampled sequence's fourth-order gradients
     (:func:`isotrack.core.levelset.fd_gradient_at`), as the field of that frame took.
     """
+    if iterations < 1:
+        raise ValueError(f"project_to_surface takes at least one step, got {iterations}")
     x = np.array(x, dtype=float)
     both = getattr(ls, "value_and_gradient", None)  # one stencil where ls has it
     opts = {} if order == 2 else {"order": order}
