@@ -254,8 +254,10 @@ def _grid_list(s):
 def _cmd_scenes(args) -> int:
     from . import scenes
 
-    for name, text in scenes.describe():
-        print(f"{name:28s} {text}")
+    rows = scenes.describe()
+    width = max(len(name) for name, _ in rows)
+    for name, text in rows:
+        print(f"{name:{width}s}  {text}")
     return 0
 
 
