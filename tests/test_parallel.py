@@ -140,6 +140,34 @@ def test_auto_runs_as_many_frames_as_fit_in_memory(monkeypatch):
     assert "memory" not in tr.track(sc.seeds(5), sc.times).summary()
 
 
+def test_auto_runs_2d_frames_in_threads_from_a_large_enough_band(monkeypatch):
+    """In 2D, scheduler="auto" measures the first band (which the first field then takes,
+    not built twice) and runs threads from THREADS_2D_FROM vertices; the same floats."""
+    monkeypatch.setattr(parallel, "cpu_count", lambda: 2)
+    from isotrack.core import tracker as tracker_module
+
+    monkeypatch.setattr(tracker_module, "cpu_count", lambda: 2)
+    sc = scenes.get("ellipse-rotate", grid=60, frames=4)
+    seq = sc.levelset.sample(sc.grid, sc.times)  # values only, as a user's file
+    tr = Tracker(seq)
+    n = tr.band(0.0).n_vertices
+    assert parallel.default_scheduler(2) is None  # an unknown band: this thread
+    monkeypatch.setattr(parallel, "THREADS_2D_FROM", n)
+    assert tr._auto_scheduler(sc.times) == "threads:2"
+    monkeypatch.setattr(parallel, "THREADS_2D_FROM", n + 1)
+    assert tr._auto_scheduler(sc.times) is None
+    monkeypatch.setattr(parallel, "THREADS_2D_FROM", 1)
+    bands = []
+    real = Tracker._band
+    monkeypatch.setattr(Tracker, "_band",
+                        lambda self, t, **k: bands.append(t) or real(self, t, **k))
+    auto = tr.track(sc.seeds(8), sc.times)  # "auto": two threads
+    built, bands[:] = sorted(bands), []
+    serial = tr.track(sc.seeds(8), sc.times, scheduler=None)
+    assert built == sorted(bands)  # the measured band is the first field's: none more
+    np.testing.assert_array_equal(auto.positions, serial.positions)
+
+
 def test_pool_same_floats_as_serial(scene, seq_file, serial):
     tr = Tracker(load_sequence(seq_file))
     res = tr.track(scene.seeds(12), scheduler=2)

@@ -98,8 +98,8 @@ def test_peak_memory_of_a_run_does_not_grow_with_frames(tmp_path):
         times = np.linspace(0, 1, frames)
         path = tmp_path / f"s{frames}{suffix}"
         sc.levelset.sample(sc.grid, times).save(path)
-        tracemalloc.start()
-        Tracker(load_sequence(path)).track(seeds)
+        tracemalloc.start()  # frames one after the other: the reader's memory, not the
+        Tracker(load_sequence(path)).track(seeds, scheduler=None)  # threads' window
         p = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
         return p

@@ -152,7 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--threads", type=_positive_int, default=None, metavar="N",
                        help="solve N frames' fields at once in threads of this process "
                             "(default: one per core for 3D sequences, fewer where they would "
-                            "not fit in memory; 1 for 2D, where threads gain nothing)")
+                            "not fit in memory; in 2D the same from 2000 band vertices, "
+                            "else 1: smaller frames gain nothing)")
     where.add_argument("--workers", type=_positive_int, default=None, metavar="N",
                        help="solve the frames' fields in a local pool of N processes")
     where.add_argument("--scheduler", type=_scheduler_address, default=None,

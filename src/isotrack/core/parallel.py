@@ -12,7 +12,8 @@ bounded however long the sequence is. :meth:`Tracker.fields` (and so
   kernels (fast marching among them: scikit-fmm's own march holds the GIL)
   and sparse products release the GIL, so in 3D two threads give 1.6-1.7x
   on two cores (a values-only 75^3 sequence, 51 frames: 0.21-0.22 -> 0.12-0.14
-  s per frame). In 2D the frames are too small for threads to gain;
+  s per frame); in 2D from :data:`THREADS_2D_FROM` band vertices (below, the frames are
+  too small for threads to gain);
 - ``"processes"`` or an int ``N``: a local pool of ``N`` processes
   (``"processes"``: one per available core), :mod:`concurrent.futures`;
 - ``"tcp://HOST:PORT"`` (or a ``distributed.Client``): an existing
@@ -117,13 +118,24 @@ def parse_scheduler(scheduler):
                      f"'tcp://HOST:PORT', got {scheduler!r}")
 
 
-def default_scheduler(dim: int):
-    """Where frames run by default: threads, one per core, in 3D; in this thread in 2D.
+#: Band vertices from which 2D frames run in threads by default. Smaller 2D frames spend
+#: too much of their time holding Python's lock for threads to gain. Whole tracks in one
+#: process, two cores, the median of five with the two alternating, s a frame in this
+#: thread -> two threads (the same floats): the rotating ellipse of make-scene at 100^2
+#: (1440 vertices) 0.0113 -> 0.0155, 120^2 (2096) 0.0125 -> 0.0124, 200^2 (5860) 0.0253
+#: -> 0.0207, 400^2 (23.6k) 0.105 -> 0.080; a cell of the bundled segmentation (2252)
+#: 0.039 -> 0.032.
+THREADS_2D_FROM = 2_000
 
-    2D frames are too small for threads to gain (the bench measures both).
+
+def default_scheduler(dim: int, band_vertices: int | None = None):
+    """Where frames run by default: threads, one per core, in 3D, and in 2D for bands of
+    at least :data:`THREADS_2D_FROM` vertices (``band_vertices``: a frame's, None for
+    unknown); otherwise in this thread.
     """
     n = cpu_count()
-    return f"threads:{n}" if dim == 3 and n > 1 else None
+    big = dim == 3 or (band_vertices is not None and band_vertices >= THREADS_2D_FROM)
+    return f"threads:{n}" if big and n > 1 else None
 
 
 #: Memory one 3D frame takes in its solve, per band vertex, beyond the process and the frames

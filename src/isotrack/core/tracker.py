@@ -47,6 +47,7 @@ from .parallel import (
     FRAME_BYTES_PER_VERTEX,
     MEMORY_SHARE,
     available_memory,
+    cpu_count,
     default_scheduler,
     field_stream,
     frames_that_fit,
@@ -1045,7 +1046,8 @@ class Tracker:
 
         ``scheduler`` says where the independent per-frame solves run: None
         (in this process, one after the other), ``"auto"`` (threads, one per
-        core, for 3D grids; None in 2D, where threads gain nothing),
+        core, for 3D grids and 2D bands of at least
+        :data:`~isotrack.core.parallel.THREADS_2D_FROM` vertices; else None),
         ``"threads"`` (several at once in this process), ``"processes"`` or N
         (a local pool), or a dask
         scheduler address: see :func:`isotrack.core.parallel.field_stream`. The
@@ -1089,8 +1091,13 @@ class Tracker:
         same floats however many run at once.
         """
         self.memory_note = None
+        if len(times) == 0:
+            return None
+        if self.grid.dim == 2 and cpu_count() > 1:  # threads for bands large enough
+            band = self._measured_first_band(times)
+            return default_scheduler(2, band.n_vertices)  # (2D bands fit in memory)
         scheduler = default_scheduler(self.grid.dim)
-        if scheduler is None or len(times) == 0:
+        if scheduler is None:
             return scheduler
         _, n = parse_scheduler(scheduler)
         available = available_memory()
@@ -1099,10 +1106,7 @@ class Tracker:
         budget = MEMORY_SHARE * max(available - FRAME_CACHE_BYTES, 0)
         if n * FRAME_BYTES_PER_VERTEX * self.grid.n_vertices <= budget:
             return scheduler
-        t0, seen = _time.perf_counter(), {}
-        band = self._band(float(times[0]), seen=seen)
-        # the first field takes this band as its own (the same floats, not computed twice)
-        self._first_band = (float(times[0]), band, seen, _time.perf_counter() - t0)
+        band = self._measured_first_band(times)
         frame = FRAME_BYTES_PER_VERTEX * band.n_vertices
         m = frames_that_fit(n, frame, budget)
         if m == n:
@@ -1111,6 +1115,14 @@ class Tracker:
                             f"takes about {frame / 1e9:.1f} GB and {available / 1e9:.1f} GB "
                             "is available (--threads N chooses)")
         return f"threads:{m}" if m > 1 else None
+
+    def _measured_first_band(self, times):
+        """The band of ``times[0]``, kept so that the first field takes it as its own (the
+        same floats, not computed twice)."""
+        t0, seen = _time.perf_counter(), {}
+        band = self._band(float(times[0]), seen=seen)
+        self._first_band = (float(times[0]), band, seen, _time.perf_counter() - t0)
+        return band
 
     def track(self, seeds, times=None, *, faces=None, scheduler="auto", progress=None,
               on_frame=None, resume=None, max_seed_distance=None) -> TrackResult:
