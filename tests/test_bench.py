@@ -145,9 +145,12 @@ def test_cli_errors(capsys):
 
 def test_cli_user_run_without_the_paper_configuration(capsys):
     assert main(["bench", "--json", "--grid", "0", "--grid-2d", "0", "--no-peers",
-                 "--user-runs", "ellipse-rotate:30:5:4", "--user-paper-frames", "0"]) == 0
+                 "--user-runs", "ellipse-rotate:30:5:4", "--user-paper-frames", "0",
+                 "--user-repeat", "3"]) == 0
     u = json.loads(capsys.readouterr().out)["user_runs"][0]
     assert u["paper"] is None and u["grid"] == 30 and u["frames"] == 5
+    assert len(u["wall_s_runs"]) == 3 and u["wall_s"] == np.median(u["wall_s_runs"])
+    assert "(runs " in bench._wall_range(u) and bench._wall_range(dict(u, wall_s_runs=[1])) == ""
 
 
 def test_sequence_on_two_processes_gives_the_same_floats(monkeypatch):

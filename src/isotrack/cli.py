@@ -196,6 +196,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="runs as a user makes them (values-only sequence, then `isotrack "
                         "track` in a fresh process); default the targets' in full mode, "
                         "small ones in quick mode; none: skip them")
+    b.add_argument("--user-repeat", type=_positive_int, default=None, metavar="N",
+                   help="run each user run's `isotrack track` N times and report the median "
+                        "wall time (default 1; a shared machine's runs differ by up to 40 %%)")
     b.add_argument("--user-paper-frames", type=_non_negative_int, default=None, metavar="K",
                    help="frames of the paper configuration timed beside each user run "
                         "(default 1; 0: none; never beside 3D runs finer than 128^3, where "
@@ -733,7 +736,8 @@ def _cmd_bench(args) -> int:
     for key, val in (("grids3d", args.grid), ("grids2d", args.grid_2d), ("frames", args.frames),
                      ("paper_frames", args.paper_frames), ("track_frames", args.track_frames),
                      ("workers", args.workers), ("user_runs", args.user_runs),
-                     ("user_paper_frames", args.user_paper_frames)):
+                     ("user_paper_frames", args.user_paper_frames),
+                     ("user_repeat", args.user_repeat)):
         if val is not None:
             cfg[key] = val
     quiet = args.json or not sys.stderr.isatty()

@@ -46,7 +46,7 @@ from .. import scenes
 from ..core.errors import InputError
 from ..core.field import VelocityField
 from ..core.killing import assemble_reference, normal_component, tangent_basis
-from ..core.parallel import cpu_count, default_scheduler
+from ..core.parallel import cpu_count
 from ..core.seeding import surface_points
 from ..core.solvers import solve
 from ..core.tracker import Tracker
@@ -291,7 +291,7 @@ def _track_runs(sc, scene, n, eps, seeds, track_frames, workers, q, progress, ba
 
 
 def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend="numpy",
-             workdir=None, progress=None) -> dict:
+             workdir=None, progress=None, repeat=1) -> dict:
     """One run as a user makes it: ``make-scene`` (values only), then ``isotrack track``.
 
     Parameters
@@ -310,6 +310,9 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
     backend : {"numpy", "cupy"}
     workdir : path, optional
         Where the sequence and the tracks are written (default a temporary folder).
+    repeat : int
+        Runs of ``isotrack track``; the wall time is their median (a shared machine's runs
+        of the same command differ by up to 40 %), ``wall_s_runs`` each one's.
 
     Returns
     -------
@@ -341,18 +344,23 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
                "--out", str(out), "--quiet", "--backend", backend]
         if progress is not None:
             progress(f"{scene} {grid}: isotrack track ({frames} frames)")
-        t0 = time.perf_counter()
-        code, stderr, peak = _run_measured(cmd, env)
-        wall = time.perf_counter() - t0
-        if code != 0:
-            raise RuntimeError(f"isotrack track failed: {stderr.strip()[-500:]}")
+        walls, peaks = [], []
+        for _ in range(max(int(repeat), 1)):
+            t0 = time.perf_counter()
+            code, stderr, peak = _run_measured(cmd, env)
+            walls.append(time.perf_counter() - t0)
+            peaks.append(peak)
+            if code != 0:
+                raise RuntimeError(f"isotrack track failed: {stderr.strip()[-500:]}")
+        wall = float(np.median(walls))
+        peak = None if None in peaks else max(peaks)
         ls = load_sequence(seq)
         tracker = Tracker(ls, backend=backend)  # every default, as isotrack track
         x0 = surface_points(ls, ls.grid, ls.times[0], seeds)
         if progress is not None:
             progress(f"{scene} {grid}: the split, in this process")
         t0 = time.perf_counter()
-        res = tracker.track(x0, scheduler=default_scheduler(ls.dim))
+        res = tracker.track(x0, scheduler="auto")  # as isotrack track: threads where they gain
         inproc = (time.perf_counter() - t0) / frames
         split = {k: float(np.mean(v)) for k, v in res.stats["timings"].items() if v}
         truth = sc.truth(res.positions[0], ls.times[-1])
@@ -372,6 +380,7 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
                               iterations=int(f.info.iterations)))
     out = {"scene": scene, "dim": sc.dim, "grid": int(grid), "frames": int(frames),
            "seeds": int(seeds), "wall_s": wall, "wall_s_per_frame": wall / frames,
+           "wall_s_runs": walls,
            "peak_rss_bytes": peak,
            "split": split, "in_process_s_per_frame": inproc,
            "iterations": float(np.mean(res.stats["iterations"])),
@@ -395,6 +404,14 @@ peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
 print(peak * (1 if sys.platform == "darwin" else 1024))
 sys.exit(code)
 """
+
+
+def _wall_range(u) -> str:
+    """``"  (runs 0.118-0.131 s a frame)"`` where a user run was repeated, else nothing."""
+    runs = u.get("wall_s_runs") or []
+    if len(runs) < 2:
+        return ""
+    return f"  (runs {min(runs) / u['frames']:.3f}-{max(runs) / u['frames']:.3f} s a frame)"
 
 
 def _user_paper_frames(dim: int, grid: int, frames: int) -> int:
@@ -447,7 +464,7 @@ def _growth(cases, name) -> float | None:
 def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["frames"],
         paper_frames=None, eps=3 / 64, scene3d=SCENES[3], scene2d=SCENES[2], baselines=True,
         peers=True, seeds=100, track_frames=None, workers=0, backend="numpy", progress=None,
-        mode="custom", user_runs=(), user_paper_frames=1) -> dict:
+        mode="custom", user_runs=(), user_paper_frames=1, user_repeat=1) -> dict:
     """Run the benchmark; returns the report as a JSON-ready dict.
 
     Parameters
@@ -480,6 +497,8 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
     user_paper_frames : int
         Frames of the paper configuration beside each user run (none beside 3D runs
         finer than :data:`USER_PAPER_UP_TO`).
+    user_repeat : int
+        Runs of each user run's ``isotrack track``; its wall time is their median.
     workers : int or None
         Also run that sequence on ``workers`` threads and on as many processes,
         as a user with that many cores would (None: one per CPU when there are
@@ -525,7 +544,8 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
                                backend=backend, progress=progress))
     growth = {name: _growth(cases, name) for name in ("default", "paper-cg")}
     users = [user_run(sc_, int(n), int(fr), int(sd), eps=eps, paper_frames=user_paper_frames,
-                      backend=backend, progress=progress) for sc_, n, fr, sd in user_runs]
+                      backend=backend, progress=progress, repeat=user_repeat)
+             for sc_, n, fr, sd in user_runs]
     return {
         "mode": mode,
         "backend": backend,
@@ -627,8 +647,9 @@ def format_report(rep: dict) -> str:
         lines.append("")
         lines.append("runs as a user makes them: a values-only sequence (make-scene), then "
                      "`isotrack track` with every default in a fresh process")
-        lines.append("  wall = that process / frames (start-up and file reading included); "
-                     "split = per-frame means of the same run in this process")
+        lines.append("  wall = that process / frames (start-up and file reading included; "
+                     "of several runs, their median, the range after it); split = per-frame "
+                     "means of the same run in this process")
         lines.append("  peak GB = that process's largest resident memory (as /usr/bin/time "
                      "reports it)")
         labels = [f"{u['scene']} {u['grid']}^{u['dim']}" for u in rep["user_runs"]]
@@ -650,7 +671,8 @@ def format_report(rep: dict) -> str:
                          f"{sp_.get('assembly', 0):7.4f} {sp_.get('solve', 0):7.4f} "
                          f"{sp_.get('stepping', 0):7.4f} {u['iterations']:6.1f} "
                          f"{_num(u['error'], '8.1e')} "
-                         f"{_num(_gb(u.get('peak_rss_bytes')), '8.2f')}   {paper}")
+                         f"{_num(_gb(u.get('peak_rss_bytes')), '8.2f')}   {paper}"
+                         + _wall_range(u))
     g = rep["growth"]
     if any(v is not None for v in g.values()):
         lines.append("")
