@@ -1690,22 +1690,16 @@ def _farthest_points_py(x, first, out):
     are ``np.linalg.norm(x - x[k], axis=1)``'s floats: the squares summed axis by axis
     from the first, then the root; the nearest so far kept as ``np.minimum`` does."""
     m, d = x.shape
-    dist = np.empty(m)
-    for i in range(m):
-        v = x[i, 0] - x[first, 0]
-        acc = v * v
-        for a in range(1, d):
-            v = x[i, a] - x[first, a]
-            acc += v * v
-        dist[i] = np.sqrt(acc)
-    out[0] = first
-    for c in range(1, out.shape[0]):
-        k = 0
-        for i in range(1, m):
-            if dist[i] > dist[k]:
-                k = i
+    dist = np.full(m, np.inf)
+    k = first
+    for c in range(out.shape[0]):
+        if c:  # the farthest from those chosen so far
+            k = 0
+            for i in range(1, m):
+                if dist[i] > dist[k]:
+                    k = i
         out[c] = k
-        for i in range(m):
+        for i in range(m):  # the nearest chosen point's distance, k's now among them
             v = x[i, 0] - x[k, 0]
             acc = v * v
             for a in range(1, d):
