@@ -165,7 +165,7 @@ SWEEP.update({f"fast-marched-{_g}-{_f}": _fast_marched_case(_g, _f)
               for _g, _f in ((80, 21), (120, 21), (160, 21), (200, 21), (120, 41), (200, 11))})
 # ... and an ellipsoid (not in the default run)
 SWEEP.update({f"fast-marched-ellipsoid-{_g}-{_f}": _fast_marched_case(_g, _f, 3)
-              for _g, _f in ((48, 21), (64, 21), (80, 21), (64, 41))})
+              for _g, _f in ((48, 21), (64, 11), (64, 21), (80, 21), (64, 41), (64, 81))})
 
 
 #: Frame spacings of ``spot-field``: the field must not grow as dt shrinks (the time

@@ -203,6 +203,48 @@ def test_surface_speeds_are_the_surfaces_whatever_the_values_off_it():
     assert len(off) and not found.any()
 
 
+def test_dense_sequences_fit_the_surface_speeds_over_nine_frames():
+    """From DENSE_FROM frames the surface speeds come from a least-squares cubic over nine
+    frames: exact for a cubic motion (ends included), and a zero set that jitters from frame
+    to frame (as fast marching's) gives speeds several times less noisy than five frames'
+    interpolating quartic, whose noise grows as the frames get denser."""
+    import isotrack.core.levelset as LS
+    from isotrack.core.levelset import _derivative_weights, _fitted_derivative_weights
+
+    t9 = np.linspace(0.0, 0.8, 9)
+    for at in (t9[4], t9[0], t9[2]):  # centred, at the end, shifted
+        c = _fitted_derivative_weights(t9, at)
+        assert c @ (1 - t9 + 2 * t9**2 - t9**3) == pytest.approx(-1 + 4 * at - 3 * at**2, abs=1e-9)
+    # noise amplification (the sum of squared weights) against five frames' Fornberg weights
+    assert np.sum(_fitted_derivative_weights(t9, t9[4]) ** 2) < 0.15 * np.sum(
+        _derivative_weights(t9[2:7], t9[4]) ** 2)
+    g = Grid((60, 60), (0, 0), (1, 1))
+    X, Y = g.meshgrid()
+    m = np.array([0.6, 0.8])
+    times = np.linspace(0.0, 1.0, LS.DENSE_FROM + 10)
+    jitter = 2e-4 * np.random.default_rng(2).standard_normal(len(times))  # 1 % of a cell
+    ls = SampledLevelSet(np.stack([m[0] * X + m[1] * Y - (0.3 + 0.2 * t + e)
+                                   for t, e in zip(times, jitter)]), times, g)
+
+    def errors():  # the speeds' error at the interior frames (RMS over the vertices)
+        out = []
+        for t in times[5:-5]:
+            near = np.flatnonzero(((np.abs(m[0] * X + m[1] * Y - 0.3 - 0.2 * t) < 0.05)
+                                   & (X > 0.15) & (X < 0.85) & (Y > 0.15) & (Y < 0.85)).ravel())
+            speed, found = ls.vertex_surface_speeds(g, t, near, np.broadcast_to(m, (len(near), 2)))
+            assert found.all()
+            out.append(np.sqrt(np.mean((speed - 0.2) ** 2)))
+        return np.sqrt(np.mean(np.square(out)))
+
+    dense = errors()
+    LS_DENSE, LS.DENSE_FROM = LS.DENSE_FROM, 10**6  # five frames, as sparser sequences take
+    try:
+        five = errors()
+    finally:
+        LS.DENSE_FROM = LS_DENSE
+    assert dense < 0.5 * five, (dense, five)  # 0.36 expected: sqrt(0.114 / 0.90)
+
+
 def test_fourth_order_gradient_is_exact_for_quartics_inside_and_second_order_at_the_faces():
     g = Grid((9, 8, 7), (0, -1, 0), (1, 1, 2))
     X, Y, Z = g.meshgrid()

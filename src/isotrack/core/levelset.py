@@ -86,6 +86,20 @@ DT_SMOOTH_COARSE = 0.2
 #: Three frames leave a rotation's curvature along the line: an ellipse turning 3 degrees a
 #: frame at 80^2 gets 0.996 of its angular velocity from them, 1.000-1.002 from five.
 SURFACE_FRAMES = 5
+#: Sequences of at least DENSE_FROM frames take the surface speeds' derivative from a
+#: least-squares cubic over SURFACE_FRAMES_DENSE frames instead. Five frames span less time
+#: as the frames get denser while the zero sets' own noise stays, so the speeds' noise grew
+#: with the frame count and the tracks drifted by a share per frame: an ellipsoid moved
+#: exactly and fast-marched every frame (64^3, mean final error / size; `real_data.py`'s
+#: fast-marched-ellipsoid-64-F) ended 0.082 / 0.118 / 0.275 % off at 21 / 41 / 81 frames
+#: (target 0.134 %), with the cubic over nine 0.082 / 0.112 % at 41 / 81. The fit over a
+#: fixed share of the sequence instead (9 / 17 / 21 frames at 41 / 81 / 101) took the
+#: re-distanced MacCormack ellipse at 300^2 and 101 frames above its target (0.269 % with
+#: a quartic against 0.259 %); nine frames keep it at 0.213 % (0.215 % before), at 51
+#: frames 0.185 -> 0.214 % (target 0.231 %), at 200^2 / 51 0.208 -> 0.195 %; the
+#: fast-marched ellipse at 120^2 / 41 frames 0.0129 -> 0.0117 %.
+DENSE_FROM = 31
+SURFACE_FRAMES_DENSE = 9
 #: Newton steps along a normal line, at most; each moves at most four cells, and a root
 #: farther than SURFACE_REACH cells is not taken.
 SURFACE_STEPS = 12
@@ -629,7 +643,9 @@ class SampledLevelSet(LevelSet):
         """The surface's own normal speeds at flat vertex ``index``'s closest points,
         ``(speed (n,), found (n,) bool)``: how far the zero set of each frame's multilinear
         interpolant lies along the normal line ``p + s n`` through the closest point ``p``,
-        differentiated in time over :data:`SURFACE_FRAMES` frames (Fornberg's weights).
+        differentiated in time over :data:`SURFACE_FRAMES` frames (Fornberg's weights), or in
+        sequences of :data:`DENSE_FROM` frames or more by a least-squares cubic over
+        :data:`SURFACE_FRAMES_DENSE` frames.
 
         A difference of values ``-F_t / |grad F|`` is the surface's normal speed only
         where the values off the surface are a distance that moves with it. Re-distanced
@@ -656,7 +672,9 @@ class SampledLevelSet(LevelSet):
         normals = np.asarray(normals, dtype=float)
         x = self.grid.points(index)
         T = len(self.times)
-        m = min(SURFACE_FRAMES, T)
+        dense = T >= DENSE_FROM
+        m = min(SURFACE_FRAMES_DENSE if dense else SURFACE_FRAMES, T)
+        weights = _fitted_derivative_weights if dense else _derivative_weights
         speed, found = np.zeros(len(index)), np.ones(len(index), dtype=bool)
         bracket = self._bracket(t)
         for k, w in bracket:
@@ -666,7 +684,7 @@ class SampledLevelSet(LevelSet):
             p = x + (s0 - F)[:, None] * normals
             lo = min(max(k - m // 2, 0), T - m)
             frames = list(range(lo, lo + m))
-            c = _derivative_weights(self.times[frames], self.times[k])
+            c = weights(self.times[frames], self.times[k])
             at_k = np.zeros(len(index))
             for ci, j in zip(c, frames):
                 if j != k:
@@ -801,6 +819,20 @@ def _derivative_weights(nodes, at: float) -> np.ndarray:
     e = np.zeros(n)
     e[1] = 1.0  # d/du of u^p at 0
     return np.linalg.solve(V, e) / scale
+
+
+def _fitted_derivative_weights(nodes, at: float, degree: int = 3) -> np.ndarray:
+    """Weights ``c`` with ``sum c_j f(nodes_j)`` the derivative at ``at`` of the least-squares
+    polynomial of ``degree`` through ``(nodes, f)``: exact for polynomials of that degree,
+    and for more nodes than ``degree + 1`` smaller (less noise) than the interpolating
+    polynomial's (:func:`_derivative_weights`). Nine equally spaced frames, centred: the
+    sum of squared weights 0.114 / dt^2 against five frames' Fornberg weights' 0.90 / dt^2."""
+    x = np.asarray(nodes, dtype=float) - float(at)
+    if len(x) <= degree + 1:
+        return _derivative_weights(nodes, at)
+    scale = float(np.abs(x).max()) or 1.0
+    V = (x / scale)[:, None] ** np.arange(degree + 1)[None, :]  # V[j, p] = u_j^p
+    return np.linalg.pinv(V)[1] / scale  # the fit's coefficient of u, per unit of time
 
 
 def central_differences(f, x, t: float, h: float) -> np.ndarray:
