@@ -18,16 +18,8 @@ def _ellipse(n=120):
 
 def _reference(ls, g, n, seed=0):
     """The choice among candidates projected the whole way (the seeds before CHOICE_STEPS)."""
-    values = ls.grid_values(g, 0.0)
-    near = np.zeros(values.shape, dtype=bool)
-    for k in range(g.dim):
-        lo, hi = [slice(None)] * g.dim, [slice(None)] * g.dim
-        lo[k], hi[k] = slice(0, -1), slice(1, None)
-        change = (values[tuple(lo)] > 0) != (values[tuple(hi)] > 0)
-        near[tuple(lo)] |= change
-        near[tuple(hi)] |= change
-    x, _ = project_to_surface(ls, g.points(np.flatnonzero(near)), 0.0,
-                              iterations=seeding.PROJECTION_STEPS)
+    near = seeding.near_vertices(ls.grid_values(g, 0.0), g)
+    x, _ = project_to_surface(ls, g.points(near), 0.0, iterations=seeding.PROJECTION_STEPS)
     x = x[np.isfinite(x).all(axis=1) & g.contains(x)]
     first = int(np.random.default_rng(seed).integers(len(x)))
     return x[farthest_points_reference(x, n, first)]

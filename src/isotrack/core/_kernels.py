@@ -1633,10 +1633,10 @@ def line_roots(values, p, n, lower, spacing, cell_shape, strides, steps: int):
     s, step = np.empty(len(p)), np.empty(len(p))
     values = np.asarray(values).reshape(-1)
     if len(p):
-        _line_roots_kernel(p.shape[1])(values, p, np.ascontiguousarray(n, dtype=float),
-                        np.asarray(lower, dtype=float), np.asarray(spacing, dtype=float),
-                        np.asarray(cell_shape, dtype=np.int64),
-                        np.asarray(strides, dtype=np.int64), int(steps), s, step)
+        kernel = _line_roots_kernel(p.shape[1])
+        kernel(values, p, np.ascontiguousarray(n, dtype=float), np.asarray(lower, dtype=float),
+               np.asarray(spacing, dtype=float), np.asarray(cell_shape, dtype=np.int64),
+               np.asarray(strides, dtype=np.int64), int(steps), s, step)
     return s, step
 
 
@@ -1682,7 +1682,6 @@ def line_roots_reference(values, p, n, lower, spacing, cell_shape, strides, step
     return s, step
 
 
-#: Every kernel beside its numpy reference: ``name -> (compiled, reference)``.
 # ------------------------------------------------------- farthest points
 def _farthest_points_py(x, first, out):
     """Farthest-point sampling (seeding.py): ``out[0] = first``, then each next point the
@@ -1737,6 +1736,7 @@ def farthest_points_reference(x, n: int, first: int):
     return np.asarray(chosen[:min(int(n), len(x))], dtype=np.int64)
 
 
+#: Every kernel beside its numpy reference: ``name -> (compiled, reference)``.
 KERNELS = {
     "band_stencil": (band_stencil, band_stencil_reference),
     "band_reduced_csr": (band_reduced_csr, band_reduced_csr_reference),

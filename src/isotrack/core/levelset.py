@@ -633,7 +633,7 @@ class SampledLevelSet(LevelSet):
         if not closest:
             return n
         idx, wts = multilinear_stencil(self.grid, self.grid.points(index)
-                                        - values[:, None] * n)
+                                       - values[:, None] * n)
         corners, inverse = np.unique(idx, return_inverse=True)  # neighbours share corners
         G = self._interpolated_gradient(
             idx, wts, t, lambda k, _: gradient_at(k, corners)[inverse.reshape(-1)])
