@@ -123,6 +123,7 @@ def cost():
 
 def frames_report(grid, n_frames):
     """Per frame of ``bar-spin``: s, the spin seen, the response to a unit spin (two data)."""
+    from isotrack.core._kernels import components
     from isotrack.core._util import row_norms
     from isotrack.core.continuity import _killing_at, _project, _recentre
     from isotrack.core.killing import band_system, killing_frame_part, tangent_basis
@@ -154,8 +155,8 @@ def frames_report(grid, n_frames):
                   (dF / np.einsum("nd,nd->n", band.grad, band.grad))[:, None] * band.grad):
             A, rhs, nbr, present = band_system(band, Z, w)  # the same A, the data's rhs
             if setup is None:  # the band's, whatever the data
-                setup = tr._solve_setup(band, nrm, Z, nbr, present)
-            D, null, P, _ = setup
+                setup = tr._solve_setup(band, nrm, Z, components(nbr, present))
+            D, null, P, _, _ = setup
             a, _ = solve(A, rhs, solver=tr.solver, rtol=tr.rtol, block=Z.shape[2],
                          deflation=D, coarse=P, null_space=null)
             V = np.einsum("nda,na->nd", Z, a.reshape(len(y), -1)) + w

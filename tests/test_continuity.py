@@ -116,6 +116,7 @@ def test_visibility_is_the_symmetry_test_of_the_solve():
     projects out (the same measure), and a round frame's spin direction is the rotation."""
     from isotrack.core._util import row_norms
     from isotrack.core.killing import stencil_blocks, tangent_basis
+    from isotrack.core.solvers import visibility
     from isotrack.core.tracker import _slow_modes
 
     sc = scenes.get("ellipse-spin-round", grid=96, frames=51)
@@ -140,6 +141,14 @@ def test_visibility_is_the_symmetry_test_of_the_solve():
         given = frame_modes(band, nrm, Z, np.zeros_like(band.points), None, None,
                             origin=np.full(2, 0.5), weak_rtol=0.1, components=comps)
         assert np.array_equal(given.components[0].weak, c.weak)
+        # the visibility measured once, as the tracker's solve set-up does: the same floats
+        seen = visibility(band.points, nrm, Z, comps)
+        assert np.array_equal(_slow_modes(band.points, nrm, Z, None, None, 1e-3,
+                                          deflation=False, seen=seen)[1], null)
+        shared = frame_modes(band, nrm, None, np.zeros_like(band.points), None, None,
+                             origin=np.full(2, 0.5), weak_rtol=0.1, seen=seen)
+        assert np.array_equal(shared.components[0].weak, c.weak)
+        assert np.array_equal(shared.components[0].visibility, c.visibility)
         assert c.weak.shape[1] == 1  # also weak at t = 0.3 (aspect ratio 1.07)
         w = c.weak[:, 0] / c.weak[2, 0]
         assert np.abs(w[:2]).max() < 1e-2  # the spin about the centre, not a translation

@@ -158,3 +158,16 @@ def test_row_norms_equal_numpy_norms(rng):
     for d in (2, 3):
         a = rng.normal(size=(1000, d)) * 10.0 ** rng.integers(-5, 5, size=(1000, 1))
         np.testing.assert_allclose(row_norms(a), np.linalg.norm(a, axis=1), rtol=1e-15)
+
+
+
+def test_column_sums_equal_numpy_sums(rng):
+    from isotrack.core._util import column_means, column_sums
+
+    for shape in ((1000, 3), (1000, 3, 2), (1000,), (0, 3)):
+        a = rng.normal(size=shape)
+        np.testing.assert_allclose(column_sums(a), a.sum(axis=0), rtol=0,
+                                   atol=1e-13 * max(1.0, np.abs(a).sum()))
+        assert np.shape(column_sums(a)) == a.shape[1:]
+    a = rng.normal(size=(500, 2, 3))
+    np.testing.assert_allclose(column_means(a), a.mean(axis=0), rtol=0, atol=1e-15)

@@ -108,10 +108,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ._util import row_norms
+from ._util import column_means, row_norms
 from .field import VelocityField
-from .killing import killing_fields, killing_frame_part
+from .killing import killing_fields
 from .parallel import pack_field, unpack_field
+from .solvers.nullspace import visibility
 
 __all__ = ["FrameModes", "frame_modes", "carry", "carry_stream", "apply_correction",
            "run_start", "MAX_RUN", "CARRY_TIME"]
@@ -200,7 +201,7 @@ def _gram(y):
     (:func:`isotrack.core.killing.killing_fields` is the reference; a test checks).
     """
     n, d = y.shape
-    m = y.mean(axis=0)
+    m = column_means(y)
     M = (y.T @ y) / n
     if d == 2:
         return np.array([[1.0, 0.0, -m[1]], [0.0, 1.0, m[0]], [-m[1], m[0], M[0, 0] + M[1, 1]]])
@@ -215,11 +216,11 @@ def _project(y, v):
     """``mean_i R_i^T v_i`` for fields ``v`` (n, d, j) at points ``y`` (n, d): (r, j)."""
     if y.shape[1] == 2:
         rot = -y[:, 1, None] * v[:, 0] + y[:, 0, None] * v[:, 1]
-        return np.concatenate([v.mean(axis=0), rot.mean(axis=0)[None]], axis=0)
+        return np.concatenate([column_means(v), column_means(rot)[None]], axis=0)
     y0, y1, y2 = (y[:, k, None] for k in range(3))
     rot = np.stack([y1 * v[:, 2] - y2 * v[:, 1], y2 * v[:, 0] - y0 * v[:, 2],
                     y0 * v[:, 1] - y1 * v[:, 0]], axis=1)  # y x v
-    return np.concatenate([v.mean(axis=0), rot.mean(axis=0)], axis=0)
+    return np.concatenate([column_means(v), column_means(rot)], axis=0)
 
 
 def _killing_at(y, C):
@@ -235,7 +236,7 @@ def _killing_at(y, C):
 
 
 def frame_modes(band, normals, frames, values, nbr, present, *, origin,
-                weak_rtol, components=None) -> FrameModes:
+                weak_rtol, components=None, seen=None) -> FrameModes:
     """Rigid parts and weakly determined Killing fields of one frame's field, per component.
 
     A Killing direction K (unit RMS velocity) is weak where its visibility ``s``,
@@ -262,6 +263,10 @@ def frame_modes(band, normals, frames, values, nbr, present, *, origin,
     components : (n_comp, label), optional
         The graph's connected components where the caller has them (``nbr`` and
         ``present`` are then not read).
+    seen : Visibility, optional
+        The frame's :func:`isotrack.core.solvers.visibility`, where the solve's
+        set-up measured it (``nbr``, ``present``, ``components`` and ``frames``
+        are then not read).
 
     Returns
     -------
@@ -269,25 +274,18 @@ def frame_modes(band, normals, frames, values, nbr, present, *, origin,
     """
     from ._kernels import components as graph_components  # (numba loads with the first frame)
 
-
     points = band.points
-    nv, d = points.shape
     origin = np.asarray(origin, float)
-    n_comp, label = graph_components(nbr, present) if components is None else components
-    m0 = points.mean(axis=0)
-    y = points - m0  # visibility exactly as the tracker's symmetry test measures it
-    ZR = killing_frame_part(frames, y)
-    NR = killing_frame_part(normals[:, :, None], y)[:, 0, :]
-    r = ZR.shape[2]
+    if seen is None:
+        graph = graph_components(nbr, present) if components is None else components
+        seen = visibility(points, normals, frames, graph)  # as the tracker's symmetry test
+    n_comp, label, m0 = seen.n_comp, seen.label, seen.centre
     comps = []
     for c in range(n_comp):
         sel = slice(None) if n_comp == 1 else label == c
         x = points[sel]
         n_c = len(x)
-        Zc, Nc = ZR[sel].reshape(-1, r), NR[sel]
-        scale = np.maximum(np.sqrt((Zc * Zc).sum(axis=0) / n_c), 1e-300)
-        lam, U = np.linalg.eigh((Nc.T @ Nc) / (n_c * np.outer(scale, scale)))
-        s = np.sqrt(np.maximum(lam, 0.0))  # ascending
+        s, U, scale = seen.s[c], seen.U[c], seen.scale[c]  # s ascending
         yo = x - origin
         G = _gram(yo)
         V = values[sel]
@@ -302,7 +300,7 @@ def frame_modes(band, normals, frames, values, nbr, present, *, origin,
         nrm = normals[sel]
         u = K - nrm[:, :, None] * np.einsum("nd,ndj->nj", nrm, K)[:, None, :]
         D = np.linalg.solve(G, _project(yo, u))
-        cen = x.mean(axis=0)
+        cen = column_means(x)
         rad = float(np.sqrt(np.einsum("nd,nd->", x - cen, x - cen) / n_c))
         comps.append(Component(cen, rad, G, theta, C, s[keep], D))
     out = FrameModes(origin, float(weak_rtol), comps)

@@ -17,7 +17,8 @@ One package, one of each part, whatever the array module:
   product ``P^T A P``;
 - :mod:`.blocks`: matrices in block rows (block-CSR): the compiled products
   and diagonal blocks the loop and the preconditioner take from them;
-- :mod:`.nullspace`: the null space and slow modes (:func:`slow_modes`) and
+- :mod:`.nullspace`: what the normal data see of each Killing field
+  (:func:`visibility`), the null space and slow modes (:func:`slow_modes`) and
   the projection onto the complement (:class:`Complement`).
 
 Named solvers (``solver=`` of :func:`solve` and :class:`~isotrack.Tracker`):
@@ -55,13 +56,13 @@ from .coarse import (
     killing_coarse_space,
 )
 from .krylov import SolveInfo, host_dot, pcg_iterations
-from .nullspace import Complement, slow_modes
+from .nullspace import Complement, Visibility, slow_modes, visibility
 from .twolevel import TwoLevel, block_jacobi, to_csr
 
 __all__ = ["SolveInfo", "solve", "SOLVERS", "TwoLevel", "pcg_iterations", "block_jacobi",
-           "Complement", "slow_modes", "aggregate_size", "aggregate", "killing_candidates",
-           "fit_candidates", "killing_coarse_space", "galerkin_product", "check_solver",
-           "host_operator", "BlockOperator", "block_rows_of"]
+           "Complement", "Visibility", "visibility", "slow_modes", "aggregate_size", "aggregate",
+           "killing_candidates", "fit_candidates", "killing_coarse_space", "galerkin_product",
+           "check_solver", "host_operator", "BlockOperator", "block_rows_of"]
 
 SOLVERS = ("auto", "deflated", "pcg", "cg")
 

@@ -1,6 +1,8 @@
 """The known null space of the reduced system and its slowest modes (Theorem 3).
 
-:func:`slow_modes` finds them from the band; :class:`Complement` projects onto
+:func:`visibility` measures how well one frame's normal data see each Killing
+field; :func:`slow_modes` takes the null space and the deflation space from
+it; :class:`Complement` projects onto
 the orthogonal complement of the null space, in any array module: the one
 projection every solver applies to the right-hand side, the operator, the
 preconditioner and the result, so that the solution is the least-norm one.
@@ -8,9 +10,13 @@ preconditioner and the result, so that the solution is the least-norm one.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-__all__ = ["Complement", "slow_modes"]
+from .._util import column_means, column_sums
+
+__all__ = ["Complement", "Visibility", "visibility", "slow_modes"]
 
 
 class Complement:
@@ -37,8 +43,77 @@ class Complement:
         return v if self.U is None else v - self.U @ (self.U.T @ v)
 
 
+@dataclass
+class Visibility:
+    """How well one frame's normal data see each Killing field, per connected component.
+
+    The Killing fields R (about ``centre``) are scaled to unit RMS tangential
+    part on a component, ``R / scale``; the singular values ``s`` of their
+    normal parts (RMS over the component's vertices) say how much of each
+    direction the normal data show: ``s = 0`` for an exact symmetry (Theorem 3).
+    The null space (:func:`slow_modes`) and the continuity's weak directions
+    (:func:`isotrack.core.continuity.frame_modes`) both read it: one frame
+    measures it once.
+
+    Attributes
+    ----------
+    centre : (d,) float
+        Centroid of the band's vertices, the Killing fields' centre.
+    n_comp : int
+    label : (nv,) int
+        Component of each vertex.
+    s : list of (r,) float
+        Per component, ascending.
+    U : list of (r, r) float
+        Per component, the directions of ``s`` (columns), in scaled coordinates:
+        direction j is the Killing field with coefficients ``U[:, j] / scale``.
+    scale : list of (r,) float
+    frame_part : (nv, q, r) float or None
+        ``Z^T R`` at the vertices, the tangential parts; the null space and the
+        deflation vectors are made of it (drop it after: ``nv q r`` floats).
+    """
+
+    centre: np.ndarray
+    n_comp: int
+    label: np.ndarray
+    s: list
+    U: list
+    scale: list
+    frame_part: np.ndarray | None = None
+
+
+def visibility(points, normals, Z, components) -> Visibility:
+    """The :class:`Visibility` of the Killing fields at band vertices ``points`` (nv, d).
+
+    ``normals`` (nv, d) unit normals, ``Z`` (nv, d, q) the frames of the
+    unknowns, ``components`` ``(n_comp, label)`` of the band's vertex graph
+    (:func:`isotrack.core._kernels.components`).
+    """
+    from ..killing import killing_frame_part
+
+    n_comp, label = components
+    centre = column_means(points)
+    y = points - centre  # the Killing fields about the centroid
+    ZR = killing_frame_part(Z, y)  # tangential part, reduced coordinates (nv, q, r)
+    NR = killing_frame_part(normals[:, :, None], y)[:, 0, :]  # normal part (nv, r)
+    r = ZR.shape[2]
+    out = Visibility(centre, n_comp, label, [], [], [], ZR)
+    for c in range(n_comp):  # components are few; each step is vectorised
+        sel = slice(None) if n_comp == 1 else label == c  # one component: views, no copies
+        # the singular values and right vectors of NR / (sqrt(n) scale), from its r x r
+        # Gram matrix (symmetry_rtol, 1e-3, is far above the round-off it squares)
+        Zc, Nc = ZR[sel].reshape(-1, r), NR[sel]
+        n_c = len(Nc)
+        scale = np.maximum(np.sqrt(column_sums(Zc * Zc) / n_c), 1e-300)
+        lam, U = np.linalg.eigh((Nc.T @ Nc) / (n_c * np.outer(scale, scale)))
+        out.s.append(np.sqrt(np.maximum(lam, 0.0)))
+        out.U.append(U)
+        out.scale.append(scale)
+    return out
+
+
 def slow_modes(points, normals, Z, nbr, present, symmetry_rtol, *, deflation=True,
-               components=None):
+               components=None, seen=None):
     """Deflation space and exact null space of the reduced system.
 
     Per connected component of the band, the Killing fields projected onto the
@@ -63,6 +138,9 @@ def slow_modes(points, normals, Z, nbr, present, symmetry_rtol, *, deflation=Tru
         The graph's connected components
         (:func:`isotrack.core._kernels.components`) where the caller has them;
         ``nbr`` and ``present`` are then not read (None will do).
+    seen : Visibility, optional
+        The frame's :func:`visibility`, where the caller has it (with its
+        ``frame_part``); ``nbr``, ``present`` and ``components`` are then not read.
 
     Returns
     -------
@@ -72,36 +150,25 @@ def slow_modes(points, normals, Z, nbr, present, symmetry_rtol, *, deflation=Tru
         Orthonormal null-space vectors in reduced coordinates.
     """
     from .._kernels import components as graph_components
-    from ..killing import killing_frame_part
 
-    nv, d = points.shape
-    q = Z.shape[2]
-    n_comp, label = graph_components(nbr, present) if components is None else components
-    y = points - points.mean(axis=0)  # the Killing fields about the centroid
-    ZR = killing_frame_part(Z, y)  # tangential part, reduced coordinates (nv, q, r)
-    NR = killing_frame_part(normals[:, :, None], y)[:, 0, :]  # normal part (nv, r)
+    if seen is None:
+        comps = graph_components(nbr, present) if components is None else components
+        seen = visibility(points, normals, Z, comps)
+    nv, q = Z.shape[0], Z.shape[2]
+    ZR, n_comp, label = seen.frame_part, seen.n_comp, seen.label
     r = ZR.shape[2]
     cols, nulls = [], []
-    for c in range(n_comp):  # components are few; each step is vectorised
-        sel = slice(None) if n_comp == 1 else label == c  # one component: views, no copies
+    for c in range(n_comp):
+        sel = slice(None) if n_comp == 1 else label == c
         if deflation:
             block = np.zeros((nv, q, r))
             block[sel] = ZR[sel]
             cols.append(block.reshape(-1, r))
-        # Killing fields with vanishing normal part on this component: the singular
-        # values and right vectors of Ncomp = NR / (sqrt(n) scale), from its r x r Gram
-        # matrix (the threshold symmetry_rtol, 1e-3, is far above the round-off it squares)
-        Zc, Nc = ZR[sel].reshape(-1, r), NR[sel]
-        n_c = len(Nc)
-        scale = np.maximum(np.sqrt((Zc * Zc).sum(axis=0) / n_c), 1e-300)
-        lam, V = np.linalg.eigh((Nc.T @ Nc) / (n_c * np.outer(scale, scale)))
-        s, vt = np.sqrt(np.maximum(lam[::-1], 0.0)), V[:, ::-1].T
-        s_full = np.zeros(r)
-        s_full[: len(s)] = s
-        null_c = vt[s_full < symmetry_rtol * max(1.0, s_full.max())]
-        for cvec in null_c:
+        # Killing fields with vanishing normal part on this component (largest s first)
+        s, vt = seen.s[c][::-1], seen.U[c][:, ::-1].T
+        for cvec in vt[s < symmetry_rtol * max(1.0, s.max())]:
             u = np.zeros((nv, q))
-            u[sel] = ZR[sel] @ (cvec / scale)
+            u[sel] = ZR[sel] @ (cvec / seen.scale[c])
             nulls.append(u.ravel())
     D = np.concatenate(cols, axis=1) if deflation else None
     if nulls:
