@@ -72,6 +72,18 @@ without continuity) and 1.22e-2 (75^3, 50 frames; 1.20e-2 without, 1.23e-2
 with the default): the bar's error does not follow the whole body's rigid
 part, which for the bar moves its fixed first segment too.
 
+Two more rules that do not separate them (``bar`` at 50^3, ``bar-spin`` at 60^3, 26
+frames each). The spin as most of the body shows it (the median over 12 slabs across
+the weak axis of each slab's coefficient, where the whole body's is a mean): the
+paper's bar's own fields already spin its fixed first segment, 0.01-0.02 (in RMS
+velocity of a unit direction) in each of its slabs at s = 0.1-0.2, so the median is
+the mean (0.013-0.024 against 0.012-0.030). Carrying only into runs that a determined
+frame bounds (so that a sequence weak throughout keeps its least-norm fields): at
+``weak_rtol=0.3`` that leaves the paper's bar as solved without continuity (its s
+never exceeds 0.245; 1.306e-2) and ``bar-spin`` at 97%, but also leaves the ellipse
+and the spheroid through their round frames without spin, since theirs peak at 0.29
+and 0.20.
+
 Before, the weights were per frame (as ``carry`` without times still does):
 the frames' own terms added up with their number while first differences
 shrank with the spacing, so finer frames leaned more on what each frame
