@@ -124,6 +124,32 @@ def test_normal_speeds_reach_the_tracker(tmp_path, capsys, speeds):
     np.testing.assert_allclose(res.positions, want.positions, rtol=0, atol=1e-12)
 
 
+def test_weak_rtol_reaches_the_tracker(tmp_path, capsys):
+    """``--weak-rtol`` on a spin through a round frame (values only): the trajectories are
+    those of ``Tracker(weak_rtol=...)``, not the default's; a value outside (0, 1) is a
+    one-line usage error."""
+    from isotrack import Tracker
+    from isotrack.core.levelset import SampledLevelSet
+
+    path, out = tmp_path / "spin.npz", tmp_path / "out.npz"
+    assert main(["make-scene", "ellipse-spin-round", "--grid", "64", "--frames", "11",
+                 "--out", str(path)]) == 0
+    np.save(tmp_path / "seeds.npy", scenes.get("ellipse-spin-round", grid=64, frames=11).seeds(8))
+    assert main(["track", str(path), "--seeds", str(tmp_path / "seeds.npy"), "--out", str(out),
+                 "--weak-rtol", "0.3", "--quiet"]) == 0
+    res = load_trajectories(out)
+    ls = SampledLevelSet.load(path)
+    want = Tracker(ls, weak_rtol=0.3).track(res.positions[0], ls.times).positions
+    np.testing.assert_allclose(res.positions, want, rtol=0, atol=1e-12)
+    default = Tracker(ls).track(res.positions[0], ls.times).positions
+    assert np.abs(default - want).max() > 1e-6
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(["track", str(path), "--seeds", "4", "--out", str(out), "--weak-rtol", "1.5"])
+    err = capsys.readouterr().err
+    assert "must be a number between 0 and 1, got 1.5" in err and "Traceback" not in err
+
+
 def test_bad_input_gives_one_line_and_no_output(tmp_path, capsys):
     for expected, path in _bad_inputs(tmp_path).items():
         out = tmp_path / "never.npz"

@@ -246,7 +246,7 @@ def test_spin_that_stops_is_not_carried_on():
 @pytest.mark.slow
 @pytest.mark.parametrize("frames", [26, 51])
 def test_bar_spin_before_the_bend_is_recovered_from_later_frames(frames):
-    """Frames with s < 0.3 count as weak here (weak_rtol, default 0.1): the bar's first
+    """Frames with s < 0.3 count as weak here (weak_rtol, default 0.05): the bar's first
     bent frames show a fraction of its spin (0.4 at s = 0.075, 0.9 at s = 0.2). At 51
     frames as at 26 (97% both; 70% at 51 frames with weights per frame)."""
     sc = scenes.get("bar-spin", grid=60, frames=frames)
@@ -258,6 +258,31 @@ def test_bar_spin_before_the_bend_is_recovered_from_later_frames(frames):
     turn, turn_true = (a[k] - a[0]).mean(), (b[k] - b[0]).mean()
     assert abs(turn_true - SPIN_RATE * sc.times[k]) < 1e-9
     assert abs(turn / turn_true - 1) < 0.1, (turn, turn_true)
+
+
+def _paper_bar_far_error(sc, **opts):
+    """Fig. 11 as ``reproduce`` measures it: the mean final distance to the truth, over the
+    size, of the particles more than 1.5 radii (axially) from both joints."""
+    from isotrack.experiments.reproduce import PAPER_EPS
+    from isotrack.scenes.paper import BAR_JOINTS, BAR_RADIUS
+
+    P = Tracker(sc.levelset, sc.grid, eps=PAPER_EPS, on_lost="keep",
+                **opts).track(sc.seeds(150 if sc.grid.shape[0] <= 50 else 400)).positions
+    err = np.linalg.norm(P[-1] - sc.truth(P[0], sc.times[-1]), axis=1) / sc.size
+    far = np.min(np.abs(P[0, :, 0, None] - BAR_JOINTS[1:3, 0][None]), axis=1) > 1.5 * BAR_RADIUS
+    return err[far].mean()
+
+
+@pytest.mark.parametrize("grid, frames", [(50, 26), pytest.param(75, 50, marks=pytest.mark.slow)])
+def test_paper_bar_is_no_farther_off_with_the_default_continuity(grid, frames):
+    """The paper's bar starts from rest: its nearly straight frames must not take the faint
+    spin its first bent frames show about its axis. Measured (without / 0.05 / 0.1 / 0.3):
+    1.306e-2 / 1.266e-2 / 1.290e-2 / 1.440e-2 at 50^3 and 26 frames, 1.205e-2 / 1.197e-2 /
+    1.271e-2 / 1.464e-2 at 75^3 and 50 frames (reproduce's quick and full runs)."""
+    sc = scenes.get("bar", grid=grid, frames=frames)
+    off = _paper_bar_far_error(sc, temporal_symmetry=False)
+    on = _paper_bar_far_error(sc)
+    assert on <= off, (on, off)  # weak_rtol=0.3 fails it (1.440e-2 at 50^3)
 
 
 # ------------------------------------------------- what must not change

@@ -40,6 +40,13 @@ def _positive_float(s):
     return v
 
 
+def _fraction(s):
+    v = float(s)
+    if not 0 < v < 1:
+        raise argparse.ArgumentTypeError(f"must be a number between 0 and 1, got {s}")
+    return v
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -147,6 +154,11 @@ def build_parser() -> argparse.ArgumentParser:
                    default=None,
                    help="take every frame's own least-norm field, with no spin along its "
                         "near-symmetries (by default their spin comes from the frames around)")
+    t.add_argument("--weak-rtol", type=_fraction, default=None, metavar="R",
+                   help="Killing fields whose normal part is below R of their tangential part "
+                        "take their spin from the frames around (default 0.05); 0.3 for a "
+                        "shape known to spin through its near-round frames, such as a thin "
+                        "bar that spins before it bends")
     t.add_argument("--quiet", action="store_true", help="print nothing on success")
     where = t.add_mutually_exclusive_group()
     where.add_argument("--threads", type=_positive_int, default=None, metavar="N",
@@ -402,6 +414,7 @@ def _cmd_track(args) -> int:
                                      symmetry_rtol=args.symmetry_rtol,
                                      backend=args.backend,
                                      temporal_symmetry=args.temporal_symmetry,
+                                     weak_rtol=args.weak_rtol,
                                      gradient_order=_gradient_order(args.gradient_order),
                                      normal_speeds=args.normal_speeds).items()
                if v is not None}

@@ -42,19 +42,29 @@ an exact symmetry (``h = 0``) takes its spin from the neighbours only, and as
 ``weak_rtol`` trades two cases that the data cannot tell apart. The bar of
 ``bar-spin`` at 60^3 (26 frames) shows 0.39 of its true spin at s = 0.075, 0.72
 at s = 0.11, 0.91 at s = 0.2: carried from frames with s up to 0.3
-(``weak_rtol=0.3``) its straight phase gets 97% of the spin, with the default
-0.1 47%. The paper's bar (``bar``, Fig. 11) starts from rest, and its frames
-with s = 0.1-0.2 show a spin about its axis that the truth has only in part
-(the truth's grows with the skew bend, from 0): carried back to t = 0 from
-them, its error away from the joints grows from 1.34e-2 to 1.40e-2 (0.2);
-with the default 0.1 it is 1.33e-2 (50^3, 26 frames, as ``reproduce --quick``).
+(``weak_rtol=0.3``) its straight phase gets 97% of the spin, with 0.1 47%, with
+the default 0.05 21% (51 frames: 97%, 47%, 25%). The paper's bar (``bar``,
+Fig. 11) starts from rest, and its frames with s = 0.05-0.25 show a spin about
+its axis that the truth has only in part (the truth's grows with the skew bend,
+from 0): carried back to t = 0 from them, its error away from the joints is, as
+``reproduce`` measures it (without continuity / 0.05 / 0.1 / 0.3):
+
+- 50^3, 26 frames (``--quick``): 1.306e-2 / 1.266e-2 / 1.290e-2 / 1.440e-2;
+- 75^3, 50 frames (the full run): 1.205e-2 / 1.197e-2 / 1.271e-2 / 1.464e-2.
+
+The default is the largest of these thresholds with which the continuity wins
+(or ties) on every case against the least-norm fields: the ellipse and the
+spheroid through their round frames, both bars, mean curvature flow (which only
+0.1 moves, by 5e-4 of its figure) and the real-data rows (the same floats at 0.05
+and 0.1). Where a shape is known to spin through its symmetric frames,
+``weak_rtol=0.3`` carries the spin from frames that see it better.
 
 Where the bar's spin goes (``benchmarks/spin_through_symmetry.py --frames``):
 not into the solve, which returns a Killing field K exactly from data ``n . K``,
 but into the data: at the joints' creases the finite-difference gradient
 disagrees with F_t, and a unit spin as F itself shows it (F's derivative along
 K) comes back at 0.58 (s = 0.076), 0.80 (0.11), 0.96 (0.17); with the capsules'
-exact gradient the default gives the straight phase 90%. Weights alone do not
+exact gradient ``weak_rtol=0.1`` gives the straight phase 90%. Weights alone do not
 separate the two scenes: of some 60 choices of h and of the threshold, each
 that gives the straight phase 90% gives the bar 1.47e-2 or more. Dividing each
 frame's value by that response (one more solve per weak direction) reaches
@@ -69,7 +79,7 @@ alone sees 0.95 of it at s = 0.041 and 1.0 from s = 0.076. Taken as each weak
 frame's value (``weak_rtol=0.2``), it gives the straight phase 107% (26
 frames) and 94% (51), and the paper's bar 1.39e-2 (50^3, 26 frames; 1.34e-2
 without continuity) and 1.22e-2 (75^3, 50 frames; 1.20e-2 without, 1.23e-2
-with the default): the bar's error does not follow the whole body's rigid
+with 0.1): the bar's error does not follow the whole body's rigid
 part, which for the bar moves its fixed first segment too.
 
 Two more rules that do not separate them (``bar`` at 50^3, ``bar-spin`` at 60^3, 26
@@ -88,7 +98,7 @@ Before, the weights were per frame (as ``carry`` without times still does):
 the frames' own terms added up with their number while first differences
 shrank with the spacing, so finer frames leaned more on what each frame
 shows, and the spin carried fell with the frame count. ``bar-spin``'s
-straight phase at 60^3 got 47% / 27% of its spin at 26 / 51 frames (default),
+straight phase at 60^3 got 47% / 27% of its spin at 26 / 51 frames (0.1),
 97% / 70% with ``weak_rtol=0.3``, 84% / 53% sampled (values only), and with
 the capsules' exact gradients 90% / 80% / 69% at 26 / 51 / 101 frames. With
 the time weights: 47% / 47%, 97% / 97%, 84% / 76% and 90% / 89% / 88%. ``tau``

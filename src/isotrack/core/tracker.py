@@ -461,8 +461,11 @@ class Tracker:
         against its neighbours, the less the weaker; a frame without any is
         left as solved. Larger values carry spins through more of the frames
         that see them poorly: a thin bar's frames show 0.9 of its spin at
-        0.2 and 0.4 at 0.075 (60^3); but a shape that starts from rest gets
-        the spin of those frames too (:mod:`isotrack.core.continuity`).
+        0.2 and 0.4 at 0.075 (60^3), and ``weak_rtol=0.3`` gives its straight
+        phase 97% of the spin, the default 21%; but a shape that starts from
+        rest gets the spin of those frames too (the paper's bar, Fig. 11: 12%
+        farther off at 0.3, 1% closer at the default, against the least-norm
+        fields; :mod:`isotrack.core.continuity`).
     backend : {"numpy", "cupy"}
         Where the linear solve runs: this CPU, or an NVIDIA GPU with CuPy
         (:mod:`isotrack.core.gpu`; solvers "auto" and "pcg"). The band and the
@@ -495,7 +498,7 @@ class Tracker:
     def __init__(self, ls, grid=None, *, eps=None, eps_bar=None, crit_rtol=1e-2,
                  solver="auto", rtol=None, method="akvf", backend="numpy", on_lost="keep",
                  normal_smoothing=None, symmetry_rtol=1e-3, constraint="auto",
-                 temporal_symmetry=True, weak_rtol=0.1, slack=None, gradient_order="auto",
+                 temporal_symmetry=True, weak_rtol=0.05, slack=None, gradient_order="auto",
                  normal_speeds="auto"):
         if grid is None:
             grid = getattr(ls, "grid", None)
