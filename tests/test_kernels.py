@@ -190,6 +190,10 @@ def _cases(name, rng):
         lattice = np.stack(np.meshgrid(np.arange(6.0), np.arange(5.0), indexing="ij"), -1)
         return [(rng.standard_normal((400, 3)), 60, 7), (rng.uniform(size=(300, 2)), 300, 0),
                 (lattice.reshape(-1, 2), 12, 3), (rng.standard_normal((5, 3)), 9, 4)]
+    if name == "inverse_3x3":  # symmetric positive definite blocks, some badly conditioned
+        B = rng.standard_normal((500, 3, 3))
+        M = B @ B.transpose(0, 2, 1) + 1e-3 * np.eye(3)
+        return [(M,), (M[:1] * 1e6,), (M[:0],)]
     raise AssertionError(f"no test inputs for kernel {name!r}")
 
 

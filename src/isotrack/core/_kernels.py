@@ -22,7 +22,7 @@ __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_reduced_bsr",
            "aggregate_centroids", "block_diagonal", "penalised_diagonal", "block_rows",
            "block_matvec", "aggregate_galerkin", "project_block_rows", "aggregate_restrict",
            "aggregate_prolong",
-           "narrow_distance", "line_roots", "farthest_points"]
+           "narrow_distance", "line_roots", "farthest_points", "inverse_3x3"]
 
 def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, present):
     """Slot incidence, stencil neighbours and their presence per band vertex (killing.py).
@@ -581,6 +581,36 @@ def block_diagonal(A, q: int) -> np.ndarray:
     n = A.shape[0]
     out = np.zeros((n // q, q, q))
     _block_diagonal_jit(A.indptr, A.indices, A.data, int(q), out)
+    return out
+
+
+# -------------------------------------------------- inverses of 3 x 3 blocks
+def _inverse_3x3_py(M, out):
+    """``out[m] = adj(M[m]) / det(M[m])`` for symmetric 3 x 3 blocks (their upper triangle
+    read), in :func:`inverse_3x3_reference`'s order of operations: the same floats."""
+    for m in range(M.shape[0]):
+        a, b, c = M[m, 0, 0], M[m, 0, 1], M[m, 0, 2]
+        e, f, i = M[m, 1, 1], M[m, 1, 2], M[m, 2, 2]
+        A00, A01, A02 = e * i - f * f, c * f - b * i, b * f - c * e
+        A11, A12, A22 = a * i - c * c, b * c - a * f, a * e - b * b
+        det = a * A00 + b * A01 + c * A02
+        out[m, 0, 0], out[m, 0, 1], out[m, 0, 2] = A00 / det, A01 / det, A02 / det
+        out[m, 1, 0], out[m, 1, 1], out[m, 1, 2] = A01 / det, A11 / det, A12 / det
+        out[m, 2, 0], out[m, 2, 1], out[m, 2, 2] = A02 / det, A12 / det, A22 / det
+
+
+_inverse_3x3_jit = numba.njit(cache=True, nogil=True)(_inverse_3x3_py)
+
+
+def inverse_3x3(M) -> np.ndarray:
+    """Inverses ``(n, 3, 3)`` of symmetric positive definite blocks ``M`` (n, 3, 3), one pass.
+
+    numpy's cofactors gather each entry across the blocks and stack nine columns back:
+    3.3 ms for a 75^3 band's 21.8k blocks, 120 ms at 256^3 (448k).
+    """
+    M = np.ascontiguousarray(M, dtype=float)
+    out = np.empty_like(M)
+    _inverse_3x3_jit(M, out)
     return out
 
 
@@ -1195,6 +1225,18 @@ def block_diagonal_reference(A, q: int) -> np.ndarray:
     return out
 
 
+def inverse_3x3_reference(M, xp=np):
+    """:func:`inverse_3x3` by vectorised cofactors, in any array module ``xp`` (also the
+    device's code: :func:`isotrack.core.solvers.twolevel.block_jacobi`)."""
+    a, b, c = M[:, 0, 0], M[:, 0, 1], M[:, 0, 2]
+    e, f, i = M[:, 1, 1], M[:, 1, 2], M[:, 2, 2]
+    A00, A01, A02 = e * i - f * f, c * f - b * i, b * f - c * e
+    A11, A12, A22 = a * i - c * c, b * c - a * f, a * e - b * b
+    det = a * A00 + b * A01 + c * A02
+    adj = xp.stack([A00, A01, A02, A01, A11, A12, A02, A12, A22], axis=1).reshape(-1, 3, 3)
+    return adj / det[:, None, None]
+
+
 def aggregate_galerkin_reference(rows, agg, vals, na):
     """:func:`aggregate_galerkin` by scipy's products with the full prolongation."""
     import scipy.sparse as sp
@@ -1760,4 +1802,5 @@ KERNELS = {
     "narrow_distance": (narrow_distance, narrow_distance_reference),
     "line_roots": (line_roots, line_roots_reference),
     "farthest_points": (farthest_points, farthest_points_reference),
+    "inverse_3x3": (inverse_3x3, inverse_3x3_reference),
 }

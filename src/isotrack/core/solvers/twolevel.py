@@ -92,7 +92,7 @@ def block_jacobi(A, q: int, *, xp=np, compiled=None):
         start = xp.arange(n) * q
         blocks = xp.stack([xp.stack([diags[t - s][start + min(s, t)] for t in range(q)],
                                     axis=1) for s in range(q)], axis=1)  # (n, q, q)
-    inv = _inverse_3x3(blocks, xp) if q == 3 else xp.linalg.inv(blocks)
+    inv = _inverse_3x3(blocks, xp, compiled) if q == 3 else xp.linalg.inv(blocks)
     if compiled and q == 3:  # one compiled pass: 3x numpy's einsum over the blocks
         return _diagonal_product(inv)
     return lambda r: xp.einsum("nst,nt->ns", inv, r.reshape(n, q)).ravel()
@@ -112,18 +112,13 @@ def _diagonal_product(inv):
     return lambda r: block_matvec(bptr, bind, inv, np.ascontiguousarray(r, dtype=float))
 
 
-def _inverse_3x3(M, xp):
-    """Inverses of symmetric positive definite 3 x 3 blocks ``(n, 3, 3)`` by their adjugates.
+def _inverse_3x3(M, xp, compiled):
+    """Inverses of symmetric positive definite 3 x 3 blocks ``(n, 3, 3)`` by their adjugates:
+    one compiled pass on the host (:func:`isotrack.core._kernels.inverse_3x3`), else
+    vectorised cofactors (4x faster than LAPACK's batched ``inv`` on 20k blocks)."""
+    from .._kernels import inverse_3x3, inverse_3x3_reference
 
-    Vectorised cofactors, 4x faster than LAPACK's batched ``inv`` on 20k blocks.
-    """
-    a, b, c = M[:, 0, 0], M[:, 0, 1], M[:, 0, 2]
-    e, f, i = M[:, 1, 1], M[:, 1, 2], M[:, 2, 2]
-    A00, A01, A02 = e * i - f * f, c * f - b * i, b * f - c * e
-    A11, A12, A22 = a * i - c * c, b * c - a * f, a * e - b * b
-    det = a * A00 + b * A01 + c * A02
-    adj = xp.stack([A00, A01, A02, A01, A11, A12, A02, A12, A22], axis=1).reshape(-1, 3, 3)
-    return adj / det[:, None, None]
+    return inverse_3x3(M) if compiled else inverse_3x3_reference(M, xp)
 
 
 def _host_coarse_solver(Ac, reg):
