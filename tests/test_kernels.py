@@ -190,11 +190,48 @@ def _cases(name, rng):
         lattice = np.stack(np.meshgrid(np.arange(6.0), np.arange(5.0), indexing="ij"), -1)
         return [(rng.standard_normal((400, 3)), 60, 7), (rng.uniform(size=(300, 2)), 300, 0),
                 (lattice.reshape(-1, 2), 12, 3), (rng.standard_normal((5, 3)), 9, 4)]
+    if name == "fd_gradient":
+        return [args for args, _ in _gradient_cases(rng)]
     if name == "inverse_3x3":  # symmetric positive definite blocks, some badly conditioned
         B = rng.standard_normal((500, 3, 3))
         M = B @ B.transpose(0, 2, 1) + 1e-3 * np.eye(3)
         return [(M,), (M[:1] * 1e6,), (M[:0],)]
     raise AssertionError(f"no test inputs for kernel {name!r}")
+
+
+def _gradient_cases(rng):
+    """:func:`fd_gradient`'s inputs: a sphere's distance and its absolute value (a kink on
+    the surface) in float64 and float32, on 2D and 3D grids of unequal spacings, at
+    vertices near the surface and at random ones (the faces included)."""
+    from isotrack.core.grid import Grid
+    from isotrack.core.levelset import KINK_RATIO, KINK_SLOPE
+
+    cases = []
+    for shape in ((23, 19), (14, 12, 11)):
+        g = Grid(shape, (0.0,) * len(shape), (1.0, 1.3, 0.9)[:len(shape)])
+        x = g.points(np.arange(g.n_vertices))
+        f = np.linalg.norm(x - 0.5, axis=1) - 0.3
+        idx = np.concatenate([np.flatnonzero(np.abs(f) < 0.15),
+                              rng.integers(0, g.n_vertices, 50), [0, g.n_vertices - 1]])
+        for values in (f, np.abs(f) - 0.05, f.astype(np.float32),
+                       np.abs(f).astype(np.float32) - np.float32(0.05)):
+            for kinks in (True, False):
+                cases.append(((values, idx, g.shape, g.strides, g.spacing, kinks,
+                               KINK_SLOPE, KINK_RATIO), None))
+    return cases
+
+
+def test_fd_gradient_is_numpys_float_for_float(rng):
+    """The compiled gradient keeps numpy's order of operations and float32 arithmetic, and
+    some of these vertices straddle the kink (the one-sided differences are taken)."""
+    kinked = 0
+    for args, _ in _gradient_cases(rng):
+        got, want = K.fd_gradient(*args), K.fd_gradient_reference(*args)
+        assert np.array_equal(got, want)
+        if args[5]:
+            plain = K.fd_gradient_reference(*args[:5], False, *args[6:])
+            kinked += int((got != plain).any(axis=1).sum())
+    assert kinked > 0
 
 
 def _line_cases(rng):

@@ -892,45 +892,12 @@ def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid, *,
         raise ValueError(f"order must be 2 or 4, got {order}")
     if order == 4:
         return _fourth_order_gradient(values, index, grid, kinks)
-    flat = values.reshape(-1)
-    index = np.asarray(index)
-    multi = np.unravel_index(index, grid.shape)
-    out = np.empty((len(index), grid.dim))
-    central = out if not kinks else np.empty_like(out)
-    for k in range(grid.dim):  # d slices, each vectorised over all vertices
-        i = multi[k]
-        n, s, h = grid.shape[k], grid.strides[k], grid.spacing[k]
-        ip = np.minimum(i + 1, n - 1)
-        im = np.maximum(i - 1, 0)
-        f0 = flat[index]
-        fp, fm = flat[index + (ip - i) * s], flat[index + (im - i) * s]
-        central[:, k] = out[:, k] = (fp - fm) / ((ip - im) * h)
-        if not kinks or n < 5:
-            continue
-        inner = (i >= 2) & (i <= n - 3)
-        j = np.flatnonzero(inner)
-        if len(j) == 0:
-            continue
-        b = index[j]
-        f0, fp, fm = f0[j], fp[j], fm[j]
-        fp2, fm2 = flat[b + 2 * s], flat[b - 2 * s]
-        dc = np.abs(fp - 2 * f0 + fm)
-        db = np.abs(f0 - 2 * fm + fm2)
-        df = np.abs(fp2 - 2 * fp + f0)
-        slope = np.maximum(np.abs(fp - f0), np.abs(f0 - fm))
-        kink = _kinked(dc, db, df, slope)
-        if not kink.any():
-            continue
-        back = (3 * f0 - 4 * fm + fm2) / (2 * h)
-        fwd = (-3 * f0 + 4 * fp - fp2) / (2 * h)
-        col = out[j, k]
-        out[j, k] = np.where(kink, np.where(db <= df, back, fwd), col)
-    if kinks:  # a stencil across a kink averages two sheets' slopes: it shortens the
-        # gradient; where the one-sided one comes out shorter (next to a corner of the
-        # surface, where every side is kinked) the centred one stays
-        shorter = np.einsum("nd,nd->n", out, out) < np.einsum("nd,nd->n", central, central)
-        out[shorter] = central[shorter]
-    return out
+    from ._kernels import fd_gradient, fd_gradient_reference
+
+    # compiled for float data (one pass over the vertices), else numpy: the same floats
+    fast = np.asarray(values).dtype in (np.float32, np.float64)
+    return (fd_gradient if fast else fd_gradient_reference)(
+        values, index, grid.shape, grid.strides, grid.spacing, kinks, KINK_SLOPE, KINK_RATIO)
 
 
 def filtered_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid,
