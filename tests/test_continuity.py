@@ -142,11 +142,11 @@ def test_visibility_is_the_symmetry_test_of_the_solve():
                             origin=np.full(2, 0.5), weak_rtol=0.1, components=comps)
         assert np.array_equal(given.components[0].weak, c.weak)
         # the visibility measured once, as the tracker's solve set-up does: the same floats
-        seen = visibility(band.points, nrm, Z, comps)
+        vis = visibility(band.points, nrm, Z, comps)
         assert np.array_equal(_slow_modes(band.points, nrm, Z, None, None, 1e-3,
-                                          deflation=False, seen=seen)[1], null)
+                                          deflation=False, vis=vis)[1], null)
         shared = frame_modes(band, nrm, None, np.zeros_like(band.points), None, None,
-                             origin=np.full(2, 0.5), weak_rtol=0.1, seen=seen)
+                             origin=np.full(2, 0.5), weak_rtol=0.1, vis=vis)
         assert np.array_equal(shared.components[0].weak, c.weak)
         assert np.array_equal(shared.components[0].visibility, c.visibility)
         assert c.weak.shape[1] == 1  # also weak at t = 0.3 (aspect ratio 1.07)

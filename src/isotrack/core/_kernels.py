@@ -663,15 +663,15 @@ def fd_gradient(values, index, shape, strides, spacing, kinks: bool, slope_k: fl
                 ratio_k: float) -> np.ndarray:
     """Centred differences of grid ``values`` (flat, float32 or float64) at flat vertices
     ``index``, ``(n, d)``; with ``kinks``, the one-sided second-order difference where the
-    centred stencil straddles a kink (the test of :func:`isotrack.core.levelset._kinked`
+    centred stencil straddles a kink (the test of :func:`isotrack.core._util.kinked`
     with factors ``slope_k`` and ``ratio_k``). One pass over the vertices, where numpy
     gathers each difference across all of them: 4.1 -> 1.2 ms for a 75^3 band's 21.9k
     vertices, 139 -> 18 ms for a 256^3 band's 448k (best of five). The same floats as
     :func:`fd_gradient_reference` (numpy), float32 data included."""
     flat = np.asarray(values).reshape(-1)
     index = np.ascontiguousarray(index, dtype=np.int64)
-    d = len(shape)
-    out, central = np.empty((len(index), d)), np.empty((len(index), d))
+    out = np.empty((len(index), len(shape)))
+    central = np.empty_like(out) if kinks else out  # without the kink test: one array
     c = np.array([2, 3, 4, -3, slope_k, ratio_k], dtype=flat.dtype)
     _fd_gradient_jit(flat, index, np.asarray(shape, dtype=np.int64),
                      np.asarray(strides, dtype=np.int64), np.asarray(spacing, dtype=float),
@@ -1306,6 +1306,8 @@ def fd_gradient_reference(values, index, shape, strides, spacing, kinks: bool,
                           slope_k: float, ratio_k: float) -> np.ndarray:
     """:func:`fd_gradient` in numpy: each axis's differences gathered across all vertices
     (any dtype; see :func:`isotrack.core.levelset.fd_gradient_at`)."""
+    from ._util import kinked  # the kink test in numpy, levelset's in time too
+
     flat = np.asarray(values).reshape(-1)
     index = np.asarray(index)
     multi = np.unravel_index(index, tuple(int(n) for n in shape))
@@ -1331,8 +1333,7 @@ def fd_gradient_reference(values, index, shape, strides, spacing, kinks: bool,
         db = np.abs(f0 - 2 * fm + fm2)
         df = np.abs(fp2 - 2 * fp + f0)
         slope = np.maximum(np.abs(fp - f0), np.abs(f0 - fm))
-        side = np.minimum(db, df)
-        kink = (dc > slope_k * slope) & (dc > ratio_k * side) & (side <= slope_k * slope)
+        kink = kinked(dc, db, df, slope, slope_k, ratio_k)
         if not kink.any():
             continue
         back = (3 * f0 - 4 * fm + fm2) / (2 * h)

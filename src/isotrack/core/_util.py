@@ -37,6 +37,16 @@ def column_means(a: np.ndarray) -> np.ndarray:
     return column_sums(a) / len(a)
 
 
+def kinked(dc, db, df, slope, slope_k: float, ratio_k: float):
+    """Where a centred stencil straddles a kink: its second difference ``dc`` exceeds
+    ``slope_k`` times the larger one-sided first difference ``slope`` and ``ratio_k`` times
+    the smaller one-sided second difference (of ``db``, ``df``), which passes as smooth
+    itself (at most ``slope_k`` times ``slope``). The numbers are
+    :mod:`isotrack.core.levelset`'s ``KINK_SLOPE`` and ``KINK_RATIO`` (``_kinked``)."""
+    side = np.minimum(db, df)
+    return (dc > slope_k * slope) & (dc > ratio_k * side) & (side <= slope_k * slope)
+
+
 def release_pages(part: np.ndarray) -> None:
     """Drop the pages of ``part``, a view of a read-only memory map, from this process's memory.
 

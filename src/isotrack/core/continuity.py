@@ -258,7 +258,7 @@ def _killing_at(y, C):
 
 
 def frame_modes(band, normals, frames, values, nbr, present, *, origin,
-                weak_rtol, components=None, seen=None) -> FrameModes:
+                weak_rtol, components=None, vis=None) -> FrameModes:
     """Rigid parts and weakly determined Killing fields of one frame's field, per component.
 
     A Killing direction K (unit RMS velocity) is weak where its visibility ``s``,
@@ -285,7 +285,7 @@ def frame_modes(band, normals, frames, values, nbr, present, *, origin,
     components : (n_comp, label), optional
         The graph's connected components where the caller has them (``nbr`` and
         ``present`` are then not read).
-    seen : Visibility, optional
+    vis : Visibility, optional
         The frame's :func:`isotrack.core.solvers.visibility`, where the solve's
         set-up measured it (``nbr``, ``present``, ``components`` and ``frames``
         are then not read).
@@ -298,16 +298,16 @@ def frame_modes(band, normals, frames, values, nbr, present, *, origin,
 
     points = band.points
     origin = np.asarray(origin, float)
-    if seen is None:
+    if vis is None:
         graph = graph_components(nbr, present) if components is None else components
-        seen = visibility(points, normals, frames, graph)  # as the tracker's symmetry test
-    n_comp, label, m0 = seen.n_comp, seen.label, seen.centre
+        vis = visibility(points, normals, frames, graph)  # as the tracker's symmetry test
+    n_comp, label, m0 = vis.n_comp, vis.label, vis.centre
     comps = []
     for c in range(n_comp):
         sel = slice(None) if n_comp == 1 else label == c
         x = points[sel]
         n_c = len(x)
-        s, U, scale = seen.s[c], seen.U[c], seen.scale[c]  # s ascending
+        s, U, scale = vis.s[c], vis.U[c], vis.scale[c]  # s ascending
         yo = x - origin
         G = _gram(yo)
         V = values[sel]

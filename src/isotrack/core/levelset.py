@@ -28,7 +28,7 @@ from collections import OrderedDict
 import numpy as np
 
 from . import formats
-from ._util import release_pages, row_norms
+from ._util import kinked, release_pages, row_norms
 from .errors import InputError
 from .grid import Grid, multilinear_stencil
 
@@ -778,10 +778,10 @@ def _kinked(dc, db, df, slope):
     ``KINK_SLOPE`` times the larger one-sided first difference ``slope`` and ``KINK_RATIO``
     times the smaller of the one-sided second differences ``db``, ``df``, and that smaller
     one passes as smooth itself (at most ``KINK_SLOPE`` times ``slope``): where both sides
-    are rough (noise, a corner), the one-sided difference is no better than the centred one.
+    are rough (noise, a corner), the one-sided difference is no better than the centred one
+    (:func:`isotrack.core._util.kinked`, which the compiled gradient's reference reads too).
     """
-    side = np.minimum(db, df)
-    return (dc > KINK_SLOPE * slope) & (dc > KINK_RATIO * side) & (side <= KINK_SLOPE * slope)
+    return kinked(dc, db, df, slope, KINK_SLOPE, KINK_RATIO)
 
 
 def _time_difference(t, f, frames, at: int):

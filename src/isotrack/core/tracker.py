@@ -673,7 +673,7 @@ class Tracker:
         _assembled(band, seen)
         nbr = present = None  # the rest reads the graph's components alone: the graph goes
         forget_graph(band)  # before the solve, as in _robust_field
-        D, null, P, modules, seen = self._solve_setup(band, normals, frames, comps)
+        D, null, P, modules, vis = self._solve_setup(band, normals, frames, comps)
         t2 = _time.perf_counter()
         a, info = solve(A, rhs, solver=self.solver, rtol=self.rtol, block=q,
                         deflation=D, coarse=P, null_space=null, modules=modules)
@@ -681,7 +681,7 @@ class Tracker:
         if hard:
             V += w
         A = P = D = blocks = None  # the solve's matrices are not held through the modes
-        modes = self._modes(band, normals, V, seen)
+        modes = self._modes(band, normals, V, vis)
         t3 = _time.perf_counter()
         out = VelocityField(band, V, time=t, info=info,
                             timings={"band": t1 - t0, "assembly": t2 - t1, "solve": t3 - t2})
@@ -978,7 +978,7 @@ class Tracker:
         # the rest reads the components of the graph alone: the graph goes before the solve
         nbr = present = None  # (45 MB a frame at 256^3, two frames in their solves at once)
         forget_graph(band)
-        D, null, P, modules, seen = self._solve_setup(band, normals, frames, comps)
+        D, null, P, modules, vis = self._solve_setup(band, normals, frames, comps)
         t2 = _time.perf_counter()
         pre = []  # the two-level preconditioner of the first matrix serves every reweighting
         host_two_level = P is not None and modules is None
@@ -1017,7 +1017,7 @@ class Tracker:
         pre.clear()  # the solve's matrices are not held through the modes (230 MB at 256^3)
         K = P = D = None
         out = VelocityField(band, V, time=t, info=info, timings={})
-        out.modes = self._modes(band, normals, V, seen)
+        out.modes = self._modes(band, normals, V, vis)
         t3 = _time.perf_counter()
         out.timings.update(band=t1 - t0, assembly=t2 - t1, solve=t3 - t2)
         return out
@@ -1033,20 +1033,20 @@ class Tracker:
         parts dropped) is what the null space was taken from, and what the
         continuity's summary of the frame reads.
         """
-        seen = _visibility(band.points, normals, frames, comps)
+        vis = _visibility(band.points, normals, frames, comps)
         D, null = _slow_modes(band.points, normals, frames, None, None, self.symmetry_rtol,
-                              deflation=self.solver == "deflated", seen=seen)
-        seen.frame_part = None  # (nv, q, r) floats, not held through the solve
+                              deflation=self.solver == "deflated", vis=vis)
+        vis.frame_part = None  # (nv, q, r) floats, not held through the solve
         P = (killing_coarse_space(band, frames, exact=self.ls.exact_derivatives)
              if self.solver == "auto" else None)
         modules = gpu.array_modules("cupy") if self.backend == "cupy" else None
-        return D, null, P, modules, seen
+        return D, null, P, modules, vis
 
-    def _modes(self, band, normals, V, seen):
+    def _modes(self, band, normals, V, vis):
         """What the continuity pass needs of a frame (:mod:`isotrack.core.continuity`), or None."""
         if not self.temporal_symmetry:
             return None
-        return frame_modes(band, normals, None, V, None, None, seen=seen,
+        return frame_modes(band, normals, None, V, None, None, vis=vis,
                            origin=0.5 * (self.grid.lower + self.grid.upper),
                            weak_rtol=self.weak_rtol)
 

@@ -113,7 +113,7 @@ def visibility(points, normals, Z, components) -> Visibility:
 
 
 def slow_modes(points, normals, Z, nbr, present, symmetry_rtol, *, deflation=True,
-               components=None, seen=None):
+               components=None, vis=None):
     """Deflation space and exact null space of the reduced system.
 
     Per connected component of the band, the Killing fields projected onto the
@@ -138,7 +138,7 @@ def slow_modes(points, normals, Z, nbr, present, symmetry_rtol, *, deflation=Tru
         The graph's connected components
         (:func:`isotrack.core._kernels.components`) where the caller has them;
         ``nbr`` and ``present`` are then not read (None will do).
-    seen : Visibility, optional
+    vis : Visibility, optional
         The frame's :func:`visibility`, where the caller has it (with its
         ``frame_part``); ``nbr``, ``present`` and ``components`` are then not read.
 
@@ -151,11 +151,11 @@ def slow_modes(points, normals, Z, nbr, present, symmetry_rtol, *, deflation=Tru
     """
     from .._kernels import components as graph_components
 
-    if seen is None:
+    if vis is None:
         comps = graph_components(nbr, present) if components is None else components
-        seen = visibility(points, normals, Z, comps)
+        vis = visibility(points, normals, Z, comps)
     nv, q = Z.shape[0], Z.shape[2]
-    ZR, n_comp, label = seen.frame_part, seen.n_comp, seen.label
+    ZR, n_comp, label = vis.frame_part, vis.n_comp, vis.label
     r = ZR.shape[2]
     cols, nulls = [], []
     for c in range(n_comp):
@@ -165,10 +165,10 @@ def slow_modes(points, normals, Z, nbr, present, symmetry_rtol, *, deflation=Tru
             block[sel] = ZR[sel]
             cols.append(block.reshape(-1, r))
         # Killing fields with vanishing normal part on this component (largest s first)
-        s, vt = seen.s[c][::-1], seen.U[c][:, ::-1].T
+        s, vt = vis.s[c][::-1], vis.U[c][:, ::-1].T
         for cvec in vt[s < symmetry_rtol * max(1.0, s.max())]:
             u = np.zeros((nv, q))
-            u[sel] = ZR[sel] @ (cvec / seen.scale[c])
+            u[sel] = ZR[sel] @ (cvec / vis.scale[c])
             nulls.append(u.ravel())
     D = np.concatenate(cols, axis=1) if deflation else None
     if nulls:
