@@ -52,11 +52,16 @@ from 0): carried back to t = 0 from them, its error away from the joints is, as
 - 50^3, 26 frames (``--quick``): 1.306e-2 / 1.266e-2 / 1.290e-2 / 1.440e-2;
 - 75^3, 50 frames (the full run): 1.205e-2 / 1.197e-2 / 1.271e-2 / 1.464e-2.
 
-The default is the largest of these thresholds with which the continuity wins
-(or ties) on every case against the least-norm fields: the ellipse and the
-spheroid through their round frames, both bars, mean curvature flow (which only
-0.1 moves, by 5e-4 of its figure) and the real-data rows (the same floats at 0.05
-and 0.1). Where a shape is known to spin through its symmetric frames,
+Of these thresholds 0.05 is the one with which the continuity wins (or ties) on
+every analytic case against the least-norm fields: the ellipse and the spheroid
+through their round frames, both bars, mean curvature flow (which only 0.1 moves,
+by 5e-4 of its figure) and the real-data rows (the same floats at 0.05 and 0.1).
+On values-only frames of the paper's bar (``make-scene bar``) none wins at 75^3
+and 50 frames: 1.229e-2 without continuity, 1.253e-2 / 1.320e-2 / 1.278e-2 /
+1.326e-2 / 1.486e-2 with 0.02 / 0.03 / 0.05 / 0.1 / 0.3 (at 50^3 and 26 frames
+all within 0.1 % of 2.939e-2 but 0.3's 2.989e-2); the same values-only
+``bar-spin`` keeps 56% / 85% / 108% of its straight phase's spin at 0.05 / 0.1 /
+0.3. Where a shape is known to spin through its symmetric frames,
 ``weak_rtol=0.3`` carries the spin from frames that see it better.
 
 Where the bar's spin goes (``benchmarks/spin_through_symmetry.py --frames``):

@@ -463,9 +463,10 @@ class Tracker:
         that see them poorly: a thin bar's frames show 0.9 of its spin at
         0.2 and 0.4 at 0.075 (60^3), and ``weak_rtol=0.3`` gives its straight
         phase 97% of the spin, the default 21%; but a shape that starts from
-        rest gets the spin of those frames too (the paper's bar, Fig. 11: 12%
-        farther off at 0.3, 1% closer at the default, against the least-norm
-        fields; :mod:`isotrack.core.continuity`).
+        rest gets the spin of those frames too (the paper's bar, Fig. 11, at
+        50^3: 10% farther off at 0.3, 3% closer at the default, against the
+        least-norm fields; as values-only frames at 75^3, 21% and 4% farther
+        off; :mod:`isotrack.core.continuity`).
     backend : {"numpy", "cupy"}
         Where the linear solve runs: this CPU, or an NVIDIA GPU with CuPy
         (:mod:`isotrack.core.gpu`; solvers "auto" and "pcg"). The band and the
