@@ -49,9 +49,10 @@ CASES = {  # key: (scene, grid, frames, spin axis (None: 2D), seeds, Tracker opt
     "spheroid": ("ellipsoid-spin-spheroid", 48, 51, AXIS, 60, {}),
     "spheroid-36": ("ellipsoid-spin-spheroid", 36, 26, AXIS, 60, {}),
     "bar": ("bar-spin", 60, 26, X, 200, {}),
-    "bar-0.3": ("bar-spin", 60, 26, X, 200, {"weak_rtol": 0.3}),
+    "bar-ends": ("bar-spin", 60, 26, X, 200, {"carry_ends": True}),
+    "bar-0.3": ("bar-spin", 60, 26, X, 200, {"weak_rtol": 0.3, "carry_ends": True}),
     "bar-51": ("bar-spin", 60, 51, X, 200, {}),
-    "bar-0.3-51": ("bar-spin", 60, 51, X, 200, {"weak_rtol": 0.3}),
+    "bar-0.3-51": ("bar-spin", 60, 51, X, 200, {"weak_rtol": 0.3, "carry_ends": True}),
     "sphere-spin": ("sphere-spin", 32, 11, AXIS, 40, {}),
 }
 

@@ -150,6 +150,31 @@ def test_weak_rtol_reaches_the_tracker(tmp_path, capsys):
     assert "must be a number between 0 and 1, got 1.5" in err and "Traceback" not in err
 
 
+def test_carry_ends_reaches_the_tracker(tmp_path):
+    """``--carry-ends`` on a spin tracked from its round frame on (values only, the file cut
+    there): the trajectories are those of ``Tracker(carry_ends=True)``, which differ from
+    the default's (the first frames' least-norm fields)."""
+    from isotrack import Tracker
+    from isotrack.core.levelset import SampledLevelSet
+    from isotrack.scenes.spin import ROUND_AT
+
+    full, path, out = tmp_path / "full.npz", tmp_path / "spin.npz", tmp_path / "out.npz"
+    assert main(["make-scene", "ellipse-spin-round", "--grid", "64", "--frames", "21",
+                 "--out", str(full)]) == 0
+    with np.load(full) as z:
+        k = int(np.argmin(np.abs(z["times"] - ROUND_AT)))
+        n = len(z["times"])  # every per-frame array cut at the round frame
+        np.savez(path, **{name: (z[name][k:] if z[name].ndim and len(z[name]) == n else z[name])
+                          for name in z.files})
+    assert main(["track", str(path), "--seeds", "8", "--out", str(out), "--carry-ends",
+                 "--quiet"]) == 0
+    res, ls = load_trajectories(out), SampledLevelSet.load(path)
+    want = Tracker(ls, carry_ends=True).track(res.positions[0], ls.times).positions
+    np.testing.assert_allclose(res.positions, want, rtol=0, atol=1e-12)
+    default = Tracker(ls).track(res.positions[0], ls.times).positions
+    assert np.abs(default - want).max() > 1e-3
+
+
 def test_bad_input_gives_one_line_and_no_output(tmp_path, capsys):
     for expected, path in _bad_inputs(tmp_path).items():
         out = tmp_path / "never.npz"

@@ -246,11 +246,13 @@ def test_spin_that_stops_is_not_carried_on():
 @pytest.mark.slow
 @pytest.mark.parametrize("frames", [26, 51])
 def test_bar_spin_before_the_bend_is_recovered_from_later_frames(frames):
-    """Frames with s < 0.3 count as weak here (weak_rtol, default 0.05): the bar's first
+    """The straight phase starts the sequence, so its spin comes from one side: carry_ends.
+    Frames with s < 0.3 count as weak here (weak_rtol, default 0.05): the bar's first
     bent frames show a fraction of its spin (0.4 at s = 0.075, 0.9 at s = 0.2). At 51
     frames as at 26 (97% both; 70% at 51 frames with weights per frame)."""
     sc = scenes.get("bar-spin", grid=60, frames=frames)
-    P = Tracker(sc.levelset, sc.grid, weak_rtol=0.3).track(sc.seeds(200)).positions
+    P = Tracker(sc.levelset, sc.grid, weak_rtol=0.3,
+                carry_ends=True).track(sc.seeds(200)).positions
     truth = np.stack([sc.truth(P[0], t) for t in sc.times])
     k = int(np.searchsorted(sc.times, BAR_STRAIGHT_UNTIL + 1e-9)) - 1
     a = spin_angles(P, axis=[1.0, 0.0, 0.0])
@@ -276,13 +278,18 @@ def _paper_bar_far_error(sc, **opts):
 @pytest.mark.parametrize("grid, frames", [(50, 26), pytest.param(75, 50, marks=pytest.mark.slow)])
 def test_paper_bar_is_no_farther_off_with_the_default_continuity(grid, frames):
     """The paper's bar starts from rest: its nearly straight frames must not take the faint
-    spin its first bent frames show about its axis. Measured (without / 0.05 / 0.1 / 0.3):
-    1.306e-2 / 1.266e-2 / 1.290e-2 / 1.440e-2 at 50^3 and 26 frames, 1.205e-2 / 1.197e-2 /
-    1.271e-2 / 1.464e-2 at 75^3 and 50 frames (reproduce's quick and full runs)."""
+    spin its first bent frames show about its axis. Its weak frames start the sequence, so
+    by default they keep their own fields, at any weak_rtol. Carried from one side
+    (carry_ends, without / 0.05 / 0.1 / 0.3): 1.306e-2 / 1.266e-2 / 1.290e-2 / 1.440e-2 at
+    50^3 and 26 frames, 1.205e-2 / 1.197e-2 / 1.271e-2 / 1.464e-2 at 75^3 and 50 frames
+    (reproduce's quick and full runs); as values-only frames at 75^3, 1.229e-2 without and
+    1.278e-2 / 1.326e-2 / 1.486e-2."""
     sc = scenes.get("bar", grid=grid, frames=frames)
     off = _paper_bar_far_error(sc, temporal_symmetry=False)
-    on = _paper_bar_far_error(sc)
-    assert on <= off, (on, off)  # weak_rtol=0.3 fails it (1.440e-2 at 50^3)
+    assert _paper_bar_far_error(sc) == off
+    if grid == 50:
+        assert _paper_bar_far_error(sc, weak_rtol=0.3) == off
+        assert _paper_bar_far_error(sc, weak_rtol=0.3, carry_ends=True) > 1.05 * off
 
 
 # ------------------------------------------------- what must not change
@@ -347,18 +354,47 @@ def test_command_line_switch(tmp_path):
     assert np.abs(runs[True] - runs[False]).max() > 1e-3  # the spin at the round frame
 
 
+def _spin_2d(f):
+    """Angular velocity of a 2D field about the box's centre (least squares)."""
+    y, V = f.points - 0.5, f.vertex_values
+    return np.mean(y[:, 0] * V[:, 1] - y[:, 1] * V[:, 0]) / np.mean((y**2).sum(axis=1))
+
+
 def test_runs_longer_than_the_window_are_solved_in_pieces():
-    """max_run bounds the frames held back; each piece goes on from the last one's spin."""
+    """max_run bounds the frames held back; with ends each piece goes on from the last
+    one's spin. Without, a run that outgrows the window has no right side in time: it
+    passes as solved (its 21 frames here, the round one the 11th)."""
     from isotrack.core.continuity import carry_stream
 
     sc = scenes.get("ellipse-spin-round", grid=96, frames=51)
     tr = Tracker(sc.levelset, sc.grid)
     k = int(np.argmin(np.abs(sc.times - ROUND_AT)))
-    for max_run in (64, 5):
-        fields = list(carry_stream((tr.field(t) for t in sc.times), sc.grid, max_run=max_run))
+    raw = [tr.field(t) for t in sc.times]
+    for max_run, ends, spins in ((64, False, True), (64, True, True), (5, True, True),
+                                 (5, False, False)):
+        fields = list(carry_stream(iter(raw), sc.grid, max_run=max_run, ends=ends))
         assert [f.time for f in fields] == list(sc.times)
         f = fields[k]
-        y, V = f.points - 0.5, f.vertex_values
-        w = np.mean(y[:, 0] * V[:, 1] - y[:, 1] * V[:, 0]) / np.mean((y**2).sum(axis=1))
         assert f.modes.components[0].visibility[0] < 1e-3  # the round frame
-        assert w > 0.9 * SPIN_RATE, (max_run, w)
+        if spins:
+            assert _spin_2d(f) > 0.9 * SPIN_RATE, (max_run, ends, _spin_2d(f))
+        else:
+            assert all(np.array_equal(a.vertex_values, b.vertex_values)
+                       for a, b in zip(fields, raw))
+
+
+@pytest.mark.parametrize("side", ["start", "end"])
+def test_a_run_open_on_one_side_keeps_its_fields_unless_carry_ends(side):
+    """Tracked from (or up to) the round frame, the weak run has a determined frame on one
+    side only: by default its frames keep their least-norm fields (nothing is held into
+    them that no second side confirms); with carry_ends the one side's spin is held."""
+    sc = scenes.get("ellipse-spin-round", grid=64, frames=21)
+    k = int(np.argmin(np.abs(sc.times - ROUND_AT)))
+    times = sc.times[k:] if side == "start" else sc.times[: k + 1]
+    off = list(Tracker(sc.levelset, sc.grid, temporal_symmetry=False).fields(times))
+    on = list(Tracker(sc.levelset, sc.grid).fields(times))
+    ends = list(Tracker(sc.levelset, sc.grid, carry_ends=True).fields(times))
+    assert all(np.array_equal(a.vertex_values, b.vertex_values) for a, b in zip(on, off))
+    r = 0 if side == "start" else -1  # the round frame
+    assert abs(_spin_2d(off[r])) < 1e-6 * SPIN_RATE
+    assert _spin_2d(ends[r]) > 0.9 * SPIN_RATE, _spin_2d(ends[r])

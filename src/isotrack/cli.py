@@ -158,7 +158,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Killing fields whose normal part is below R of their tangential part "
                         "take their spin from the frames around (default 0.05); 0.3 for a "
                         "shape known to spin through its near-round frames, such as a thin "
-                        "bar that spins before it bends")
+                        "bar that spins before it bends (with --carry-ends)")
+    t.add_argument("--carry-ends", action="store_true", default=None,
+                   help="also give near-round frames at the start or end of the sequence "
+                        "the spin of the frames on their one side (by default only frames "
+                        "with spinning frames on both sides take one: a shape at rest that "
+                        "starts to turn shows the same frames as one that was spinning)")
     t.add_argument("--quiet", action="store_true", help="print nothing on success")
     where = t.add_mutually_exclusive_group()
     where.add_argument("--threads", type=_positive_int, default=None, metavar="N",
@@ -415,6 +420,7 @@ def _cmd_track(args) -> int:
                                      backend=args.backend,
                                      temporal_symmetry=args.temporal_symmetry,
                                      weak_rtol=args.weak_rtol,
+                                     carry_ends=args.carry_ends,
                                      gradient_order=_gradient_order(args.gradient_order),
                                      normal_speeds=args.normal_speeds).items()
                if v is not None}

@@ -34,12 +34,17 @@ time (the mean of the spacings beside it) and ``tau`` the time scale that trades
 the two, :data:`CARRY_TIME` of the run's duration, so that the same motion gets
 the same coefficients at 26, 51 or 101 frames. The frames just before and after a run have no
 weak direction: their rigid parts are fixed and join the run's ends, so a
-spin seen on either side (later frames included) is carried into the run.
+spin seen on either side (later frames included) is carried into the run. A
+run that starts or ends the times tracked has such a frame on one side only:
+by default it keeps its least-norm fields, and only with ``ends``
+(``Tracker(carry_ends=True)``) is that one side's spin held into it (below).
 The first term keeps what a frame sees in proportion to how well it sees it:
 an exact symmetry (``h = 0``) takes its spin from the neighbours only, and as
 ``s -> weak_rtol`` the frame's own value is kept.
 
-``weak_rtol`` trades two cases that the data cannot tell apart. The bar of
+``weak_rtol`` trades two cases that the data cannot tell apart (the figures of
+this paragraph and the next carry spins into runs open on one side, as ``ends``
+does). The bar of
 ``bar-spin`` at 60^3 (26 frames) shows 0.39 of its true spin at s = 0.075, 0.72
 at s = 0.11, 0.91 at s = 0.2: carried from frames with s up to 0.3
 (``weak_rtol=0.3``) its straight phase gets 97% of the spin, with 0.1 47%, with
@@ -52,8 +57,8 @@ from 0): carried back to t = 0 from them, its error away from the joints is, as
 - 50^3, 26 frames (``--quick``): 1.306e-2 / 1.266e-2 / 1.290e-2 / 1.440e-2;
 - 75^3, 50 frames (the full run): 1.205e-2 / 1.197e-2 / 1.271e-2 / 1.464e-2.
 
-Of these thresholds 0.05 is the one with which the continuity wins (or ties) on
-every analytic case against the least-norm fields: the ellipse and the spheroid
+With ``ends``, of these thresholds 0.05 is the one with which the continuity wins
+(or ties) on every analytic case against the least-norm fields: the ellipse and the spheroid
 through their round frames, both bars, mean curvature flow (which only 0.1 moves,
 by 5e-4 of its figure) and the real-data rows (the same floats at 0.05 and 0.1).
 On values-only frames of the paper's bar (``make-scene bar``) none wins at 75^3
@@ -62,7 +67,21 @@ and 50 frames: 1.229e-2 without continuity, 1.253e-2 / 1.320e-2 / 1.278e-2 /
 all within 0.1 % of 2.939e-2 but 0.3's 2.989e-2); the same values-only
 ``bar-spin`` keeps 56% / 85% / 108% of its straight phase's spin at 0.05 / 0.1 /
 0.3. Where a shape is known to spin through its symmetric frames,
-``weak_rtol=0.3`` carries the spin from frames that see it better.
+``weak_rtol=0.3`` carries the spin from frames that see it better (with ``ends``
+where those frames start or end the sequence).
+
+Runs open on one side. Both bars' weak frames start their sequences, and no
+frame before them says whether the shape was spinning. So a run that a
+determined frame bounds on one side only is continued only with ``ends``
+(:func:`carry_stream`); by default its frames keep their own fields, while runs
+between two determined frames (the ellipse's and the spheroid's round frames,
+elongated before and after) are continued as above. Then the paper's bar is
+solved as without continuity at every threshold, the same floats, analytic and
+values-only (1.306e-2 at 50^3, 1.205e-2 at 75^3; values-only 2.939e-2 and
+1.229e-2); the ellipse and the spheroid keep 1.0019 and 1.0162 of their
+rotation (values-only 1.0034 and 1.0168); ``bar-spin`` keeps its least-norm
+0.57 unless told (``weak_rtol=0.3`` with ``ends``: 0.995, its straight phase
+97%; values-only 1.014 and 108%). With ``ends`` the figures are those above.
 
 Where the bar's spin goes (``benchmarks/spin_through_symmetry.py --frames``):
 not into the solve, which returns a Killing field K exactly from data ``n . K``,
@@ -122,7 +141,8 @@ What it does not do. A frame without weak directions is not touched (rigid
 analytic scenes stay exact). The first-difference penalty is a discrete
 Laplacian: the carried coefficients are weighted means of what the frames
 show (a maximum principle), so no spin larger than any seen is invented; at
-the ends of the sequence the spin is held, not extrapolated; a spin that no
+the ends of the sequence the spin is held (with ``ends``; by default not at
+all), not extrapolated; a spin that no
 frame shows (a spinning sphere) stays zero: where nothing fixes a direction,
 the minimum-norm solution is taken. A single :meth:`Tracker.field` is the
 frame's own least-norm field; :meth:`Tracker.fields` and :meth:`Tracker.track`
@@ -501,7 +521,7 @@ def _solve_run(before, run, after, grid, tau=None):
     return fields, beta
 
 
-def carry_stream(fields, grid, *, max_run: int = MAX_RUN, tau=None):
+def carry_stream(fields, grid, *, max_run: int = MAX_RUN, tau=None, ends: bool = False):
     """Fields in time order -> the same fields with weak directions continued in time.
 
     Frames without weak directions pass at once; a run of frames with weak
@@ -510,6 +530,17 @@ def carry_stream(fields, grid, *, max_run: int = MAX_RUN, tau=None):
     Each field must carry ``modes`` (:func:`frame_modes`; None: passed as is,
     and it breaks the chain). ``tau``: the carry's time scale (:func:`carry`;
     None: per frame).
+
+    ``ends``: what becomes of a run that a frame without weak directions bounds on
+    one side only (it starts the sequence, ends it, or meets a frame without a
+    summary). False (default): it passes as solved, its frames' own least-norm
+    fields, since one side's spin held into it is a guess the data cannot check (a
+    bar at rest that starts to bend with a twist shows the same frames as one that
+    spun before it bent). True: the spin seen on its one side is held into it. A
+    run bounded on both sides is continued either way. A run longer than
+    ``max_run`` is solved in pieces, each continuing from the last one's
+    corrected rigid part, with ``ends``; without, the whole run passes as solved
+    (its right side comes too late to be seen).
     """
 
     none = (None, None)
@@ -518,22 +549,34 @@ def carry_stream(fields, grid, *, max_run: int = MAX_RUN, tau=None):
         m = getattr(f, "modes", None)
         if m is None or not m.has_weak:
             if run:
-                out, _ = _solve_run(before, run, (m, f.time), grid, tau)
+                if ends or m is not None:
+                    out, _ = _solve_run(before, run, (m, f.time), grid, tau)
+                else:  # no summary on the right: one-sided
+                    out = [unpack_field(p, grid) for p in run]
                 yield from out
                 run = []
             before = (m, f.time)
+            yield f
+            continue
+        if before[0] is None and not ends:  # a run open on its left passes as solved
             yield f
             continue
         p = pack_field(f)
         p["modes"] = m
         run.append(p)
         if len(run) >= max_run:
-            out, beta = _solve_run(before, run, none, grid, tau)
-            before = (_fixed(run[-1]["modes"], beta[-1]), run[-1]["time"])
+            if ends:
+                out, beta = _solve_run(before, run, none, grid, tau)
+                before = (_fixed(run[-1]["modes"], beta[-1]), run[-1]["time"])
+            else:
+                out, before = [unpack_field(p, grid) for p in run], none
             run = []
             yield from out
     if run:
-        yield from _solve_run(before, run, none, grid, tau)[0]
+        if ends:
+            yield from _solve_run(before, run, none, grid, tau)[0]
+        else:
+            yield from (unpack_field(p, grid) for p in run)
 
 
 def run_start(field_at, times, start: int) -> int:

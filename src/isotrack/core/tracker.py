@@ -461,12 +461,21 @@ class Tracker:
         against its neighbours, the less the weaker; a frame without any is
         left as solved. Larger values carry spins through more of the frames
         that see them poorly: a thin bar's frames show 0.9 of its spin at
-        0.2 and 0.4 at 0.075 (60^3), and ``weak_rtol=0.3`` gives its straight
-        phase 97% of the spin, the default 21%; but a shape that starts from
-        rest gets the spin of those frames too (the paper's bar, Fig. 11, at
-        50^3: 10% farther off at 0.3, 3% closer at the default, against the
-        least-norm fields; as values-only frames at 75^3, 21% and 4% farther
-        off; :mod:`isotrack.core.continuity`).
+        0.2 and 0.4 at 0.075 (60^3), and ``weak_rtol=0.3`` with ``carry_ends``
+        gives its straight phase 97% of the spin (21% at the default). A run of
+        weak frames must not take up the whole sequence (the ellipsoid's
+        spheroid phase sees its spin at s = 0.20 at most: 0.2 and more leave it
+        without).
+    carry_ends : bool
+        Also continue a run of weak frames that starts or ends the times
+        tracked (frames that see a spin on one side only): the spin of that side
+        is held into it. Default False: such frames keep their own least-norm
+        fields, since the data cannot tell a shape that spun before it came
+        into view from one at rest that starts to turn with a twist (the
+        paper's bar, Fig. 11, which starts from rest, ends 3% closer with it
+        at 50^3 but 10% farther off at ``weak_rtol=0.3``, and as values-only
+        frames at 75^3 4% farther off at the default threshold). Runs between
+        two determined frames are continued either way.
     backend : {"numpy", "cupy"}
         Where the linear solve runs: this CPU, or an NVIDIA GPU with CuPy
         (:mod:`isotrack.core.gpu`; solvers "auto" and "pcg"). The band and the
@@ -499,8 +508,8 @@ class Tracker:
     def __init__(self, ls, grid=None, *, eps=None, eps_bar=None, crit_rtol=1e-2,
                  solver="auto", rtol=None, method="akvf", backend="numpy", on_lost="keep",
                  normal_smoothing=None, symmetry_rtol=1e-3, constraint="auto",
-                 temporal_symmetry=True, weak_rtol=0.05, slack=None, gradient_order="auto",
-                 normal_speeds="auto"):
+                 temporal_symmetry=True, weak_rtol=0.05, carry_ends=False, slack=None,
+                 gradient_order="auto", normal_speeds="auto"):
         if grid is None:
             grid = getattr(ls, "grid", None)
             if grid is None:
@@ -554,6 +563,7 @@ class Tracker:
         if not (np.isfinite(weak_rtol) and 0 < weak_rtol < 1):
             raise ValueError(f"weak_rtol must be in (0, 1), got {weak_rtol}")
         self.temporal_symmetry, self.weak_rtol = bool(temporal_symmetry), float(weak_rtol)
+        self.carry_ends = bool(carry_ends)
         if slack is None:  # finite-difference gradients: their projections walk points
             slack = SLACK_CELLS if _finite_differences(ls) else 0.0
         if not (np.isfinite(slack) and slack >= 0):
@@ -1083,7 +1093,7 @@ class Tracker:
             else:
                 stream = field_stream(self, times, scheduler)
             if self.temporal_symmetry and self.method == "akvf":
-                stream = carry_stream(stream, self.grid, tau=carry_time)
+                stream = carry_stream(stream, self.grid, tau=carry_time, ends=self.carry_ends)
             yield from stream
         finally:
             self._first_band = None  # not held (nor shipped to workers) past this run
