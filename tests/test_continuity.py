@@ -184,6 +184,27 @@ def test_ellipse_spinning_through_round_keeps_its_spin():
     assert total0 < 0.96 and rate0 < 0.1, (total0, rate0)
 
 
+def test_ellipse_spinning_through_round_keeps_its_spin_from_values_only_frames(tmp_path):
+    """The same ellipse as a user's file holds it (``make-scene``: values only, every
+    derivative a finite difference): 100.3% of the turn and 1.01 of the spin next to the
+    round frame (least norm: 95.4%, 0)."""
+    from isotrack.cli import main
+    from isotrack.core.levelset import SampledLevelSet
+
+    path = tmp_path / "spin.npz"
+    assert main(["make-scene", "ellipse-spin-round", "--grid", "128", "--frames", "51",
+                 "--out", str(path)]) == 0
+    sc = scenes.get("ellipse-spin-round", grid=128, frames=51)
+    ls = SampledLevelSet.load(path)
+    assert not ls.exact_derivatives
+    total, rate = rotation_figures(sc, Tracker(ls).track(sc.seeds(60)))
+    assert abs(total - 1) < 0.02, total
+    assert rate > 0.9, rate
+    off = Tracker(ls, temporal_symmetry=False).track(sc.seeds(60))
+    total0, rate0 = rotation_figures(sc, off)
+    assert total0 < 0.97 and rate0 < 0.1, (total0, rate0)
+
+
 def test_ellipsoid_spinning_through_a_spheroid_keeps_its_spin():
     sc = scenes.get("ellipsoid-spin-spheroid", grid=36, frames=26)
     res = Tracker(sc.levelset, sc.grid).track(sc.seeds(60))
