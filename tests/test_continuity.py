@@ -419,3 +419,26 @@ def test_a_run_open_on_one_side_keeps_its_fields_unless_carry_ends(side):
     r = 0 if side == "start" else -1  # the round frame
     assert abs(_spin_2d(off[r])) < 1e-6 * SPIN_RATE
     assert _spin_2d(ends[r]) > 0.9 * SPIN_RATE, _spin_2d(ends[r])
+    weak = [f.modes.has_weak for f in on]
+    assert [f.continuity for f in on] == ["open" if w else None for w in weak]
+    assert [f.continuity for f in ends] == ["carried" if w else None for w in weak]
+    assert {f.continuity for f in off} == {None}
+    # what the run's summary says
+    res = Tracker(sc.levelset, sc.grid).track(sc.seeds(8), times)
+    assert res.stats["continuity"] == {"carried": 0, "open": sum(weak)}
+    assert f"{sum(weak)} at the start or end kept their own fields" in res.summary()
+    res = Tracker(sc.levelset, sc.grid, carry_ends=True).track(sc.seeds(8), times)
+    assert res.stats["continuity"] == {"carried": sum(weak), "open": 0}
+    assert f"{sum(weak)} took the spin" in res.summary()
+
+
+def test_a_carried_frame_keeps_its_gradient_order():
+    """The corrected field projects onto its frame's surface with the gradients it was
+    solved with (values-only frames here take fourth-order ones)."""
+    from isotrack.core.continuity import apply_correction
+
+    sc = scenes.get("ellipse-spin-round", grid=64, frames=21)
+    f = Tracker(sc.levelset, sc.grid).field(ROUND_AT)
+    f.gradient_order = 4
+    g = apply_correction(f, [np.ones(f.modes.components[0].weak.shape[1])])
+    assert g is not f and g.gradient_order == 4

@@ -494,7 +494,7 @@ def apply_correction(field, beta):
         nrm = normals[sel]
         V[sel] += K - nrm * np.einsum("nd,nd->n", nrm, K)[:, None]
     out = VelocityField(band, V, time=field.time, info=field.info, timings=field.timings)
-    out.modes = m
+    out.modes, out.gradient_order = m, field.gradient_order
     return out
 
 
@@ -517,8 +517,14 @@ def _solve_run(before, run, after, grid, tau=None):
     beta = carry(chain, times, tau)[1:-1]
     fields = []
     for p, b in zip(run, beta):
-        fields.append(apply_correction(unpack_field(p, grid), b))
+        fields.append(_marked(apply_correction(unpack_field(p, grid), b), "carried"))
     return fields, beta
+
+
+def _marked(field, what):
+    """``field``, marked: ``field.continuity = what`` (what the pass did with it)."""
+    field.continuity = what
+    return field
 
 
 def carry_stream(fields, grid, *, max_run: int = MAX_RUN, tau=None, ends: bool = False):
@@ -552,14 +558,14 @@ def carry_stream(fields, grid, *, max_run: int = MAX_RUN, tau=None, ends: bool =
                 if ends or m is not None:
                     out, _ = _solve_run(before, run, (m, f.time), grid, tau)
                 else:  # no summary on the right: one-sided
-                    out = [unpack_field(p, grid) for p in run]
+                    out = [_marked(unpack_field(p, grid), "open") for p in run]
                 yield from out
                 run = []
             before = (m, f.time)
             yield f
             continue
         if before[0] is None and not ends:  # a run open on its left passes as solved
-            yield f
+            yield _marked(f, "open")
             continue
         p = pack_field(f)
         p["modes"] = m
@@ -569,14 +575,14 @@ def carry_stream(fields, grid, *, max_run: int = MAX_RUN, tau=None, ends: bool =
                 out, beta = _solve_run(before, run, none, grid, tau)
                 before = (_fixed(run[-1]["modes"], beta[-1]), run[-1]["time"])
             else:
-                out, before = [unpack_field(p, grid) for p in run], none
+                out, before = [_marked(unpack_field(p, grid), "open") for p in run], none
             run = []
             yield from out
     if run:
         if ends:
             yield from _solve_run(before, run, none, grid, tau)[0]
         else:
-            yield from (unpack_field(p, grid) for p in run)
+            yield from (_marked(unpack_field(p, grid), "open") for p in run)
 
 
 def run_start(field_at, times, start: int) -> int:

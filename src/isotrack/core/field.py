@@ -40,9 +40,16 @@ class VelocityField:
     modes : FrameModes or None
         Rigid part and weakly determined Killing fields, for the tracker's
         continuity in time (:mod:`isotrack.core.continuity`); None unless asked for.
+    continuity : {None, "carried", "open"}
+        What the continuity in time did with a frame that has weak directions:
+        "carried", continued from the frames around it; "open", left as solved
+        (its run of weak frames starts or ends the times tracked:
+        :func:`isotrack.core.continuity.carry_stream`'s ``ends``). None: no weak
+        direction, or no continuity.
     """
 
     modes = None
+    continuity = None
     #: The finite-difference order of the gradients the field was solved with (2 or 4,
     #: ``Tracker(gradient_order=)``); the tracker projects onto that frame's surface with it.
     gradient_order = 2

@@ -279,7 +279,10 @@ class TrackResult:
         (:meth:`Tracker.sequence_closest_normals`), and ``surface_speeds``, whether their
         normal speeds are the surface's own (:meth:`Tracker.sequence_surface_speeds`), and
         ``time_agreement``, up to which relative difference their time derivatives take
-        five frames (None: the default; :meth:`Tracker.sequence_time_agreement`).
+        five frames (None: the default; :meth:`Tracker.sequence_time_agreement`), and
+        ``continuity``, how many frames with weak directions took their spin from the
+        frames around (``"carried"``) or kept their own fields (``"open"``: at the start
+        or end of the times, without ``carry_ends``; :attr:`VelocityField.continuity`).
     """
 
     positions: np.ndarray
@@ -332,6 +335,14 @@ class TrackResult:
         if s.get("iterations"):
             it = np.asarray(s["iterations"])
             lines.append(f"solver iterations per frame: {it.mean():.0f} (max {it.max()})")
+        cont = s.get("continuity") or {}
+        if cont.get("carried"):
+            lines.append(f"near-symmetric frames: {cont['carried']} took the spin that they "
+                         "barely see from the frames around them")
+        if cont.get("open"):
+            lines.append(f"near-symmetric frames: {cont['open']} at the start or end kept their "
+                         "own fields, with no spin about their symmetry (only the frames on one "
+                         "side see it; --carry-ends gives them that side's spin)")
         warn = seed_warning(self)
         if warn:
             lines.append(f"WARNING: {warn}")
@@ -1203,6 +1214,7 @@ class Tracker:
                                  f"{float(max_seed_distance):g} from the surface (largest "
                                  f"{moved[k]:.3g}: seed {k} at {np.round(seeds[k], 6).tolist()})")
         stats = {"band_vertices": [], "iterations": [], "residuals": [], "not_converged": 0,
+                 "continuity": {"carried": 0, "open": 0},
                  "timings": {"band": [], "assembly": [], "solve": [], "stepping": []},
                  "seed_distance": moved, "cell": float(np.max(self.grid.spacing))}
 
@@ -1212,6 +1224,8 @@ class Tracker:
             stats["residuals"].append(f.info.residual)
             stats["not_converged"] += int(not f.info.converged)
             stats["gradient_order"] = f.gradient_order
+            if f.continuity is not None:
+                stats["continuity"][f.continuity] += 1
             for k, v in f.timings.items():
                 stats["timings"][k].append(v)
 
