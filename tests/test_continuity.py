@@ -287,13 +287,12 @@ def _paper_bar_far_error(sc, **opts):
     """Fig. 11 as ``reproduce`` measures it: the mean final distance to the truth, over the
     size, of the particles more than 1.5 radii (axially) from both joints."""
     from isotrack.experiments.reproduce import PAPER_EPS
-    from isotrack.scenes.paper import BAR_JOINTS, BAR_RADIUS
+    from isotrack.scenes.paper import bar_far_from_joints
 
     P = Tracker(sc.levelset, sc.grid, eps=PAPER_EPS, on_lost="keep",
                 **opts).track(sc.seeds(150 if sc.grid.shape[0] <= 50 else 400)).positions
     err = np.linalg.norm(P[-1] - sc.truth(P[0], sc.times[-1]), axis=1) / sc.size
-    far = np.min(np.abs(P[0, :, 0, None] - BAR_JOINTS[1:3, 0][None]), axis=1) > 1.5 * BAR_RADIUS
-    return err[far].mean()
+    return err[bar_far_from_joints(P[0])].mean()
 
 
 @pytest.mark.parametrize("grid, frames", [(50, 26), pytest.param(75, 50, marks=pytest.mark.slow)])

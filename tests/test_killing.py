@@ -160,7 +160,6 @@ def test_row_norms_equal_numpy_norms(rng):
         np.testing.assert_allclose(row_norms(a), np.linalg.norm(a, axis=1), rtol=1e-15)
 
 
-
 def test_column_sums_equal_numpy_sums(rng):
     from isotrack.core._util import column_means, column_sums
 

@@ -521,6 +521,15 @@ def _solve_run(before, run, after, grid, tau=None):
     return fields, beta
 
 
+def _release(before, run, after, grid, tau, ends):
+    """The held frames ``run`` (packed) and their coefficients: continued where a summary
+    bounds the run on the right too (its left one always does, where it was held without
+    ``ends``) or with ``ends``; else as solved, marked open (coefficients None)."""
+    if ends or after[0] is not None:
+        return _solve_run(before, run, after, grid, tau)
+    return [_marked(unpack_field(p, grid), "open") for p in run], None
+
+
 def _marked(field, what):
     """``field``, marked: ``field.continuity = what`` (what the pass did with it)."""
     field.continuity = what
@@ -555,11 +564,7 @@ def carry_stream(fields, grid, *, max_run: int = MAX_RUN, tau=None, ends: bool =
         m = getattr(f, "modes", None)
         if m is None or not m.has_weak:
             if run:
-                if ends or m is not None:
-                    out, _ = _solve_run(before, run, (m, f.time), grid, tau)
-                else:  # no summary on the right: one-sided
-                    out = [_marked(unpack_field(p, grid), "open") for p in run]
-                yield from out
+                yield from _release(before, run, (m, f.time), grid, tau, ends)[0]
                 run = []
             before = (m, f.time)
             yield f
@@ -570,19 +575,14 @@ def carry_stream(fields, grid, *, max_run: int = MAX_RUN, tau=None, ends: bool =
         p = pack_field(f)
         p["modes"] = m
         run.append(p)
-        if len(run) >= max_run:
-            if ends:
-                out, beta = _solve_run(before, run, none, grid, tau)
-                before = (_fixed(run[-1]["modes"], beta[-1]), run[-1]["time"])
-            else:
-                out, before = [_marked(unpack_field(p, grid), "open") for p in run], none
+        if len(run) >= max_run:  # the next piece goes on from this one's end (with ends)
+            out, beta = _release(before, run, none, grid, tau, ends)
+            before = none if beta is None else (_fixed(run[-1]["modes"], beta[-1]),
+                                                run[-1]["time"])
             run = []
             yield from out
     if run:
-        if ends:
-            yield from _solve_run(before, run, none, grid, tau)[0]
-        else:
-            yield from (_marked(unpack_field(p, grid), "open") for p in run)
+        yield from _release(before, run, none, grid, tau, ends)[0]
 
 
 def run_start(field_at, times, start: int) -> int:

@@ -38,7 +38,7 @@ from ..io import atomic_write
 from ..io.mesh import load_mesh
 from ..scenes.advected import advected_scene, fast_marched_scene, surface_floor
 from ..scenes.motions import mesh_scene
-from ..scenes.paper import BAR_JOINTS, BAR_RADIUS, table1, volume
+from ..scenes.paper import bar_far_from_joints, table1, volume
 from ..viz.plot import plot_textured
 
 __all__ = ["run", "EXPERIMENTS", "Row", "TABLE1_PAPER", "TABLE1_METRIC", "settings"]
@@ -461,8 +461,7 @@ def _exp_bar(ctx) -> list[Row]:
     sc = scenes.get("bar", grid=s["bar_grid"], frames=s["bar_frames"])
     _, res, sec = _track(sc, s["particles3"])
     err = _final_error(sc, res)
-    x0 = res.positions[0, :, 0]
-    far = np.min(np.abs(x0[:, None] - BAR_JOINTS[1:3, 0][None]), axis=1) > 1.5 * BAR_RADIUS
+    far = bar_far_from_joints(res.positions[0])
     ours = float(err[far].mean())
     ctx.details["bar"] = {"mean_far_from_joints": ours, "median_all": float(np.median(err)),
                           "particles_far": int(far.sum()), "alive": int(res.alive[-1].sum())}

@@ -41,7 +41,7 @@ from ..core.levelset import AnalyticLevelSet, SampledLevelSet
 from .registry import Scene, register
 
 __all__ = ["SCENES", "table1", "volume_preserving_mcf", "volume", "capsule_chain",
-           "wasserstein_sdfs", "BAR_JOINTS", "BAR_LENGTH", "BAR_RADIUS"]
+           "wasserstein_sdfs", "BAR_JOINTS", "BAR_LENGTH", "BAR_RADIUS", "bar_far_from_joints"]
 
 
 # ------------------------------------------------------------------ helpers
@@ -192,6 +192,13 @@ def capsule_chain(x: np.ndarray, joints: np.ndarray, radius: float) -> tuple:
 BAR_LENGTH, BAR_RADIUS = 0.66, 0.065
 #: End points of the bar's three segments at t = 0 (along x through the box centre).
 BAR_JOINTS = np.array([[0.5 - BAR_LENGTH / 2 + k * BAR_LENGTH / 3, 0.5, 0.5] for k in range(4)])
+
+
+def bar_far_from_joints(x0) -> np.ndarray:
+    """Which points ``x0`` (n, 3) of the t = 0 bar lie more than 1.5 radii (axially) from
+    both of its joints: those that Fig. 11's error counts, away from the bends."""
+    x = np.asarray(x0, dtype=float)[:, 0]
+    return np.min(np.abs(x[:, None] - BAR_JOINTS[1:3, 0][None]), axis=1) > 1.5 * BAR_RADIUS
 
 
 def piecewise_rigid_truth(transforms, joints, radius):
