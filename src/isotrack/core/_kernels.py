@@ -24,25 +24,26 @@ __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_reduced_bsr",
            "aggregate_prolong",
            "narrow_distance", "line_roots", "farthest_points", "inverse_3x3", "fd_gradient"]
 
-def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, present):
+def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, Cbits, inc, nbr, present):
     """Slot incidence, stencil neighbours and their presence per band vertex (killing.py).
 
     ``inc[i, p(d+1)+a]``: vertex i is local vertex a of band simplex type p;
     ``nbr[i, o]``: band-local index of vertex i + offset o, or -1;
-    ``present[i, o]``: some band simplex holds both (``sum_s inc C > 0``).
+    ``present[i, o]``: some band simplex holds both (``sum_s inc C > 0``), read from
+    ``Cbits[s]``, the offsets that slot s couples (bit o set where ``C[s, o] > 0``):
+    one OR a slot, where summing C's row took one addition an offset (15 in 3D; a 75^3
+    band's call 3.7-3.9 -> 2.4-2.7 ms, the same arrays).
     """
     nv = verts.shape[0]
     S, n1, d = O.shape
     no = offsets.shape[0]
     multi = np.empty(d, dtype=np.int64)
-    cnt = np.empty(no)
     for i in range(nv):
         rem = verts[i]
         for k in range(d - 1, -1, -1):  # unravel the flat index ('ij' order)
             multi[k] = rem % shape[k]
             rem //= shape[k]
-        for o in range(no):
-            cnt[o] = 0.0
+        held = np.uint64(0)
         for p in range(S):
             for a in range(n1):
                 ok = True
@@ -56,8 +57,7 @@ def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, p
                 s = p * n1 + a
                 inc[i, s] = ok and mask[cell, p]
                 if inc[i, s]:
-                    for o in range(no):
-                        cnt[o] += C[s, o]
+                    held |= Cbits[s]
         for o in range(no):
             ok = True
             for k in range(d):
@@ -67,7 +67,7 @@ def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, C, inc, nbr, p
                     break
             j = local[verts[i] + flat[o]] if ok else -1
             nbr[i, o] = j
-            present[i, o] = cnt[o] > 0.5 and j >= 0
+            present[i, o] = (held >> np.uint64(o)) & np.uint64(1) and j >= 0
 
 
 def _make_band_reduced_csr(D: int, Q: int, NO: int, N1: int, BSR: bool = False,
@@ -167,6 +167,11 @@ _band_stencil_jit = numba.njit(cache=True, nogil=True)(_band_stencil_py)
 def band_stencil(mask, verts, local, shape, O, offsets, flat, C):
     """``(inc, nbr, present)`` of a band (see :func:`_band_stencil_py`); compiled with numba."""
     nv, (S, n1, _), no = len(verts), O.shape, len(offsets)
+    if no > 64:  # (a grid of dimension d has at most 3^d offsets: 27)
+        raise ValueError(f"band_stencil takes at most 64 stencil offsets, got {no}")
+    C = np.asarray(C)
+    Cbits = ((C > 0).astype(np.uint64) << np.arange(no, dtype=np.uint64)).sum(
+        axis=1, dtype=np.uint64)
     inc = np.empty((nv, S * n1), dtype=np.bool_)
     nbr = np.empty((nv, no), dtype=np.int32)
     present = np.empty((nv, no), dtype=np.bool_)
@@ -174,8 +179,7 @@ def band_stencil(mask, verts, local, shape, O, offsets, flat, C):
                       np.ascontiguousarray(local), np.asarray(shape, dtype=np.int64),
                       np.ascontiguousarray(O, dtype=np.int64),
                       np.ascontiguousarray(offsets, dtype=np.int64),
-                      np.ascontiguousarray(flat, dtype=np.int64), np.ascontiguousarray(C),
-                      inc, nbr, present)
+                      np.ascontiguousarray(flat, dtype=np.int64), Cbits, inc, nbr, present)
     return inc, nbr, present
 
 
@@ -269,41 +273,59 @@ def _build_shared_tables(Wo, Wb):
     return slots, nslots, base, np.concatenate(tables), self_o
 
 
-def _band_stiffness_shared_py(inc, Wo, Wb, nbr, present, slots, nslots, base, self_o,
-                              n_table, bptr, bind, kind, table):
-    """Block rows of K whose blocks are table rows: block k is ``table[kind[k]]``."""
-    nv, no = nbr.shape
-    ns, n1 = Wo.shape
-    d = table.shape[1]
-    for i in range(nv):
-        e = bptr[i]
-        for o in range(no):
-            if not present[i, o]:
-                continue
-            bind[e] = nbr[i, o]
-            if o == self_o:
-                kind[e] = n_table + i
-            else:
-                m = 0
-                for t in range(nslots[o]):
-                    if inc[i, slots[o, t]]:
-                        m |= 1 << t
-                kind[e] = base[o] + m
-            e += 1
-        r = n_table + i  # the vertex's own block: every slot of it in the band
-        for k in range(d):
-            for m in range(d):
-                table[r, k, m] = 0.0
-        for s in range(ns):
-            if inc[i, s]:
-                for b in range(n1):
-                    if Wo[s, b] == self_o:
-                        for k in range(d):
-                            for m in range(d):
-                                table[r, k, m] += Wb[s, b, k, m]
+def _make_band_stiffness_shared(D: int):
+    """The kernel below for d = D, a closure constant: the vertex's own block is summed
+    in a D x D buffer that numba keeps in registers, from each slot's own local vertex
+    found once (summed into ``table`` entry by entry with a run-time d, after a test of
+    every local vertex, the own blocks took 4.4 of the kernel's 5.7 ms at 75^3; the
+    whole call now takes 2.6-2.7 ms against 5.9-6.6, the same floats)."""
+
+    def band_stiffness_shared_kernel(inc, Wo, Wb, nbr, present, slots, nslots, base, self_o,
+                                     n_table, bptr, bind, kind, table):
+        """Block rows of K whose blocks are table rows: block k is ``table[kind[k]]``."""
+        nv, no = nbr.shape
+        ns, n1 = Wo.shape
+        own = np.full(ns, -1, dtype=np.int64)  # the local vertex of slot s at offset 0: its
+        for s in range(ns):  # own (the wrapper checks that a slot has at most one)
+            for b in range(n1):
+                if Wo[s, b] == self_o:
+                    own[s] = b
+        acc = np.empty((D, D))
+        for i in range(nv):
+            e = bptr[i]
+            for o in range(no):
+                if not present[i, o]:
+                    continue
+                bind[e] = nbr[i, o]
+                if o == self_o:
+                    kind[e] = n_table + i
+                else:
+                    m = 0
+                    for t in range(nslots[o]):
+                        if inc[i, slots[o, t]]:
+                            m |= 1 << t
+                    kind[e] = base[o] + m
+                e += 1
+            # the vertex's own block: every slot of it in the band, in increasing order
+            for k in range(D):
+                for m in range(D):
+                    acc[k, m] = 0.0
+            for s in range(ns):
+                if inc[i, s] and own[s] >= 0:
+                    b = own[s]
+                    for k in range(D):
+                        for m in range(D):
+                            acc[k, m] += Wb[s, b, k, m]
+            r = n_table + i
+            for k in range(D):
+                for m in range(D):
+                    table[r, k, m] = acc[k, m]
+
+    band_stiffness_shared_kernel.__qualname__ = f"band_stiffness_shared_d{D}"
+    return band_stiffness_shared_kernel
 
 
-_band_stiffness_shared_jit = numba.njit(cache=True, nogil=True)(_band_stiffness_shared_py)
+_STIFFNESS_SHARED: dict = {}
 
 
 def band_stiffness_shared(inc, Wo, Wb, nbr, present, d: int):
@@ -326,9 +348,15 @@ def band_stiffness_shared(inc, Wo, Wb, nbr, present, d: int):
     kind = np.empty(nb, dtype=np.int32)
     table = np.empty((len(off) + nv, d, d))
     table[:len(off)] = off
-    _band_stiffness_shared_jit(inc, np.ascontiguousarray(Wo), np.ascontiguousarray(Wb), nbr,
-                               present, slots, nslots, base, self_o, len(off), bptr, bind, kind,
-                               table)
+    Wo = np.ascontiguousarray(Wo)
+    if ((Wo == self_o).sum(axis=1) > 1).any():  # (a simplex's vertices are distinct)
+        raise ValueError("a slot couples to its own vertex more than once")
+    kernel = _STIFFNESS_SHARED.get(d)
+    if kernel is None:
+        kernel = _STIFFNESS_SHARED[d] = numba.njit(cache=True, nogil=True)(
+            _make_band_stiffness_shared(d))
+    kernel(inc, Wo, np.ascontiguousarray(Wb), nbr, present, slots, nslots, base, self_o,
+           len(off), bptr, bind, kind, table)
     return bptr, bind, table, kind
 
 
@@ -1377,7 +1405,9 @@ def aggregate_galerkin_reference(rows, agg, vals, na):
 # its own, but compiled without the GIL: scikit-fmm holds it through the whole
 # march, which left the other frames' threads waiting (24 ms a frame at 75^3).
 # The march is also twice as fast as scikit-fmm's (a 75^3 box, 4 cells wide: 27
-# against 54 ms), most of it in the start, a pass over the box. Each loop writes the
+# against 54 ms). The update and the heap's moves are inlined into the march (numba's
+# inline="always"): a 75^3 frame's march 19.7-21.0 -> 17.5-18.2 ms (min of five, six
+# frames), of which the start, a pass over the box, takes 4 ms. Each loop writes the
 # step to a neighbour out (``c = coord[dim] + step`` checked, then the flat index): a
 # helper returning -1 off the array made such a pass ten times slower (32 against 2.9 ms
 # at 75^3, numba 0.68), as numba could then not tell the index from a negative one.
@@ -1461,7 +1491,7 @@ def _fmm_update_py(i, phi, dist, flag, shape, shift, idx2, coord, nearest):
     return -b / (2.0 * a) if np.isnan(u) else u
 
 
-_fmm_update = numba.njit(cache=True, nogil=True)(_fmm_update_py)
+_fmm_update = numba.njit(cache=True, nogil=True, inline="always")(_fmm_update_py)
 
 
 def _heap_up(key, node, where, k):
@@ -1493,8 +1523,8 @@ def _heap_down(key, node, where, k, size):
         k = m
 
 
-_heap_up_jit = numba.njit(cache=True, nogil=True)(_heap_up)
-_heap_down_jit = numba.njit(cache=True, nogil=True)(_heap_down)
+_heap_up_jit = numba.njit(cache=True, nogil=True, inline="always")(_heap_up)
+_heap_down_jit = numba.njit(cache=True, nogil=True, inline="always")(_heap_down)
 
 
 def _heap_set(key, node, where, k, value, size):
@@ -1507,7 +1537,7 @@ def _heap_set(key, node, where, k, value, size):
         _heap_up_jit(key, node, where, k)
 
 
-_heap_set_jit = numba.njit(cache=True, nogil=True)(_heap_set)
+_heap_set_jit = numba.njit(cache=True, nogil=True, inline="always")(_heap_set)
 
 
 def _heap_pop(key, node, where, size):
@@ -1518,7 +1548,7 @@ def _heap_pop(key, node, where, size):
     _heap_down_jit(key, node, where, 0, size)
 
 
-_heap_pop_jit = numba.njit(cache=True, nogil=True)(_heap_pop)
+_heap_pop_jit = numba.njit(cache=True, nogil=True, inline="always")(_heap_pop)
 
 
 def _appended(arr, n, value):
@@ -1556,7 +1586,7 @@ def _heap_push(key, node, where, size, j, value):
     return key, node
 
 
-_heap_push_jit = numba.njit(cache=True, nogil=True)(_heap_push)
+_heap_push_jit = numba.njit(cache=True, nogil=True, inline="always")(_heap_push)
 
 
 def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
