@@ -206,6 +206,23 @@ def test_console_script_reports_errors_without_traceback(tmp_path):
     assert "Traceback" not in r.stderr
 
 
+def test_console_command_ends_without_teardown_but_loses_no_output(capsys, tmp_path):
+    """The command's process skips the interpreter's teardown (cli.run): its exit code is
+    main's, the whole of stdout reaches a pipe, and the exit handlers still run."""
+    assert main(["scenes"]) == 0
+    want = capsys.readouterr().out
+    r = subprocess.run([sys.executable, "-m", "isotrack", "scenes"], capture_output=True,
+                       text=True)
+    assert r.returncode == 0 and r.stdout == want and len(want) > 200
+    flag = tmp_path / "handler-ran"
+    code = ("import atexit, pathlib, sys; from isotrack import cli; "
+            f"atexit.register(pathlib.Path({str(flag)!r}).write_text, 'yes'); "
+            "sys.argv = ['isotrack', 'track', '--no-such-option']; cli.run()")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 2 and "--no-such-option" in r.stderr
+    assert flag.read_text() == "yes"
+
+
 def test_scenes_lists_every_scene(capsys):
     assert main(["scenes"]) == 0
     out = capsys.readouterr().out

@@ -906,5 +906,33 @@ def main(argv=None) -> int:
         return 130
 
 
+def run() -> None:
+    """The ``isotrack`` command: :func:`main`, then the process ends without the
+    interpreter's teardown.
+
+    Once numba has compiled or loaded kernels, tearing the interpreter down frees its
+    objects one by one: 0.15-0.2 s of every run (0.78 against 0.61 s for a process that
+    marches one small frame), a tenth of a 200^2 run of 51 frames. The exit handlers
+    run first and stdout and stderr are flushed, so nothing that a normal exit would
+    finish is lost; the teardown is kept where a thread other than a daemon's is still
+    running (a normal exit waits for it) and where :func:`main` raised.
+    """
+    import atexit
+    import os
+    import threading
+
+    code = main()
+    if any(t is not threading.main_thread() and t.is_alive() and not t.daemon
+           for t in threading.enumerate()):
+        sys.exit(code)
+    atexit._run_exitfuncs()  # (CPython's own name for what a normal exit runs)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: what the normal exit would hit
+            pass
+    os._exit(code if isinstance(code, int) else 0)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()
