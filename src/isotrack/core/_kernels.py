@@ -1407,7 +1407,11 @@ def aggregate_galerkin_reference(rows, agg, vals, na):
 # The march is also twice as fast as scikit-fmm's (a 75^3 box, 4 cells wide: 27
 # against 54 ms). The update and the heap's moves are inlined into the march (numba's
 # inline="always"): a 75^3 frame's march 19.7-21.0 -> 17.5-18.2 ms (min of five, six
-# frames), of which the start, a pass over the box, takes 4 ms. Each loop writes the
+# frames), of which the start, a pass over the box, takes 4 ms. Each update is given its
+# vertex's multi-index, stepped from the vertex it came from, where it divided the flat
+# index (d divisions and d moduli an update, 2d updates a known vertex): a 75^3 frame's
+# box 19.6-21.6 -> 14.6-15.6 ms, 200^2 3.1-3.3 -> 2.2-2.3 ms, 256^3 626-750 -> 496-586 ms
+# (the min of 15 calls, the two alternated five times), the same floats. Each loop writes the
 # step to a neighbour out (``c = coord[dim] + step`` checked, then the flat index): a
 # helper returning -1 off the array made such a pass ten times slower (32 against 2.9 ms
 # at 75^3, numba 0.68), as numba could then not tell the index from a negative one.
@@ -1445,9 +1449,9 @@ def _fmm_update_py(i, phi, dist, flag, shape, shift, idx2, coord, nearest):
     differences along that axis), else first order, else the first-order quadratic's
     minimum. The floats of scikit-fmm's ``updatePointOrderTwo``, its choices included (the
     second vertex of an earlier direction stays where a later one is nearer but has none).
-    ``coord``: scratch for i's multi-index; ``nearest``: scratch for the nearest known
-    neighbour's distance along each axis (the first-order update's data)."""
-    _fmm_coords(i, shape, coord)
+    ``coord``: i's multi-index, which the caller has (the march steps it from the vertex
+    it came from: no division); ``nearest``: scratch for the nearest known neighbour's
+    distance along each axis (the first-order update's data)."""
     a = b = c = 0.0
     for dim in range(len(shape)):
         v1 = np.inf
@@ -1660,7 +1664,9 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
                 j = known[r] + step * shift[dim]
                 if flag[j] == _FAR:
                     flag[j] = _TRIAL
-                    d = _fmm_update(j, phi, dist, flag, shape, shift, idx2, coord, nearest)
+                    nc[dim] = c  # j's multi-index, for its update
+                    d = _fmm_update(j, phi, dist, flag, shape, shift, idx2, nc, nearest)
+                    nc[dim] = c - step
                     dist[j] = d
                     key, node = _heap_push_jit(key, node, where, size, j, abs(d))
                     size += 1
@@ -1692,7 +1698,9 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
                         continue
                     j = i + step * shift[dim]
                     if flag[j] != _KNOWN:
-                        d = _fmm_update(j, phi, dist, flag, shape, shift, idx2, coord, nearest)
+                        nc[dim] = c
+                        d = _fmm_update(j, phi, dist, flag, shape, shift, idx2, nc, nearest)
+                        nc[dim] = c - step
                         if d != 0.0:
                             dist[j] = d
                             if flag[j] == _TRIAL:
@@ -1705,7 +1713,10 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
                         c += step
                         j2 = j + step * shift[dim]
                         if c >= 0 and c < shape[dim] and flag[j2] == _TRIAL:
-                            d = _fmm_update(j2, phi, dist, flag, shape, shift, idx2, coord, nearest)
+                            nc[dim] = c
+                            d = _fmm_update(j2, phi, dist, flag, shape, shift, idx2, nc,
+                                            nearest)
+                            nc[dim] = c - 2 * step
                             if d != 0.0:
                                 dist[j2] = d
                                 _heap_set_jit(key, node, where, where[j2], abs(d), size)
