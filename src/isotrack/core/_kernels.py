@@ -830,7 +830,14 @@ def _make_block_matvec(Q: int, SHARED: bool = False):
     each row's sums in scalars (the same floats: each sum still adds its terms one by one
     in the same order; at 256^3 44.4-45.4 -> 36.4-41.6 ms a product, at 75^3 1.8-2.2 ms
     either way, min and median of five rounds). ``SHARED``: block k is
-    ``blocks[kind[k]]`` (:func:`band_stiffness_shared`), else ``blocks[k]``."""
+    ``blocks[kind[k]]`` (:func:`band_stiffness_shared`), else ``blocks[k]``.
+
+    The blocks and the entries of x are read at unsigned indices (``np.uint64``): numba
+    adds the length to a negative signed index before it reads, a compare and a select
+    for every read, which unsigned ones skip. The same floats, 22 % faster at 75^3
+    (0.876-0.879 -> 0.683-0.697 ms, 3 x 3 shared blocks) and 17 % at 256^3 (24.1-24.3
+    -> 19.6-20.3 ms), the min of 30 and 10 calls, three rounds."""
+    U = np.uint64(Q)
 
     def block_matvec_kernel(bptr, bind, blocks, kind, x, y):
         """``y = A x`` for A in block-CSR form (:func:`block_rows`)."""
@@ -839,13 +846,13 @@ def _make_block_matvec(Q: int, SHARED: bool = False):
         for i in range(bptr.shape[0] - 1):
             for s in range(q):
                 acc[s] = 0.0
-            for k in range(bptr[i], bptr[i + 1]):
-                j = bind[k] * q
-                b = kind[k] if SHARED else k
+            for k in range(np.uint64(bptr[i]), np.uint64(bptr[i + 1])):
+                j = np.uint64(bind[k]) * U
+                b = np.uint64(kind[k]) if SHARED else k
                 for s in range(q):
                     v = acc[s]
                     for t in range(q):
-                        v += blocks[b, s, t] * x[j + t]
+                        v += blocks[b, s, t] * x[j + np.uint64(t)]
                     acc[s] = v
             for s in range(q):
                 y[i * q + s] = acc[s]
@@ -853,12 +860,13 @@ def _make_block_matvec(Q: int, SHARED: bool = False):
     def block_matvec_kernel_2(bptr, bind, blocks, kind, x, y):
         """``y = A x`` for 2 x 2 blocks."""
         zero = y.dtype.type(0)
+        one, two = np.uint64(1), np.uint64(2)
         for i in range(bptr.shape[0] - 1):
             a0 = a1 = zero
-            for k in range(bptr[i], bptr[i + 1]):
-                j = bind[k] * 2
-                b = kind[k] if SHARED else k
-                x0, x1 = x[j], x[j + 1]
+            for k in range(np.uint64(bptr[i]), np.uint64(bptr[i + 1])):
+                j = np.uint64(bind[k]) * two
+                b = np.uint64(kind[k]) if SHARED else k
+                x0, x1 = x[j], x[j + one]
                 a0 = (a0 + blocks[b, 0, 0] * x0) + blocks[b, 0, 1] * x1
                 a1 = (a1 + blocks[b, 1, 0] * x0) + blocks[b, 1, 1] * x1
             y[2 * i], y[2 * i + 1] = a0, a1
@@ -866,12 +874,13 @@ def _make_block_matvec(Q: int, SHARED: bool = False):
     def block_matvec_kernel_3(bptr, bind, blocks, kind, x, y):
         """``y = A x`` for 3 x 3 blocks."""
         zero = y.dtype.type(0)
+        one, two, three = np.uint64(1), np.uint64(2), np.uint64(3)
         for i in range(bptr.shape[0] - 1):
             a0 = a1 = a2 = zero
-            for k in range(bptr[i], bptr[i + 1]):
-                j = bind[k] * 3
-                b = kind[k] if SHARED else k
-                x0, x1, x2 = x[j], x[j + 1], x[j + 2]
+            for k in range(np.uint64(bptr[i]), np.uint64(bptr[i + 1])):
+                j = np.uint64(bind[k]) * three
+                b = np.uint64(kind[k]) if SHARED else k
+                x0, x1, x2 = x[j], x[j + one], x[j + two]
                 a0 = ((a0 + blocks[b, 0, 0] * x0) + blocks[b, 0, 1] * x1) + blocks[b, 0, 2] * x2
                 a1 = ((a1 + blocks[b, 1, 0] * x0) + blocks[b, 1, 1] * x1) + blocks[b, 1, 2] * x2
                 a2 = ((a2 + blocks[b, 2, 0] * x0) + blocks[b, 2, 1] * x1) + blocks[b, 2, 2] * x2
@@ -1411,7 +1420,10 @@ def aggregate_galerkin_reference(rows, agg, vals, na):
 # vertex's multi-index, stepped from the vertex it came from, where it divided the flat
 # index (d divisions and d moduli an update, 2d updates a known vertex): a 75^3 frame's
 # box 19.6-21.6 -> 14.6-15.6 ms, 200^2 3.1-3.3 -> 2.2-2.3 ms, 256^3 626-750 -> 496-586 ms
-# (the min of 15 calls, the two alternated five times), the same floats. Each loop writes the
+# (the min of 15 calls, the two alternated five times), the same floats. The heap's
+# positions and the update's neighbours are unsigned (numba checks every signed index
+# for a negative one, and a signed ``// 2`` rounds down): 75^3 14.5 -> 12.8 ms, 200^2
+# 2.15 -> 1.99 ms, 256^3 476-510 -> 417-461 ms (mins of four rounds). Each loop writes the
 # step to a neighbour out (``c = coord[dim] + step`` checked, then the flat index): a
 # helper returning -1 off the array made such a pass ten times slower (32 against 2.9 ms
 # at 75^3, numba 0.68), as numba could then not tell the index from a negative one.
@@ -1461,12 +1473,12 @@ def _fmm_update_py(i, phi, dist, flag, shape, shift, idx2, coord, nearest):
             cc = coord[dim] + step
             if cc < 0 or cc >= shape[dim]:
                 continue
-            n = i + step * shift[dim]
+            n = np.uint64(i + step * shift[dim])  # (unsigned: reads without a check)
             if flag[n] == _KNOWN and abs(dist[n]) < abs(v1):
                 v1 = dist[n]
                 cc += step
                 if cc >= 0 and cc < shape[dim]:
-                    n2 = n + step * shift[dim]
+                    n2 = np.uint64(i + 2 * step * shift[dim])
                     if flag[n2] == _KNOWN and ((dist[n2] <= v1 and v1 >= 0.0)
                                                or (dist[n2] >= v1 and v1 <= 0.0)):
                         v2 = dist[n2]
@@ -1499,32 +1511,44 @@ _fmm_update = numba.njit(cache=True, nogil=True, inline="always")(_fmm_update_py
 
 
 def _heap_up(key, node, where, k):
-    """Move heap entry ``k`` towards the root while its key is smaller than its parent's."""
-    while k > 0:
-        p = (k - 1) // 2
-        if key[p] <= key[k]:
+    """Move heap entry ``k`` towards the root while its key is smaller than its parent's.
+    (The heap's arithmetic is unsigned, as in :func:`_heap_down`.)"""
+    one = np.uint64(1)
+    u = np.uint64(k)
+    while u > 0:
+        p = (u - one) >> one
+        if key[p] <= key[u]:
             break
-        key[p], key[k] = key[k], key[p]
-        node[p], node[k] = node[k], node[p]
-        where[node[p]] = p
-        where[node[k]] = k
-        k = p
+        key[p], key[u] = key[u], key[p]
+        node[p], node[u] = node[u], node[p]
+        where[np.uint64(node[p])] = p
+        where[np.uint64(node[u])] = u
+        u = p
 
 
 def _heap_down(key, node, where, k, size):
-    """Move heap entry ``k`` away from the root while a child's key is smaller."""
+    """Move heap entry ``k`` away from the root while a child's key is smaller.
+
+    Its positions are unsigned (``np.uint64``): a signed one makes numba add the
+    length to it before every read should it be negative, and ``// 2`` round towards
+    minus infinity; an unsigned shift and reads without that check are the same moves."""
+    one, two = np.uint64(1), np.uint64(2)
+    u, n = np.uint64(k), np.uint64(size)
     while True:
-        m = k
-        for ch in (2 * k + 1, 2 * k + 2):
-            if ch < size and key[ch] < key[m]:
-                m = ch
-        if m == k:
+        m = u
+        ch = two * u + one
+        if ch < n and key[ch] < key[m]:
+            m = ch
+        ch += one
+        if ch < n and key[ch] < key[m]:
+            m = ch
+        if m == u:
             break
-        key[m], key[k] = key[k], key[m]
-        node[m], node[k] = node[k], node[m]
-        where[node[m]] = m
-        where[node[k]] = k
-        k = m
+        key[m], key[u] = key[u], key[m]
+        node[m], node[u] = node[u], node[m]
+        where[np.uint64(node[m])] = m
+        where[np.uint64(node[u])] = u
+        u = m
 
 
 _heap_up_jit = numba.njit(cache=True, nogil=True, inline="always")(_heap_up)
