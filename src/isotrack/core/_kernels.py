@@ -923,21 +923,52 @@ def block_matvec_reference(bptr, bind, blocks, x, out=None, kind=None):
 
 
 # --------------------------------------------------------- Galerkin product
-def _aggregate_restrict_py(agg, vals, keep, col_id, r, out):
-    """``out = P^T r`` for P of an aggregation: vertex i's rows over its aggregate's columns."""
-    nv, q, R = vals.shape
-    for i in range(nv):
-        a = agg[i]
-        for k in range(R):
-            if keep[a, k]:
-                c = col_id[a, k]
-                acc = out[c]  # the terms of column c one by one, in the order of P's rows
-                for s in range(q):
-                    acc += vals[i, s, k] * r[i * q + s]
-                out[c] = acc
+def _make_aggregate_products(Q: int, R: int):
+    """``(restrict, prolong)`` below for q = Q and R candidates, closure constants that
+    numba unrolls; an aggregate's entries are read at unsigned indices (no check for a
+    negative one). The same floats as with run-time sizes and signed indices, a third
+    faster: at 75^3 (q = 3, R = 6) 0.235 -> 0.151 ms a restriction, 0.215 -> 0.136 ms a
+    prolongation, at 256^3 4.9 -> 3.3 and 4.6 -> 3.1 ms (min of 30 and 10 calls), each
+    once in every cycle of the two-level preconditioner."""
+
+    def aggregate_restrict_kernel(agg, vals, keep, col_id, r, out):
+        """``out = P^T r`` for P of an aggregation: vertex i's rows over its aggregate's
+        columns."""
+        for i in range(vals.shape[0]):
+            a = np.uint64(agg[i])
+            for k in range(R):
+                if keep[a, k]:
+                    c = np.uint64(col_id[a, k])
+                    acc = out[c]  # the terms of column c one by one, in the order of P's rows
+                    for s in range(Q):
+                        acc += vals[i, s, k] * r[i * Q + s]
+                    out[c] = acc
+
+    def aggregate_prolong_kernel(agg, vals, fill, y, out):
+        """``out = P y`` for P of an aggregation: row (i, s) over its aggregate's R columns."""
+        for i in range(vals.shape[0]):
+            a = np.uint64(agg[i])
+            for s in range(Q):
+                acc = 0.0  # the terms of the row one by one, in the order of P's CSR row
+                for k in range(R):
+                    acc += vals[i, s, k] * y[np.uint64(fill[a, k])]
+                out[i * Q + s] = acc
+
+    aggregate_restrict_kernel.__qualname__ = f"aggregate_restrict_q{Q}_r{R}"
+    aggregate_prolong_kernel.__qualname__ = f"aggregate_prolong_q{Q}_r{R}"
+    return aggregate_restrict_kernel, aggregate_prolong_kernel
 
 
-_aggregate_restrict_jit = numba.njit(cache=True, nogil=True)(_aggregate_restrict_py)
+_AGGREGATE_PRODUCTS: dict = {}
+
+
+def _aggregate_products(q: int, r: int):
+    """The compiled ``(restrict, prolong)`` of :func:`_make_aggregate_products`."""
+    key = (int(q), int(r))
+    if key not in _AGGREGATE_PRODUCTS:
+        _AGGREGATE_PRODUCTS[key] = tuple(numba.njit(cache=True, nogil=True)(f)
+                                         for f in _make_aggregate_products(*key))
+    return _AGGREGATE_PRODUCTS[key]
 
 
 def aggregate_restrict(agg, vals, keep, col_id, r, m: int):
@@ -950,26 +981,11 @@ def aggregate_restrict(agg, vals, keep, col_id, r, m: int):
     107 MB at 256^3).
     """
     out = np.zeros(m)
-    _aggregate_restrict_jit(np.ascontiguousarray(agg, dtype=np.int64),
-                            np.ascontiguousarray(vals), np.ascontiguousarray(keep),
-                            np.ascontiguousarray(col_id, dtype=np.int64),
-                            np.ascontiguousarray(r, dtype=float), out)
+    restrict = _aggregate_products(*vals.shape[1:])[0]
+    restrict(np.ascontiguousarray(agg, dtype=np.int64), np.ascontiguousarray(vals),
+             np.ascontiguousarray(keep), np.ascontiguousarray(col_id, dtype=np.int64),
+             np.ascontiguousarray(r, dtype=float), out)
     return out
-
-
-def _aggregate_prolong_py(agg, vals, fill, y, out):
-    """``out = P y`` for P of an aggregation: row (i, s) over its aggregate's R columns."""
-    nv, q, R = vals.shape
-    for i in range(nv):
-        a = agg[i]
-        for s in range(q):
-            acc = 0.0  # the terms of the row one by one, in the order of P's CSR row
-            for k in range(R):
-                acc += vals[i, s, k] * y[fill[a, k]]
-            out[i * q + s] = acc
-
-
-_aggregate_prolong_jit = numba.njit(cache=True, nogil=True)(_aggregate_prolong_py)
 
 
 def aggregate_prolong(agg, vals, fill, y):
@@ -980,11 +996,11 @@ def aggregate_prolong(agg, vals, fill, y):
     terms are added in the order scipy's CSR product adds them, so the floats are P's
     product, without P's column indices (32 MB at 256^3).
     """
-    nv, q, _ = vals.shape
+    nv, q, r = vals.shape
     out = np.empty(nv * q)
-    _aggregate_prolong_jit(np.ascontiguousarray(agg, dtype=np.int64), np.ascontiguousarray(vals),
-                           np.ascontiguousarray(fill, dtype=np.int64),
-                           np.ascontiguousarray(y, dtype=float), out)
+    prolong = _aggregate_products(q, r)[1]
+    prolong(np.ascontiguousarray(agg, dtype=np.int64), np.ascontiguousarray(vals),
+            np.ascontiguousarray(fill, dtype=np.int64), np.ascontiguousarray(y, dtype=float), out)
     return out
 
 
