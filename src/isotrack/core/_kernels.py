@@ -1101,6 +1101,61 @@ def project_block_rows_reference(bptr, bind, blocks, Z, w, kind=None):
     return out, rhs.reshape(-1)
 
 
+def _block_rows_product_py(T, sl, A, kk, vals, j):
+    """``T[sl] += A[kk] @ vals[j]``, each entry's q terms added one by one in order."""
+    q, r = vals.shape[1], vals.shape[2]
+    for s in range(q):
+        for t in range(q):
+            v = A[kk, s, t]
+            for m in range(r):
+                T[sl, s, m] += v * vals[j, t, m]
+
+
+def _block_rows_product_3_py(T, sl, A, kk, vals, j):
+    """:func:`_block_rows_product_py` for 3 x 3 blocks: the block's entries and each
+    column of ``vals[j]`` read once, each entry of T read and written once (the same
+    sums in the same order)."""
+    b00, b01, b02 = A[kk, 0, 0], A[kk, 0, 1], A[kk, 0, 2]
+    b10, b11, b12 = A[kk, 1, 0], A[kk, 1, 1], A[kk, 1, 2]
+    b20, b21, b22 = A[kk, 2, 0], A[kk, 2, 1], A[kk, 2, 2]
+    for m in range(vals.shape[2]):
+        v0, v1, v2 = vals[j, 0, m], vals[j, 1, m], vals[j, 2, m]
+        T[sl, 0, m] = ((T[sl, 0, m] + b00 * v0) + b01 * v1) + b02 * v2
+        T[sl, 1, m] = ((T[sl, 1, m] + b10 * v0) + b11 * v1) + b12 * v2
+        T[sl, 2, m] = ((T[sl, 2, m] + b20 * v0) + b21 * v1) + b22 * v2
+
+
+def _block_rows_product_2_py(T, sl, A, kk, vals, j):
+    """:func:`_block_rows_product_3_py` for 2 x 2 blocks."""
+    b00, b01, b10, b11 = A[kk, 0, 0], A[kk, 0, 1], A[kk, 1, 0], A[kk, 1, 1]
+    for m in range(vals.shape[2]):
+        v0, v1 = vals[j, 0, m], vals[j, 1, m]
+        T[sl, 0, m] = (T[sl, 0, m] + b00 * v0) + b01 * v1
+        T[sl, 1, m] = (T[sl, 1, m] + b10 * v0) + b11 * v1
+
+
+_block_rows_product = numba.njit(cache=True, nogil=True, inline="always")(
+    _block_rows_product_py)
+_block_rows_product_3 = numba.njit(cache=True, nogil=True, inline="always")(
+    _block_rows_product_3_py)
+_block_rows_product_2 = numba.njit(cache=True, nogil=True, inline="always")(
+    _block_rows_product_2_py)
+
+
+def _rows_times_block_3_py(blocks, a, sl, vals, i, T):
+    """``blocks[a, sl] += vals[i]^T T[sl]`` for q = 3, each entry's sum from 0.0 in order,
+    vertex i's entries read once a column."""
+    for k1 in range(vals.shape[2]):
+        p0, p1, p2 = vals[i, 0, k1], vals[i, 1, k1], vals[i, 2, k1]
+        for m in range(vals.shape[2]):
+            blocks[a, sl, k1, m] += (((0.0 + p0 * T[sl, 0, m]) + p1 * T[sl, 1, m])
+                                     + p2 * T[sl, 2, m])
+
+
+_rows_times_block_3 = numba.njit(cache=True, nogil=True, inline="always")(
+    _rows_times_block_3_py)
+
+
 def _make_aggregate_galerkin(Q: int, R: int, SHARED: bool = False):
     """The kernel below for q = Q and r = R, closure constants that numba unrolls
     (``SHARED``: A's block k is ``bblocks[kind[k]]``)."""
@@ -1113,7 +1168,12 @@ def _make_aggregate_galerkin(Q: int, R: int, SHARED: bool = False):
         with the r x r blocks ``blocks[a, k]``. Per vertex i, ``T_b = sum_j
         A_ij P_j`` over its neighbours j in aggregate b first, then ``P_i^T T_b``:
         r q (q + r) products per q x q block of A. Returns False (and stops) if an
-        aggregate meets more than ``bcol.shape[1]``.
+        aggregate meets more than ``bcol.shape[1]``. For q = 3 and 2 each block's
+        entries and each column of P_j are read once and each entry of T_b read and
+        written once (:func:`_block_rows_product_3_py`), which numba cannot do itself as
+        T might share memory with A or P: at 75^3 10.2-10.4 -> 5.9-7.0 ms (q = 3, the
+        robust constraint's) and 7.1-7.5 -> 5.1 ms (q = 2, the exact constraint's), the
+        min of 15 calls, three rounds; the same floats.
         """
         na, maxb = bcol.shape
         q, r = Q, R
@@ -1142,20 +1202,24 @@ def _make_aggregate_galerkin(Q: int, R: int, SHARED: bool = False):
                         seen[sl] = i
                         touched[nt] = sl
                         nt += 1
-                    kk = kind[k] if SHARED else k
-                    for s in range(q):
-                        for t in range(q):
-                            v = bblocks[kk, s, t]
-                            for m in range(r):
-                                T[sl, s, m] += v * vals[j, t, m]
+                    kk = np.uint64(kind[k] if SHARED else k)  # (unsigned: no check)
+                    if q == 3:  # (q is a closure constant: numba keeps one branch)
+                        _block_rows_product_3(T, sl, bblocks, kk, vals, np.uint64(j))
+                    elif q == 2:
+                        _block_rows_product_2(T, sl, bblocks, kk, vals, np.uint64(j))
+                    else:
+                        _block_rows_product(T, sl, bblocks, kk, vals, np.uint64(j))
                 for u in range(nt):
                     sl = touched[u]
-                    for k1 in range(r):
-                        for m in range(r):
-                            acc = 0.0
-                            for s in range(q):
-                                acc += vals[i, s, k1] * T[sl, s, m]
-                            blocks[a, sl, k1, m] += acc
+                    if q == 3:
+                        _rows_times_block_3(blocks, a, sl, vals, i, T)
+                    else:
+                        for k1 in range(r):
+                            for m in range(r):
+                                acc = 0.0
+                                for s in range(q):
+                                    acc += vals[i, s, k1] * T[sl, s, m]
+                                blocks[a, sl, k1, m] += acc
                     for s in range(q):
                         for m in range(r):
                             T[sl, s, m] = 0.0

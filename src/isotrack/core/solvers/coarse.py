@@ -204,8 +204,8 @@ def galerkin_product(A, P, *, rows=None):
     For a prolongation of :func:`fit_candidates` and A in block rows (``rows``
     given, or A scipy BSR, or CSR in the block layout of the reduced system:
     :func:`.blocks.block_rows_of`), the compiled aggregate product
-    (:func:`isotrack.core._kernels.aggregate_galerkin`: 10.9 ms at 75^3 where
-    scipy's two general products take 23.7 ms); otherwise, and for systems of
+    (:func:`isotrack.core._kernels.aggregate_galerkin`: 5.9-7.0 ms at 75^3
+    where scipy's two general products take 23.7 ms); otherwise, and for systems of
     fewer than :data:`COMPILED_GALERKIN_FROM` non-zeros (200^2: 0.84 ms
     against scipy's 0.65), those two products.
     """
