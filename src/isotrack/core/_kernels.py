@@ -1059,7 +1059,48 @@ def _make_project_blocks(D: int, Q: int, SHARED: bool = False):
                             v += Z[i, a, s] * T[a, b]
                         out[k, s, b] = v
 
-    return project_blocks_kernel
+    def project_blocks_kernel_32(bptr, bind, blocks, kind, Z, w, out, rhs):
+        """The kernel above for d = 3 and q = 2, its sums in scalars: each block's entries
+        and each vertex's frame read once, no scratch array (which numba must assume
+        shares memory with the arguments, so that it read every entry again for each
+        use). The same sums in the same order, the same floats: at 75^3 (a sheared
+        ellipsoid's 300k blocks) 7.2-7.9 -> 3.5-3.7 ms, the min of 20 calls, four
+        rounds."""
+        for i in range(bptr.shape[0] - 1):
+            z00, z01 = Z[i, 0, 0], Z[i, 0, 1]
+            z10, z11 = Z[i, 1, 0], Z[i, 1, 1]
+            z20, z21 = Z[i, 2, 0], Z[i, 2, 1]
+            r0 = 0.0
+            r1 = 0.0
+            for k in range(np.uint64(bptr[i]), np.uint64(bptr[i + 1])):
+                j = np.uint64(bind[k])
+                kk = np.uint64(kind[k]) if SHARED else k
+                b00, b01, b02 = blocks[kk, 0, 0], blocks[kk, 0, 1], blocks[kk, 0, 2]
+                b10, b11, b12 = blocks[kk, 1, 0], blocks[kk, 1, 1], blocks[kk, 1, 2]
+                b20, b21, b22 = blocks[kk, 2, 0], blocks[kk, 2, 1], blocks[kk, 2, 2]
+                w0, w1, w2 = w[j, 0], w[j, 1], w[j, 2]
+                y00, y01 = Z[j, 0, 0], Z[j, 0, 1]
+                y10, y11 = Z[j, 1, 0], Z[j, 1, 1]
+                y20, y21 = Z[j, 2, 0], Z[j, 2, 1]
+                k0 = ((0.0 + b00 * w0) + b01 * w1) + b02 * w2  # (K w_j)_a
+                k1 = ((0.0 + b10 * w0) + b11 * w1) + b12 * w2
+                k2 = ((0.0 + b20 * w0) + b21 * w1) + b22 * w2
+                t00 = ((0.0 + b00 * y00) + b01 * y10) + b02 * y20  # (K Z_j)_ab
+                t01 = ((0.0 + b00 * y01) + b01 * y11) + b02 * y21
+                t10 = ((0.0 + b10 * y00) + b11 * y10) + b12 * y20
+                t11 = ((0.0 + b10 * y01) + b11 * y11) + b12 * y21
+                t20 = ((0.0 + b20 * y00) + b21 * y10) + b22 * y20
+                t21 = ((0.0 + b20 * y01) + b21 * y11) + b22 * y21
+                r0 -= ((0.0 + z00 * k0) + z10 * k1) + z20 * k2
+                r1 -= ((0.0 + z01 * k0) + z11 * k1) + z21 * k2
+                out[k, 0, 0] = ((0.0 + z00 * t00) + z10 * t10) + z20 * t20
+                out[k, 0, 1] = ((0.0 + z00 * t01) + z10 * t11) + z20 * t21
+                out[k, 1, 0] = ((0.0 + z01 * t00) + z11 * t10) + z21 * t20
+                out[k, 1, 1] = ((0.0 + z01 * t01) + z11 * t11) + z21 * t21
+            rhs[2 * i] = r0
+            rhs[2 * i + 1] = r1
+
+    return project_blocks_kernel_32 if (D, Q) == (3, 2) else project_blocks_kernel
 
 
 _PROJECT = {}
