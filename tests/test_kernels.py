@@ -111,6 +111,13 @@ def _cases(name, rng):
         return out
     if name == "penalised_diagonal":
         return [_penalised_args(rng, d) for d in (2, 3)]
+    if name == "neighbour_sums":  # 2D rows are shorter than numpy's 8-way sums, 3D longer
+        out = []
+        for b, _, _ in bands:
+            _, nbr, present = K.band_stencil(*_stencil_args(b))
+            speed = rng.standard_normal(b.n_vertices) * (rng.random(b.n_vertices) < 0.8)
+            out.append((speed, nbr, present))
+        return out
     if name in ("block_rows", "block_matvec"):
         import scipy.sparse as sp
 

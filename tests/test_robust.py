@@ -567,20 +567,23 @@ def test_exact_constraint_after_the_robust_one_reads_k_to_round_off(monkeypatch)
         np.testing.assert_allclose(f.vertex_values, g.vertex_values, rtol=0, atol=1e-10 * scale)
 
 
-def test_speed_noise_by_row_blocks_is_the_same_float(monkeypatch):
-    """speed_noise takes the band's vertex graph NOISE_ROWS rows at a time (its temporaries
-    stay small at 256^3): any block size gives the float of one block."""
+def test_speed_noise_sums_are_numpys_float_for_float():
+    """speed_noise's neighbour sums come from one compiled pass
+    (:func:`isotrack.core._kernels.neighbour_sums`): numpy's row sums of the same terms,
+    taken in row blocks of any size (the reference keeps its temporaries small at
+    256^3), bit for bit, so the noise level is the float it was."""
     import isotrack.core.robust as R
     from isotrack import scenes
+    from isotrack.core import _kernels as K
     from isotrack.core.killing import _band_graph
 
     sc = scenes.get("ellipsoid-shear", grid=40, frames=3)
     band = Tracker(sc.levelset, sc.grid).band(0.3)
     _, nbr, present = _band_graph(band)
     speed = np.random.default_rng(5).standard_normal(band.n_vertices)
-    monkeypatch.setattr(R, "NOISE_ROWS", 10**9)
+    k, total = K.neighbour_sums(speed, nbr, present)
+    for rows in (7, 1000, 10**9):
+        k0, total0 = K.neighbour_sums_reference(speed, nbr, present, rows=rows)
+        assert np.array_equal(k, k0) and np.array_equal(total, total0)
     whole = R.speed_noise(speed, nbr, present)
-    for rows in (7, 1000):
-        monkeypatch.setattr(R, "NOISE_ROWS", rows)
-        assert R.speed_noise(speed, nbr, present) == whole
     assert whole > R.SPEED_NOISE_FLOOR * np.sqrt(np.mean(speed**2))  # not the floor

@@ -83,7 +83,7 @@ __all__ = ["TUKEY_C", "NOISE_FLOOR", "penalty_matrix", "Penalised", "tukey_weigh
            "smoothed_normals",
            "robust_weights_reference", "robust_solve", "speed_noise", "DISCREPANCY",
            "HARD_ABOVE", "REL_HARD", "SETTLED", "EARLY_HARD", "SPEED_NOISE_FLOOR",
-           "HIGHER_ORDER_GAIN", "rigid_consistency", "RigidFit", "NOISE_ROWS"]
+           "HIGHER_ORDER_GAIN", "rigid_consistency", "RigidFit"]
 
 #: Tukey's constant, in robust standard deviations (4.685 gives 95 % efficiency under
 #: Gaussian noise; 3 rejects more readily the medial-axis vertices, whose errors are
@@ -343,11 +343,6 @@ class RigidFit:
         return float(np.sqrt(np.mean(r**2)) if rms else np.median(np.abs(r))) / scale
 
 
-#: Rows of the band's vertex graph that :func:`speed_noise` takes at a time (its temporaries
-#: at 256^3: 8 MB, not 125 MB; the same sums, row by row).
-NOISE_ROWS = 1 << 16
-
-
 def speed_noise(speed: np.ndarray, nbr: np.ndarray, present: np.ndarray) -> float:
     """Robust noise level of the normal speeds: their spread about their neighbours' mean.
 
@@ -357,14 +352,9 @@ def speed_noise(speed: np.ndarray, nbr: np.ndarray, present: np.ndarray) -> floa
     ``1.4826 median |s_i - mean_j s_j| sqrt(k / (k + 1))``, and never less than
     ``SPEED_NOISE_FLOOR`` times the RMS speed.
     """
-    nv = len(speed)
-    k = np.empty(nv, dtype=np.int64)
-    total = np.empty(nv)
-    for a in range(0, nv, NOISE_ROWS):  # row blocks: (rows, n_off) temporaries, not (nv, ...)
-        b = min(a + NOISE_ROWS, nv)
-        use = present[a:b] & (nbr[a:b] != np.arange(a, b)[:, None])  # the own offset skipped
-        k[a:b] = use.sum(axis=1)
-        total[a:b] = np.where(use, speed[np.maximum(nbr[a:b], 0)], 0.0).sum(axis=1)
+    from ._kernels import neighbour_sums
+
+    k, total = neighbour_sums(speed, nbr, present)  # one compiled pass, numpy's floats
     ok = k > 0
     dev = speed[ok] - total[ok] / k[ok]
     floor = SPEED_NOISE_FLOOR * float(np.sqrt(np.mean(speed**2))) if len(speed) else 0.0
