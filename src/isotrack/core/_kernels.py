@@ -24,50 +24,63 @@ __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_reduced_bsr",
            "aggregate_prolong", "neighbour_sums",
            "narrow_distance", "line_roots", "farthest_points", "inverse_3x3", "fd_gradient"]
 
-def _band_stencil_py(mask, verts, local, shape, O, offsets, flat, Cbits, inc, nbr, present):
-    """Slot incidence, stencil neighbours and their presence per band vertex (killing.py).
+def _make_band_stencil(D: int, S: int, N1: int, NO: int):
+    """The kernel below for d = D, S simplex types of N1 = d + 1 slots and NO stencil
+    offsets, closure constants that numba unrolls; the multi-index is kept in a tuple
+    of scalars, not a scratch array (which numba must assume shares memory with the
+    outputs). A 75^3 band's call 2.65-2.72 -> 1.85-1.87 ms, 200^2 0.21-0.22 -> 0.16 ms
+    (min of 20 calls, four rounds), the same arrays."""
 
-    ``inc[i, p(d+1)+a]``: vertex i is local vertex a of band simplex type p;
-    ``nbr[i, o]``: band-local index of vertex i + offset o, or -1;
-    ``present[i, o]``: some band simplex holds both (``sum_s inc C > 0``), read from
-    ``Cbits[s]``, the offsets that slot s couples (bit o set where ``C[s, o] > 0``):
-    one OR a slot, where summing C's row took one addition an offset (15 in 3D; a 75^3
-    band's call 3.7-3.9 -> 2.4-2.7 ms, the same arrays).
-    """
-    nv = verts.shape[0]
-    S, n1, d = O.shape
-    no = offsets.shape[0]
-    multi = np.empty(d, dtype=np.int64)
-    for i in range(nv):
-        rem = verts[i]
-        for k in range(d - 1, -1, -1):  # unravel the flat index ('ij' order)
-            multi[k] = rem % shape[k]
-            rem //= shape[k]
-        held = np.uint64(0)
-        for p in range(S):
-            for a in range(n1):
+    def band_stencil_kernel(mask, verts, local, shape, O, offsets, flat, Cbits, inc, nbr,
+                            present):
+        """Slot incidence, stencil neighbours and their presence per band vertex (killing.py).
+
+        ``inc[i, p(d+1)+a]``: vertex i is local vertex a of band simplex type p;
+        ``nbr[i, o]``: band-local index of vertex i + offset o, or -1;
+        ``present[i, o]``: some band simplex holds both (``sum_s inc C > 0``), read from
+        ``Cbits[s]``, the offsets that slot s couples (bit o set where ``C[s, o] > 0``):
+        one OR a slot, where summing C's row took one addition an offset (15 in 3D; a
+        75^3 band's call 3.7-3.9 -> 2.4-2.7 ms, the same arrays).
+        """
+        multi = np.empty(D, dtype=np.int64)
+        for i in range(verts.shape[0]):
+            rem = verts[i]
+            for k in range(D - 1, -1, -1):  # unravel the flat index ('ij' order)
+                multi[k] = rem % shape[k]
+                rem //= shape[k]
+            m = (multi[0], multi[1], multi[2]) if D == 3 else (multi[0], multi[1], 0)
+            held = np.uint64(0)
+            for p in range(S):
+                for a in range(N1):
+                    ok = True
+                    cell = 0
+                    for k in range(D):
+                        c = m[k] - O[p, a, k]
+                        if c < 0 or c >= shape[k] - 1:
+                            ok = False
+                            break
+                        cell = cell * (shape[k] - 1) + c
+                    s = p * N1 + a
+                    hit = ok and mask[cell, p]
+                    inc[i, s] = hit
+                    if hit:
+                        held |= Cbits[s]
+            for o in range(NO):
                 ok = True
-                cell = 0
-                for k in range(d):
-                    c = multi[k] - O[p, a, k]
-                    if c < 0 or c >= shape[k] - 1:
+                for k in range(D):
+                    c = m[k] + offsets[o, k]
+                    if c < 0 or c >= shape[k]:
                         ok = False
                         break
-                    cell = cell * (shape[k] - 1) + c
-                s = p * n1 + a
-                inc[i, s] = ok and mask[cell, p]
-                if inc[i, s]:
-                    held |= Cbits[s]
-        for o in range(no):
-            ok = True
-            for k in range(d):
-                c = multi[k] + offsets[o, k]
-                if c < 0 or c >= shape[k]:
-                    ok = False
-                    break
-            j = local[verts[i] + flat[o]] if ok else -1
-            nbr[i, o] = j
-            present[i, o] = (held >> np.uint64(o)) & np.uint64(1) and j >= 0
+                j = local[verts[i] + flat[o]] if ok else -1
+                nbr[i, o] = j
+                present[i, o] = (held >> np.uint64(o)) & np.uint64(1) and j >= 0
+
+    band_stencil_kernel.__qualname__ = f"band_stencil_d{D}_s{S}_n{N1}_o{NO}"
+    return band_stencil_kernel
+
+
+_BAND_STENCIL: dict = {}
 
 
 def _make_band_reduced_csr(D: int, Q: int, NO: int, N1: int, BSR: bool = False,
@@ -161,12 +174,16 @@ def _band_reduced_kernel(D, Q, NO, N1, BSR=False, IDENT=False):
     return _BAND_REDUCED[key]
 
 
-_band_stencil_jit = numba.njit(cache=True, nogil=True)(_band_stencil_py)
+def _band_stencil_kernel(d, S, n1, no):
+    key = (int(d), int(S), int(n1), int(no))
+    if key not in _BAND_STENCIL:
+        _BAND_STENCIL[key] = numba.njit(cache=True, nogil=True)(_make_band_stencil(*key))
+    return _BAND_STENCIL[key]
 
 
 def band_stencil(mask, verts, local, shape, O, offsets, flat, C):
-    """``(inc, nbr, present)`` of a band (see :func:`_band_stencil_py`); compiled with numba."""
-    nv, (S, n1, _), no = len(verts), O.shape, len(offsets)
+    """``(inc, nbr, present)`` of a band (see :func:`_make_band_stencil`); compiled with numba."""
+    nv, (S, n1, d), no = len(verts), O.shape, len(offsets)
     if no > 64:  # (a grid of dimension d has at most 3^d offsets: 27)
         raise ValueError(f"band_stencil takes at most 64 stencil offsets, got {no}")
     C = np.asarray(C)
@@ -175,11 +192,11 @@ def band_stencil(mask, verts, local, shape, O, offsets, flat, C):
     inc = np.empty((nv, S * n1), dtype=np.bool_)
     nbr = np.empty((nv, no), dtype=np.int32)
     present = np.empty((nv, no), dtype=np.bool_)
-    _band_stencil_jit(np.ascontiguousarray(mask), np.ascontiguousarray(verts, dtype=np.int64),
-                      np.ascontiguousarray(local), np.asarray(shape, dtype=np.int64),
-                      np.ascontiguousarray(O, dtype=np.int64),
-                      np.ascontiguousarray(offsets, dtype=np.int64),
-                      np.ascontiguousarray(flat, dtype=np.int64), Cbits, inc, nbr, present)
+    kernel = _band_stencil_kernel(d, S, n1, no)
+    kernel(np.ascontiguousarray(mask), np.ascontiguousarray(verts, dtype=np.int64),
+           np.ascontiguousarray(local), np.asarray(shape, dtype=np.int64),
+           np.ascontiguousarray(O, dtype=np.int64), np.ascontiguousarray(offsets, dtype=np.int64),
+           np.ascontiguousarray(flat, dtype=np.int64), Cbits, inc, nbr, present)
     return inc, nbr, present
 
 
