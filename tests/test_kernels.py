@@ -111,6 +111,15 @@ def _cases(name, rng):
         return out
     if name == "penalised_diagonal":
         return [_penalised_args(rng, d) for d in (2, 3)]
+    if name == "simplex_vertex_set":
+        from isotrack.core.grid import Grid
+
+        out = []  # 2D and 3D boxes, one of a single cell's width
+        for shape in ((9, 7), (6, 5, 4), (2, 3, 5)):
+            g = Grid(shape, (0.0,) * len(shape), (1.0,) * len(shape))
+            mask = rng.random((g.n_cells, g.n_simplex_types)) < 0.2
+            out.append((mask, np.asarray(shape), g.simplex_offsets))
+        return out
     if name == "neighbour_sums":  # 2D rows are shorter than numpy's 8-way sums, 3D longer
         out = []
         for b, _, _ in bands:

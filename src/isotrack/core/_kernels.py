@@ -21,7 +21,7 @@ __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_reduced_bsr",
            "aggregate_gram", "aggregate_values", "frame_part", "aggregate_keys",
            "aggregate_centroids", "block_diagonal", "penalised_diagonal", "block_rows",
            "block_matvec", "aggregate_galerkin", "project_block_rows", "aggregate_restrict",
-           "aggregate_prolong", "neighbour_sums",
+           "aggregate_prolong", "neighbour_sums", "simplex_vertex_set",
            "narrow_distance", "line_roots", "farthest_points", "inverse_3x3", "fd_gradient"]
 
 def _make_band_stencil(D: int, S: int, N1: int, NO: int):
@@ -763,6 +763,98 @@ def penalised_diagonal_reference(blocks, own, kblocks, normals, weights):
     nn = np.einsum("nk,nl->nkl", normals, normals)
     out[own] = kblocks + np.asarray(weights, dtype=float)[:, None, None] * nn
     return out
+
+
+# ------------------------------------------------------------ band cells
+# The vertices of band.py's simplices, from their cells: each simplex type's corners at
+# flat offsets from the cell's first vertex. (Its masks stay numpy's: their strided
+# views of the box are vectorised, and a compiled pass that reads each cell's corners
+# into a bit mask was no faster: 0.69-0.94 against 0.65-0.91 ms at 75^3, slower at 256^3.)
+def _cube_corners(shape, offsets):
+    """``(flat, types)``: the flat offset of each of a cell's 2^d corners from its first
+    vertex (corner c has bit d-1-k of c as its step along axis k), and each simplex
+    type's corners as a bit mask over them."""
+    shape = tuple(int(n) for n in shape)
+    d = len(shape)
+    strides = np.cumprod((shape[1:] + (1,))[::-1])[::-1]
+    steps = (np.arange(1 << d)[:, None] >> np.arange(d - 1, -1, -1)) & 1  # (2^d, d)
+    offsets = np.asarray(offsets, dtype=np.int64)
+    corner = offsets @ (1 << np.arange(d - 1, -1, -1))  # (S, d+1): each corner's index
+    types = np.bitwise_or.reduce(np.int64(1) << corner, axis=1)
+    return np.ascontiguousarray(steps @ strides, dtype=np.int64), types.astype(np.int64)
+
+
+def _make_simplex_vertex_set(D: int, S: int):
+    """The pass below for d = D and S simplex types, closure constants that numba
+    unrolls."""
+    NC = 1 << D
+
+    def simplex_vertex_set_kernel(mask, shape, corners, types, hit):
+        """``hit[v] = True`` for every corner v of the simplices set in ``mask`` (flat,
+        cells x types): per cell, its set types' corners as one bit mask over the
+        cell's 2^d corners (``types``), then each corner marked once."""
+        cshape = shape - 1
+        vstride = np.ones(D, dtype=np.int64)
+        for k in range(D - 2, -1, -1):
+            vstride[k] = vstride[k + 1] * shape[k + 1]
+        c = np.zeros(D, dtype=np.int64)  # the cell's multi-index: an odometer
+        base = 0  # its first vertex's flat index
+        n_cells = 1
+        for k in range(D):
+            n_cells *= cshape[k]
+        for cell in range(n_cells):
+            bits = 0
+            for p in range(S):
+                if mask[cell * S + p]:
+                    bits |= types[p]
+            if bits:
+                for q in range(NC):
+                    if (bits >> q) & 1:
+                        hit[base + corners[q]] = True
+            k = D - 1  # the next cell
+            c[k] += 1
+            base += 1
+            while c[k] == cshape[k] and k > 0:
+                c[k] = 0
+                k -= 1
+                c[k] += 1
+                base = 0
+                for m in range(D):
+                    base += c[m] * vstride[m]
+
+    simplex_vertex_set_kernel.__qualname__ = f"simplex_vertex_set_d{D}_s{S}"
+    return simplex_vertex_set_kernel
+
+
+_VERTEX_SET: dict = {}
+
+
+def simplex_vertex_set(mask, shape, offsets):
+    """Flat indices (increasing) of the vertices of the simplices set in ``mask`` (cells x
+    types) of a grid of vertex ``shape`` (``offsets`` (S, d+1, d):
+    :attr:`Grid.simplex_offsets`). One compiled pass where numpy ORed the mask into a
+    strided view of the grid per corner and type (24 in 3D): 0.42-0.77 against 1.96-2.96
+    ms on a 75^3 frame's box, 8.2-8.5 against 33-34 ms at 256^3 (min of 10)."""
+    shape = tuple(int(n) for n in shape)
+    key = (len(shape), len(offsets))
+    if key not in _VERTEX_SET:
+        _VERTEX_SET[key] = numba.njit(cache=True, nogil=True)(_make_simplex_vertex_set(*key))
+    corners, types = _cube_corners(shape, offsets)
+    hit = np.zeros(int(np.prod(shape)), dtype=np.bool_)
+    _VERTEX_SET[key](np.ascontiguousarray(mask, dtype=np.bool_).reshape(-1),
+                     np.asarray(shape, dtype=np.int64), corners, types, hit)
+    return np.flatnonzero(hit)
+
+
+def simplex_vertex_set_reference(mask, shape, offsets):
+    """:func:`simplex_vertex_set` by numpy: the mask ORed into each corner's view."""
+    shape = tuple(int(n) for n in shape)
+    hit = np.zeros(shape, dtype=bool)
+    cmask = mask.reshape(tuple(n - 1 for n in shape) + (mask.shape[1],))
+    for p, offs in enumerate(offsets):
+        for o in offs:  # corner o of type p: the cells' view of the grid shifted by o
+            hit[tuple(slice(int(k), n - 1 + int(k)) for k, n in zip(o, shape))] |= cmask[..., p]
+    return np.flatnonzero(hit)
 
 
 # ------------------------------------------------------ neighbours' speeds
@@ -2186,6 +2278,7 @@ KERNELS = {
     "block_diagonal": (block_diagonal, block_diagonal_reference),
     "penalised_diagonal": (penalised_diagonal, penalised_diagonal_reference),
     "neighbour_sums": (neighbour_sums, neighbour_sums_reference),
+    "simplex_vertex_set": (simplex_vertex_set, simplex_vertex_set_reference),
     "block_rows": (block_rows, block_rows_reference),
     "block_matvec": (block_matvec, block_matvec_reference),
     "aggregate_galerkin": (aggregate_galerkin, aggregate_galerkin_reference),

@@ -201,13 +201,11 @@ def _simplex_mask(grid: Grid, vertex_ok: np.ndarray) -> np.ndarray:
 
 
 def _simplex_vertex_set(grid: Grid, mask: np.ndarray) -> np.ndarray:
-    """Flat indices (increasing) of the vertices of the simplices in ``mask`` (cells x types)."""
-    hit = np.zeros(grid.shape, dtype=bool)
-    cmask = mask.reshape(grid.cell_shape + (mask.shape[1],))
-    for p, offs in enumerate(grid.simplex_offsets):
-        for view in _corner_views(grid, hit, offs):
-            view |= cmask[..., p]
-    return np.flatnonzero(hit)
+    """Flat indices (increasing) of the vertices of the simplices in ``mask`` (cells x
+    types): one compiled pass (:func:`isotrack.core._kernels.simplex_vertex_set`)."""
+    from ._kernels import simplex_vertex_set
+
+    return simplex_vertex_set(mask, grid.shape, grid.simplex_offsets)
 
 
 def _crossing_mask(grid: Grid, values: np.ndarray) -> np.ndarray:
@@ -220,7 +218,6 @@ def _crossing_mask(grid: Grid, values: np.ndarray) -> np.ndarray:
         all_in = np.logical_and.reduce(views)
         masks.append((some_in & ~all_in).reshape(-1))
     return np.stack(masks, axis=1)
-
 
 
 def _surface_box(grid: Grid, values: np.ndarray, eps: float):
