@@ -24,12 +24,22 @@ __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_reduced_bsr",
            "aggregate_prolong", "neighbour_sums", "simplex_vertex_set",
            "narrow_distance", "line_roots", "farthest_points", "inverse_3x3", "fd_gradient"]
 
+
+def _unravel_py(i, shape, coord):
+    """``coord[:] =`` the multi-index of flat (C order) index ``i``."""
+    for k in range(shape.shape[0] - 1, -1, -1):
+        coord[k] = i % shape[k]
+        i //= shape[k]
+
+
+_unravel = numba.njit(cache=True, nogil=True, inline="always")(_unravel_py)
+
+
 def _make_band_stencil(D: int, S: int, N1: int, NO: int):
     """The kernel below for d = D, S simplex types of N1 = d + 1 slots and NO stencil
-    offsets, closure constants that numba unrolls; the multi-index is kept in a tuple
-    of scalars, not a scratch array (which numba must assume shares memory with the
-    outputs). A 75^3 band's call 2.65-2.72 -> 1.85-1.87 ms, 200^2 0.21-0.22 -> 0.16 ms
-    (min of 20 calls, four rounds), the same arrays."""
+    offsets, closure constants that numba unrolls: a 75^3 band's call 2.65-2.72 ->
+    1.84-1.99 ms, 200^2 0.21-0.22 -> 0.16-0.18 ms (min of 20 calls, five rounds), the
+    same arrays."""
 
     def band_stencil_kernel(mask, verts, local, shape, O, offsets, flat, Cbits, inc, nbr,
                             present):
@@ -44,18 +54,14 @@ def _make_band_stencil(D: int, S: int, N1: int, NO: int):
         """
         multi = np.empty(D, dtype=np.int64)
         for i in range(verts.shape[0]):
-            rem = verts[i]
-            for k in range(D - 1, -1, -1):  # unravel the flat index ('ij' order)
-                multi[k] = rem % shape[k]
-                rem //= shape[k]
-            m = (multi[0], multi[1], multi[2]) if D == 3 else (multi[0], multi[1], 0)
+            _unravel(verts[i], shape, multi)  # the multi-index ('ij' order)
             held = np.uint64(0)
             for p in range(S):
                 for a in range(N1):
                     ok = True
                     cell = 0
                     for k in range(D):
-                        c = m[k] - O[p, a, k]
+                        c = multi[k] - O[p, a, k]
                         if c < 0 or c >= shape[k] - 1:
                             ok = False
                             break
@@ -68,7 +74,7 @@ def _make_band_stencil(D: int, S: int, N1: int, NO: int):
             for o in range(NO):
                 ok = True
                 for k in range(D):
-                    c = m[k] + offsets[o, k]
+                    c = multi[k] + offsets[o, k]
                     if c < 0 or c >= shape[k]:
                         ok = False
                         break
@@ -1740,16 +1746,6 @@ _FAR, _TRIAL, _KNOWN = 0, 1, 2
 _HEAP_START = 4096  # the heap's first length (it holds the front: a few % of the box)
 
 
-def _fmm_coords_py(i, shape, coord):
-    """``coord[:] =`` the multi-index of flat (C order) index ``i``."""
-    for k in range(shape.shape[0] - 1, -1, -1):
-        coord[k] = i % shape[k]
-        i //= shape[k]
-
-
-_fmm_coords = numba.njit(cache=True, nogil=True, inline="always")(_fmm_coords_py)
-
-
 def _fmm_root(a, b, c, positive):
     """The upwind root of ``a u^2 + b u + c - 1 = 0`` (NaN: no real root)."""
     c -= 1.0
@@ -1987,7 +1983,7 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
     size = 0
     nc = np.zeros(D, dtype=np.int64)
     for r in range(nk):
-        _fmm_coords(known[r], shape, nc)
+        _unravel(known[r], shape, nc)
         for dim in range(D):
             for s in range(2):
                 step = 2 * s - 1
@@ -2022,7 +2018,7 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
             nr += 1
         for r in range(nr):
             i = ready[r]
-            _fmm_coords(i, shape, nc)
+            _unravel(i, shape, nc)
             for dim in range(D):
                 for s in range(2):
                     step = 2 * s - 1
