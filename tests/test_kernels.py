@@ -302,11 +302,13 @@ def test_narrow_distance_is_scikit_fmms_march_float_for_float(rng):
 
 
 def test_narrow_distance_heap_grows_without_changing_a_float(rng, monkeypatch):
-    """The march's heap starts short and doubles: from a length of 1 (grown at every
-    power of two) the distances are the same floats."""
+    """The march's heap has a fixed length, and the march starts again with one four
+    times as long where the front outgrows it: from a length of 1 (started again at
+    every power of four) the distances are the same floats."""
     for (phi, dx, narrow), what in _distance_cases(rng):
         want = K.narrow_distance(phi, dx, narrow)
         monkeypatch.setattr(K, "_HEAP_START", 1)
+        monkeypatch.setattr(K, "_HEAP_FRONT", 0)
         got = K.narrow_distance(phi, dx, narrow)
         monkeypatch.undo()
         assert np.array_equal(got, want), what

@@ -1743,7 +1743,18 @@ def aggregate_galerkin_reference(rows, agg, vals, na):
 # helper returning -1 off the array made such a pass ten times slower (32 against 2.9 ms
 # at 75^3, numba 0.68), as numba could then not tell the index from a negative one.
 _FAR, _TRIAL, _KNOWN = 0, 1, 2
-_HEAP_START = 4096  # the heap's first length (it holds the front: a few % of the box)
+# The march's arrays keep their length through the march: numba takes and drops a
+# reference to an array that a loop may assign again (a heap that doubled in place, the
+# known and tied vertices appended to) at every pass, which cost half of it. The start
+# counts its known vertices and the march pushes into a heap of a fixed length, starting
+# again with one four times as long should the front outgrow it: a 75^3 frame's box
+# 13.7-13.9 -> 6.9-7.1 ms, 200^2 2.1-2.2 -> 0.85-0.92 ms, 256^3 446-492 -> 286-316 ms
+# (min of 15 calls, the two alternated twice), the same floats.
+#: The heap's first length: this many times the known vertices at the start (the front
+#: held 1-4 times as many on 75^3, 200^2 and 256^3 frames' boxes: none started again),
+#: at least _HEAP_START.
+_HEAP_FRONT = 4
+_HEAP_START = 4096
 
 
 def _fmm_root(a, b, c, positive):
@@ -1884,105 +1895,115 @@ def _heap_pop(key, node, where, size):
 _heap_pop_jit = numba.njit(cache=True, nogil=True, inline="always")(_heap_pop)
 
 
-def _appended(arr, n, value):
-    """``arr`` with ``arr[n] = value``, twice as long first where it is full."""
-    if n == len(arr):
-        grown = np.empty(2 * n, dtype=arr.dtype)
-        grown[:n] = arr
-        arr = grown
-    arr[n] = value
-    return arr
-
-
-_appended_jit = numba.njit(cache=True, nogil=True)(_appended)
-
-
-def _heap_grown(key, node):
-    """The heap's arrays, twice as long (the first entries copied)."""
-    k2 = np.empty(2 * len(key))
-    n2 = np.empty(2 * len(node), dtype=node.dtype)
-    k2[:len(key)] = key
-    n2[:len(node)] = node
-    return k2, n2
-
-
-_heap_grown_jit = numba.njit(cache=True, nogil=True)(_heap_grown)
-
-
 def _heap_push(key, node, where, size, j, value):
-    """Vertex ``j`` into a heap of ``size`` entries with key ``value``; the heap's arrays
-    (twice as long where they were full)."""
-    if size == len(key):
-        key, node = _heap_grown_jit(key, node)
+    """Vertex ``j`` into a heap of ``size`` entries with key ``value`` (the caller has
+    checked that the arrays have room)."""
     key[size], node[size], where[j] = value, j, size
     _heap_up_jit(key, node, where, size)
-    return key, node
 
 
 _heap_push_jit = numba.njit(cache=True, nogil=True, inline="always")(_heap_push)
 
 
-def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
-    """Unsigned distance from the zero set of ``phi`` (flat, C order) into ``dist``: the
-    fast marching method up to ``narrow`` (0: everywhere); ``inf`` beyond. ``where``
-    (as long as phi, int32 where that indexes it): scratch, a trial vertex's place in
-    the heap; ``capacity``: the heap's first length."""
+def _fmm_start(phi, shape, shift, dx, flag, dist):
+    """The march's known vertices at the start, marked in ``flag`` and ``dist``; their
+    count. The zeros (distance 0) and every vertex with a sign change to a neighbour, at
+    the distance that the linear interpolations along the axes give (scikit-fmm's).
+
+    Row by row along the last axis: a row whose neighbours on the other axes all lie in
+    the box first tests its inner vertices for a zero or a sign change with the border
+    test's own products and no branch (most vertices have neither); only those that pass,
+    the row's two ends and the rows on the box's faces take the border test. The same
+    vertices and floats as the border test at every vertex."""
     n, D = phi.shape[0], shape.shape[0]
-    shift = np.ones(D, dtype=np.int64)
-    for k in range(D - 2, -1, -1):
-        shift[k] = shift[k + 1] * shape[k + 1]
-    idx2 = 1.0 / dx / dx
-    flag = np.zeros(n, dtype=np.int8)
-    coord = np.zeros(D, dtype=np.int64)
-    nearest = np.empty(D)
-    # known at the start: the zeros, and every vertex with a sign change to a neighbour at
-    # the distance that the linear interpolations along the axes give
-    known = np.empty(64, dtype=np.int64)
     nk = 0
-    for i in range(n):
-        if i:  # coord of i from i - 1's, an odometer
-            k = D - 1
+    if n == 0:
+        return nk
+    last = shape[D - 1]
+    coord = np.zeros(D, dtype=np.int64)  # the row's multi-index; its last entry per vertex
+    cand = np.empty(last, dtype=np.bool_)
+    s0 = shift[0] if D == 3 else 0
+    s1 = shift[D - 2] if D >= 2 else 0
+    for row in range(n // last):
+        if row:  # the next row's multi-index, an odometer over the axes before the last
+            k = D - 2
             coord[k] += 1
             while coord[k] == shape[k] and k > 0:
                 coord[k] = 0
                 k -= 1
                 coord[k] += 1
-        if phi[i] == 0.0:
-            flag[i] = _KNOWN
-            dist[i] = 0.0
-            known = _appended_jit(known, nk, i)
-            nk += 1
-            continue
-        dsum = 0.0
-        borders = False
-        for dim in range(D):
-            ld = 0.0
-            for s in range(2):
-                step = 2 * s - 1
-                c = coord[dim] + step
-                if c < 0 or c >= shape[dim]:
-                    continue
-                j = i + step * shift[dim]
-                if phi[i] * phi[j] < 0.0:
-                    borders = True
-                    d = dx[dim] * phi[i] / (phi[i] - phi[j])
-                    if ld == 0.0 or ld > d:
-                        ld = d
-            if ld > 0.0:
-                dsum += 1.0 / ld / ld
-        if borders:
-            dist[i] = -np.sqrt(1.0 / dsum) if phi[i] < 0.0 else np.sqrt(1.0 / dsum)
-            flag[i] = _KNOWN
-            known = _appended_jit(known, nk, i)
-            nk += 1
+        base = row * last
+        inner = last >= 3 and (D == 2 or D == 3)
+        for k in range(D - 1):
+            if coord[k] == 0 or coord[k] == shape[k] - 1:
+                inner = False
+        if inner:
+            for c in range(1, last - 1):
+                i = base + c
+                p = phi[i]
+                hit = ((p == 0.0) | (p * phi[i - 1] < 0.0) | (p * phi[i + 1] < 0.0)
+                       | (p * phi[i - s1] < 0.0) | (p * phi[i + s1] < 0.0))
+                if D == 3:
+                    hit = hit | (p * phi[i - s0] < 0.0) | (p * phi[i + s0] < 0.0)
+                cand[c] = hit
+            cand[0] = True
+            cand[last - 1] = True
+        else:
+            cand[:] = True
+        for c in range(last):
+            if not cand[c]:
+                continue
+            coord[D - 1] = c
+            i = base + c
+            if phi[i] == 0.0:
+                flag[i] = _KNOWN
+                dist[i] = 0.0
+                nk += 1
+                continue
+            dsum = 0.0
+            borders = False
+            for dim in range(D):
+                ld = 0.0
+                for s in range(2):
+                    step = 2 * s - 1
+                    k = coord[dim] + step
+                    if k < 0 or k >= shape[dim]:
+                        continue
+                    j = i + step * shift[dim]
+                    if phi[i] * phi[j] < 0.0:
+                        borders = True
+                        d = dx[dim] * phi[i] / (phi[i] - phi[j])
+                        if ld == 0.0 or ld > d:
+                            ld = d
+                if ld > 0.0:
+                    dsum += 1.0 / ld / ld
+            if borders:
+                dist[i] = -np.sqrt(1.0 / dsum) if phi[i] < 0.0 else np.sqrt(1.0 / dsum)
+                flag[i] = _KNOWN
+                nk += 1
+    return nk
+
+
+_fmm_start_jit = numba.njit(cache=True, nogil=True)(_fmm_start)
+
+
+def _fmm_march(phi, shape, shift, idx2, narrow, dist, flag, where, known, key, node, ready):
+    """The march from the known vertices ``known`` (ascending) up to ``narrow``, its heap
+    in ``key`` and ``node`` and the ties of one distance in ``ready``, all of one length:
+    False (given up) where the front would not fit it.
+
+    No array of this loop is assigned again (a heap that grew in place was): numba takes
+    and drops a reference to such an array at every pass, which cost a third of the march
+    (a 75^3 frame's box 13.3-13.8 -> 8.8-9.3 ms with the same code on arrays of a fixed
+    length)."""
+    D = shape.shape[0]
+    cap = key.shape[0]
+    nearest = np.empty(D)
     # the trial vertices (a known neighbour) in a binary heap of |distance|; a trial
     # vertex's first distance is from the known set above whichever neighbour finds it
-    # (the heap holds the front only: it starts small and doubles when full)
-    key = np.empty(max(min(n, capacity), 1))
-    node = np.empty(len(key), dtype=where.dtype)
     size = 0
     nc = np.zeros(D, dtype=np.int64)
-    for r in range(nk):
+    for r in range(known.shape[0]):
         _unravel(known[r], shape, nc)
         for dim in range(D):
             for s in range(2):
@@ -1992,14 +2013,15 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
                     continue
                 j = known[r] + step * shift[dim]
                 if flag[j] == _FAR:
+                    if size == cap:
+                        return False
                     flag[j] = _TRIAL
                     nc[dim] = c  # j's multi-index, for its update
                     d = _fmm_update(j, phi, dist, flag, shape, shift, idx2, nc, nearest)
                     nc[dim] = c - step
                     dist[j] = d
-                    key, node = _heap_push_jit(key, node, where, size, j, abs(d))
+                    _heap_push_jit(key, node, where, size, j, abs(d))
                     size += 1
-    ready = np.empty(16, dtype=np.int64)  # the vertices of one distance, known together
     while size > 0:
         value, i = key[0], node[0]
         _heap_pop_jit(key, node, where, size)
@@ -2007,14 +2029,14 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
         if narrow != 0.0 and value > narrow:
             break
         flag[i] = _KNOWN
-        ready[0] = i
+        ready[0] = i  # the vertices of one distance, known together (no more than the heap)
         nr = 1
         while size > 0 and key[0] == value:  # ties: known at once, then their neighbours
             j = node[0]
             _heap_pop_jit(key, node, where, size)
             size -= 1
             flag[j] = _KNOWN
-            ready = _appended_jit(ready, nr, j)
+            ready[nr] = j
             nr += 1
         for r in range(nr):
             i = ready[r]
@@ -2035,8 +2057,10 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
                             if flag[j] == _TRIAL:
                                 _heap_set_jit(key, node, where, where[j], abs(d), size)
                             else:
+                                if size == cap:
+                                    return False
                                 flag[j] = _TRIAL
-                                key, node = _heap_push_jit(key, node, where, size, j, abs(d))
+                                _heap_push_jit(key, node, where, size, j, abs(d))
                                 size += 1
                     else:  # the vertex two steps on, past a known one: its second order
                         c += step
@@ -2049,6 +2073,44 @@ def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity):
                             if d != 0.0:
                                 dist[j2] = d
                                 _heap_set_jit(key, node, where, where[j2], abs(d), size)
+    return True
+
+
+_fmm_march_jit = numba.njit(cache=True, nogil=True)(_fmm_march)
+
+
+def _narrow_distance_py(phi, shape, dx, narrow, dist, where, capacity, front):
+    """Unsigned distance from the zero set of ``phi`` (flat, C order) into ``dist``: the
+    fast marching method up to ``narrow`` (0: everywhere); ``inf`` beyond. ``where``
+    (as long as phi, int32 where that indexes it): scratch, a trial vertex's place in
+    the heap. The heap's first length: ``front`` times the known vertices at the start,
+    at least ``capacity``; where the front outgrows it, the march starts again with four
+    times the length (the same floats: it is the same march)."""
+    n, D = phi.shape[0], shape.shape[0]
+    shift = np.ones(D, dtype=np.int64)
+    for k in range(D - 2, -1, -1):
+        shift[k] = shift[k + 1] * shape[k + 1]
+    idx2 = 1.0 / dx / dx
+    flag = np.zeros(n, dtype=np.int8)
+    nk = _fmm_start_jit(phi, shape, shift, dx, flag, dist)
+    known = np.empty(nk, dtype=np.int64)  # ascending, as the march pushes their neighbours
+    r = 0
+    for i in range(n):
+        if flag[i] == _KNOWN:
+            known[r] = i
+            r += 1
+    cap = max(min(n, max(capacity, front * nk)), 1)
+    while True:
+        key = np.empty(cap)
+        node = np.empty(cap, dtype=where.dtype)
+        ready = np.empty(cap, dtype=np.int64)
+        if _fmm_march_jit(phi, shape, shift, idx2, narrow, dist, flag, where, known, key,
+                          node, ready):
+            break
+        cap = min(n, 4 * cap)  # again from the known vertices of the start, whose
+        flag[:] = _FAR  # distances are as they were (the march writes no known vertex's)
+        for r in range(nk):
+            flag[known[r]] = _KNOWN
     for i in range(n):
         dist[i] = abs(dist[i]) if flag[i] == _KNOWN else np.inf
 
@@ -2069,7 +2131,8 @@ def narrow_distance(phi, dx, narrow: float = 0.0):
     where = np.empty(phi.size, dtype=np.int32 if phi.size < 2**31 else np.int64)
     _narrow_distance_jit(np.ascontiguousarray(phi).reshape(-1),
                          np.asarray(phi.shape, dtype=np.int64),
-                         np.ascontiguousarray(dx), float(narrow), out, where, _HEAP_START)
+                         np.ascontiguousarray(dx), float(narrow), out, where, _HEAP_START,
+                         _HEAP_FRONT)
     return out.reshape(phi.shape)
 
 
