@@ -218,7 +218,8 @@ def _cases(name, rng):
 def _gradient_cases(rng):
     """:func:`fd_gradient`'s inputs: a sphere's distance and its absolute value (a kink on
     the surface) in float64 and float32, on 2D and 3D grids of unequal spacings, at
-    vertices near the surface and at random ones (the faces included)."""
+    vertices near the surface and at random ones (the faces included, where the fourth
+    order falls back to the second), both orders."""
     from isotrack.core.grid import Grid
     from isotrack.core.levelset import KINK_RATIO, KINK_SLOPE
 
@@ -232,8 +233,9 @@ def _gradient_cases(rng):
         for values in (f, np.abs(f) - 0.05, f.astype(np.float32),
                        np.abs(f).astype(np.float32) - np.float32(0.05)):
             for kinks in (True, False):
-                cases.append(((values, idx, g.shape, g.strides, g.spacing, kinks,
-                               KINK_SLOPE, KINK_RATIO), None))
+                for order in (2, 4):
+                    cases.append(((values, idx, g.shape, g.strides, g.spacing, kinks,
+                                   KINK_SLOPE, KINK_RATIO, order), None))
     return cases
 
 

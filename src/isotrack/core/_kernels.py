@@ -666,14 +666,28 @@ def inverse_3x3(M) -> np.ndarray:
 
 
 # -------------------------------------------------- finite-difference gradients
-def _fd_gradient_py(flat, index, shape, strides, spacing, kinks, c, out, central):
+def _fd_gradient_py(flat, index, shape, strides, spacing, kinks, c, out, central, fourth):
     """:func:`fd_gradient_reference` vertex by vertex, in its order of operations: the
     differences in the values' own type ``c.dtype`` (``c``: 2, 3, 4, -3, the two kink
-    factors in that type, as numpy computes a Python number times an array of it)."""
+    factors and 8 in that type, as numpy computes a Python number times an array of it).
+    ``fourth``: the fourth-order difference along each axis with its five-point stencil
+    in the grid, at a vertex with it along every axis alone (no kink test)."""
     d = shape.shape[0]
     two, three, four, mthree, slope_k, ratio_k = c[0], c[1], c[2], c[3], c[4], c[5]
+    eight = c[6]
     for v in range(index.shape[0]):
         b = index[v]
+        inner = 0  # the axes with the five-point stencil
+        if fourth:
+            for k in range(d):
+                i = (b // strides[k]) % shape[k]
+                if i >= 2 and i <= shape[k] - 3:
+                    inner += 1
+                    s = strides[k]
+                    out[v, k] = ((flat[b - 2 * s] - eight * flat[b - s]) + eight * flat[b + s]
+                                 - flat[b + 2 * s]) / (12 * spacing[k])
+            if inner == d:
+                continue
         for k in range(d):
             n, s, h = shape[k], strides[k], spacing[k]
             i = (b // s) % n
@@ -705,28 +719,39 @@ def _fd_gradient_py(flat, index, shape, strides, spacing, kinks, c, out, central
             if a < e:
                 for k in range(d):
                     out[v, k] = central[v, k]
+        if fourth and inner:  # the axes with the five-point stencil: fourth order
+            for k in range(d):
+                i = (b // strides[k]) % shape[k]
+                if i >= 2 and i <= shape[k] - 3:
+                    s = strides[k]
+                    out[v, k] = ((flat[b - 2 * s] - eight * flat[b - s]) + eight * flat[b + s]
+                                 - flat[b + 2 * s]) / (12 * spacing[k])
 
 
 _fd_gradient_jit = numba.njit(cache=True, nogil=True)(_fd_gradient_py)
 
 
 def fd_gradient(values, index, shape, strides, spacing, kinks: bool, slope_k: float,
-                ratio_k: float) -> np.ndarray:
+                ratio_k: float, order: int = 2) -> np.ndarray:
     """Centred differences of grid ``values`` (flat, float32 or float64) at flat vertices
     ``index``, ``(n, d)``; with ``kinks``, the one-sided second-order difference where the
     centred stencil straddles a kink (the test of :func:`isotrack.core._util.kinked`
     with factors ``slope_k`` and ``ratio_k``). One pass over the vertices, where numpy
     gathers each difference across all of them: 4.1 -> 1.2 ms for a 75^3 band's 21.9k
     vertices, 139 -> 18 ms for a 256^3 band's 448k (best of five). The same floats as
-    :func:`fd_gradient_reference` (numpy), float32 data included."""
+    :func:`fd_gradient_reference` (numpy), float32 data included.
+
+    ``order=4``: the fourth-order centred difference along each axis where the vertex is
+    two or more vertices from the grid's faces, with no kink test where it is so along
+    every axis (:func:`isotrack.core.levelset.fd_gradient_at`)."""
     flat = np.asarray(values).reshape(-1)
     index = np.ascontiguousarray(index, dtype=np.int64)
     out = np.empty((len(index), len(shape)))
     central = np.empty_like(out) if kinks else out  # without the kink test: one array
-    c = np.array([2, 3, 4, -3, slope_k, ratio_k], dtype=flat.dtype)
+    c = np.array([2, 3, 4, -3, slope_k, ratio_k, 8], dtype=flat.dtype)
     _fd_gradient_jit(flat, index, np.asarray(shape, dtype=np.int64),
                      np.asarray(strides, dtype=np.int64), np.asarray(spacing, dtype=float),
-                     bool(kinks), c, out, central)
+                     bool(kinks), c, out, central, order == 4)
     return out
 
 
@@ -1655,7 +1680,7 @@ def inverse_3x3_reference(M, xp=np):
 
 
 def fd_gradient_reference(values, index, shape, strides, spacing, kinks: bool,
-                          slope_k: float, ratio_k: float) -> np.ndarray:
+                          slope_k: float, ratio_k: float, order: int = 2) -> np.ndarray:
     """:func:`fd_gradient` in numpy: each axis's differences gathered across all vertices
     (any dtype; see :func:`isotrack.core.levelset.fd_gradient_at`)."""
     from ._util import kinked  # the kink test in numpy, levelset's in time too
@@ -1663,6 +1688,21 @@ def fd_gradient_reference(values, index, shape, strides, spacing, kinks: bool,
     flat = np.asarray(values).reshape(-1)
     index = np.asarray(index)
     multi = np.unravel_index(index, tuple(int(n) for n in shape))
+    if order == 4:  # the second order only at the vertices that lack the five-point
+        inner = np.stack([(i >= 2) & (i <= int(n) - 3) for i, n in zip(multi, shape)],
+                         axis=1)  # stencil along some axis
+        out = np.empty((len(index), len(shape)))
+        edge = np.flatnonzero(~inner.all(axis=1))
+        if len(edge):
+            out[edge] = fd_gradient_reference(values, index[edge], shape, strides, spacing,
+                                              kinks, slope_k, ratio_k)
+        for k in range(len(shape)):
+            j = np.flatnonzero(inner[:, k])
+            b = index[j]
+            s, h = int(strides[k]), np.float64(spacing[k])
+            out[j, k] = (flat[b - 2 * s] - 8 * flat[b - s] + 8 * flat[b + s]
+                         - flat[b + 2 * s]) / (12 * h)
+        return out
     out = np.empty((len(index), len(shape)))
     central = out if not kinks else np.empty_like(out)
     for k in range(len(shape)):  # d slices, each vectorised over all vertices

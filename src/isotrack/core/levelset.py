@@ -890,14 +890,13 @@ def fd_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid, *,
     """
     if order not in (2, 4):
         raise ValueError(f"order must be 2 or 4, got {order}")
-    if order == 4:
-        return _fourth_order_gradient(values, index, grid, kinks)
     from ._kernels import fd_gradient, fd_gradient_reference
 
     # compiled for float data (one pass over the vertices), else numpy: the same floats
     fast = np.asarray(values).dtype in (np.float32, np.float64)
     return (fd_gradient if fast else fd_gradient_reference)(
-        values, index, grid.shape, grid.strides, grid.spacing, kinks, KINK_SLOPE, KINK_RATIO)
+        values, index, grid.shape, grid.strides, grid.spacing, kinks, KINK_SLOPE, KINK_RATIO,
+        order)
 
 
 def filtered_gradient_at(values: np.ndarray, index: np.ndarray, grid: Grid,
@@ -1022,26 +1021,6 @@ def _gaussian_filtered(values: np.ndarray, grid: Grid, cells: float, box: _Box) 
 
     sub = np.asarray(values, dtype=float).reshape(grid.shape)[box.slices]
     return gaussian_filter(sub, float(cells), mode="nearest", truncate=_GAUSSIAN_TRUNCATE)
-
-
-def _fourth_order_gradient(values, index, grid, kinks):
-    """:func:`fd_gradient_at` with ``order=4``: the second-order gradient only where some
-    axis lacks the five-point stencil (a vertex within two of the grid's faces)."""
-    flat = values.reshape(-1)
-    index = np.asarray(index)
-    multi = np.unravel_index(index, grid.shape)
-    inner = np.stack([(i >= 2) & (i <= n - 3) for i, n in zip(multi, grid.shape)], axis=1)
-    out = np.empty((len(index), grid.dim))
-    edge = np.flatnonzero(~inner.all(axis=1))
-    if len(edge):
-        out[edge] = fd_gradient_at(values, index[edge], grid, kinks=kinks)
-    for k in range(grid.dim):
-        j = np.flatnonzero(inner[:, k])
-        b = index[j]
-        s, h = grid.strides[k], grid.spacing[k]
-        out[j, k] = (flat[b - 2 * s] - 8 * flat[b - s] + 8 * flat[b + s]
-                     - flat[b + 2 * s]) / (12 * h)
-    return out
 
 
 def _check_times(times: np.ndarray, name: str) -> np.ndarray:
