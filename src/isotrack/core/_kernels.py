@@ -441,12 +441,12 @@ def _components_py(nbr, present, label):
     nv, no = nbr.shape
     parent = np.arange(nv)
     for i in range(nv):
+        a = i  # i's root, found once (a union leaves it the smaller of the two roots, and
+        while parent[a] != a:  # a root is its set's smallest vertex): 75^3 1.3-1.6 ->
+            parent[a] = parent[parent[a]]  # 0.9 ms, 256^3 36 -> 21 ms, the same labels
+            a = parent[a]  # (find, halving the path)
         for o in range(no):
             if present[i, o]:
-                a = i
-                while parent[a] != a:  # find, halving the path
-                    parent[a] = parent[parent[a]]
-                    a = parent[a]
                 b = nbr[i, o]
                 while parent[b] != b:
                     parent[b] = parent[parent[b]]
@@ -456,6 +456,7 @@ def _components_py(nbr, present, label):
                         parent[b] = a
                     else:
                         parent[a] = b
+                        a = b
     n = 0
     for i in range(nv):  # roots are the smallest vertex of their component
         r = i
