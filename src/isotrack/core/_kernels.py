@@ -484,16 +484,36 @@ def components(nbr, present):
     return n, label
 
 
-def _aggregate_gram_py(agg, ZR, G):
-    """``G[a] += sum_s ZR[i, s]^T ZR[i, s]`` over the vertices i of each aggregate a."""
-    nv, q, r = ZR.shape
-    for i in range(nv):
-        a = agg[i]
-        for s in range(q):
-            for k in range(r):
-                z = ZR[i, s, k]
-                for m in range(r):
-                    G[a, k, m] += z * ZR[i, s, m]
+def _make_aggregate_gram(Q: int, R: int):
+    """``G[a] += sum_s ZR[i, s]^T ZR[i, s]`` over the vertices i of each aggregate a, in
+    order, each entry's q terms in order of s; for q = Q and r = R, closure constants that
+    numba unrolls. A vertex's q x r entries are read once into a buffer and each entry of
+    G is read and written once a vertex (numba must assume that ``G`` shares memory with
+    ``ZR``, so a loop adding term by term into G read both again after every write); G's
+    lower triangle is its upper one (the same terms: ``z_k z_m = z_m z_k``). The same
+    floats: 22k vertices (a 75^3 band, q = 3, r = 6) 0.83-1.54 -> 0.54-0.67 ms, 448k (256^3)
+    17-34 -> 11.5 ms (min of 15, alternated twice)."""
+
+    def aggregate_gram_kernel(agg, ZR, G):
+        z = np.empty((Q, R))
+        for i in range(ZR.shape[0]):
+            a = agg[i]
+            for s in range(Q):
+                for k in range(R):
+                    z[s, k] = ZR[i, s, k]
+            for k in range(R):
+                for m in range(k, R):
+                    acc = G[a, k, m]
+                    for s in range(Q):
+                        acc += z[s, k] * z[s, m]
+                    G[a, k, m] = acc
+                    G[a, m, k] = acc
+
+    aggregate_gram_kernel.__qualname__ = f"aggregate_gram_q{Q}_r{R}"
+    return aggregate_gram_kernel
+
+
+_AGGREGATE_GRAM: dict = {}
 
 
 def _aggregate_values_py(agg, ZR, C, out):
@@ -509,15 +529,19 @@ def _aggregate_values_py(agg, ZR, C, out):
                 out[i, s, k] = acc
 
 
-_aggregate_gram_jit = numba.njit(cache=True, nogil=True)(_aggregate_gram_py)
 _aggregate_values_jit = numba.njit(cache=True, nogil=True)(_aggregate_values_py)
 
 
 def aggregate_gram(agg, ZR, na):
     """Gram matrices ``(na, r, r)`` of the coarse functions per aggregate, no (nv, r, r) array."""
     ZR = np.ascontiguousarray(ZR)
-    G = np.zeros((na, ZR.shape[2], ZR.shape[2]))
-    _aggregate_gram_jit(np.ascontiguousarray(agg, dtype=np.int64), ZR, G)
+    q, r = ZR.shape[1], ZR.shape[2]
+    G = np.zeros((na, r, r))
+    kernel = _AGGREGATE_GRAM.get((q, r))
+    if kernel is None:
+        kernel = _AGGREGATE_GRAM[q, r] = numba.njit(cache=True, nogil=True)(
+            _make_aggregate_gram(q, r))
+    kernel(np.ascontiguousarray(agg, dtype=np.int64), ZR, G)
     return G
 
 
