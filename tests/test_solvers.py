@@ -91,6 +91,34 @@ def test_two_level_cycle_in_place_is_the_cycle_s_formula():
         assert np.array_equal(two(r), want)
 
 
+def test_coarse_matrix_takes_a_banded_cholesky_and_the_lu_where_its_band_is_wide(monkeypatch):
+    """The host's coarse solve: LAPACK's banded Cholesky in the reverse Cuthill-McKee order
+    solves the shifted Galerkin matrix to round-off, as the sparse LU did; a band that
+    costs more than BANDED_WORK, and a matrix that is not positive definite, take the LU
+    (which solves it as well)."""
+    from isotrack.core.solvers import twolevel as TL
+
+    band, Z, A, b = _system("ellipsoid-shear", 24)
+    P = killing_coarse_space(band, Z, size=4)
+    Ac = (P.T @ (A @ P)).tocsc()
+    Ac = 0.5 * (Ac + Ac.T)
+    r = np.random.default_rng(5).standard_normal(Ac.shape[0])
+    shifted = Ac + 1e-14 * abs(Ac.diagonal()).max() * sp.eye(Ac.shape[0])
+    banded = TL._banded_coarse_solver(shifted.tocsc())
+    assert banded is not None
+    x = TL._host_coarse_solver(Ac, 1e-14)(r)
+    assert np.linalg.norm(shifted @ x - r) <= 1e-10 * np.linalg.norm(r)
+    assert np.allclose(x, banded(r), rtol=0, atol=1e-12 * np.abs(x).max())
+    monkeypatch.setattr(TL, "BANDED_WORK", 0.0)  # every band too wide: the LU
+    assert TL._banded_coarse_solver(shifted.tocsc()) is None
+    lu = TL._host_coarse_solver(Ac, 1e-14)(r)
+    assert np.allclose(lu, x, rtol=0, atol=1e-9 * np.abs(x).max())
+    monkeypatch.undo()
+    indefinite = sp.diags([1.0, -1.0, 2.0]).tocsc()  # no Cholesky: the LU solves it
+    assert TL._banded_coarse_solver(indefinite) is None
+    assert np.allclose(TL._host_coarse_solver(indefinite, 0.0)(np.ones(3)), [1.0, -1.0, 0.5])
+
+
 def test_rigid_frame_is_solved_by_the_coarse_correction():
     sc = scenes.get("ellipsoid-rotate-translate", grid=40, frames=3)
     f = Tracker(sc.levelset, sc.grid).field(0.4)

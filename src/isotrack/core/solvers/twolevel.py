@@ -121,8 +121,16 @@ def _inverse_3x3(M, xp, compiled):
     return inverse_3x3(M) if compiled else inverse_3x3_reference(M, xp)
 
 
+#: The coarse matrix takes a banded Cholesky (:func:`_banded_coarse_solver`) up to this
+#: many unknowns, where its band after the reverse Cuthill-McKee ordering costs at most
+#: ``BANDED_WORK`` (m b^2 for m unknowns and half-bandwidth b); else the sparse LU.
+BANDED_UP_TO = 6000
+BANDED_WORK = 2e8
+
+
 def _host_coarse_solver(Ac, reg):
-    """``r -> (Ac + shift)^-1 r`` by a sparse LU of the Galerkin matrix (host)."""
+    """``r -> (Ac + shift)^-1 r`` on the host: the banded Cholesky of the Galerkin matrix
+    where its band is narrow (:func:`_banded_coarse_solver`), else its sparse LU."""
     from scipy.sparse.linalg import splu
 
     Ac = Ac.tocsc()
@@ -130,11 +138,53 @@ def _host_coarse_solver(Ac, reg):
     Ac.setdiag(diag + reg * max(float(abs(diag).max(initial=0.0)), 1e-300))
     if Ac.shape[0] == 0:
         return lambda r: np.zeros(0)
+    if Ac.shape[0] <= BANDED_UP_TO:
+        solve = _banded_coarse_solver(Ac)
+        if solve is not None:
+            return solve
     # Ac + reg I is symmetric positive definite: symmetric mode without pivoting
     # (a Cholesky in LU's clothes) keeps the ordering's sparsity, 3x faster than pivoting
     lu = splu(Ac, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
               options=dict(SymmetricMode=True))
     return lu.solve
+
+
+def _banded_coarse_solver(Ac):
+    """``r -> Ac^-1 r`` by LAPACK's banded Cholesky (``dpbtrf``) of Ac's lower triangle in
+    the reverse Cuthill-McKee order, or None where that band costs more than
+    ``BANDED_WORK`` or the factorisation fails (Ac not positive definite to round-off).
+
+    A values-only 75^3 frame's coarse matrix (910 unknowns, 52k entries, half-bandwidth
+    160-250 in that order) factorises in 1.8-2.7 ms where SuperLU took 4.4-7.0 ms (the
+    ordering and the band's copy included), and every coarse solve is two banded
+    triangular solves. The coarse operator is then exactly symmetric (the lower triangle
+    is read; the Galerkin product is symmetric to round-off).
+    """
+    from scipy.linalg.lapack import dpbtrf, dpbtrs
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    m = Ac.shape[0]
+    A = Ac.tocsr()
+    p = reverse_cuthill_mckee(A, symmetric_mode=True)
+    B = A[p][:, p].tocoo()
+    low = B.row >= B.col
+    rows, cols = B.row[low], B.col[low]
+    bw = int((rows - cols).max(initial=0))
+    if m * float(bw) ** 2 > BANDED_WORK:
+        return None
+    ab = np.zeros((bw + 1, m))  # LAPACK's lower band storage: ab[i - j, j] = A[i, j]
+    ab[rows - cols, cols] = B.data[low]
+    c, info = dpbtrf(ab, lower=1, overwrite_ab=1)
+    if info != 0:
+        return None
+    inv = np.empty_like(p)
+    inv[p] = np.arange(m, dtype=p.dtype)
+
+    def solve(r):
+        x, _ = dpbtrs(c, np.asarray(r, dtype=float)[p], lower=1)
+        return x[inv]
+
+    return solve
 
 
 def _dense_coarse_solver(Ac, xp, xla, reg):
