@@ -121,11 +121,11 @@ def _inverse_3x3(M, xp, compiled):
     return inverse_3x3(M) if compiled else inverse_3x3_reference(M, xp)
 
 
-#: The coarse matrix takes a banded Cholesky (:func:`_banded_coarse_solver`) up to this
-#: many unknowns, where its band after the reverse Cuthill-McKee ordering costs at most
-#: ``BANDED_WORK`` (m b^2 for m unknowns and half-bandwidth b); else the sparse LU.
-BANDED_UP_TO = 6000
-BANDED_WORK = 2e8
+#: The coarse matrix takes a banded Cholesky (:func:`_banded_coarse_solver`) where its
+#: band after the reverse Cuthill-McKee ordering costs at most ``BANDED_WORK`` (m b^2 for
+#: m unknowns and half-bandwidth b) and its storage ``BANDED_BYTES``; else the sparse LU.
+BANDED_WORK = 4e9
+BANDED_BYTES = 64 << 20
 
 
 def _host_coarse_solver(Ac, reg):
@@ -138,10 +138,9 @@ def _host_coarse_solver(Ac, reg):
     Ac.setdiag(diag + reg * max(float(abs(diag).max(initial=0.0)), 1e-300))
     if Ac.shape[0] == 0:
         return lambda r: np.zeros(0)
-    if Ac.shape[0] <= BANDED_UP_TO:
-        solve = _banded_coarse_solver(Ac)
-        if solve is not None:
-            return solve
+    solve = _banded_coarse_solver(Ac)
+    if solve is not None:
+        return solve
     # Ac + reg I is symmetric positive definite: symmetric mode without pivoting
     # (a Cholesky in LU's clothes) keeps the ordering's sparsity, 3x faster than pivoting
     lu = splu(Ac, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
@@ -152,13 +151,16 @@ def _host_coarse_solver(Ac, reg):
 def _banded_coarse_solver(Ac):
     """``r -> Ac^-1 r`` by LAPACK's banded Cholesky (``dpbtrf``) of Ac's lower triangle in
     the reverse Cuthill-McKee order, or None where that band costs more than
-    ``BANDED_WORK`` or the factorisation fails (Ac not positive definite to round-off).
+    ``BANDED_WORK`` or ``BANDED_BYTES``, or the factorisation fails (Ac not positive
+    definite to round-off).
 
     A values-only 75^3 frame's coarse matrix (910 unknowns, 52k entries, half-bandwidth
-    160-250 in that order) factorises in 1.8-2.7 ms where SuperLU took 4.4-7.0 ms (the
-    ordering and the band's copy included), and every coarse solve is two banded
-    triangular solves. The coarse operator is then exactly symmetric (the lower triangle
-    is read; the Galerkin product is symmetric to round-off).
+    160-250 in that order) factorises in 4.0 ms where SuperLU took 5.3 (a shear's 5.5
+    against 8.3), its solves 0.12-0.16 against 0.25-0.29 ms; at 256^3 (7355 unknowns,
+    half-bandwidth 477, 28 MB) 54-61 against 125-164 ms, its solves 2.6 against 3.2 ms (one
+    BLAS thread; the ordering and the band's copy included). The coarse operator is then
+    exactly symmetric (the lower triangle is read; the Galerkin product is symmetric to
+    round-off).
     """
     from scipy.linalg.lapack import dpbtrf, dpbtrs
     from scipy.sparse.csgraph import reverse_cuthill_mckee
@@ -170,7 +172,7 @@ def _banded_coarse_solver(Ac):
     low = B.row >= B.col
     rows, cols = B.row[low], B.col[low]
     bw = int((rows - cols).max(initial=0))
-    if m * float(bw) ** 2 > BANDED_WORK:
+    if m * float(bw) ** 2 > BANDED_WORK or 8 * (bw + 1) * m > BANDED_BYTES:
         return None
     ab = np.zeros((bw + 1, m))  # LAPACK's lower band storage: ab[i - j, j] = A[i, j]
     ab[rows - cols, cols] = B.data[low]
