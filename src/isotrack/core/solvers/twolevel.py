@@ -2,8 +2,9 @@
 
 numpy with :mod:`scipy.sparse` on the host, CuPy with :mod:`cupyx.scipy.sparse`
 on a GPU (:func:`isotrack.core.gpu.array_modules`); only the factorisation of
-the small coarse matrix differs: a sparse LU on the host, a dense Cholesky on
-a device (a few thousand unknowns, milliseconds there).
+the small coarse matrix differs: a banded Cholesky in the reverse Cuthill-McKee
+order on the host (a sparse LU where that band is wide), a dense Cholesky on a
+device (a few thousand unknowns, milliseconds there).
 """
 
 from __future__ import annotations
