@@ -175,8 +175,11 @@ def _banded_coarse_solver(Ac):
     bw = int((rows - cols).max(initial=0))
     if m * float(bw) ** 2 > BANDED_WORK or 8 * (bw + 1) * m > BANDED_BYTES:
         return None
-    ab = np.zeros((bw + 1, m))  # LAPACK's lower band storage: ab[i - j, j] = A[i, j]
+    # LAPACK's lower band storage, ab[i - j, j] = A[i, j], in Fortran order: factorised in
+    # place (a C-ordered one is copied first: twice the band's memory)
+    ab = np.zeros((bw + 1, m), order="F")
     ab[rows - cols, cols] = B.data[low]
+    A = B = low = rows = cols = None
     c, info = dpbtrf(ab, lower=1, overwrite_ab=1)
     if info != 0:
         return None
