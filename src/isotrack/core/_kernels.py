@@ -700,57 +700,52 @@ def _fd_gradient_py(flat, index, shape, strides, spacing, kinks, c, out, central
     d = shape.shape[0]
     two, three, four, mthree, slope_k, ratio_k = c[0], c[1], c[2], c[3], c[4], c[5]
     eight = c[6]
+    every = (1 << d) - 1
     for v in range(index.shape[0]):
         b = index[v]
-        inner = 0  # the axes with the five-point stencil
+        inner = 0  # bit k: axis k has the five-point stencil (fourth order only)
         if fourth:
             for k in range(d):
                 i = (b // strides[k]) % shape[k]
                 if i >= 2 and i <= shape[k] - 3:
-                    inner += 1
-                    s = strides[k]
-                    out[v, k] = ((flat[b - 2 * s] - eight * flat[b - s]) + eight * flat[b + s]
-                                 - flat[b + 2 * s]) / (12 * spacing[k])
-            if inner == d:
-                continue
-        for k in range(d):
-            n, s, h = shape[k], strides[k], spacing[k]
-            i = (b // s) % n
-            ip = min(i + 1, n - 1)
-            im = max(i - 1, 0)
-            f0, fp, fm = flat[b], flat[b + (ip - i) * s], flat[b + (im - i) * s]
-            g = (fp - fm) / ((ip - im) * h)
-            out[v, k] = g
-            central[v, k] = g
-            if not kinks or n < 5 or i < 2 or i > n - 3:
-                continue
-            fp2, fm2 = flat[b + 2 * s], flat[b - 2 * s]
-            dc = abs(fp - two * f0 + fm)
-            db = abs(f0 - two * fm + fm2)
-            df = abs(fp2 - two * fp + f0)
-            slope = max(abs(fp - f0), abs(f0 - fm))
-            side = min(db, df)
-            if dc > slope_k * slope and dc > ratio_k * side and side <= slope_k * slope:
-                if db <= df:
-                    out[v, k] = (three * f0 - four * fm + fm2) / (2 * h)
-                else:
-                    out[v, k] = (mthree * f0 + four * fp - fp2) / (2 * h)
-        if kinks:  # the one-sided gradient only where it is not the shorter one
-            a = 0.0
-            e = 0.0
+                    inner |= 1 << k
+        if inner != every:  # the second order (then the fourth along the inner axes)
             for k in range(d):
-                a += out[v, k] * out[v, k]
-                e += central[v, k] * central[v, k]
-            if a < e:
+                n, s, h = shape[k], strides[k], spacing[k]
+                i = (b // s) % n
+                ip = min(i + 1, n - 1)
+                im = max(i - 1, 0)
+                f0, fp, fm = flat[b], flat[b + (ip - i) * s], flat[b + (im - i) * s]
+                g = (fp - fm) / ((ip - im) * h)
+                out[v, k] = g
+                central[v, k] = g
+                if not kinks or n < 5 or i < 2 or i > n - 3:
+                    continue
+                fp2, fm2 = flat[b + 2 * s], flat[b - 2 * s]
+                dc = abs(fp - two * f0 + fm)
+                db = abs(f0 - two * fm + fm2)
+                df = abs(fp2 - two * fp + f0)
+                slope = max(abs(fp - f0), abs(f0 - fm))
+                side = min(db, df)
+                if dc > slope_k * slope and dc > ratio_k * side and side <= slope_k * slope:
+                    if db <= df:
+                        out[v, k] = (three * f0 - four * fm + fm2) / (2 * h)
+                    else:
+                        out[v, k] = (mthree * f0 + four * fp - fp2) / (2 * h)
+            if kinks:  # the one-sided gradient only where it is not the shorter one
+                a = 0.0
+                e = 0.0
                 for k in range(d):
-                    out[v, k] = central[v, k]
-        if fourth and inner:  # the axes with the five-point stencil: fourth order
-            for k in range(d):
-                i = (b // strides[k]) % shape[k]
-                if i >= 2 and i <= shape[k] - 3:
-                    s = strides[k]
-                    out[v, k] = ((flat[b - 2 * s] - eight * flat[b - s]) + eight * flat[b + s]
-                                 - flat[b + 2 * s]) / (12 * spacing[k])
+                    a += out[v, k] * out[v, k]
+                    e += central[v, k] * central[v, k]
+                if a < e:
+                    for k in range(d):
+                        out[v, k] = central[v, k]
+        for k in range(d):
+            if (inner >> k) & 1:
+                s = strides[k]
+                out[v, k] = ((flat[b - 2 * s] - eight * flat[b - s]) + eight * flat[b + s]
+                             - flat[b + 2 * s]) / (12 * spacing[k])
 
 
 _fd_gradient_jit = numba.njit(cache=True, nogil=True)(_fd_gradient_py)

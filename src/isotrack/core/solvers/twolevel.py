@@ -134,7 +134,7 @@ def _host_coarse_solver(Ac, reg):
     where its band is narrow (:func:`_banded_coarse_solver`), else its sparse LU."""
     from scipy.sparse.linalg import splu
 
-    Ac = Ac.tocsc()
+    Ac = Ac.tocsr(copy=True)  # (the Galerkin product's own format: no conversion)
     diag = Ac.diagonal()
     Ac.setdiag(diag + reg * max(float(abs(diag).max(initial=0.0)), 1e-300))
     if Ac.shape[0] == 0:
@@ -144,7 +144,7 @@ def _host_coarse_solver(Ac, reg):
         return solve
     # Ac + reg I is symmetric positive definite: symmetric mode without pivoting
     # (a Cholesky in LU's clothes) keeps the ordering's sparsity, 3x faster than pivoting
-    lu = splu(Ac, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+    lu = splu(Ac.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
               options=dict(SymmetricMode=True))
     return lu.solve
 
@@ -156,35 +156,39 @@ def _banded_coarse_solver(Ac):
     definite to round-off).
 
     A values-only 75^3 frame's coarse matrix (910 unknowns, 52k entries, half-bandwidth
-    160-250 in that order) factorises in 4.0 ms where SuperLU took 5.3 (a shear's 5.5
-    against 8.3), its solves 0.12-0.16 against 0.25-0.29 ms; at 256^3 (7355 unknowns,
-    half-bandwidth 477, 28 MB) 54-61 against 125-164 ms, its solves 2.6 against 3.2 ms (one
-    BLAS thread; the ordering and the band's copy included). The coarse operator is then
-    exactly symmetric (the lower triangle is read; the Galerkin product is symmetric to
-    round-off).
+    160-250 in that order) factorises in 2.4 ms where SuperLU took 5.3 (a shear frame's two
+    in 3.6 against 8.3), its solves 0.11-0.16 against 0.25-0.29 ms; at 256^3 (7355
+    unknowns, half-bandwidth 477, 28 MB) 44-45 against 125-164 ms, its solves 2.6 against
+    3.2 ms (one BLAS thread; the ordering and the band's copy included). The band is read
+    from the matrix's entries through the inverse permutation, on the Galerkin product's
+    own CSR (permuting the matrix's rows and columns, after a round trip through CSC, took
+    2 ms more at 75^3 and 20 ms more at 256^3). The coarse operator is then exactly
+    symmetric (the lower triangle is read; the Galerkin product is symmetric to round-off).
     """
     from scipy.linalg.lapack import dpbtrf, dpbtrs
     from scipy.sparse.csgraph import reverse_cuthill_mckee
 
     m = Ac.shape[0]
     A = Ac.tocsr()
-    p = reverse_cuthill_mckee(A, symmetric_mode=True)
-    B = A[p][:, p].tocoo()
-    low = B.row >= B.col
-    rows, cols = B.row[low], B.col[low]
+    A.sum_duplicates()  # sorted, one entry a position: the ordering's ties are broken by
+    p = reverse_cuthill_mckee(A, symmetric_mode=True)  # the index order, the band takes one
+    inv = np.empty_like(p)  # entry (i, j) of A is entry (inv[i], inv[j]) of A[p][:, p]
+    inv[p] = np.arange(m, dtype=p.dtype)
+    A = A.tocoo()
+    rows, cols = inv[A.row], inv[A.col]
+    low = rows >= cols
+    rows, cols = rows[low], cols[low]
     bw = int((rows - cols).max(initial=0))
     if m * float(bw) ** 2 > BANDED_WORK or 8 * (bw + 1) * m > BANDED_BYTES:
         return None
     # LAPACK's lower band storage, ab[i - j, j] = A[i, j], in Fortran order: factorised in
     # place (a C-ordered one is copied first: twice the band's memory)
     ab = np.zeros((bw + 1, m), order="F")
-    ab[rows - cols, cols] = B.data[low]
-    A = B = low = rows = cols = None
+    ab[rows - cols, cols] = A.data[low]
+    A = low = rows = cols = None
     c, info = dpbtrf(ab, lower=1, overwrite_ab=1)
     if info != 0:
         return None
-    inv = np.empty_like(p)
-    inv[p] = np.arange(m, dtype=p.dtype)
 
     def solve(r):
         x, _ = dpbtrs(c, np.asarray(r, dtype=float)[p], lower=1)
