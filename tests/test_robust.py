@@ -587,3 +587,36 @@ def test_speed_noise_sums_are_numpys_float_for_float():
         assert np.array_equal(k, k0) and np.array_equal(total, total0)
     whole = R.speed_noise(speed, nbr, present)
     assert whole > R.SPEED_NOISE_FLOOR * np.sqrt(np.mean(speed**2))  # not the floor
+
+
+def test_a_shortened_smoothing_length_takes_a_preconditioner_of_its_own(monkeypatch):
+    """Where the robust solve halves its smoothing length (the penalty 4 times larger), the
+    two-level preconditioner is built again for the new matrix (``TwoLevel.refresh``):
+    the sampled bar at 32^3 takes a third fewer cycles than with the first matrix's."""
+    from isotrack import scenes
+    from isotrack.core.solvers import twolevel as TL
+
+    sc = scenes.get("bar", grid=32, frames=6)
+    ls = sc.levelset.sample(sc.grid, sc.times)
+    cycles = {}
+    cycle, refresh = TL.TwoLevel.__call__, TL.TwoLevel.refresh
+    for mode in ("refreshed", "stale"):
+        count = {"cycles": 0, "refreshed": 0}
+
+        def counted(self, r, count=count):
+            count["cycles"] += 1
+            return cycle(self, r)
+
+        def refreshed(self, A, count=count, mode=mode):
+            count["refreshed"] += 1
+            if mode == "refreshed":
+                refresh(self, A)
+
+        monkeypatch.setattr(TL.TwoLevel, "__call__", counted)
+        monkeypatch.setattr(TL.TwoLevel, "refresh", refreshed)
+        tracker = Tracker(ls)
+        for t in sc.times[1:-1]:
+            tracker.field(t)
+        cycles[mode] = count
+    assert cycles["refreshed"]["refreshed"] > 0  # the case is the one meant
+    assert cycles["refreshed"]["cycles"] < 0.8 * cycles["stale"]["cycles"], cycles

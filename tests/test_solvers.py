@@ -91,6 +91,41 @@ def test_two_level_cycle_in_place_is_the_cycle_s_formula():
         assert np.array_equal(two(r), want)
 
 
+def test_a_refreshed_two_level_preconditioner_is_a_fresh_one_of_the_new_matrix():
+    """``TwoLevel.refresh`` (the robust constraint's, where its penalty grows 4 times):
+    the smoother and the coarse factor of the rewritten matrix, the same floats as a
+    preconditioner built for it afresh, on the host's compiled products (which drop P's
+    CSR) and on a device's code; before it, the cycle is another matrix's."""
+    import scipy.linalg
+
+    from isotrack.core.killing import band_stiffness, lumped_mass
+    from isotrack.core.robust import Penalised
+    from isotrack.core.solvers import TwoLevel
+    from isotrack.core.solvers.coarse import COMPILED_GALERKIN_FROM
+
+    sc = scenes.get("ellipsoid-shear", grid=30, frames=3)
+    band = Tracker(sc.levelset.sample(sc.grid, sc.times)).band(0.4)
+    K, _, _ = band_stiffness(band)
+    assert K.nnz >= COMPILED_GALERKIN_FROM  # the compiled Galerkin product's case
+    normals = band.grad / np.linalg.norm(band.grad, axis=1, keepdims=True)
+    P = killing_coarse_space(band, np.broadcast_to(np.eye(3), (band.n_vertices, 3, 3)), size=4)
+    weights = 50.0 * lumped_mass(band)
+    r = np.random.default_rng(7).standard_normal(K.shape[0])
+    for device in (False, True):
+        penalised = Penalised(K, normals)  # each call rewrites the same matrix (host)
+        matrix = (lambda w, p=penalised: p(w).tocsr()) if device else penalised
+        A = matrix(weights)
+        two = TwoLevel(A, P, block=3, device=device, xla=scipy.linalg)
+        before = two(r)
+        A = matrix(4.0 * weights)
+        fresh = TwoLevel(A, P, block=3, device=device, xla=scipy.linalg)
+        assert not np.allclose(two(r), fresh(r), rtol=1e-3)  # stale: the first matrix's
+        two.refresh(A)
+        assert device or two.P is None  # (the host's products by aggregates)
+        assert np.array_equal(two(r), fresh(r))
+        assert not np.array_equal(two(r), before)
+
+
 def test_coarse_matrix_takes_a_banded_cholesky_and_the_lu_where_its_band_is_wide(monkeypatch):
     """The host's coarse solve: LAPACK's banded Cholesky in the reverse Cuthill-McKee order
     solves the shifted Galerkin matrix to round-off, as the sparse LU did; a band that

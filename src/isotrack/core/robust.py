@@ -371,7 +371,7 @@ def _gave_up(penalised, info, w):
 
 
 def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_rtol=None,
-                 noise=None, halvings=4, first=None, overwrite=False):
+                 noise=None, halvings=4, first=None, overwrite=False, shortened=None):
     """Minimise the weighted energy of the module docstring by iteratively reweighted solves.
 
     Parameters
@@ -406,6 +406,11 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
         A cheap first solution (the two-level solver's coarse one). Given with
         ``noise``, its inlier residual above ``EARLY_HARD * HARD_ABOVE`` times
         the noise gives up before any solve (None), and it starts the first.
+    shortened : callable ``() -> None``, optional
+        Called where the smoothing length is halved, before the next solve: its
+        matrix's penalty is then 4 times that of the solves before, and a
+        preconditioner built for them is far from it (the caller's ``solve_one``
+        may build its own again).
 
     Returns
     -------
@@ -449,6 +454,8 @@ def robust_solve(K, normals, speed, mass, mu, solve_one, *, iterations=3, rough_
             if rho > DISCREPANCY * noise:  # smoothing more than the noise: shorten L
                 mu *= 4.0
                 left -= 1
+                if shortened is not None:
+                    shortened()
                 it = min(it, iterations - 1) + 1  # at least one more (reweighted) solve
                 continue
         if last:  # the inliers' residual against the speeds themselves

@@ -1002,7 +1002,11 @@ class Tracker:
         forget_graph(band)
         D, null, P, modules, vis = self._solve_setup(band, normals, frames, comps)
         t2 = _time.perf_counter()
-        pre = []  # the two-level preconditioner of the first matrix serves every reweighting
+        # the two-level preconditioner of the first matrix serves every reweighting, and is
+        # built again (the same prolongation) where the penalty grows 4 times: a shorter
+        # smoothing length (the solves after a halving took 27-29 iterations with the
+        # first one's, 14-15 with their own, on the last of a 75^3 shear's early frames)
+        pre, stale = [], []
         host_two_level = P is not None and modules is None
         if host_two_level:  # the preconditioner keeps what it needs of P (its aggregates):
             coarse, P = [P], None  # P's CSR is not held through the solve (37 MB at 256^3)
@@ -1013,6 +1017,9 @@ class Tracker:
 
                 two = TwoLevel(A, coarse.pop(), block=d, reg=1e-10 if null.shape[1] else 1e-14)
                 pre.append((two, LinearOperator(A.shape, matvec=two, dtype=float)))
+            elif stale:  # A (the same matrix, rewritten) has the shorter length's penalty
+                stale.clear()
+                pre[0][0].refresh(A)
             return pre[0]
 
         def solve_one(A, rhs, x0, rtol):
@@ -1024,7 +1031,7 @@ class Tracker:
             if x0 is None:  # the coarse solution, as solver="auto" starts
                 x0 = two.coarse(rhs)
             x, info = solve(A, rhs, solver=op, rtol=rtol, null_space=null, x0=x0)
-            info.method = "auto"  # the two-level preconditioner, built once
+            info.method = "auto"  # the two-level preconditioner, built once (or refreshed)
             return x, info
 
         def first(A, rhs):  # the coarse solution: no iteration (solve_one starts from it)
@@ -1033,7 +1040,8 @@ class Tracker:
         V, info, _ = robust_solve(K, normals, speed, mass, 4.0 / length**2,
                                   solve_one, iterations=iterations, noise=noise,
                                   halvings=halvings, rough_rtol=ROBUST_ROUGH_RTOL,
-                                  first=first if host_two_level else None, overwrite=True)
+                                  first=first if host_two_level else None, overwrite=True,
+                                  shortened=lambda: stale.append(True))
         if V is None:  # K as it was (robust_solve puts it back): for the exact constraint
             return K, comps
         pre.clear()  # the solve's matrices are not held through the modes (230 MB at 256^3)

@@ -24,7 +24,7 @@ from .blocks import BlockOperator, block_rows_of
 
 __all__ = ["AGGREGATE", "AGGREGATE_SAMPLED", "AGGREGATE_UP_TO", "AGGREGATE_UP_TO_EXACT",
            "aggregate_size", "aggregate", "killing_candidates", "fit_candidates",
-           "killing_coarse_space", "galerkin_product", "Aggregation"]
+           "killing_coarse_space", "galerkin_product", "aggregation_galerkin", "Aggregation"]
 
 # Aggregates of AGGREGATE[d] cells per side while the band has at most AGGREGATE_UP_TO[d]
 # vertices; beyond that they grow as the d-th root of the band, so that the coarse system
@@ -209,17 +209,26 @@ def galerkin_product(A, P, *, rows=None):
     fewer than :data:`COMPILED_GALERKIN_FROM` non-zeros (200^2: 0.84 ms
     against scipy's 0.65), those two products.
     """
-    ag = getattr(P, "aggregation", None)
-    blocky = isinstance(A, BlockOperator)  # host block rows: no scipy product of its own
-    if ag is not None and (blocky or sp.issparse(A)) and A.nnz >= COMPILED_GALERKIN_FROM:
-        from .._kernels import aggregate_galerkin
+    Ac = aggregation_galerkin(A, getattr(P, "aggregation", None), P.shape[1], rows=rows)
+    if Ac is not None:
+        return Ac
+    return P.T.tocsr() @ ((A.tocsr() if isinstance(A, BlockOperator) else A) @ P)
 
-        na, r = ag.keep.shape
-        rows = block_rows_of(A, ag.vals.shape[1]) if rows is None else rows
-        out = None if rows is None else aggregate_galerkin(rows, ag.agg, ag.vals, na)
-        if out is not None:
-            return _blocks_to_csr(*out, ag.keep, ag.col_id, P.shape[1])
-    return P.T.tocsr() @ ((A.tocsr() if blocky else A) @ P)
+
+def aggregation_galerkin(A, ag, m: int, *, rows=None):
+    """``P^T A P`` from P's :class:`Aggregation` ``ag`` alone (P of ``m`` columns), by the
+    compiled aggregate product, or None where that product does not apply (no
+    aggregation, A not in block rows, fewer than :data:`COMPILED_GALERKIN_FROM` non-zeros,
+    or more aggregates meeting than it holds): :func:`galerkin_product` then takes the
+    sparse products, which need P itself."""
+    blocky = isinstance(A, BlockOperator) or sp.issparse(A)
+    if ag is None or not blocky or A.nnz < COMPILED_GALERKIN_FROM:
+        return None
+    from .._kernels import aggregate_galerkin
+
+    rows = block_rows_of(A, ag.vals.shape[1]) if rows is None else rows
+    out = None if rows is None else aggregate_galerkin(rows, ag.agg, ag.vals, ag.keep.shape[0])
+    return None if out is None else _blocks_to_csr(*out, ag.keep, ag.col_id, m)
 
 
 def _blocks_to_csr(arow, bcol, blocks, keep, col_id, m):

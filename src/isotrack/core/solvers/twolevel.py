@@ -274,21 +274,46 @@ class TwoLevel:
         # view makes each product slow)
         self._aggregation = None if device else getattr(P, "aggregation", None)
         self.PT = self.P.T.tocsr() if self._aggregation is None else None
-        blockwise = isinstance(self.A, BlockOperator)  # the smoother's and Galerkin's rows
-        self.smooth = block_jacobi(self.A if blockwise else A, block, xp=xp, compiled=not device)
-        if device:
-            if xla is None:
-                raise ValueError("TwoLevel on a device needs its dense linear algebra (xla)")
-            self._coarse_solve = _dense_coarse_solver((self.PT @ (A @ self.P)).toarray(), xp,
-                                                      xla, reg)
-        else:
-            from .coarse import galerkin_product
+        if device and xla is None:
+            raise ValueError("TwoLevel on a device needs its dense linear algebra (xla)")
+        self._block, self._device, self._xla, self._reg = block, device, xla, reg
+        self._own_operator = operator is None
+        self._columns = self.P.shape[1]
+        self._factorise(A)
 
-            # compiled by aggregates for our own prolongations
-            Ac = galerkin_product(A, P, rows=self.A.rows if blockwise else None)
-            self._coarse_solve = _host_coarse_solver(Ac, reg)
-            if self._aggregation is not None:  # products by aggregates: P's CSR (its
-                self.P = None  # column indices, 32 MB at 256^3) is not held through the solve
+    def refresh(self, A):
+        """Build the smoother and the coarse factor again for ``A``, the same prolongation.
+
+        For a matrix that has changed much since this preconditioner was built (the
+        robust constraint's penalty times 4 where it shortens its smoothing length:
+        :func:`isotrack.core.robust.robust_solve`); ``A`` has the pattern of the first.
+        The residuals take ``A`` too, unless an ``operator`` was given (which must then
+        apply it).
+        """
+        if self._own_operator:
+            self.A = A if self._device else host_operator(A, self._block)
+        self._factorise(A)
+
+    def _factorise(self, A):
+        """The smoother's inverse blocks and the factorised Galerkin matrix of ``A``."""
+        xp, device = self.xp, self._device
+        blockwise = isinstance(self.A, BlockOperator)  # the smoother's and Galerkin's rows
+        self.smooth = block_jacobi(self.A if blockwise else A, self._block, xp=xp,
+                                   compiled=not device)
+        if device:
+            self._coarse_solve = _dense_coarse_solver((self.PT @ (A @ self.P)).toarray(), xp,
+                                                      self._xla, self._reg)
+            return
+        from .coarse import aggregation_galerkin, galerkin_product
+
+        # compiled by aggregates for our own prolongations
+        rows = self.A.rows if blockwise else None
+        Ac = aggregation_galerkin(A, self._aggregation, self._columns, rows=rows)
+        if Ac is None:  # (P is kept where the compiled product does not apply)
+            Ac = galerkin_product(A, self.P, rows=rows)
+        else:  # products by aggregates: P's CSR (its column indices, 32 MB at 256^3) is
+            self.P = None  # not held through the solve
+        self._coarse_solve = _host_coarse_solver(Ac, self._reg)
 
     def restrict(self, r):
         """``P^T r``."""
