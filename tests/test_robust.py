@@ -592,13 +592,15 @@ def test_speed_noise_sums_are_numpys_float_for_float():
 def test_a_shortened_smoothing_length_takes_a_preconditioner_of_its_own(monkeypatch):
     """Where the robust solve halves its smoothing length (the penalty 4 times larger), the
     two-level preconditioner is built again for the new matrix (``TwoLevel.refresh``):
-    the sampled bar at 32^3 takes a third fewer cycles than with the first matrix's."""
+    the sampled bar at 32^3 takes a third fewer cycles than with the first matrix's, and its
+    fields differ from those within the solver's tolerance (rtol 1e-4: 4e-5 to 2.3e-4 of
+    the largest speed, measured)."""
     from isotrack import scenes
     from isotrack.core.solvers import twolevel as TL
 
     sc = scenes.get("bar", grid=32, frames=6)
     ls = sc.levelset.sample(sc.grid, sc.times)
-    cycles = {}
+    cycles, fields = {}, {}
     cycle, refresh = TL.TwoLevel.__call__, TL.TwoLevel.refresh
     for mode in ("refreshed", "stale"):
         count = {"cycles": 0, "refreshed": 0}
@@ -615,8 +617,10 @@ def test_a_shortened_smoothing_length_takes_a_preconditioner_of_its_own(monkeypa
         monkeypatch.setattr(TL.TwoLevel, "__call__", counted)
         monkeypatch.setattr(TL.TwoLevel, "refresh", refreshed)
         tracker = Tracker(ls)
-        for t in sc.times[1:-1]:
-            tracker.field(t)
+        fields[mode] = [tracker.field(t).vertex_values for t in sc.times[1:-1]]
         cycles[mode] = count
     assert cycles["refreshed"]["refreshed"] > 0  # the case is the one meant
     assert cycles["refreshed"]["cycles"] < 0.8 * cycles["stale"]["cycles"], cycles
+    assert tracker.rtol == 1e-4
+    for f, g in zip(fields["refreshed"], fields["stale"]):
+        assert np.abs(f - g).max() <= 10 * tracker.rtol * np.abs(g).max()
