@@ -38,6 +38,9 @@ def test_report_fields(report):
     assert report["growth"]["default"] is not None  # two 3D grids
     assert report["peers"] == {}  # peers=False
     assert any("bytes" in t["target"] for t in report["targets"])
+    speed = report["machine"]["speed"]  # the machine's speed at the start and the end
+    assert all(speed[w][k] > 0 for w in ("start", "end") for k in ("memory_ms", "interpreter_ms"))
+    assert "machine speed (compare" in bench.format_report(report)
     json.dumps(report, allow_nan=False)  # machine-readable as it is
 
 

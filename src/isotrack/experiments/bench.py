@@ -52,7 +52,8 @@ from ..core.solvers import solve
 from ..core.tracker import Tracker
 from ..io.npz import load_sequence
 
-__all__ = ["run", "format_report", "paper_field", "QUICK", "FULL", "PEERS", "TARGETS"]
+__all__ = ["run", "format_report", "paper_field", "machine_speed", "QUICK", "FULL", "PEERS",
+           "TARGETS"]
 
 #: The runs as a user makes them: ``(scene, grid, frames, seeds)``. Each scene is written
 #: as a values-only sequence (``isotrack make-scene``), then tracked by ``isotrack track``
@@ -535,6 +536,7 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
     if peers is True:
         peers = _registered_peers()
     t0 = time.perf_counter()
+    speed_start = machine_speed()
     cases = []
     for dim, grids, scene in ((2, grids2d, scene2d), (3, grids3d, scene3d)):
         for n in grids:
@@ -553,7 +555,8 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
         "frames": int(frames),
         "rtol": _default_rtol(),
         "machine": {"cpus": cpu_count(), "python": platform.python_version(),
-                    "numpy": np.__version__, "platform": platform.platform()},
+                    "numpy": np.__version__, "platform": platform.platform(),
+                    "speed": {"start": speed_start, "end": machine_speed()}},
         "cases": cases,
         "growth": growth,
         "user_runs": users,
@@ -561,6 +564,40 @@ def run(*, grids3d=QUICK["grids3d"], grids2d=QUICK["grids2d"], frames=QUICK["fra
         "peers": {f"{c['scene']} {c['grid']}": c["peers"] for c in cases if c.get("peers")},
         "wall_s": time.perf_counter() - t0,
     }
+
+
+#: The machine's speed now, by two fixed workloads that do not depend on isotrack's code:
+#: a pass over memory (numpy's add of two arrays of ``SPEED_WORDS`` doubles into a third)
+#: and Python's interpreter (``SPEED_STEPS`` additions in a loop), each the min of
+#: ``SPEED_REPEAT`` runs. A shared machine has slow phases (this project's two-core one
+#: ran at half speed for tens of minutes): two reports' times compare where these do.
+SPEED_WORDS = 1 << 23
+SPEED_STEPS = 200_000
+SPEED_REPEAT = 5
+
+
+def machine_speed() -> dict:
+    """``{"memory_ms", "interpreter_ms"}``: the two reference workloads (:data:`SPEED_WORDS`,
+    :data:`SPEED_STEPS`), the min of :data:`SPEED_REPEAT` runs each, in milliseconds.
+
+    On this project's two-core machine the interpreter's figure is 4.9-5.3 ms in its
+    normal phases and 9-11 ms in its slow ones, when a 75^3 values-only field takes
+    100-150 ms instead of 70-76 (140 pairs over 90 s: correlation 0.84)."""
+    a = np.ones(SPEED_WORDS)
+    b = np.ones(SPEED_WORDS)
+    c = np.empty(SPEED_WORDS)
+    memory, interp = [], []
+    for _ in range(SPEED_REPEAT):
+        t0 = time.perf_counter()
+        np.add(a, b, out=c)
+        t1 = time.perf_counter()
+        acc = 0
+        for k in range(SPEED_STEPS):
+            acc += k
+        t2 = time.perf_counter()
+        memory.append(t1 - t0)
+        interp.append(t2 - t1)
+    return {"memory_ms": 1e3 * min(memory), "interpreter_ms": 1e3 * min(interp)}
 
 
 def _default_rtol() -> float:
@@ -603,6 +640,19 @@ def _num(v, fmt) -> str:
     return format(v, fmt) if v is not None else format("-", ">" + fmt.split(".")[0])
 
 
+def _speed_line(machine) -> str:
+    """The machine's speed at the start and the end of the bench (:func:`machine_speed`)."""
+    sp_ = machine.get("speed")
+    if not sp_:
+        return "machine speed: not measured"
+    a, b = sp_["start"], sp_["end"]
+    mb = 8 * SPEED_WORDS >> 20
+    return (f"machine speed (compare two reports' times where these agree): a {mb} MB "
+            f"numpy add {a['memory_ms']:.1f} ms, {SPEED_STEPS:,} Python additions "
+            f"{a['interpreter_ms']:.1f} ms at the start; {b['memory_ms']:.1f} and "
+            f"{b['interpreter_ms']:.1f} ms at the end")
+
+
 def format_report(rep: dict) -> str:
     """The report as a table for people."""
     m = rep["machine"]
@@ -610,6 +660,7 @@ def format_report(rep: dict) -> str:
              f"per case, rtol {rep['rtol']:g}; {m['cpus']} CPUs, numpy {m['numpy']}",
              "times are seconds per frame; error = max |V - V_exact| / max |V_exact| "
              "at the band vertices",
+             _speed_line(m),
              "",
              f"{'case':22s} {'config':13s} {'band':>7s} {'assem':>7s} {'solve':>7s} "
              f"{'total':>8s} {'iters':>6s} {'MiB':>7s} {'B/vert':>7s} {'error':>8s}"]
