@@ -154,6 +154,8 @@ def test_cli_user_run_without_the_paper_configuration(capsys):
     assert u["paper"] is None and u["grid"] == 30 and u["frames"] == 5
     assert len(u["wall_s_runs"]) == 3 and u["wall_s"] == np.median(u["wall_s_runs"])
     assert "(runs " in bench._wall_range(u) and bench._wall_range(dict(u, wall_s_runs=[1])) == ""
+    assert len(u["speed_runs"]) == 3 and all(sp["interpreter_ms"] > 0 for sp in u["speed_runs"])
+    assert "; Python reference " in bench._wall_range(u)  # the machine's phase beside the runs
 
 
 def test_sequence_on_two_processes_gives_the_same_floats(monkeypatch):

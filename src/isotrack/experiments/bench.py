@@ -313,7 +313,8 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
         Where the sequence and the tracks are written (default a temporary folder).
     repeat : int
         Runs of ``isotrack track``; the wall time is their median (a shared machine's runs
-        of the same command differ by up to 40 %), ``wall_s_runs`` each one's.
+        of the same command differ by up to 40 %), ``wall_s_runs`` each one's, and
+        ``speed_runs`` the machine's speed as each started (:func:`machine_speed`).
 
     Returns
     -------
@@ -345,8 +346,9 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
                "--out", str(out), "--quiet", "--backend", backend]
         if progress is not None:
             progress(f"{scene} {grid}: isotrack track ({frames} frames)")
-        walls, peaks = [], []
+        walls, peaks, speeds = [], [], []
         for _ in range(max(int(repeat), 1)):
+            speeds.append(machine_speed())  # the machine's phase as this run starts
             t0 = time.perf_counter()
             code, stderr, peak = _run_measured(cmd, env)
             walls.append(time.perf_counter() - t0)
@@ -381,7 +383,7 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
                               iterations=int(f.info.iterations)))
     out = {"scene": scene, "dim": sc.dim, "grid": int(grid), "frames": int(frames),
            "seeds": int(seeds), "wall_s": wall, "wall_s_per_frame": wall / frames,
-           "wall_s_runs": walls,
+           "wall_s_runs": walls, "speed_runs": speeds,
            "peak_rss_bytes": peak,
            "split": split, "in_process_s_per_frame": inproc,
            "iterations": float(np.mean(res.stats["iterations"])),
@@ -408,11 +410,16 @@ sys.exit(code)
 
 
 def _wall_range(u) -> str:
-    """``"  (runs 0.118-0.131 s a frame)"`` where a user run was repeated, else nothing."""
+    """``"  (runs 0.118-0.131 s a frame; Python reference 4.9-5.1 ms)"`` where a user run
+    was repeated, else nothing: the runs' range, and that of the machine's speed as each
+    started (:func:`machine_speed`)."""
     runs = u.get("wall_s_runs") or []
     if len(runs) < 2:
         return ""
-    return f"  (runs {min(runs) / u['frames']:.3f}-{max(runs) / u['frames']:.3f} s a frame)"
+    ref = [sp_["interpreter_ms"] for sp_ in u.get("speed_runs") or []]
+    phase = f"; Python reference {min(ref):.1f}-{max(ref):.1f} ms" if ref else ""
+    return (f"  (runs {min(runs) / u['frames']:.3f}-{max(runs) / u['frames']:.3f} s a frame"
+            f"{phase})")
 
 
 def _user_paper_frames(dim: int, grid: int, frames: int) -> int:
