@@ -210,8 +210,11 @@ def galerkin_product(A, P, *, rows=None):
     against scipy's 0.65), those two products.
     """
     Ac = aggregation_galerkin(A, getattr(P, "aggregation", None), P.shape[1], rows=rows)
-    if Ac is not None:
-        return Ac
+    return sparse_galerkin(A, P) if Ac is None else Ac
+
+
+def sparse_galerkin(A, P):
+    """``P^T A P`` by two scipy sparse products (A host block rows, scipy sparse or dense)."""
     return P.T.tocsr() @ ((A.tocsr() if isinstance(A, BlockOperator) else A) @ P)
 
 
@@ -219,7 +222,7 @@ def aggregation_galerkin(A, ag, m: int, *, rows=None):
     """``P^T A P`` from P's :class:`Aggregation` ``ag`` alone (P of ``m`` columns), by the
     compiled aggregate product, or None where that product does not apply (no
     aggregation, A not in block rows, fewer than :data:`COMPILED_GALERKIN_FROM` non-zeros,
-    or more aggregates meeting than it holds): :func:`galerkin_product` then takes the
+    or more aggregates meeting than it holds): :func:`sparse_galerkin` then takes the
     sparse products, which need P itself."""
     blocky = isinstance(A, BlockOperator) or sp.issparse(A)
     if ag is None or not blocky or A.nnz < COMPILED_GALERKIN_FROM:

@@ -304,13 +304,13 @@ class TwoLevel:
             self._coarse_solve = _dense_coarse_solver((self.PT @ (A @ self.P)).toarray(), xp,
                                                       self._xla, self._reg)
             return
-        from .coarse import aggregation_galerkin, galerkin_product
+        from .coarse import aggregation_galerkin, sparse_galerkin
 
-        # compiled by aggregates for our own prolongations
+        # compiled by aggregates for our own prolongations (galerkin_product's two ways)
         rows = self.A.rows if blockwise else None
         Ac = aggregation_galerkin(A, self._aggregation, self._columns, rows=rows)
         if Ac is None:  # (P is kept where the compiled product does not apply)
-            Ac = galerkin_product(A, self.P, rows=rows)
+            Ac = sparse_galerkin(A, self.P)
         else:  # products by aggregates: P's CSR (its column indices, 32 MB at 256^3) is
             self.P = None  # not held through the solve
         self._coarse_solve = _host_coarse_solver(Ac, self._reg)
