@@ -292,6 +292,7 @@ class TwoLevel:
         """
         if self._own_operator:
             self.A = A if self._device else host_operator(A, self._block)
+        self.smooth = self._coarse_solve = None  # the old ones go first (60 MB at 256^3)
         self._factorise(A)
 
     def _factorise(self, A):
