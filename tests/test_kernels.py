@@ -154,6 +154,29 @@ def _cases(name, rng):
             x = rng.standard_normal((len(bptr) - 1) * b.grid.dim)
             out.append((bptr, bind, table, x, None, kind))
         return out
+    if name == "block_gauss_seidel":  # forward from zero and backward, own and shared blocks
+        import scipy.sparse as sp
+
+        out = []
+        b, Z, w = bands[1]
+        data, indices, indptr, _ = K.band_reduced_csr(*_reduced_args(b, Z, w))
+        A = sp.csr_matrix((data, indices, indptr), shape=(len(indptr) - 1,) * 2)
+        rows = [K.block_rows(A, 2)]  # the exact constraint's 2 x 2 blocks
+        for bb, _, _ in bands:  # shared blocks of full fields, 2 x 2 and 3 x 3
+            bptr, bind, table, kind = K.band_stiffness_shared(*_shared_args(bb))
+            rows.append((bptr, bind, table, kind))
+        for rw in rows:
+            bptr, bind, blocks = rw[:3]
+            kind = rw[3] if len(rw) > 3 else None
+            full = blocks if kind is None else blocks[kind]
+            n, q = len(bptr) - 1, blocks.shape[1]
+            diag = full[bind == np.repeat(np.arange(n), np.diff(bptr))]
+            inv = np.linalg.inv(diag + 1e-3 * np.eye(q))  # (as a test: any inverses do)
+            r = rng.standard_normal(n * q)
+            for forward in (True, False):
+                x = rng.standard_normal(n * q)
+                out.append((bptr, bind, blocks, inv, r, x, kind, forward))
+        return out
     if name == "aggregate_galerkin":
         import scipy.sparse as sp
 
@@ -343,8 +366,16 @@ def test_kernel_equals_its_numpy_reference(name, rng):
     compiled, reference = K.KERNELS[name]
     cases = _cases(name, rng)
     assert cases
-    for k, args in enumerate(cases):
-        _agree(compiled(*args), reference(*args), f"{name} case {k}")
+    for k, args in enumerate(cases):  # each on its own copies (some write in place)
+        got = compiled(*_copies(args))
+        _agree(got, reference(*_copies(args)), f"{name} case {k}")
+
+
+def _copies(args):
+    """``args`` with each array copied (tuples of arrays too)."""
+    return tuple(a.copy() if isinstance(a, np.ndarray)
+                 else tuple(b.copy() if isinstance(b, np.ndarray) else b for b in a)
+                 if isinstance(a, tuple) else a for a in args)
 
 
 def test_every_kernel_has_a_reference():

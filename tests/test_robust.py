@@ -593,8 +593,8 @@ def test_a_shortened_smoothing_length_takes_a_preconditioner_of_its_own(monkeypa
     """Where the robust solve halves its smoothing length (the penalty 4 times larger), the
     two-level preconditioner is built again for the new matrix (``TwoLevel.refresh``):
     the sampled bar at 32^3 takes a third fewer cycles than with the first matrix's, and its
-    fields differ from those within the solver's tolerance (rtol 1e-4: 4e-5 to 2.3e-4 of
-    the largest speed, measured)."""
+    fields are within the solver's tolerance of a solve to 1e-10 (rtol 1e-4: 1.4e-5 to
+    4.4e-5 of the largest speed, measured; the stale preconditioner's 2.4e-4 to 2.6e-3)."""
     from isotrack import scenes
     from isotrack.core.solvers import twolevel as TL
 
@@ -622,5 +622,8 @@ def test_a_shortened_smoothing_length_takes_a_preconditioner_of_its_own(monkeypa
     assert cycles["refreshed"]["refreshed"] > 0  # the case is the one meant
     assert cycles["refreshed"]["cycles"] < 0.8 * cycles["stale"]["cycles"], cycles
     assert tracker.rtol == 1e-4
-    for f, g in zip(fields["refreshed"], fields["stale"]):
-        assert np.abs(f - g).max() <= 10 * tracker.rtol * np.abs(g).max()
+    monkeypatch.setattr(TL.TwoLevel, "refresh", refresh)
+    tight = Tracker(ls, rtol=1e-10)
+    for f, t in zip(fields["refreshed"], sc.times[1:-1]):
+        g = tight.field(t).vertex_values
+        assert np.abs(f - g).max() <= 3 * tracker.rtol * np.abs(g).max()

@@ -126,6 +126,45 @@ def test_a_refreshed_two_level_preconditioner_is_a_fresh_one_of_the_new_matrix()
         assert not np.array_equal(two(r), before)
 
 
+def test_gauss_seidel_cycle_is_symmetric_and_takes_fewer_iterations_than_jacobi():
+    """The host's 3 x 3 block rows (the robust constraint's penalised K) take the
+    Gauss-Seidel cycle by default: forward sweep, coarse correction, backward sweep, a
+    symmetric preconditioner (u.Mv = v.Mu to round-off), so CG converges with it, in
+    fewer iterations than with damped block-Jacobi; 2 x 2 blocks and a device's code keep
+    block-Jacobi, and Gauss-Seidel without block rows is refused."""
+    import scipy.linalg
+
+    from isotrack.core.killing import band_stiffness, lumped_mass
+    from isotrack.core.robust import Penalised
+    from isotrack.core.solvers import TwoLevel
+
+    sc = scenes.get("ellipsoid-shear", grid=30, frames=3)
+    band = Tracker(sc.levelset.sample(sc.grid, sc.times)).band(0.4)
+    K, _, _ = band_stiffness(band)
+    normals = band.grad / np.linalg.norm(band.grad, axis=1, keepdims=True)
+    P = killing_coarse_space(band, np.broadcast_to(np.eye(3), (band.n_vertices, 3, 3)), size=4)
+    A = Penalised(K, normals)(50.0 * lumped_mass(band))
+    two = TwoLevel(A, P, block=3)
+    assert two.smoother == "gauss-seidel"
+    rng = np.random.default_rng(11)
+    u, v = rng.standard_normal((2, A.shape[0]))
+    assert abs(u @ two(v) - v @ two(u)) <= 1e-10 * abs(u @ two(u))
+    b = A @ rng.standard_normal(A.shape[0])
+    its = {}
+    for smoother in ("gauss-seidel", "jacobi"):
+        pre = TwoLevel(A, P, block=3, smoother=smoother)
+        op = sp.linalg.LinearOperator(A.shape, matvec=pre, dtype=float)
+        x, info = solve(A, b, solver=op, rtol=1e-8)
+        assert info.converged and np.linalg.norm(A @ x - b) <= 1e-8 * np.linalg.norm(b)
+        its[smoother] = info.iterations
+    assert its["gauss-seidel"] < 0.85 * its["jacobi"], its  # (measured: 18 against 24)
+    assert TwoLevel(A.tocsr(), P, block=3, device=True, xla=scipy.linalg).smoother == "jacobi"
+    band2, Z, A2, _ = _system("ellipsoid-shear", 24)  # the exact constraint's 2 x 2 blocks
+    assert TwoLevel(A2, killing_coarse_space(band2, Z, size=4), block=2).smoother == "jacobi"
+    with pytest.raises(ValueError, match="Gauss-Seidel smoother takes a host matrix"):
+        TwoLevel(A.tocsr(), P, block=3, device=True, xla=scipy.linalg, smoother="gauss-seidel")
+
+
 def test_coarse_matrix_takes_a_banded_cholesky_and_the_lu_where_its_band_is_wide(monkeypatch):
     """The host's coarse solve: LAPACK's banded Cholesky in the reverse Cuthill-McKee order
     solves the shifted Galerkin matrix to round-off, as the sparse LU did; a band that

@@ -20,8 +20,8 @@ __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_reduced_bsr",
            "band_stiffness_bsr", "band_stiffness_shared", "components",
            "aggregate_gram", "aggregate_values", "frame_part", "aggregate_keys",
            "aggregate_centroids", "block_diagonal", "penalised_diagonal", "block_rows",
-           "block_matvec", "aggregate_galerkin", "project_block_rows", "aggregate_restrict",
-           "aggregate_prolong", "neighbour_sums", "simplex_vertex_set",
+           "block_matvec", "block_gauss_seidel", "aggregate_galerkin", "project_block_rows",
+           "aggregate_restrict", "aggregate_prolong", "neighbour_sums", "simplex_vertex_set",
            "narrow_distance", "line_roots", "farthest_points", "inverse_3x3", "fd_gradient"]
 
 
@@ -1149,6 +1149,98 @@ def block_matvec(bptr, bind, blocks, x, out=None, kind=None):
     y = np.empty(len(x), dtype=np.result_type(blocks.dtype, x.dtype)) if out is None else out
     kernel(bptr, bind, blocks, kind if shared else _NO_KIND, x, y)
     return y
+
+
+def _make_block_gauss_seidel(Q: int, SHARED: bool, FORWARD: bool):
+    """The sweep below for q = Q (2 or 3, unrolled), shared blocks or not, and its
+    direction (closure constants). Unsigned indices, as in :func:`_make_block_matvec`."""
+    U = np.uint64(Q)
+
+    def block_gauss_seidel_kernel(bptr, bind, blocks, kind, inv, r, x):
+        """One block Gauss-Seidel sweep (see :func:`block_gauss_seidel`)."""
+        n = bptr.shape[0] - 1
+        one, two = np.uint64(1), np.uint64(2)
+        for step in range(n):
+            i = step if FORWARD else n - 1 - step
+            ui = np.uint64(i) * U
+            a0 = r[ui]
+            a1 = r[ui + one]
+            a2 = r[ui + two] if Q == 3 else 0.0
+            for k in range(np.uint64(bptr[i]), np.uint64(bptr[i + 1])):
+                jj = bind[k]
+                if FORWARD:  # from x = 0: x is still zero from row i on
+                    if jj >= i:
+                        continue
+                elif jj == i:
+                    continue
+                j = np.uint64(jj) * U
+                b = np.uint64(kind[k]) if SHARED else k
+                if Q == 3:
+                    x0, x1, x2 = x[j], x[j + one], x[j + two]
+                    a0 -= (blocks[b, 0, 0] * x0 + blocks[b, 0, 1] * x1) + blocks[b, 0, 2] * x2
+                    a1 -= (blocks[b, 1, 0] * x0 + blocks[b, 1, 1] * x1) + blocks[b, 1, 2] * x2
+                    a2 -= (blocks[b, 2, 0] * x0 + blocks[b, 2, 1] * x1) + blocks[b, 2, 2] * x2
+                else:
+                    x0, x1 = x[j], x[j + one]
+                    a0 -= blocks[b, 0, 0] * x0 + blocks[b, 0, 1] * x1
+                    a1 -= blocks[b, 1, 0] * x0 + blocks[b, 1, 1] * x1
+            m = np.uint64(i)
+            if Q == 3:
+                x[ui] = (inv[m, 0, 0] * a0 + inv[m, 0, 1] * a1) + inv[m, 0, 2] * a2
+                x[ui + one] = (inv[m, 1, 0] * a0 + inv[m, 1, 1] * a1) + inv[m, 1, 2] * a2
+                x[ui + two] = (inv[m, 2, 0] * a0 + inv[m, 2, 1] * a1) + inv[m, 2, 2] * a2
+            else:
+                x[ui] = inv[m, 0, 0] * a0 + inv[m, 0, 1] * a1
+                x[ui + one] = inv[m, 1, 0] * a0 + inv[m, 1, 1] * a1
+
+    block_gauss_seidel_kernel.__qualname__ = (f"block_gauss_seidel_q{Q}"
+                                              f"{'_shared' if SHARED else ''}"
+                                              f"_{'forward' if FORWARD else 'backward'}")
+    return block_gauss_seidel_kernel
+
+
+_GAUSS_SEIDEL: dict = {}
+
+
+def block_gauss_seidel(bptr, bind, blocks, inv, r, x, kind=None, forward=True):
+    """One block Gauss-Seidel sweep for ``A x = r``, A in block-CSR form (:func:`block_rows`),
+    written into ``x``; ``inv`` (n, q, q) the inverses of A's diagonal blocks, q 2 or 3.
+
+    ``forward``: rows in increasing order, from ``x = 0`` (x's entries are overwritten
+    before they are read: the blocks right of the diagonal are skipped); else rows in
+    decreasing order, from ``x`` as it is. Row i sets ``x_i = inv_i (r_i - sum_j A_ij
+    x_j)`` over its blocks j != i in their order, each block's product summed before it
+    is taken off. The two make the two-level cycle's symmetric smoothing
+    (:class:`isotrack.core.solvers.TwoLevel`). ``kind`` given: block k is
+    ``blocks[kind[k]]`` (shared blocks, :func:`band_stiffness_shared`). Returns ``x``.
+    """
+    q = blocks.shape[1]
+    if q not in (2, 3):
+        raise ValueError(f"block_gauss_seidel takes 2 x 2 or 3 x 3 blocks, got {q} x {q}")
+    shared = kind is not None
+    key = (q, shared, bool(forward))
+    kernel = _GAUSS_SEIDEL.get(key)
+    if kernel is None:
+        kernel = _GAUSS_SEIDEL[key] = numba.njit(cache=True, nogil=True)(
+            _make_block_gauss_seidel(*key))
+    kernel(bptr, bind, blocks, kind if shared else _NO_KIND, np.ascontiguousarray(inv), r, x)
+    return x
+
+
+def block_gauss_seidel_reference(bptr, bind, blocks, inv, r, x, kind=None, forward=True):
+    """:func:`block_gauss_seidel` row by row in numpy (each row's sum by ``np.dot``)."""
+    blocks = blocks if kind is None else blocks[kind]
+    q = blocks.shape[1]
+    n = len(bptr) - 1
+    x = x.reshape(n, q)
+    if forward:
+        x[:] = 0.0
+    for i in (range(n) if forward else range(n - 1, -1, -1)):
+        ks = np.arange(bptr[i], bptr[i + 1])
+        ks = ks[bind[ks] != i]
+        acc = r[i * q:(i + 1) * q] - np.einsum("kst,kt->s", blocks[ks], x[bind[ks]])
+        x[i] = inv[i] @ acc
+    return x.reshape(-1)
 
 
 def block_matvec_reference(bptr, bind, blocks, x, out=None, kind=None):
@@ -2400,6 +2492,7 @@ KERNELS = {
     "simplex_vertex_set": (simplex_vertex_set, simplex_vertex_set_reference),
     "block_rows": (block_rows, block_rows_reference),
     "block_matvec": (block_matvec, block_matvec_reference),
+    "block_gauss_seidel": (block_gauss_seidel, block_gauss_seidel_reference),
     "aggregate_galerkin": (aggregate_galerkin, aggregate_galerkin_reference),
     "project_block_rows": (project_block_rows, project_block_rows_reference),
     "aggregate_restrict": (aggregate_restrict, aggregate_restrict_reference),

@@ -13,7 +13,7 @@ import numpy as np
 
 from .blocks import BlockOperator, block_rows_of, host_operator
 
-__all__ = ["TwoLevel", "block_jacobi", "to_csr"]
+__all__ = ["TwoLevel", "block_jacobi", "to_csr", "GAUSS_SEIDEL_BLOCKS"]
 
 
 def to_csr(M, xp, xsp):
@@ -120,6 +120,16 @@ def _inverse_3x3(M, xp, compiled):
     from .._kernels import inverse_3x3, inverse_3x3_reference
 
     return inverse_3x3(M) if compiled else inverse_3x3_reference(M, xp)
+
+
+#: Block sizes whose host matrices take the Gauss-Seidel smoother by default
+#: (``TwoLevel(smoother="auto")``). Values-only frames, fields in one process with the two
+#: smoothers alternated (8 rounds, min of the rounds' mins / their median): the robust
+#: constraint's 3 x 3 blocks, 75^3 71.5 / 79.1 -> 63.3 / 65.5 ms (4.0 -> 2.2 iterations),
+#: the sampled bar at 48^3 36.8 / 41.6 -> 34.7 / 37.0 ms (15.8 -> 10.8); the exact
+#: constraint's 2 x 2 blocks gain nothing (a 75^3 shear 131.1 / 134.0 -> 125.9 / 136.8 ms,
+#: 18.1 -> 12.9 iterations: a sweep costs more than a 2 x 2 product), nor do 2D frames.
+GAUSS_SEIDEL_BLOCKS = (3,)
 
 
 #: The coarse matrix takes a banded Cholesky (:func:`_banded_coarse_solver`) where its
@@ -230,8 +240,10 @@ def _dense_coarse_solver(Ac, xp, xla, reg):
 class TwoLevel:
     """Symmetric two-level preconditioner (one V(1,1) cycle) for PSD ``A``, in any ``xp``.
 
-    Smoother: damped block-Jacobi with weight ``omega``; coarse correction:
-    the Galerkin matrix ``P^T A P`` factorised once (regularised by ``reg``
+    Smoother: damped block-Jacobi with weight ``omega``, or on the host a block
+    Gauss-Seidel sweep forward before the coarse correction and backward after it
+    (:func:`isotrack.core._kernels.block_gauss_seidel`; the cycle stays symmetric);
+    coarse correction: the Galerkin matrix ``P^T A P`` factorised once (regularised by ``reg``
     times its largest diagonal entry). Where A has a null space (a symmetric
     shape, Theorem 3) the caller passes ``reg=1e-10`` so that the coarse null
     modes stay harmless; otherwise ``P^T A P`` is positive definite and
@@ -246,7 +258,11 @@ class TwoLevel:
     block : int
         Size of the smoother's diagonal blocks.
     omega : float
-        Smoother damping.
+        Block-Jacobi's damping.
+    smoother : {"auto", "jacobi", "gauss-seidel"}
+        "auto" (default): Gauss-Seidel on the host for 3 x 3 blocks in block rows
+        (:data:`GAUSS_SEIDEL_BLOCKS`), else block-Jacobi. Gauss-Seidel takes
+        the host's block rows.
     reg : float
         Relative diagonal shift of the coarse matrix.
     xp, xsp, xla : modules
@@ -261,7 +277,7 @@ class TwoLevel:
     """
 
     def __init__(self, A, P, *, block=1, omega=0.7, reg=1e-14, xp=np, xsp=None, xla=None,
-                 device=None, operator=None):
+                 device=None, operator=None, smoother="auto"):
         if xsp is None:
             import scipy.sparse as xsp
         device = (xp is not np) if device is None else bool(device)
@@ -279,6 +295,16 @@ class TwoLevel:
         self._block, self._device, self._xla, self._reg = block, device, xla, reg
         self._own_operator = operator is None
         self._columns = self.P.shape[1]
+        rows = not device and isinstance(self.A, BlockOperator) and block in (2, 3)
+        if smoother == "auto":
+            smoother = "gauss-seidel" if rows and block in GAUSS_SEIDEL_BLOCKS else "jacobi"
+        if smoother not in ("jacobi", "gauss-seidel"):
+            raise ValueError(f"smoother must be 'auto', 'jacobi' or 'gauss-seidel', got "
+                             f"{smoother!r}")
+        if smoother == "gauss-seidel" and not rows:
+            raise ValueError("the Gauss-Seidel smoother takes a host matrix in 2 x 2 or "
+                             "3 x 3 block rows")
+        self.smoother = smoother
         self._factorise(A)
 
     def refresh(self, A):
@@ -292,15 +318,21 @@ class TwoLevel:
         """
         if self._own_operator:
             self.A = A if self._device else host_operator(A, self._block)
-        self.smooth = self._coarse_solve = None  # the old ones go first (60 MB at 256^3)
+        self.smooth = self._inverse = self._coarse_solve = None  # the old ones go first
         self._factorise(A)
 
     def _factorise(self, A):
         """The smoother's inverse blocks and the factorised Galerkin matrix of ``A``."""
         xp, device = self.xp, self._device
         blockwise = isinstance(self.A, BlockOperator)  # the smoother's and Galerkin's rows
-        self.smooth = block_jacobi(self.A if blockwise else A, self._block, xp=xp,
-                                   compiled=not device)
+        if self.smoother == "gauss-seidel":  # the diagonal blocks' inverses
+            self.smooth = None
+            blocks = _host_diagonal_blocks(self.A, self._block)
+            self._inverse = (_inverse_3x3(blocks, np, True) if self._block == 3
+                             else np.linalg.inv(blocks))
+        else:
+            self.smooth = block_jacobi(self.A if blockwise else A, self._block, xp=xp,
+                                       compiled=not device)
         if device:
             self._coarse_solve = _dense_coarse_solver((self.PT @ (A @ self.P)).toarray(), xp,
                                                       self._xla, self._reg)
@@ -328,6 +360,8 @@ class TwoLevel:
         return self.P @ y if ag is None else ag.prolong(y)
 
     def __call__(self, r):
+        if self.smoother == "gauss-seidel":
+            return self._gauss_seidel_cycle(r)
         w = self.omega
         x = self.smooth(r)
         x *= w
@@ -338,6 +372,19 @@ class TwoLevel:
         t *= w
         x += t
         return x  # the floats of w S r, + C (r - A x), + w S (r - A x), without their copies
+
+    def _gauss_seidel_cycle(self, r):
+        """A forward sweep from zero, the coarse correction of its residual, a backward
+        sweep: symmetric, as the backward sweep is the forward one's transpose."""
+        from .._kernels import block_gauss_seidel
+
+        A = self.A
+        r = np.ascontiguousarray(r, dtype=float)
+        x = np.empty_like(r)
+        block_gauss_seidel(A.bptr, A.bind, A.blocks, self._inverse, r, x, kind=A.kind)
+        x += self.coarse(self._residual(r, x))
+        return block_gauss_seidel(A.bptr, A.bind, A.blocks, self._inverse, r, x, kind=A.kind,
+                                  forward=False)
 
     def _residual(self, r, x, out=None):
         """``r - A x``, in ``out`` where given (and on the host, A's product too)."""
