@@ -1015,7 +1015,10 @@ class Tracker:
             if not pre:
                 from scipy.sparse.linalg import LinearOperator
 
-                two = TwoLevel(A, coarse.pop(), block=d, reg=1e-10 if null.shape[1] else 1e-14)
+                # block Gauss-Seidel smoothing in 2D too (auto takes it for 3 x 3 blocks
+                # alone: TwoLevel's GAUSS_SEIDEL_BLOCKS)
+                two = TwoLevel(A, coarse.pop(), block=d, reg=1e-10 if null.shape[1] else 1e-14,
+                               smoother="gauss-seidel")
                 pre.append((two, LinearOperator(A.shape, matvec=two, dtype=float)))
             elif stale:  # A (the same matrix, rewritten) has the shorter length's penalty
                 stale.clear()

@@ -113,6 +113,17 @@ def _diagonal_product(inv):
     return lambda r: block_matvec(bptr, bind, inv, np.ascontiguousarray(r, dtype=float))
 
 
+def _inverse_2x2(M):
+    """Inverses of symmetric 2 x 2 blocks ``(n, 2, 2)`` in closed form (block-Jacobi's
+    formula, its upper entry taken for both off-diagonal ones)."""
+    a, b, c = M[:, 0, 0], M[:, 0, 1], M[:, 1, 1]
+    det = a * c - b * b
+    out = np.empty_like(M)
+    out[:, 0, 0], out[:, 1, 1] = c / det, a / det
+    out[:, 0, 1] = out[:, 1, 0] = -b / det
+    return out
+
+
 def _inverse_3x3(M, xp, compiled):
     """Inverses of symmetric positive definite 3 x 3 blocks ``(n, 3, 3)`` by their adjugates:
     one compiled pass on the host (:func:`isotrack.core._kernels.inverse_3x3`), else
@@ -127,8 +138,12 @@ def _inverse_3x3(M, xp, compiled):
 #: smoothers alternated (8 rounds, min of the rounds' mins / their median): the robust
 #: constraint's 3 x 3 blocks, 75^3 71.5 / 79.1 -> 63.3 / 65.5 ms (4.0 -> 2.2 iterations),
 #: the sampled bar at 48^3 36.8 / 41.6 -> 34.7 / 37.0 ms (15.8 -> 10.8); the exact
-#: constraint's 2 x 2 blocks gain nothing (a 75^3 shear 131.1 / 134.0 -> 125.9 / 136.8 ms,
-#: 18.1 -> 12.9 iterations: a sweep costs more than a 2 x 2 product), nor do 2D frames.
+#: constraint's 2 x 2 blocks gain nothing (a 75^3 shear 127.2 / 143.6 -> 125.4 / 148.2 ms,
+#: 17.5 -> 12.9 iterations: a sweep costs more than a 2 x 2 product; the analytic shear
+#: 187.8 -> 191.0 ms, 35.4 -> 25.6), while the robust constraint's 2 x 2 blocks in 2D do
+#: (the tracker asks for it there: 200^2 10.6 / 11.9 -> 10.0 / 11.0 ms, the rotating square
+#: 12.2 / 12.9 -> 10.5 / 11.7, 11.0 -> 8.1 iterations, a MacCormack ellipse 13.2 / 14.4 ->
+#: 12.1 / 12.8, 14.2 -> 10.5).
 GAUSS_SEIDEL_BLOCKS = (3,)
 
 
@@ -329,7 +344,7 @@ class TwoLevel:
             self.smooth = None
             blocks = _host_diagonal_blocks(self.A, self._block)
             self._inverse = (_inverse_3x3(blocks, np, True) if self._block == 3
-                             else np.linalg.inv(blocks))
+                             else _inverse_2x2(blocks))
         else:
             self.smooth = block_jacobi(self.A if blockwise else A, self._block, xp=xp,
                                        compiled=not device)
