@@ -159,8 +159,15 @@ def test_gauss_seidel_cycle_is_symmetric_and_takes_fewer_iterations_than_jacobi(
         its[smoother] = info.iterations
     assert its["gauss-seidel"] < 0.85 * its["jacobi"], its  # (measured: 18 against 24)
     assert TwoLevel(A.tocsr(), P, block=3, device=True, xla=scipy.linalg).smoother == "jacobi"
-    band2, Z, A2, _ = _system("ellipsoid-shear", 24)  # the exact constraint's 2 x 2 blocks
-    assert TwoLevel(A2, killing_coarse_space(band2, Z, size=4), block=2).smoother == "jacobi"
+    band2, Z, A2, b2 = _system("ellipsoid-shear", 24)  # the exact constraint's 2 x 2 blocks
+    P2 = killing_coarse_space(band2, Z, size=4)
+    assert TwoLevel(A2, P2, block=2).smoother == "jacobi"
+    two2 = TwoLevel(A2, P2, block=2, smoother="gauss-seidel")  # (the robust one's, in 2D)
+    u2, v2 = rng.standard_normal((2, A2.shape[0]))
+    assert abs(u2 @ two2(v2) - v2 @ two2(u2)) <= 1e-10 * abs(u2 @ two2(u2))
+    op2 = sp.linalg.LinearOperator(A2.shape, matvec=two2, dtype=float)
+    x2, info2 = solve(A2, b2, solver=op2, rtol=1e-8)
+    assert info2.converged and np.linalg.norm(A2 @ x2 - b2) <= 1e-8 * np.linalg.norm(b2)
     with pytest.raises(ValueError, match="Gauss-Seidel smoother takes a host matrix"):
         TwoLevel(A.tocsr(), P, block=3, device=True, xla=scipy.linalg, smoother="gauss-seidel")
 
