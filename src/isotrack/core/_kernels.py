@@ -1228,7 +1228,7 @@ def block_gauss_seidel(bptr, bind, blocks, inv, r, x, kind=None, forward=True):
 
 
 def block_gauss_seidel_reference(bptr, bind, blocks, inv, r, x, kind=None, forward=True):
-    """:func:`block_gauss_seidel` row by row in numpy (each row's sum by ``np.dot``)."""
+    """:func:`block_gauss_seidel` row by row in numpy (each row's sum by one ``einsum``)."""
     blocks = blocks if kind is None else blocks[kind]
     q = blocks.shape[1]
     n = len(bptr) - 1
@@ -2076,6 +2076,7 @@ def _fmm_start(phi, shape, shift, dx, flag, dist):
     cand = np.empty(last, dtype=np.bool_)
     s0 = shift[0] if D == 3 else 0
     s1 = shift[D - 2] if D >= 2 else 0
+    row_test = last >= 3 and (D == 2 or D == 3)  # rows long enough, a 2D or 3D box
     for row in range(n // last):
         if row:  # the next row's multi-index, an odometer over the axes before the last
             k = D - 2
@@ -2085,7 +2086,7 @@ def _fmm_start(phi, shape, shift, dx, flag, dist):
                 k -= 1
                 coord[k] += 1
         base = row * last
-        inner = last >= 3 and (D == 2 or D == 3)
+        inner = row_test
         for k in range(D - 1):
             if coord[k] == 0 or coord[k] == shape[k] - 1:
                 inner = False
@@ -2144,10 +2145,7 @@ def _fmm_march(phi, shape, shift, idx2, narrow, dist, flag, where, known, key, n
     in ``key`` and ``node`` and the ties of one distance in ``ready``, all of one length:
     False (given up) where the front would not fit it.
 
-    No array of this loop is assigned again (a heap that grew in place was): numba takes
-    and drops a reference to such an array at every pass, which cost a third of the march
-    (a 75^3 frame's box 13.3-13.8 -> 8.8-9.3 ms with the same code on arrays of a fixed
-    length)."""
+    No array of this loop is assigned again (the comment above ``_HEAP_FRONT`` says why)."""
     D = shape.shape[0]
     cap = key.shape[0]
     nearest = np.empty(D)

@@ -58,7 +58,6 @@ from .solvers import SolveInfo, TwoLevel, check_solver, killing_coarse_space, so
 from .solvers import aggregate_size as aggregate_size  # kept importable here
 from .solvers import slow_modes as _slow_modes
 from .solvers import visibility as _visibility
-from .solvers.blocks import BlockOperator
 from .topology import SpringStrategy
 
 __all__ = ["Tracker", "TrackResult", "default_eps", "seed_warning"]
@@ -1017,11 +1016,9 @@ class Tracker:
                 from scipy.sparse.linalg import LinearOperator
 
                 # block Gauss-Seidel smoothing in 2D too (auto takes it for 3 x 3 blocks
-                # alone: TwoLevel's GAUSS_SEIDEL_BLOCKS), where A is in block rows (the
-                # shared stiffness always is; anything else keeps auto's choice)
-                rows = isinstance(A, BlockOperator)
+                # alone: TwoLevel's GAUSS_SEIDEL_BLOCKS; K is in block rows, SharedBlocks)
                 two = TwoLevel(A, coarse.pop(), block=d, reg=1e-10 if null.shape[1] else 1e-14,
-                               smoother="gauss-seidel" if rows else "auto")
+                               smoother="gauss-seidel")
                 pre.append((two, LinearOperator(A.shape, matvec=two, dtype=float)))
             elif stale:  # A (the same matrix, rewritten) has the shorter length's penalty
                 stale.clear()

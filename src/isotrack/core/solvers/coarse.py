@@ -224,8 +224,8 @@ def aggregation_galerkin(A, ag, m: int, *, rows=None):
     aggregation, A not in block rows, fewer than :data:`COMPILED_GALERKIN_FROM` non-zeros,
     or more aggregates meeting than it holds): :func:`sparse_galerkin` then takes the
     sparse products, which need P itself."""
-    blocky = isinstance(A, BlockOperator) or sp.issparse(A)
-    if ag is None or not blocky or A.nnz < COMPILED_GALERKIN_FROM:
+    supported = isinstance(A, BlockOperator) or sp.issparse(A)
+    if ag is None or not supported or A.nnz < COMPILED_GALERKIN_FROM:
         return None
     from .._kernels import aggregate_galerkin
 

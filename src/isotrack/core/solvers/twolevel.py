@@ -75,8 +75,7 @@ def block_jacobi(A, q: int, *, xp=np, compiled=None):
             diag = A.diagonal()
             a, c = diag[0::2], diag[1::2]
             b = A.diagonal(1)[0::2]  # A[2j, 2j+1]
-        det = a * c - b * b
-        ia, ib, ic = c / det, -b / det, a / det  # closed-form 2 x 2 inverse, vectorised
+        ia, ib, ic = _inverse_2x2_entries(a, b, c)
 
         def apply(r):
             r0, r1 = r[0::2], r[1::2]
@@ -86,6 +85,8 @@ def block_jacobi(A, q: int, *, xp=np, compiled=None):
             return out
 
         return apply
+    if compiled and q == 3:  # one compiled pass: 3x numpy's einsum over the blocks
+        return _diagonal_product(_host_inverse_blocks(A, q))
     if compiled:  # one pass over the rows for every entry of the blocks
         blocks = _host_diagonal_blocks(A, q)
     else:  # entry (s, t) of block m is diagonal(t - s)[m q + min(s, t)]
@@ -94,8 +95,6 @@ def block_jacobi(A, q: int, *, xp=np, compiled=None):
         blocks = xp.stack([xp.stack([diags[t - s][start + min(s, t)] for t in range(q)],
                                     axis=1) for s in range(q)], axis=1)  # (n, q, q)
     inv = _inverse_3x3(blocks, xp, compiled) if q == 3 else xp.linalg.inv(blocks)
-    if compiled and q == 3:  # one compiled pass: 3x numpy's einsum over the blocks
-        return _diagonal_product(inv)
     return lambda r: xp.einsum("nst,nt->ns", inv, r.reshape(n, q)).ravel()
 
 
@@ -113,14 +112,23 @@ def _diagonal_product(inv):
     return lambda r: block_matvec(bptr, bind, inv, np.ascontiguousarray(r, dtype=float))
 
 
-def _inverse_2x2(M):
-    """Inverses of symmetric 2 x 2 blocks ``(n, 2, 2)`` in closed form (block-Jacobi's
-    formula, its upper entry taken for both off-diagonal ones)."""
-    a, b, c = M[:, 0, 0], M[:, 0, 1], M[:, 1, 1]
+def _inverse_2x2_entries(a, b, c):
+    """``(ia, ib, ic)``: the closed-form inverse of the symmetric 2 x 2 blocks
+    ``[[a, b], [b, c]]``, vectorised over the blocks."""
     det = a * c - b * b
-    out = np.empty_like(M)
-    out[:, 0, 0], out[:, 1, 1] = c / det, a / det
-    out[:, 0, 1] = out[:, 1, 0] = -b / det
+    return c / det, -b / det, a / det
+
+
+def _host_inverse_blocks(A, q: int) -> np.ndarray:
+    """The inverses ``(n / q, q, q)`` of the q x q diagonal blocks (q 2 or 3, symmetric) of a
+    host matrix or :class:`BlockOperator`, in closed form."""
+    blocks = _host_diagonal_blocks(A, q)
+    if q == 3:
+        return _inverse_3x3(blocks, np, True)
+    ia, ib, ic = _inverse_2x2_entries(blocks[:, 0, 0], blocks[:, 0, 1], blocks[:, 1, 1])
+    out = np.empty_like(blocks)
+    out[:, 0, 0], out[:, 1, 1] = ia, ic
+    out[:, 0, 1] = out[:, 1, 0] = ib
     return out
 
 
@@ -136,8 +144,8 @@ def _inverse_3x3(M, xp, compiled):
 #: Block sizes whose host matrices take the Gauss-Seidel smoother by default
 #: (``TwoLevel(smoother="auto")``). Values-only frames, fields in one process with the two
 #: smoothers alternated (8 rounds, min of the rounds' mins / their median): the robust
-#: constraint's 3 x 3 blocks, 75^3 71.5 / 79.1 -> 63.3 / 65.5 ms (4.0 -> 2.2 iterations),
-#: the sampled bar at 48^3 36.8 / 41.6 -> 34.7 / 37.0 ms (15.8 -> 10.8); the exact
+#: constraint's 3 x 3 blocks, 75^3 71.9 / 87.1 -> 62.2 / 68.0 ms (4.0 -> 2.2 iterations),
+#: the sampled bar at 48^3 39.2 / 41.7 -> 34.2 / 38.2 ms (15.8 -> 10.8); the exact
 #: constraint's 2 x 2 blocks gain nothing (a 75^3 shear 127.2 / 143.6 -> 125.4 / 148.2 ms,
 #: 17.5 -> 12.9 iterations: a sweep costs more than a 2 x 2 product; the analytic shear
 #: 187.8 -> 191.0 ms, 35.4 -> 25.6), while the robust constraint's 2 x 2 blocks in 2D do
@@ -340,12 +348,10 @@ class TwoLevel:
         """The smoother's inverse blocks and the factorised Galerkin matrix of ``A``."""
         xp, device = self.xp, self._device
         blockwise = isinstance(self.A, BlockOperator)  # the smoother's and Galerkin's rows
-        if self.smoother == "gauss-seidel":  # the diagonal blocks' inverses
-            self.smooth = None
-            blocks = _host_diagonal_blocks(self.A, self._block)
-            self._inverse = (_inverse_3x3(blocks, np, True) if self._block == 3
-                             else _inverse_2x2(blocks))
+        if self.smoother == "gauss-seidel":  # the sweeps read the diagonal blocks' inverses
+            self.smooth, self._inverse = None, _host_inverse_blocks(self.A, self._block)
         else:
+            self._inverse = None
             self.smooth = block_jacobi(self.A if blockwise else A, self._block, xp=xp,
                                        compiled=not device)
         if device:
