@@ -176,6 +176,9 @@ def _cases(name, rng):
             for forward in (True, False):
                 x = rng.standard_normal(n * q)
                 out.append((bptr, bind, blocks, inv, r, x, kind, forward))
+            # forward with its residual r - A x (A symmetric: each is)
+            out.append((bptr, bind, blocks, inv, r, np.empty(n * q), kind, True,
+                        np.full(n * q, np.nan)))
         return out
     if name == "aggregate_galerkin":
         import scipy.sparse as sp

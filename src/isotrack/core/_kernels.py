@@ -1151,12 +1151,13 @@ def block_matvec(bptr, bind, blocks, x, out=None, kind=None):
     return y
 
 
-def _make_block_gauss_seidel(Q: int, SHARED: bool, FORWARD: bool):
-    """The sweep below for q = Q (2 or 3, unrolled), shared blocks or not, and its
-    direction (closure constants). Unsigned indices, as in :func:`_make_block_matvec`."""
+def _make_block_gauss_seidel(Q: int, SHARED: bool, FORWARD: bool, RESIDUAL: bool = False):
+    """The sweep below for q = Q (2 or 3, unrolled), shared blocks or not, its direction,
+    and (forward only) whether it writes the residual too (closure constants). Unsigned
+    indices, as in :func:`_make_block_matvec`."""
     U = np.uint64(Q)
 
-    def block_gauss_seidel_kernel(bptr, bind, blocks, kind, inv, r, x):
+    def block_gauss_seidel_kernel(bptr, bind, blocks, kind, inv, r, x, t):
         """One block Gauss-Seidel sweep (see :func:`block_gauss_seidel`)."""
         n = bptr.shape[0] - 1
         one, two = np.uint64(1), np.uint64(2)
@@ -1166,10 +1167,13 @@ def _make_block_gauss_seidel(Q: int, SHARED: bool, FORWARD: bool):
             a0 = r[ui]
             a1 = r[ui + one]
             a2 = r[ui + two] if Q == 3 else 0.0
+            kd = np.int64(-1)  # the diagonal block (the residual's own row)
             for k in range(np.uint64(bptr[i]), np.uint64(bptr[i + 1])):
                 jj = bind[k]
                 if FORWARD:  # from x = 0: x is still zero from row i on
                     if jj >= i:
+                        if RESIDUAL and jj == i:
+                            kd = np.int64(k)
                         continue
                 elif jj == i:
                     continue
@@ -1186,23 +1190,59 @@ def _make_block_gauss_seidel(Q: int, SHARED: bool, FORWARD: bool):
                     a1 -= blocks[b, 1, 0] * x0 + blocks[b, 1, 1] * x1
             m = np.uint64(i)
             if Q == 3:
-                x[ui] = (inv[m, 0, 0] * a0 + inv[m, 0, 1] * a1) + inv[m, 0, 2] * a2
-                x[ui + one] = (inv[m, 1, 0] * a0 + inv[m, 1, 1] * a1) + inv[m, 1, 2] * a2
-                x[ui + two] = (inv[m, 2, 0] * a0 + inv[m, 2, 1] * a1) + inv[m, 2, 2] * a2
+                y0 = (inv[m, 0, 0] * a0 + inv[m, 0, 1] * a1) + inv[m, 0, 2] * a2
+                y1 = (inv[m, 1, 0] * a0 + inv[m, 1, 1] * a1) + inv[m, 1, 2] * a2
+                y2 = (inv[m, 2, 0] * a0 + inv[m, 2, 1] * a1) + inv[m, 2, 2] * a2
+                x[ui], x[ui + one], x[ui + two] = y0, y1, y2
             else:
-                x[ui] = inv[m, 0, 0] * a0 + inv[m, 0, 1] * a1
-                x[ui + one] = inv[m, 1, 0] * a0 + inv[m, 1, 1] * a1
+                y0 = inv[m, 0, 0] * a0 + inv[m, 0, 1] * a1
+                y1 = inv[m, 1, 0] * a0 + inv[m, 1, 1] * a1
+                y2 = 0.0
+                x[ui], x[ui + one] = y0, y1
+            if RESIDUAL:  # row i's own part, a_i - A_ii x_i; rows after it take theirs off
+                if kd >= 0:
+                    b = np.uint64(kind[kd]) if SHARED else np.uint64(kd)
+                    if Q == 3:
+                        a0 -= (blocks[b, 0, 0] * y0 + blocks[b, 0, 1] * y1) + blocks[b, 0, 2] * y2
+                        a1 -= (blocks[b, 1, 0] * y0 + blocks[b, 1, 1] * y1) + blocks[b, 1, 2] * y2
+                        a2 -= (blocks[b, 2, 0] * y0 + blocks[b, 2, 1] * y1) + blocks[b, 2, 2] * y2
+                    else:
+                        a0 -= blocks[b, 0, 0] * y0 + blocks[b, 0, 1] * y1
+                        a1 -= blocks[b, 1, 0] * y0 + blocks[b, 1, 1] * y1
+                t[ui] = a0
+                t[ui + one] = a1
+                if Q == 3:
+                    t[ui + two] = a2
+                # the rows before i, by symmetry (A_ji = A_ij^T): t_j -= A_ij^T x_i, from the
+                # blocks this row has just read
+                for k in range(np.uint64(bptr[i]), np.uint64(bptr[i + 1])):
+                    jj = bind[k]
+                    if jj >= i:
+                        continue
+                    j = np.uint64(jj) * U
+                    b = np.uint64(kind[k]) if SHARED else k
+                    if Q == 3:
+                        t[j] -= (blocks[b, 0, 0] * y0 + blocks[b, 1, 0] * y1) + blocks[b, 2, 0] * y2
+                        t[j + one] -= ((blocks[b, 0, 1] * y0 + blocks[b, 1, 1] * y1)
+                                       + blocks[b, 2, 1] * y2)
+                        t[j + two] -= ((blocks[b, 0, 2] * y0 + blocks[b, 1, 2] * y1)
+                                       + blocks[b, 2, 2] * y2)
+                    else:
+                        t[j] -= blocks[b, 0, 0] * y0 + blocks[b, 1, 0] * y1
+                        t[j + one] -= blocks[b, 0, 1] * y0 + blocks[b, 1, 1] * y1
 
     block_gauss_seidel_kernel.__qualname__ = (f"block_gauss_seidel_q{Q}"
                                               f"{'_shared' if SHARED else ''}"
-                                              f"_{'forward' if FORWARD else 'backward'}")
+                                              f"_{'forward' if FORWARD else 'backward'}"
+                                              f"{'_residual' if RESIDUAL else ''}")
     return block_gauss_seidel_kernel
 
 
 _GAUSS_SEIDEL: dict = {}
+_NO_RESIDUAL = np.zeros(0)
 
 
-def block_gauss_seidel(bptr, bind, blocks, inv, r, x, kind=None, forward=True):
+def block_gauss_seidel(bptr, bind, blocks, inv, r, x, kind=None, forward=True, residual=None):
     """One block Gauss-Seidel sweep for ``A x = r``, A in block-CSR form (:func:`block_rows`),
     written into ``x``; ``inv`` (n, q, q) the inverses of A's diagonal blocks, q 2 or 3.
 
@@ -1212,23 +1252,35 @@ def block_gauss_seidel(bptr, bind, blocks, inv, r, x, kind=None, forward=True):
     x_j)`` over its blocks j != i in their order, each block's product summed before it
     is taken off. The two make the two-level cycle's symmetric smoothing
     (:class:`isotrack.core.solvers.TwoLevel`). ``kind`` given: block k is
-    ``blocks[kind[k]]`` (shared blocks, :func:`band_stiffness_shared`). Returns ``x``.
+    ``blocks[kind[k]]`` (shared blocks, :func:`band_stiffness_shared`).
+
+    ``residual`` (forward only; A symmetric): an array that receives ``r - A x`` as well,
+    without a product of its own. Row i's part left of the diagonal is the sweep's own
+    sum; its diagonal block is applied once more; the part right of it comes from the
+    rows after i, which take ``A_ji^T x_j`` off it from the blocks they read anyway.
+    Returns ``x``, or ``(x, residual)`` with ``residual`` given.
     """
     q = blocks.shape[1]
     if q not in (2, 3):
         raise ValueError(f"block_gauss_seidel takes 2 x 2 or 3 x 3 blocks, got {q} x {q}")
+    with_residual = residual is not None
+    if with_residual and not forward:
+        raise ValueError("block_gauss_seidel writes a residual in the forward sweep only")
     shared = kind is not None
-    key = (q, shared, bool(forward))
+    key = (q, shared, bool(forward), with_residual)
     kernel = _GAUSS_SEIDEL.get(key)
     if kernel is None:
         kernel = _GAUSS_SEIDEL[key] = numba.njit(cache=True, nogil=True)(
             _make_block_gauss_seidel(*key))
-    kernel(bptr, bind, blocks, kind if shared else _NO_KIND, np.ascontiguousarray(inv), r, x)
-    return x
+    kernel(bptr, bind, blocks, kind if shared else _NO_KIND, np.ascontiguousarray(inv), r, x,
+           residual if with_residual else _NO_RESIDUAL)
+    return (x, residual) if with_residual else x
 
 
-def block_gauss_seidel_reference(bptr, bind, blocks, inv, r, x, kind=None, forward=True):
-    """:func:`block_gauss_seidel` row by row in numpy (each row's sum by one ``einsum``)."""
+def block_gauss_seidel_reference(bptr, bind, blocks, inv, r, x, kind=None, forward=True,
+                                 residual=None):
+    """:func:`block_gauss_seidel` row by row in numpy (each row's sum by one ``einsum``), its
+    residual by scipy's BSR product."""
     blocks = blocks if kind is None else blocks[kind]
     q = blocks.shape[1]
     n = len(bptr) - 1
@@ -1240,7 +1292,13 @@ def block_gauss_seidel_reference(bptr, bind, blocks, inv, r, x, kind=None, forwa
         ks = ks[bind[ks] != i]
         acc = r[i * q:(i + 1) * q] - np.einsum("kst,kt->s", blocks[ks], x[bind[ks]])
         x[i] = inv[i] @ acc
-    return x.reshape(-1)
+    x = x.reshape(-1)
+    if residual is None:
+        return x
+    import scipy.sparse as sp
+
+    residual[:] = r - sp.bsr_matrix((blocks, bind, bptr), shape=(n * q, n * q)) @ x
+    return x, residual
 
 
 def block_matvec_reference(bptr, bind, blocks, x, out=None, kind=None):

@@ -401,9 +401,12 @@ class TwoLevel:
 
         A = self.A
         r = np.ascontiguousarray(r, dtype=float)
-        x = np.empty_like(r)
-        block_gauss_seidel(A.bptr, A.bind, A.blocks, self._inverse, r, x, kind=A.kind)
-        x += self.coarse(self._residual(r, x))
+        x, t = np.empty_like(r), np.empty_like(r)
+        # the forward sweep writes its residual r - A x as well (A is symmetric), without
+        # a product of its own: a cycle costs 2.5 products of A instead of 3
+        block_gauss_seidel(A.bptr, A.bind, A.blocks, self._inverse, r, x, kind=A.kind,
+                           residual=t)
+        x += self.coarse(t)
         return block_gauss_seidel(A.bptr, A.bind, A.blocks, self._inverse, r, x, kind=A.kind,
                                   forward=False)
 
