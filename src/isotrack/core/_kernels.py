@@ -1168,7 +1168,15 @@ def _make_block_gauss_seidel(Q: int, SHARED: bool, FORWARD: bool, RESIDUAL: bool
             a1 = r[ui + one]
             a2 = r[ui + two] if Q == 3 else 0.0
             kd = np.int64(-1)  # the diagonal block (the residual's own row)
-            for k in range(np.uint64(bptr[i]), np.uint64(bptr[i + 1])):
+            start, stop = np.uint64(bptr[i]), np.uint64(bptr[i + 1])
+            for step_k in range(stop - start):
+                # backward with a row's own blocks: the row's blocks in decreasing order
+                # too, so that the sweep reads them in one decreasing run (rows down and
+                # blocks up defeat the prefetch: the exact constraint's 2 x 2 blocks at
+                # 75^3, 0.67 / 1.01 -> 0.48 / 0.53 ms min / median; shared blocks, read
+                # from a small table, lose 2-4 % by it and keep the rows' order)
+                k = (start + np.uint64(step_k) if FORWARD or SHARED
+                     else stop - one - np.uint64(step_k))
                 jj = bind[k]
                 if FORWARD:  # from x = 0: x is still zero from row i on
                     if jj >= i:
