@@ -90,7 +90,12 @@ def test_reduced_system_equals_the_numpy_reference(name, grid):
 
 
 @pytest.mark.parametrize("name,grid", CASES)
-def test_solution_equals_solvers_solve(name, grid):
+def test_solution_equals_solvers_solve(name, grid, monkeypatch):
+    """The device's code (run on the host) solves as the host's ``solve`` does, with the
+    smoother they share (block-Jacobi: the host's Gauss-Seidel sweeps are sequential)."""
+    from isotrack.core.solvers import twolevel
+
+    monkeypatch.setattr(twolevel, "GAUSS_SEIDEL_BLOCKS", ())
     band, args, P, null = _frame(name, grid)
     q = args[3].shape[2]
     A, b = reduced_system(*args)

@@ -74,7 +74,7 @@ def test_plain_cg_takes_the_iterations_of_scipys_cg():
 
 
 def test_two_level_cycle_in_place_is_the_cycle_s_formula():
-    """The V(1,1) cycle updates its vectors in place: the floats of
+    """The block-Jacobi V(1,1) cycle updates its vectors in place: the floats of
     ``w S r + C (r - A x)`` then ``+ w S (r - A x)`` as new arrays, on the host's block rows
     and the scipy product of a device's code."""
     from isotrack.core.solvers import TwoLevel
@@ -83,7 +83,8 @@ def test_two_level_cycle_in_place_is_the_cycle_s_formula():
     P = killing_coarse_space(band, Z, size=4)
     r = np.random.default_rng(3).standard_normal(A.shape[0])
     for device in (False, True):
-        two = TwoLevel(A, P, block=2, device=device, xla=__import__("scipy.linalg").linalg)
+        two = TwoLevel(A, P, block=2, device=device, xla=__import__("scipy.linalg").linalg,
+                       smoother="jacobi")
         w, S = two.omega, two.smooth
         x = w * S(r)
         x = x + two.coarse(r - two.A @ x)
@@ -130,8 +131,9 @@ def test_gauss_seidel_cycle_is_symmetric_and_takes_fewer_iterations_than_jacobi(
     """The host's 3 x 3 block rows (the robust constraint's penalised K) take the
     Gauss-Seidel cycle by default: forward sweep, coarse correction, backward sweep, a
     symmetric preconditioner (u.Mv = v.Mu to round-off), so CG converges with it, in
-    fewer iterations than with damped block-Jacobi; 2 x 2 blocks and a device's code keep
-    block-Jacobi, and Gauss-Seidel without block rows is refused."""
+    fewer iterations than with damped block-Jacobi; 2 x 2 blocks (the exact constraint's)
+    take it too, a device's code keeps block-Jacobi, and Gauss-Seidel without block rows
+    is refused."""
     import scipy.linalg
 
     from isotrack.core.killing import band_stiffness, lumped_mass
@@ -161,13 +163,18 @@ def test_gauss_seidel_cycle_is_symmetric_and_takes_fewer_iterations_than_jacobi(
     assert TwoLevel(A.tocsr(), P, block=3, device=True, xla=scipy.linalg).smoother == "jacobi"
     band2, Z, A2, b2 = _system("ellipsoid-shear", 24)  # the exact constraint's 2 x 2 blocks
     P2 = killing_coarse_space(band2, Z, size=4)
-    assert TwoLevel(A2, P2, block=2).smoother == "jacobi"
-    two2 = TwoLevel(A2, P2, block=2, smoother="gauss-seidel")  # (the robust one's, in 2D)
+    two2 = TwoLevel(A2, P2, block=2)  # (and the robust one's, in 2D)
+    assert two2.smoother == "gauss-seidel"
     u2, v2 = rng.standard_normal((2, A2.shape[0]))
     assert abs(u2 @ two2(v2) - v2 @ two2(u2)) <= 1e-10 * abs(u2 @ two2(u2))
-    op2 = sp.linalg.LinearOperator(A2.shape, matvec=two2, dtype=float)
-    x2, info2 = solve(A2, b2, solver=op2, rtol=1e-8)
-    assert info2.converged and np.linalg.norm(A2 @ x2 - b2) <= 1e-8 * np.linalg.norm(b2)
+    its2 = {}
+    for smoother in ("gauss-seidel", "jacobi"):
+        pre = TwoLevel(A2, P2, block=2, smoother=smoother)
+        op2 = sp.linalg.LinearOperator(A2.shape, matvec=pre, dtype=float)
+        x2, info2 = solve(A2, b2, solver=op2, rtol=1e-8)
+        assert info2.converged and np.linalg.norm(A2 @ x2 - b2) <= 1e-8 * np.linalg.norm(b2)
+        its2[smoother] = info2.iterations
+    assert its2["gauss-seidel"] < 0.85 * its2["jacobi"], its2  # (measured: 16 against 22)
     with pytest.raises(ValueError, match="Gauss-Seidel smoother takes a host matrix"):
         TwoLevel(A.tocsr(), P, block=3, device=True, xla=scipy.linalg, smoother="gauss-seidel")
 

@@ -1015,10 +1015,8 @@ class Tracker:
             if not pre:
                 from scipy.sparse.linalg import LinearOperator
 
-                # block Gauss-Seidel smoothing in 2D too (auto takes it for 3 x 3 blocks
-                # alone: TwoLevel's GAUSS_SEIDEL_BLOCKS; K is in block rows, SharedBlocks)
-                two = TwoLevel(A, coarse.pop(), block=d, reg=1e-10 if null.shape[1] else 1e-14,
-                               smoother="gauss-seidel")
+                # (K is in block rows, SharedBlocks: block Gauss-Seidel smoothing, 2D and 3D)
+                two = TwoLevel(A, coarse.pop(), block=d, reg=1e-10 if null.shape[1] else 1e-14)
                 pre.append((two, LinearOperator(A.shape, matvec=two, dtype=float)))
             elif stale:  # A (the same matrix, rewritten) has the shorter length's penalty
                 stale.clear()

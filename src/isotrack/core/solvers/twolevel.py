@@ -145,14 +145,16 @@ def _inverse_3x3(M, xp, compiled):
 #: (``TwoLevel(smoother="auto")``). Values-only frames, fields in one process with the two
 #: smoothers alternated (8 rounds, min of the rounds' mins / their median): the robust
 #: constraint's 3 x 3 blocks, 75^3 71.9 / 87.1 -> 62.2 / 68.0 ms (4.0 -> 2.2 iterations),
-#: the sampled bar at 48^3 39.2 / 41.7 -> 34.2 / 38.2 ms (15.8 -> 10.8); the exact
-#: constraint's 2 x 2 blocks gain nothing (a 75^3 shear 127.2 / 143.6 -> 125.4 / 148.2 ms,
-#: 17.5 -> 12.9 iterations: a sweep costs more than a 2 x 2 product; the analytic shear
-#: 187.8 -> 191.0 ms, 35.4 -> 25.6), while the robust constraint's 2 x 2 blocks in 2D do
-#: (the tracker asks for it there: 200^2 10.6 / 11.9 -> 10.0 / 11.0 ms, the rotating square
-#: 12.2 / 12.9 -> 10.5 / 11.7, 11.0 -> 8.1 iterations, a MacCormack ellipse 13.2 / 14.4 ->
-#: 12.1 / 12.8, 14.2 -> 10.5).
-GAUSS_SEIDEL_BLOCKS = (3,)
+#: the sampled bar at 48^3 39.2 / 41.7 -> 34.2 / 38.2 ms (15.8 -> 10.8). The exact
+#: constraint's 2 x 2 blocks (own blocks, not shared) gain since the backward sweep reads a
+#: row's blocks in decreasing order (:func:`isotrack.core._kernels.block_gauss_seidel`):
+#: its solves alone, the two smoothers alternated 6-8 rounds (min, ms a solve), a 75^3
+#: shear 56.0 -> 47.2 (18.8 -> 13.4 iterations), mean curvature flow 40^3 11.7 -> 9.6,
+#: Spot sheared 48^3 9.6 -> 7.8, the analytic shear 75^3 103.3 -> 95.8 (35.3 -> 25.7),
+#: bar 48^3 10.5 -> 8.2, blob 48^3 20.5 -> 16.3. The robust constraint's 2 x 2 blocks in 2D
+#: take it too (the tracker asks for it there: 200^2 10.6 / 11.9 -> 10.0 / 11.0 ms a field,
+#: the rotating square 12.2 / 12.9 -> 10.5 / 11.7, 11.0 -> 8.1 iterations).
+GAUSS_SEIDEL_BLOCKS = (2, 3)
 
 
 #: The coarse matrix takes a banded Cholesky (:func:`_banded_coarse_solver`) where its
@@ -283,8 +285,8 @@ class TwoLevel:
     omega : float
         Block-Jacobi's damping.
     smoother : {"auto", "jacobi", "gauss-seidel"}
-        "auto" (default): Gauss-Seidel on the host for 3 x 3 blocks in block rows
-        (:data:`GAUSS_SEIDEL_BLOCKS`), else block-Jacobi. Gauss-Seidel takes
+        "auto" (default): Gauss-Seidel on the host for 2 x 2 and 3 x 3 blocks in block
+        rows (:data:`GAUSS_SEIDEL_BLOCKS`), else block-Jacobi. Gauss-Seidel takes
         the host's block rows.
     reg : float
         Relative diagonal shift of the coarse matrix.
