@@ -238,6 +238,21 @@ def _cases(name, rng):
         B = rng.standard_normal((500, 3, 3))
         M = B @ B.transpose(0, 2, 1) + 1e-3 * np.eye(3)
         return [(M,), (M[:1] * 1e6,), (M[:0],)]
+    if name == "band_point_values":  # points on and off the band and the grid, both forms
+        out = []
+        for b, _, _ in bands:
+            g = b.grid
+            near = b.points[rng.integers(0, b.n_vertices, 300)]
+            x = np.concatenate([near + rng.standard_normal(near.shape) * g.spacing,
+                                g.lower - 0.5 * g.spacing[None] + rng.uniform(
+                                    size=(40, g.dim)) * (g.upper - g.lower + g.spacing)])
+            values = rng.standard_normal((b.n_vertices, g.dim))
+            located = g.locate(x)
+            for keys in (b.simplex_indices(), b.compact().simplex_indices()):
+                out.append((*located, g, keys, b.vertices, values))
+            out.append((*located, g, b.simplex_indices(), b.vertices, values, False))
+            out.append((*(a[:0] for a in located), g, b.simplex_indices(), b.vertices, values))
+        return out
     raise AssertionError(f"no test inputs for kernel {name!r}")
 
 

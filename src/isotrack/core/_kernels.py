@@ -22,7 +22,8 @@ __all__ = ["KERNELS", "band_stencil", "band_reduced_csr", "band_reduced_bsr",
            "aggregate_centroids", "block_diagonal", "penalised_diagonal", "block_rows",
            "block_matvec", "block_gauss_seidel", "aggregate_galerkin", "project_block_rows",
            "aggregate_restrict", "aggregate_prolong", "neighbour_sums", "simplex_vertex_set",
-           "narrow_distance", "line_roots", "farthest_points", "inverse_3x3", "fd_gradient"]
+           "narrow_distance", "line_roots", "farthest_points", "inverse_3x3", "fd_gradient",
+           "band_point_values"]
 
 
 def _unravel_py(i, shape, coord):
@@ -2537,6 +2538,123 @@ def farthest_points_reference(x, n: int, first: int):
     return np.asarray(chosen[:min(int(n), len(x))], dtype=np.int64)
 
 
+# ------------------------------------------------------ point values on a band
+def _band_point_values_py(cells, types, bary, inside, cshape, vstrides, offsets, grads, keys,
+                          vertices, values, in_band, V, J):
+    """See :func:`band_point_values` (``J`` of length 0: no Jacobians)."""
+    n = cells.shape[0]
+    d = values.shape[1]
+    S = offsets.shape[0]
+    n1 = d + 1
+    nk, nv = keys.shape[0], vertices.shape[0]
+    jac = J.shape[0] > 0
+    cm = np.empty(d, dtype=np.int64)
+    loc = np.empty(n1, dtype=np.int64)
+    for k in range(n):
+        ok = False
+        if inside[k] and nk > 0:
+            key = cells[k] * S + types[k]
+            pos = np.searchsorted(keys, key)
+            ok = pos < nk and keys[pos] == key
+        in_band[k] = ok
+        if not ok:
+            for i in range(d):
+                V[k, i] = np.nan
+                if jac:
+                    for m in range(d):
+                        J[k, i, m] = np.nan
+            continue
+        c = cells[k]
+        for ax in range(d - 1, -1, -1):  # the cell's multi-index (C order)
+            cm[ax] = c % cshape[ax]
+            c //= cshape[ax]
+        t = types[k]
+        for a in range(n1):
+            flat = 0
+            for ax in range(d):
+                flat += (cm[ax] + offsets[t, a, ax]) * vstrides[ax]
+            loc[a] = min(np.searchsorted(vertices, flat), nv - 1)
+        for i in range(d):  # sum_a bary_a v_a, in the vertices' order (einsum's)
+            acc = bary[k, 0] * values[loc[0], i]
+            for a in range(1, n1):
+                acc += bary[k, a] * values[loc[a], i]
+            V[k, i] = acc
+        if jac:  # DV = sum_a v_a g_a^T, the simplex's constant Jacobian
+            for i in range(d):
+                for m in range(d):
+                    acc = values[loc[0], i] * grads[t, 0, m]
+                    for a in range(1, n1):
+                        acc += values[loc[a], i] * grads[t, a, m]
+                    J[k, i, m] = acc
+
+
+_band_point_values_jit = numba.njit(cache=True, nogil=True)(_band_point_values_py)
+
+
+def band_point_values(cells, types, bary, inside, grid, keys, vertices, values, jacobian=True):
+    """A band's piecewise-linear field at located points, compiled: one pass a point.
+
+    Parameters
+    ----------
+    cells, types, bary, inside : the points' :meth:`isotrack.core.grid.Grid.locate`
+    grid : Grid
+    keys : (m,) int, increasing
+        The band's simplices as ``cell * S + type``.
+    vertices : (nv,) int, increasing
+        The band's vertices (flat grid indices).
+    values : (nv, d) float
+        The field at them.
+    jacobian : bool
+        Also the Jacobians.
+
+    Returns
+    -------
+    in_band (n,) bool, V (n, d), J (n, d, d) or None: NaN off the band (outside the grid,
+    or on a simplex that is not the band's). Each value is summed over the simplex's
+    vertices in their order, as ``einsum`` does: the same floats as
+    :func:`band_point_values_reference`.
+    """
+    n, d = len(cells), grid.dim
+    in_band = np.empty(n, dtype=bool)
+    V = np.empty((n, d))
+    J = np.empty((n, d, d) if jacobian else (0, d, d))
+    if n:
+        _band_point_values_jit(np.ascontiguousarray(cells, dtype=np.int64),
+                               np.ascontiguousarray(types, dtype=np.int64),
+                               np.ascontiguousarray(bary, dtype=float),
+                               np.ascontiguousarray(inside, dtype=bool),
+                               np.asarray(grid.cell_shape, dtype=np.int64),
+                               np.asarray(grid.strides, dtype=np.int64),
+                               np.ascontiguousarray(grid.simplex_offsets, dtype=np.int64),
+                               np.ascontiguousarray(grid.simplex_gradients, dtype=float),
+                               np.ascontiguousarray(keys), np.ascontiguousarray(vertices),
+                               np.ascontiguousarray(values, dtype=float), in_band, V, J)
+    return in_band, V, (J if jacobian else None)
+
+
+def band_point_values_reference(cells, types, bary, inside, grid, keys, vertices, values,
+                                jacobian=True):
+    """:func:`band_point_values` by numpy: searches and ``einsum`` over every point."""
+    cells, types = np.asarray(cells, dtype=np.int64), np.asarray(types, dtype=np.int64)
+    n, d = len(cells), grid.dim
+    S = grid.simplex_offsets.shape[0]
+    key = cells * S + types
+    pos = np.minimum(np.searchsorted(keys, key), max(len(keys) - 1, 0))
+    in_band = np.asarray(inside, dtype=bool) & (len(keys) > 0)
+    if len(keys):
+        in_band &= np.asarray(keys)[pos] == key
+    flat = grid.simplex_vertices(cells[in_band], types[in_band])
+    loc = np.minimum(np.searchsorted(vertices, flat), len(vertices) - 1)
+    vb = np.asarray(values, dtype=float)[loc]  # (k, d+1, d)
+    V = np.full((n, d), np.nan)
+    V[in_band] = np.einsum("ka,kad->kd", np.asarray(bary)[in_band], vb)
+    J = None
+    if jacobian:
+        J = np.full((n, d, d), np.nan)
+        J[in_band] = np.einsum("kai,kal->kil", vb, grid.simplex_gradients[types[in_band]])
+    return in_band, V, J
+
+
 #: Every kernel beside its numpy reference: ``name -> (compiled, reference)``.
 KERNELS = {
     "band_stencil": (band_stencil, band_stencil_reference),
@@ -2566,4 +2684,5 @@ KERNELS = {
     "farthest_points": (farthest_points, farthest_points_reference),
     "inverse_3x3": (inverse_3x3, inverse_3x3_reference),
     "fd_gradient": (fd_gradient, fd_gradient_reference),
+    "band_point_values": (band_point_values, band_point_values_reference),
 }

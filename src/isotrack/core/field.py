@@ -75,13 +75,11 @@ class VelocityField:
     def points(self) -> np.ndarray:
         return self.band.points
 
-    def _locate(self, x, located=None):
+    def _points(self, x) -> np.ndarray:
         x = np.asarray(x, dtype=float)
         if x.ndim != 2 or x.shape[1] != self.dim:
             raise ValueError(f"points must have shape (n, {self.dim}), got {x.shape}")
-        cells, types, bary, inside = self.grid.locate(x) if located is None else located
-        in_band = inside & self.band.simplex_mask[cells, types]
-        return x, cells, types, bary, in_band
+        return x
 
     def contains(self, x, *, located=None) -> np.ndarray:
         """Whether each point ``(n, d)`` lies on a band simplex.
@@ -90,7 +88,10 @@ class VelocityField:
         location on the grid is the same for every frame's field; only the
         band differs).
         """
-        return self._locate(x, located)[4]
+        x = self._points(x)
+        cells, types, _, inside = self.grid.locate(x) if located is None else located
+        return inside & self.band.simplex_mask[cells, types]  # (numpy's search: 0.02 ms for
+        # 500 points at 75^3, a third of the compiled evaluation's pass)
 
     def __call__(self, x, *, extend: bool = False, located=None) -> np.ndarray:
         """Velocities at points ``x`` ``(n, d) -> (n, d)``; NaN off the band unless ``extend``."""
@@ -106,27 +107,28 @@ class VelocityField:
 
         ``located``: ``grid.locate(x)`` if already known (see :meth:`contains`).
         """
-        x, cells, types, bary, in_band = self._locate(x, located)
-        verts = self.band.local[self.grid.simplex_vertices(cells[in_band], types[in_band])]
-        vb = self.vertex_values[verts]  # (k, d+1, d)
+        from ._kernels import band_point_values  # (numba: imported where first used)
+
+        x = self._points(x)
+        cells, types, bary, inside = self.grid.locate(x) if located is None else located
+        # one compiled pass a point: its simplex looked up in the band, V and DV summed
+        in_band, V, J = band_point_values(cells, types, bary, inside, self.grid,
+                                          self._simplex_keys, self.band.vertices,
+                                          self.vertex_values, jacobian=jacobian)
         off = None if (not extend or in_band.all()) else ~in_band
         if off is not None:  # first order from the nearest band vertex
             idx = self.nearest_vertex(x[off])
             Joff = self.vertex_jacobians(idx)
-        V = J = None
-        if values:
-            V = np.full(x.shape, np.nan)
-            V[in_band] = np.einsum("ka,kad->kd", bary[in_band], vb)
-            if off is not None:
-                y = self.band.points[idx]
-                V[off] = self.vertex_values[idx] + np.einsum("nkl,nl->nk", Joff, x[off] - y)
-        if jacobian:
-            J = np.full(x.shape + (self.dim,), np.nan)
-            g = self.grid.simplex_gradients[types[in_band]]  # (k, d+1, d)
-            J[in_band] = np.einsum("kai,kal->kil", vb, g)
-            if off is not None:
+            y = self.band.points[idx]
+            V[off] = self.vertex_values[idx] + np.einsum("nkl,nl->nk", Joff, x[off] - y)
+            if jacobian:
                 J[off] = Joff
-        return V, J
+        return (V if values else None), J
+
+    @cached_property
+    def _simplex_keys(self) -> np.ndarray:
+        """The band's simplices as increasing ``cell * S + type`` (a compact band's own)."""
+        return self.band.simplex_indices()
 
     # ----------------------------------------------------------- extension
     @cached_property
