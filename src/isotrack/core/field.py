@@ -90,8 +90,9 @@ class VelocityField:
         """
         x = self._points(x)
         cells, types, _, inside = self.grid.locate(x) if located is None else located
-        return inside & self.band.simplex_mask[cells, types]  # (numpy's search: 0.02 ms for
-        # 500 points at 75^3, a third of the compiled evaluation's pass)
+        # (numpy's vectorised search: 0.02 ms for 500 points at 75^3, where the compiled
+        # pass of evaluate, which sums V as well, takes 0.055)
+        return inside & self.band.simplex_mask[cells, types]
 
     def __call__(self, x, *, extend: bool = False, located=None) -> np.ndarray:
         """Velocities at points ``x`` ``(n, d) -> (n, d)``; NaN off the band unless ``extend``."""

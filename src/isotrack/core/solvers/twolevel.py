@@ -152,8 +152,8 @@ def _inverse_3x3(M, xp, compiled):
 #: shear 56.0 -> 47.2 (18.8 -> 13.4 iterations), mean curvature flow 40^3 11.7 -> 9.6,
 #: Spot sheared 48^3 9.6 -> 7.8, the analytic shear 75^3 103.3 -> 95.8 (35.3 -> 25.7),
 #: bar 48^3 10.5 -> 8.2, blob 48^3 20.5 -> 16.3. The robust constraint's 2 x 2 blocks in 2D
-#: take it too (the tracker asks for it there: 200^2 10.6 / 11.9 -> 10.0 / 11.0 ms a field,
-#: the rotating square 12.2 / 12.9 -> 10.5 / 11.7, 11.0 -> 8.1 iterations).
+#: (shared, in the rows' order) gained at once: 200^2 10.6 / 11.9 -> 10.0 / 11.0 ms a field,
+#: the rotating square 12.2 / 12.9 -> 10.5 / 11.7, 11.0 -> 8.1 iterations.
 GAUSS_SEIDEL_BLOCKS = (2, 3)
 
 
@@ -405,7 +405,7 @@ class TwoLevel:
         r = np.ascontiguousarray(r, dtype=float)
         x, t = np.empty_like(r), np.empty_like(r)
         # the forward sweep writes its residual r - A x as well (A is symmetric), without
-        # a product of its own: a cycle costs 2.5 products of A instead of 3
+        # a product of A of its own: it reads each block once for both
         block_gauss_seidel(A.bptr, A.bind, A.blocks, self._inverse, r, x, kind=A.kind,
                            residual=t)
         x += self.coarse(t)
