@@ -127,6 +127,23 @@ def test_a_refreshed_two_level_preconditioner_is_a_fresh_one_of_the_new_matrix()
         assert not np.array_equal(two(r), before)
 
 
+def _smoothers_iterations(A, P, b, q, rng):
+    """CG's iterations to 1e-8 with each smoother's two-level cycle (checked symmetric,
+    u.Mv = v.Mu to round-off, and converged to the true residual)."""
+    from isotrack.core.solvers import TwoLevel
+
+    its = {}
+    for smoother in ("gauss-seidel", "jacobi"):
+        pre = TwoLevel(A, P, block=q, smoother=smoother)
+        u, v = rng.standard_normal((2, A.shape[0]))
+        assert abs(u @ pre(v) - v @ pre(u)) <= 1e-10 * abs(u @ pre(u))
+        op = sp.linalg.LinearOperator(A.shape, matvec=pre, dtype=float)
+        x, info = solve(A, b, solver=op, rtol=1e-8)
+        assert info.converged and np.linalg.norm(A @ x - b) <= 1e-8 * np.linalg.norm(b)
+        its[smoother] = info.iterations
+    return its
+
+
 def test_gauss_seidel_cycle_is_symmetric_and_takes_fewer_iterations_than_jacobi():
     """The host's 3 x 3 block rows (the robust constraint's penalised K) take the
     Gauss-Seidel cycle by default: forward sweep, coarse correction, backward sweep, a
@@ -146,34 +163,15 @@ def test_gauss_seidel_cycle_is_symmetric_and_takes_fewer_iterations_than_jacobi(
     normals = band.grad / np.linalg.norm(band.grad, axis=1, keepdims=True)
     P = killing_coarse_space(band, np.broadcast_to(np.eye(3), (band.n_vertices, 3, 3)), size=4)
     A = Penalised(K, normals)(50.0 * lumped_mass(band))
-    two = TwoLevel(A, P, block=3)
-    assert two.smoother == "gauss-seidel"
+    assert TwoLevel(A, P, block=3).smoother == "gauss-seidel"
     rng = np.random.default_rng(11)
-    u, v = rng.standard_normal((2, A.shape[0]))
-    assert abs(u @ two(v) - v @ two(u)) <= 1e-10 * abs(u @ two(u))
-    b = A @ rng.standard_normal(A.shape[0])
-    its = {}
-    for smoother in ("gauss-seidel", "jacobi"):
-        pre = TwoLevel(A, P, block=3, smoother=smoother)
-        op = sp.linalg.LinearOperator(A.shape, matvec=pre, dtype=float)
-        x, info = solve(A, b, solver=op, rtol=1e-8)
-        assert info.converged and np.linalg.norm(A @ x - b) <= 1e-8 * np.linalg.norm(b)
-        its[smoother] = info.iterations
+    its = _smoothers_iterations(A, P, A @ rng.standard_normal(A.shape[0]), 3, rng)
     assert its["gauss-seidel"] < 0.85 * its["jacobi"], its  # (measured: 18 against 24)
     assert TwoLevel(A.tocsr(), P, block=3, device=True, xla=scipy.linalg).smoother == "jacobi"
     band2, Z, A2, b2 = _system("ellipsoid-shear", 24)  # the exact constraint's 2 x 2 blocks
     P2 = killing_coarse_space(band2, Z, size=4)
-    two2 = TwoLevel(A2, P2, block=2)  # (and the robust one's, in 2D)
-    assert two2.smoother == "gauss-seidel"
-    u2, v2 = rng.standard_normal((2, A2.shape[0]))
-    assert abs(u2 @ two2(v2) - v2 @ two2(u2)) <= 1e-10 * abs(u2 @ two2(u2))
-    its2 = {}
-    for smoother in ("gauss-seidel", "jacobi"):
-        pre = TwoLevel(A2, P2, block=2, smoother=smoother)
-        op2 = sp.linalg.LinearOperator(A2.shape, matvec=pre, dtype=float)
-        x2, info2 = solve(A2, b2, solver=op2, rtol=1e-8)
-        assert info2.converged and np.linalg.norm(A2 @ x2 - b2) <= 1e-8 * np.linalg.norm(b2)
-        its2[smoother] = info2.iterations
+    assert TwoLevel(A2, P2, block=2).smoother == "gauss-seidel"  # (and the robust one's, 2D)
+    its2 = _smoothers_iterations(A2, P2, b2, 2, rng)
     assert its2["gauss-seidel"] < 0.85 * its2["jacobi"], its2  # (measured: 16 against 22)
     with pytest.raises(ValueError, match="Gauss-Seidel smoother takes a host matrix"):
         TwoLevel(A.tocsr(), P, block=3, device=True, xla=scipy.linalg, smoother="gauss-seidel")
