@@ -517,20 +517,32 @@ def _make_aggregate_gram(Q: int, R: int):
 _AGGREGATE_GRAM: dict = {}
 
 
-def _aggregate_values_py(agg, ZR, C, out):
-    """``out[i] = ZR[i] @ C[agg[i]]``: the orthonormalised coarse functions at vertex i."""
-    nv, q, r = ZR.shape
-    for i in range(nv):
-        a = agg[i]
-        for s in range(q):
-            for k in range(r):
-                acc = 0.0
-                for m in range(r):
-                    acc += ZR[i, s, m] * C[a, m, k]
-                out[i, s, k] = acc
+def _make_aggregate_values(Q: int, R: int):
+    """``out[i] = ZR[i] @ C[agg[i]]`` for q = Q and r = R, closure constants that numba
+    unrolls; vertex i's entries read once into a buffer, C's at unsigned indices. Each entry
+    summed from 0.0 over m in order, as with run-time sizes: the same floats. 22k vertices
+    (a 75^3 band, r = 6), old and new alternated 30 times, min: q = 3 1.46-1.52 -> 0.92-0.95
+    ms, q = 2 0.95-1.01 -> 0.58-0.60 ms."""
+
+    def aggregate_values_kernel(agg, ZR, C, out):
+        z = np.empty((Q, R))
+        for i in range(ZR.shape[0]):
+            a = np.uint64(agg[i])
+            for s in range(Q):
+                for m in range(R):
+                    z[s, m] = ZR[i, s, m]
+            for s in range(Q):
+                for k in range(R):
+                    acc = 0.0
+                    for m in range(R):
+                        acc += z[s, m] * C[a, m, k]
+                    out[i, s, k] = acc
+
+    aggregate_values_kernel.__qualname__ = f"aggregate_values_q{Q}_r{R}"
+    return aggregate_values_kernel
 
 
-_aggregate_values_jit = numba.njit(cache=True, nogil=True)(_aggregate_values_py)
+_AGGREGATE_VALUES: dict = {}
 
 
 def aggregate_gram(agg, ZR, na):
@@ -548,9 +560,14 @@ def aggregate_gram(agg, ZR, na):
 
 def aggregate_values(agg, ZR, C):
     """``ZR[i] @ C[agg[i]]`` for every vertex i, ``(nv, q, r)``."""
+    ZR = np.ascontiguousarray(ZR)
+    q, r = ZR.shape[1], ZR.shape[2]
     out = np.empty(ZR.shape)
-    _aggregate_values_jit(np.ascontiguousarray(agg, dtype=np.int64), np.ascontiguousarray(ZR),
-                          np.ascontiguousarray(C), out)
+    kernel = _AGGREGATE_VALUES.get((q, r))
+    if kernel is None:
+        kernel = _AGGREGATE_VALUES[q, r] = numba.njit(cache=True, nogil=True)(
+            _make_aggregate_values(q, r))
+    kernel(np.ascontiguousarray(agg, dtype=np.int64), ZR, np.ascontiguousarray(C), out)
     return out
 
 
