@@ -521,8 +521,10 @@ def _make_aggregate_values(Q: int, R: int):
     """``out[i] = ZR[i] @ C[agg[i]]`` for q = Q and r = R, closure constants that numba
     unrolls; vertex i's entries read once into a buffer, C's at unsigned indices. Each entry
     summed from 0.0 over m in order, as with run-time sizes: the same floats. 22k vertices
-    (a 75^3 band, r = 6), old and new alternated 30 times, min: q = 3 1.46-1.52 -> 0.92-0.95
-    ms, q = 2 0.95-1.01 -> 0.58-0.60 ms."""
+    (a 75^3 band, r = 6), old and new alternated 30 times, min: q = 3 1.46-1.78 -> 0.92-1.18
+    ms in 6 of 11 processes, 0.77-0.85 ms both in the other 5; q = 2 (the exact
+    constraint's) 0.51-1.01 -> 0.47-0.60; 2D (200^2) 0.056 -> 0.043 (q = 2), 0.053 -> 0.022
+    (q = 1)."""
 
     def aggregate_values_kernel(agg, ZR, C, out):
         z = np.empty((Q, R))
@@ -2581,10 +2583,7 @@ def _band_point_values_py(cells, types, bary, inside, cshape, vstrides, offsets,
                     for m in range(d):
                         J[k, i, m] = np.nan
             continue
-        c = cells[k]
-        for ax in range(d - 1, -1, -1):  # the cell's multi-index (C order)
-            cm[ax] = c % cshape[ax]
-            c //= cshape[ax]
+        _unravel(cells[k], cshape, cm)  # the cell's multi-index
         t = types[k]
         for a in range(n1):
             flat = 0

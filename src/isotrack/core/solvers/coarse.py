@@ -137,7 +137,7 @@ def fit_candidates(agg, candidates, n_aggregates: int):
     data, indices, indptr, fill = _prolongation_rows(agg, vals, keep, kept)
     P = sp.csr_matrix((data, indices, indptr), shape=(nv * q, m))
     P.has_sorted_indices = True
-    # how P was built, for the compiled Galerkin product (galerkin_product) and the
+    # how P was built, for the compiled Galerkin product (aggregation_galerkin) and the
     # two-level cycle's products by aggregates
     P.aggregation = Aggregation(agg, vals, keep, col_id, fill)
     return P
@@ -165,12 +165,12 @@ def _prolongation_rows(agg, vals, keep, kept):
     return vals.reshape(-1), indices, indptr, fill
 
 
-#: Non-zeros of A from which :func:`galerkin_product` takes the compiled aggregate product.
+#: Non-zeros of A from which :func:`aggregation_galerkin` takes the compiled aggregate product.
 COMPILED_GALERKIN_FROM = 100_000
 
 
 class Aggregation:
-    """How a prolongation of :func:`fit_candidates` was built, for :func:`galerkin_product`.
+    """How a prolongation of :func:`fit_candidates` was built, for :func:`aggregation_galerkin`.
 
     ``agg`` (nv,): aggregate of each vertex; ``vals`` (nv, q, r): the rows of P
     at each vertex over its aggregate's r candidates (zero where dropped);
