@@ -228,6 +228,25 @@ def test_tracker_backend_wiring_gives_the_cpu_field(monkeypatch, name, grid):
     assert np.linalg.norm(V - W) <= 1e-8 * np.linalg.norm(W)
 
 
+@pytest.mark.parametrize("name,grid", [("ellipse-rotate", 80), ("ellipsoid-rotate", 24)])
+def test_tracker_backend_wiring_on_values_only_data(monkeypatch, name, grid):
+    """Sampled data take the robust constraint (penalised solves in shared blocks)
+    through the device's code too, and give the host's field to within a tenth of
+    its own error against the exact motion (measured 0.04 and 0.01). Not to
+    round-off: the device smooths by block-Jacobi where the host takes Gauss-Seidel,
+    and each stops at the solver's tolerance (1e-4 on sampled data)."""
+    _numpy_as_cupy(monkeypatch)
+    sc = scenes.get(name, grid=grid, frames=9)
+    ls = sc.levelset.sample(sc.grid, sc.times)
+    t = sc.times[4]
+    f_gpu = Tracker(ls, backend="cupy").field(t)
+    f_cpu = Tracker(ls).field(t)
+    assert f_gpu.info.method == "auto-numpy" and f_gpu.info.converged
+    V, W = f_gpu.vertex_values, f_cpu.vertex_values
+    exact = sc.velocity(f_cpu.band.points, t)
+    assert np.abs(V - W).max() <= 0.1 * np.abs(W - exact).max()
+
+
 def test_tracker_backend_cupy_errors(monkeypatch):
     sc = scenes.get("ellipse-rotate", grid=40, frames=3)
     monkeypatch.setitem(sys.modules, "cupy", None)

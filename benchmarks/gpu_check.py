@@ -1,0 +1,238 @@
+"""The GPU check: everything a machine with an NVIDIA GPU has to say, in one run.
+
+    PYTHONPATH=src python3 benchmarks/gpu_check.py --out DIR     # on the GPU machine
+    python benchmarks/gpu_check.py --dry-run --grids 32,48        # anywhere: the code path
+
+It prints, and with ``--out`` writes to ``DIR/gpu_check.txt`` and ``DIR/gpu_check.json``:
+
+1. the machine: the GPU, CuPy and CUDA, numpy, scipy, numba, the CPU cores;
+2. the CUDA tests (``pytest tests/test_gpu.py``, which skip where no device is
+   seen): their summary line, skips included;
+3. per grid (default 128, 256 and 384 vertices a side), on a values-only
+   sequence (the rotating ellipsoid sampled on the grid, as ``make-scene``
+   writes it, ``--frames`` + 4 frames of its 51-frame time axis): the field
+   of ``--frames`` frames with ``backend="numpy"`` and ``backend="cupy"`` in
+   this process, alternated, after one field of each to warm up: seconds a
+   field (min and median) and fields per second, the GPU run's band /
+   assembly / solve split, the iterations of each, and the GPU field against
+   the CPU one (max |V_gpu - V_cpu| / max |V_cpu|; the device smooths by
+   block-Jacobi where the host takes Gauss-Seidel, so they agree to the
+   solver's tolerance, 1e-4 on sampled data, not to round-off). One field at
+   a time on either: ``isotrack track`` solves several frames at once in
+   threads on a CPU of many cores, so a track's CPU fields a second are more.
+
+The target it reports: 256^3 at 10 fields a second or more on the GPU. Only
+the linear solve runs on the device (:mod:`isotrack.core.gpu`); the band and
+the assembly stay on the host, and the split says how much of a field they
+are.
+
+``--dry-run`` runs the "cupy" column through the device code on the numpy
+modules, for a machine without a GPU: its figures say nothing about a GPU.
+Without a device and without ``--dry-run`` the script says so on one line
+and runs the CPU column alone.
+
+On a fresh machine numba compiles the kernels once (about 40 s), in the
+first warm-up field; CuPy compiles its own on their first use.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+TARGET_GRID, TARGET_FPS = 256, 10.0
+
+
+def machine(device: bool) -> dict:
+    """Versions and the GPU's name (None without a device)."""
+    import numba
+    import scipy
+
+    out = {"python": platform.python_version(), "numpy": np.__version__,
+           "scipy": scipy.__version__, "numba": numba.__version__,
+           "cpu_cores": os.cpu_count(), "gpu": None, "cupy": None, "cuda_runtime": None}
+    if device:
+        import cupy
+
+        props = cupy.cuda.runtime.getDeviceProperties(0)
+        name = props["name"]
+        out.update(gpu=name.decode() if isinstance(name, bytes) else str(name),
+                   gpu_memory_gib=props["totalGlobalMem"] / 2**30, cupy=cupy.__version__,
+                   cuda_runtime=cupy.cuda.runtime.runtimeGetVersion())
+    return out
+
+
+def has_device() -> bool:
+    try:
+        import cupy
+
+        return cupy.cuda.runtime.getDeviceCount() > 0
+    except Exception:
+        return False
+
+
+def cuda_tests() -> dict:
+    """``pytest tests/test_gpu.py``: its exit code and summary line."""
+    cmd = [sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider",
+           str(ROOT / "tests" / "test_gpu.py")]
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT / "src"), env.get("PYTHONPATH"))
+                                        if p)
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
+    lines = [ln for ln in done.stdout.splitlines() if ln.strip()]
+    skips = [ln for ln in lines if ln.startswith("SKIPPED")]
+    return {"returncode": done.returncode, "summary": lines[-1] if lines else done.stderr[-300:],
+            "skipped": skips}
+
+
+def sequence(scene: str, grid: int, frames: int):
+    """A values-only sequence of ``frames + 4`` frames, and the times of its fields."""
+    from isotrack import scenes
+
+    sc = scenes.get(scene, grid=grid, frames=51)
+    times = sc.times[: frames + 4]
+    return sc.levelset.sample(sc.grid, times), times[2: 2 + frames]
+
+
+def compare(ls, times, backends) -> dict:
+    """Fields of ``times`` by each backend, alternated, after one warm-up field each."""
+    from isotrack.core.tracker import Tracker
+
+    trackers = {b: Tracker(ls, backend=b) for b in backends}
+    for b in backends:  # numba's (and CuPy's) first calls: not timed
+        trackers[b].field(times[0])
+    rec = {b: {"wall": [], "split": [], "iterations": [], "method": None} for b in backends}
+    worst = 0.0
+    for k, t in enumerate(times):
+        order = backends if k % 2 == 0 else backends[::-1]
+        got = {}
+        for b in order:
+            t0 = time.perf_counter()
+            f = trackers[b].field(t)
+            rec[b]["wall"].append(time.perf_counter() - t0)
+            rec[b]["split"].append(dict(f.timings))
+            rec[b]["iterations"].append(int(f.info.iterations))
+            rec[b]["method"] = f.info.method
+            rec[b]["band_vertices"] = int(f.band.n_vertices)
+            got[b] = f.vertex_values
+        if len(backends) == 2:
+            V, W = got[backends[1]], got[backends[0]]
+            worst = max(worst, float(np.abs(V - W).max() / np.abs(W).max()))
+    out = {}
+    for b, r in rec.items():
+        w = np.array(r["wall"])
+        split = {k: float(np.mean([s.get(k, 0.0) for s in r["split"]]))
+                 for k in ("band", "assembly", "solve")}
+        out[b] = {"s_per_field_min": float(w.min()), "s_per_field_median": float(np.median(w)),
+                  "fields_per_s": float(1.0 / np.median(w)), "split": split,
+                  "iterations": float(np.mean(r["iterations"])), "method": r["method"],
+                  "band_vertices": r["band_vertices"]}
+    if len(backends) == 2:
+        out["max_rel_difference"] = worst
+    return out
+
+
+def report(info: dict) -> str:
+    m = info["machine"]
+    what = ("dry run: the device code on the numpy modules" if info["dry_run"]
+            else f"GPU: {m['gpu']}")
+    lines = [f"isotrack GPU check ({what})",
+             f"python {m['python']}, numpy {m['numpy']}, scipy {m['scipy']}, numba {m['numba']}, "
+             f"cupy {m['cupy']}, CUDA runtime {m['cuda_runtime']}, {m['cpu_cores']} CPU cores"]
+    if info.get("tests"):
+        lines.append(f"CUDA tests (tests/test_gpu.py): {info['tests']['summary']}")
+        lines += [f"  {s}" for s in info["tests"]["skipped"]]
+    if info.get("note"):
+        lines.append(info["note"])
+    lines.append("")
+    lines.append("grid   band vertices   CPU s/field (min, median)   fields/s   "
+                 "GPU s/field (min, median)   fields/s   speed-up   GPU band / assembly / solve"
+                 "   iterations CPU, GPU   max |V_gpu - V_cpu| / max |V_cpu|")
+    for g, r in info["grids"].items():
+        c, d = r["numpy"], r.get("cupy")
+        row = (f"{g:>4}^{info['dim']}  {c['band_vertices']:>12}   "
+               f"{c['s_per_field_min']:9.3f} {c['s_per_field_median']:9.3f}   "
+               f"{c['fields_per_s']:8.2f}")
+        if d is not None:
+            sp = d["split"]
+            gain = c["s_per_field_median"] / d["s_per_field_median"]
+            row += (f"   {d['s_per_field_min']:9.3f} {d['s_per_field_median']:9.3f}   "
+                    f"{d['fields_per_s']:8.2f}   {gain:7.2f}x"
+                    f"   {sp['band']:.3f} / {sp['assembly']:.3f} / {sp['solve']:.3f}"
+                    f"   {c['iterations']:.1f}, {d['iterations']:.1f} ({d['method']})"
+                    f"   {r['max_rel_difference']:.1e}")
+        lines.append(row)
+    target = info["grids"].get(str(TARGET_GRID), {}).get("cupy")
+    if target is not None and not info["dry_run"]:
+        fps = target["fields_per_s"]
+        verdict = "met" if fps >= TARGET_FPS else "NOT MET"
+        lines.append(f"\ntarget: {TARGET_GRID}^3 at {TARGET_FPS:g} fields a second or more on "
+                     f"the GPU: {verdict} ({fps:.2f})")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--grids", default="128,256,384", help="vertices a side, comma-separated")
+    ap.add_argument("--frames", type=int, default=3, help="timed fields per grid and backend")
+    ap.add_argument("--scene", default="ellipsoid-rotate", help="a built-in 3D scene")
+    ap.add_argument("--out", type=Path, help="folder for gpu_check.txt and gpu_check.json")
+    ap.add_argument("--dry-run", action="store_true",
+                    help="run the cupy column on the numpy modules (no GPU needed)")
+    ap.add_argument("--no-tests", action="store_true", help="skip pytest tests/test_gpu.py")
+    args = ap.parse_args(argv)
+    try:
+        grids = [int(g) for g in args.grids.split(",") if g]
+    except ValueError:
+        ap.error(f"--grids must be integers separated by commas, got {args.grids!r}")
+    if args.frames < 1:
+        ap.error(f"--frames must be at least 1, got {args.frames}")
+    sys.path.insert(0, str(ROOT / "src"))  # this checkout's isotrack, installed or not
+    device = has_device()
+    info = {"dry_run": bool(args.dry_run), "machine": machine(device), "grids": {}, "dim": 3}
+    backends = ["numpy", "cupy"]
+    if args.dry_run:
+        import isotrack.core.gpu as gpu
+
+        real = gpu.array_modules
+        gpu.array_modules = lambda b: real("numpy") if b == "cupy" else real(b)
+    elif not device:
+        info["note"] = "no CUDA device (or no CuPy) here: the CPU column alone"
+        backends = ["numpy"]
+    if info.get("note"):
+        print(info["note"], flush=True)
+    if not args.no_tests:
+        info["tests"] = cuda_tests()
+        print(f"CUDA tests: {info['tests']['summary']}", flush=True)
+    for g in grids:
+        t0 = time.perf_counter()
+        ls, times = sequence(args.scene, g, args.frames)
+        t1 = time.perf_counter()
+        info["dim"] = ls.grid.dim
+        r = compare(ls, times, backends)
+        r["sampling_s"] = t1 - t0
+        info["grids"][str(g)] = r
+        print(f"{g}: sampled in {t1 - t0:.1f} s, fields in {time.perf_counter() - t1:.1f} s",
+              flush=True)
+        del ls
+    text = report(info)
+    print(text)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "gpu_check.txt").write_text(text + "\n")
+        (args.out / "gpu_check.json").write_text(json.dumps(info, indent=1) + "\n")
+    tests_ok = args.no_tests or info["tests"]["returncode"] == 0
+    return 0 if tests_ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
