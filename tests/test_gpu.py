@@ -247,6 +247,43 @@ def test_tracker_backend_wiring_on_values_only_data(monkeypatch, name, grid):
     assert np.abs(V - W).max() <= 0.1 * np.abs(W - exact).max()
 
 
+def test_device_block_matrix_rewrites_the_diagonal_in_place():
+    """The penalised stiffness sent once: rewriting its diagonal blocks on the device
+    gives the matrix of the next penalty, entry for entry."""
+    from isotrack.core.gpu import DeviceBlockMatrix
+    from isotrack.core.killing import band_stiffness
+    from isotrack.core.robust import Penalised
+
+    band = _frame("ellipsoid-rotate", 24)[0]
+    normals = band.grad / np.linalg.norm(band.grad, axis=1, keepdims=True)
+    K, _, _ = band_stiffness(band)
+    pen = Penalised(K, normals)
+    w = np.random.default_rng(1).uniform(0.5, 2.0, band.n_vertices)
+    dev = DeviceBlockMatrix(pen(w), NP)
+    first = dev.matrix.toarray()
+    np.testing.assert_array_equal(first, pen(w).toarray())
+    got = dev.update(pen(4.0 * w)).toarray()  # (the same block rows, rewritten)
+    np.testing.assert_array_equal(got, pen(4.0 * w).toarray())
+    assert np.abs(got - first).max() > 0
+
+
+def test_values_only_field_sends_its_stiffness_once(monkeypatch):
+    """The robust constraint's reweighted solves on the device share one transfer of
+    the stiffness and one preconditioner: one conversion of its block rows a frame
+    (three before, one a solve)."""
+    from isotrack.core.solvers import blocks
+
+    _numpy_as_cupy(monkeypatch)
+    sc = scenes.get("ellipsoid-rotate", grid=24, frames=9)
+    ls = sc.levelset.sample(sc.grid, sc.times)
+    tracker = Tracker(ls, backend="cupy")
+    calls, real = [], blocks.BlockOperator.tocsr
+    monkeypatch.setattr(blocks.BlockOperator, "tocsr", lambda A: calls.append(1) or real(A))
+    f = tracker.field(sc.times[4])
+    assert f.info.method == "auto-numpy" and f.info.converged
+    assert len(calls) == 1
+
+
 def test_tracker_backend_cupy_errors(monkeypatch):
     sc = scenes.get("ellipse-rotate", grid=40, frames=3)
     monkeypatch.setitem(sys.modules, "cupy", None)

@@ -25,7 +25,13 @@ What runs on the device (``Tracker(backend="cupy")`` uses :func:`solve_xp`):
   dense Cholesky factorisation (the coarse space has a few thousand
   unknowns, which a GPU factorises in milliseconds), the triangular solves of
   every coarse correction, and the projection onto the complement of a
-  known null space. :func:`solve_xp` is that call.
+  known null space. :func:`solve_xp` is that call;
+- on sampled data, the robust constraint's reweighted solves
+  (:mod:`isotrack.core.robust`): the penalised stiffness is converted and
+  sent once a frame (:class:`DeviceBlockMatrix`), each reweighting rewrites
+  its diagonal blocks there, and one two-level preconditioner, built for the
+  first solve, serves them all (built again where the smoothing length
+  shortens), as on the host.
 
 What stays on the host: the level-set values, fast marching and the narrow
 band (:mod:`isotrack.core.band`), the assembly, the tangent frames and the
@@ -47,7 +53,7 @@ from .errors import InputError
 from .killing import reduced_system
 from .solvers import _host, block_jacobi, solve
 
-__all__ = ["array_modules", "reduced_system_xp", "solve_xp", "to_host"]
+__all__ = ["DeviceBlockMatrix", "array_modules", "reduced_system_xp", "solve_xp", "to_host"]
 
 BACKENDS = ("numpy", "cupy")
 _CUPY_NEEDS = "backend='cupy' needs CuPy (pip install cupy-cuda12x) and an NVIDIA GPU"
@@ -99,6 +105,57 @@ def to_host(a) -> np.ndarray:
     """A device array as a host numpy array (numpy arrays pass through)."""
 
     return _host(a)
+
+
+class DeviceBlockMatrix:
+    """A host matrix in block rows as a CSR matrix of the device, whose diagonal blocks
+    are rewritten in place.
+
+    The robust constraint's reweightings change the stiffness's diagonal blocks
+    alone (:class:`isotrack.core.robust.Penalised` writes its penalty there):
+    the pattern and every other entry are converted and sent once a frame,
+    each reweighting the ``nv q^2`` entries of the diagonal blocks. Each solve
+    converted and sent the whole matrix before (3 a frame: 10 ms of conversion
+    each on the host at 64^3, and a transfer of ``12 nnz`` bytes).
+
+    Parameters
+    ----------
+    A : :class:`isotrack.core.solvers.blocks.BlockOperator`
+        Host block rows (shared blocks too), q x q blocks.
+    modules : (xp, xsp, xla)
+        The device's (:func:`array_modules`; the numpy modules run it on the host).
+
+    Attributes
+    ----------
+    matrix : (n, n) ``xsp`` CSR matrix
+        A as it was at the last :meth:`update`.
+    """
+
+    def __init__(self, A, modules):
+        from .solvers.twolevel import to_csr
+
+        xp, xsp, _ = modules
+        q = A.blocks.shape[1]
+        nv = len(A.bptr) - 1
+        csr = A.tocsr()
+        # scipy's BSR -> CSR keeps every stored entry: row (i, s) holds its block row's
+        # blocks in their order, q entries each, so the diagonal block's entries are at
+        # a fixed offset in each of its q rows
+        if not np.array_equal(np.diff(csr.indptr), np.repeat(np.diff(A.bptr) * q, q)):
+            raise ValueError("DeviceBlockMatrix: the CSR form lost the block layout")
+        own = A.own - A.bptr[:-1]  # the diagonal block's place in its block row
+        start = csr.indptr[:-1].reshape(nv, q) + (own * q)[:, None]  # (nv, q): row (i, s)
+        pos = (start[:, :, None] + np.arange(q)).reshape(-1)  # entry (i, s, t), C order
+        self.xp = xp
+        self.matrix = to_csr(csr, xp, xsp)
+        self._pos = xp.asarray(pos.astype(self.matrix.indices.dtype, copy=False))
+
+    def update(self, A):
+        """``matrix`` with A's diagonal blocks as they are now (A: the block rows given at
+        construction, rewritten); returns it."""
+        blocks = np.ascontiguousarray(A.diagonal_blocks(), dtype=np.float64).reshape(-1)
+        self.matrix.data[self._pos] = self.xp.asarray(blocks)
+        return self.matrix
 
 
 def reduced_system_xp(blocks, nbr, present, Z, w, xp, xsp):

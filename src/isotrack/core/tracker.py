@@ -54,7 +54,7 @@ from .parallel import (
     parse_scheduler,
 )
 from .robust import HIGHER_ORDER_GAIN, RigidFit, rigid_consistency, robust_solve, speed_noise
-from .solvers import SolveInfo, TwoLevel, check_solver, killing_coarse_space, solve
+from .solvers import BlockOperator, SolveInfo, TwoLevel, check_solver, killing_coarse_space, solve
 from .solvers import aggregate_size as aggregate_size  # kept importable here
 from .solvers import slow_modes as _slow_modes
 from .solvers import visibility as _visibility
@@ -1007,28 +1007,46 @@ class Tracker:
         # smoothing length (the solves after a halving took 27-29 iterations with the
         # first one's, 14-15 with their own, on the last of a 75^3 shear's early frames)
         pre, stale = [], []
-        host_two_level = P is not None and modules is None
-        if host_two_level:  # the preconditioner keeps what it needs of P (its aggregates):
+        two_levels = P is not None and (modules is None or isinstance(K, BlockOperator))
+        host_two_level = two_levels and modules is None
+        if two_levels:  # the preconditioner keeps what it needs of P (its aggregates):
             coarse, P = [P], None  # P's CSR is not held through the solve (37 MB at 256^3)
+        reg = 1e-10 if null.shape[1] else 1e-14
 
         def two_level(A):
+            """``(preconditioner, what the solves take: its LinearOperator on the host, the
+            device's matrix there)``, built at the first solve, refreshed where stale."""
             if not pre:
-                from scipy.sparse.linalg import LinearOperator
+                if host_two_level:
+                    from scipy.sparse.linalg import LinearOperator
 
-                # (K is in block rows, SharedBlocks: block Gauss-Seidel smoothing, 2D and 3D)
-                two = TwoLevel(A, coarse.pop(), block=d, reg=1e-10 if null.shape[1] else 1e-14)
-                pre.append((two, LinearOperator(A.shape, matvec=two, dtype=float)))
-            elif stale:  # A (the same matrix, rewritten) has the shorter length's penalty
+                    # (K is in block rows, SharedBlocks: block Gauss-Seidel smoothing)
+                    two = TwoLevel(A, coarse.pop(), block=d, reg=reg)
+                    pre.append((two, LinearOperator(A.shape, matvec=two, dtype=float)))
+                else:  # the device: A's pattern sent once, its diagonal at each solve
+                    xp, xsp, xla = modules
+                    dev = gpu.DeviceBlockMatrix(A, modules)
+                    two = TwoLevel(dev.matrix, coarse.pop(), block=d, reg=reg, xp=xp, xsp=xsp,
+                                   xla=xla, device=True)
+                    pre.append((two, dev))
+                return pre[0]
+            if not host_two_level:
+                pre[0][1].update(A)  # A: the same block rows, their diagonal rewritten
+            if stale:  # A (the same matrix, rewritten) has the shorter length's penalty
                 stale.clear()
-                pre[0][0].refresh(A)
+                two = pre[0][0]
+                two.refresh(A if host_two_level else pre[0][1].matrix)
             return pre[0]
 
         def solve_one(A, rhs, x0, rtol):
             rtol = self.rtol if rtol is None else max(rtol, self.rtol)
-            if not host_two_level:
+            if not two_levels:
                 return solve(A, rhs, solver=self.solver, rtol=rtol, block=d, deflation=D,
                              coarse=P, null_space=null, x0=x0, modules=modules)
             two, op = two_level(A)
+            if not host_two_level:  # the preconditioner of the first solve, built once
+                return solve(op.matrix, rhs, solver="auto", rtol=rtol, null_space=null,
+                             x0=x0, modules=modules, preconditioner=two)
             if x0 is None:  # the coarse solution, as solver="auto" starts
                 x0 = two.coarse(rhs)
             x, info = solve(A, rhs, solver=op, rtol=rtol, null_space=null, x0=x0)
@@ -1036,12 +1054,15 @@ class Tracker:
             return x, info
 
         def first(A, rhs):  # the coarse solution: no iteration (solve_one starts from it)
-            return two_level(A)[0].coarse(rhs)
+            two = two_level(A)[0]
+            if host_two_level:
+                return two.coarse(rhs)
+            return gpu.to_host(two.coarse(modules[0].asarray(rhs)))
 
         V, info, _ = robust_solve(K, normals, speed, mass, 4.0 / length**2,
                                   solve_one, iterations=iterations, noise=noise,
                                   halvings=halvings, rough_rtol=ROBUST_ROUGH_RTOL,
-                                  first=first if host_two_level else None, overwrite=True,
+                                  first=first if two_levels else None, overwrite=True,
                                   shortened=lambda: stale.append(True))
         if V is None:  # K as it was (robust_solve puts it back): for the exact constraint
             return K, comps

@@ -87,7 +87,7 @@ def check_solver(solver):
 
 
 def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=None,
-          coarse=None, null_space=None, x0=None, modules=None):
+          coarse=None, null_space=None, x0=None, modules=None, preconditioner=None):
     """Solve the symmetric positive semi-definite system ``A x = b``.
 
     Parameters
@@ -119,6 +119,11 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
         (:func:`isotrack.core.gpu.array_modules`: CuPy's for a GPU); default
         the host's. Given, the device's code runs (the numpy modules run it on
         the host) and the method is named ``"<solver>-<module>"``.
+    preconditioner : TwoLevel, optional
+        For ``"auto"``: a two-level preconditioner the caller has built (of A, or
+        of a matrix with A's pattern that A's entries were rewritten from, as
+        the robust constraint's reweightings do), used instead of building one;
+        ``coarse`` is then not read.
 
     Returns
     -------
@@ -173,7 +178,7 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
         x, mine = finish(xp.asarray(x, dtype=np.float64), 0, name)
         return x, (info if info is not None else mine)
     x = xp.zeros(n) if x0 is None else perp(xp.array(x0, dtype=np.float64))
-    if solver == "auto" and coarse is None:
+    if solver == "auto" and coarse is None and preconditioner is None:
         solver = name = "deflated"
     project = None
     if solver == "cg":
@@ -183,8 +188,10 @@ def solve(A, b, *, solver="auto", rtol=1e-10, maxiter=None, block=1, deflation=N
         def precond(r):
             return perp(xp.asarray(solver.matvec(r)).ravel())
     elif solver == "auto":
-        two = TwoLevel(A, coarse, block=block, reg=1e-14 if perp.trivial else 1e-10,
-                       xp=xp, xsp=xsp, xla=xla, device=modules is not None, operator=Aop)
+        two = preconditioner
+        if two is None:
+            two = TwoLevel(A, coarse, block=block, reg=1e-14 if perp.trivial else 1e-10,
+                           xp=xp, xsp=xsp, xla=xla, device=modules is not None, operator=Aop)
 
         def precond(r):
             return perp(two(r))
