@@ -184,6 +184,12 @@ def test_user_run_reports_the_whole_command_and_its_split():
     assert all(v > 0 for v in u["split"].values())
     # the fresh process reads the file, starts up and writes: more than the frames alone
     assert u["wall_s_per_frame"] > u["split"]["solve"]
+    # its short twin (the first SHORT_FRAMES frames) splits the wall time into the run's
+    # start-up and what each frame adds, and both runs are that split's
+    n = bench.SHORT_FRAMES
+    start, after = u["startup_s"], u["after_startup_s_per_frame"]
+    assert u["short_wall_s"] == pytest.approx(start + n * after)
+    assert u["wall_s"] == pytest.approx(start + 21 * after)
     # values only: finite differences in time over 21 frames (3.2e-2 of the size)
     assert u["alive"] == 1.0 and u["error"] < 0.1
     assert u["paper"]["frames"] == 1 and u["paper"]["iterations"] > u["iterations"]
@@ -195,6 +201,7 @@ def test_user_run_reports_the_whole_command_and_its_split():
            "user_runs": [u]}
     text = bench.format_report(rep)
     assert "runs as a user makes them" in text and "ellipse-rotate 40^2" in text
+    assert f"{start:6.2f} {after:7.4f}" in text  # the start and after columns
     assert "peak GB" in text
     big = dict(u, grid=256, scene="ellipsoid-rotate", wall_s_per_frame=2.0,
                peak_rss_bytes=int(2e9))

@@ -1034,8 +1034,7 @@ class Tracker:
                 pre[0][1].update(A)  # A: the same block rows, their diagonal rewritten
             if stale:  # A (the same matrix, rewritten) has the shorter length's penalty
                 stale.clear()
-                two = pre[0][0]
-                two.refresh(A if host_two_level else pre[0][1].matrix)
+                pre[0][0].refresh(A if host_two_level else pre[0][1].matrix)
             return pre[0]
 
         def solve_one(A, rhs, x0, rtol):

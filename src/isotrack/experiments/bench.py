@@ -65,6 +65,9 @@ USER_FULL = (("ellipse-rotate", 200, 51, 300), ("ellipsoid-rotate", 75, 51, 500)
 #: 3D user runs on grids finer than this get no paper configuration beside them: at 256^3
 #: its band (the paper's 3/64, 12 cells) and COO assembly would take tens of GB.
 USER_PAPER_UP_TO = 128
+#: Frames of a user run's short twin: the same command on the sequence's first frames,
+#: which splits the wall time into the run's start-up and what each frame adds.
+SHORT_FRAMES = 3
 
 #: ``--quick``: small grids, under 2 minutes on 2 cores.
 QUICK = dict(grids3d=(32, 40, 50), grids2d=(100,), frames=3, track_frames=3, workers=0,
@@ -320,7 +323,12 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
     -------
     dict
         ``wall_s`` and ``wall_s_per_frame``: the ``isotrack track`` process,
-        start-up, reading and writing included; ``peak_rss_bytes``: its largest
+        start-up, reading and writing included; ``startup_s`` and
+        ``after_startup_s_per_frame``: that wall time split into what one run
+        costs whatever its length and what each frame adds, from the same
+        command on the sequence's first :data:`SHORT_FRAMES` frames (its wall
+        ``short_wall_s``; each frame adds ``(wall_s - short_wall_s) / (frames -
+        SHORT_FRAMES)``; None for shorter sequences); ``peak_rss_bytes``: its largest
         resident memory (None where the platform does not say); ``split``: per-frame means (s) of
         ``band``, ``assembly``, ``solve`` and ``stepping`` from the same run in
         this process (in 3D frames run in threads, so these overlap and add up
@@ -336,27 +344,46 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
         seq, out = where / f"{scene}-{grid}.npz", where / f"{scene}-{grid}-tracks.npz"
         sc = scenes.get(scene, grid=grid, frames=frames)
         ls = sc.levelset  # what make-scene writes: values only
+        short = None  # the first frames alone: what a run costs whatever its length
+        if hasattr(ls, "sample") and frames > SHORT_FRAMES:
+            short = where / f"{scene}-{grid}-short.npz"
+            short_out = where / f"{scene}-{grid}-short-tracks.npz"
+            ls.sample(sc.grid, sc.times[:SHORT_FRAMES]).save(short)
         ls = ls.sample(sc.grid, sc.times) if hasattr(ls, "sample") else ls
         ls.save(seq)
         del ls
         env = dict(os.environ)  # the same isotrack in the child, wherever it was imported from
         pkg_root = str(Path(__file__).resolve().parents[2])
         env["PYTHONPATH"] = os.pathsep.join(p for p in (pkg_root, env.get("PYTHONPATH")) if p)
-        cmd = [sys.executable, "-m", "isotrack", "track", str(seq), "--seeds", str(seeds),
-               "--out", str(out), "--quiet", "--backend", backend]
-        if progress is not None:
-            progress(f"{scene} {grid}: isotrack track ({frames} frames)")
-        walls, peaks, speeds = [], [], []
-        for _ in range(max(int(repeat), 1)):
-            speeds.append(machine_speed())  # the machine's phase as this run starts
+
+        def command(sequence, tracks):
+            return [sys.executable, "-m", "isotrack", "track", str(sequence), "--seeds",
+                    str(seeds), "--out", str(tracks), "--quiet", "--backend", backend]
+
+        def timed(cmd):
             t0 = time.perf_counter()
             code, stderr, peak = _run_measured(cmd, env)
-            walls.append(time.perf_counter() - t0)
-            peaks.append(peak)
             if code != 0:
                 raise RuntimeError(f"isotrack track failed: {stderr.strip()[-500:]}")
+            return time.perf_counter() - t0, peak
+
+        if progress is not None:
+            progress(f"{scene} {grid}: isotrack track ({frames} frames)")
+        walls, peaks, speeds, shorts = [], [], [], []
+        for _ in range(max(int(repeat), 1)):
+            speeds.append(machine_speed())  # the machine's phase as this run starts
+            w, peak = timed(command(seq, out))
+            walls.append(w)
+            peaks.append(peak)
+            if short is not None:  # its short twin right after it, in the same phase
+                shorts.append(timed(command(short, short_out))[0])
         wall = float(np.median(walls))
         peak = None if None in peaks else max(peaks)
+        short_wall = startup = after = None
+        if shorts:
+            short_wall = float(np.median(shorts))
+            after = (wall - short_wall) / (frames - SHORT_FRAMES)
+            startup = short_wall - SHORT_FRAMES * after
         ls = load_sequence(seq)
         tracker = Tracker(ls, backend=backend)  # every default, as isotrack track
         x0 = surface_points(ls, ls.grid, ls.times[0], seeds)
@@ -383,7 +410,8 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
                               iterations=int(f.info.iterations)))
     out = {"scene": scene, "dim": sc.dim, "grid": int(grid), "frames": int(frames),
            "seeds": int(seeds), "wall_s": wall, "wall_s_per_frame": wall / frames,
-           "wall_s_runs": walls, "speed_runs": speeds,
+           "wall_s_runs": walls, "speed_runs": speeds, "short_wall_s": short_wall,
+           "startup_s": startup, "after_startup_s_per_frame": after,
            "peak_rss_bytes": peak,
            "split": split, "in_process_s_per_frame": inproc,
            "iterations": float(np.mean(res.stats["iterations"])),
@@ -708,11 +736,14 @@ def format_report(rep: dict) -> str:
         lines.append("  wall = that process / frames (start-up and file reading included; "
                      "of several runs, their median, the range after it); split = per-frame "
                      "means of the same run in this process")
+        lines.append(f"  start = what the run costs whatever its length and after = what each "
+                     f"frame adds (s), from the same command on its first {SHORT_FRAMES} frames")
         lines.append("  peak GB = that process's largest resident memory (as /usr/bin/time "
                      "reports it)")
         labels = [f"{u['scene']} {u['grid']}^{u['dim']}" for u in rep["user_runs"]]
         width = max([24] + [len(x) for x in labels])  # the case column fits every name
-        lines.append(f"  {'case':{width}s} {'wall':>7s} {'band':>7s} {'assem':>7s} {'solve':>7s} "
+        lines.append(f"  {'case':{width}s} {'wall':>7s} {'start':>6s} {'after':>7s} "
+                     f"{'band':>7s} {'assem':>7s} {'solve':>7s} "
                      f"{'step':>7s} {'iters':>6s} {'error':>8s} {'peak GB':>8s}   "
                      "paper config per frame")
         for u, label in zip(rep["user_runs"], labels):
@@ -725,6 +756,8 @@ def format_report(rep: dict) -> str:
                          f"{u['paper']['iterations']:.0f} CG iterations; "
                          f"{u['paper']['time_per_frame'] / u['wall_s_per_frame']:.0f}x)")
             lines.append(f"  {label:{width}s} {u['wall_s_per_frame']:7.4f} "
+                         f"{_num(u.get('startup_s'), '6.2f')} "
+                         f"{_num(u.get('after_startup_s_per_frame'), '7.4f')} "
                          f"{sp_.get('band', 0):7.4f} "
                          f"{sp_.get('assembly', 0):7.4f} {sp_.get('solve', 0):7.4f} "
                          f"{sp_.get('stepping', 0):7.4f} {u['iterations']:6.1f} "
