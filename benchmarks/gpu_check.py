@@ -31,8 +31,13 @@ modules, for a machine without a GPU: its figures say nothing about a GPU.
 Without a device and without ``--dry-run`` the script says so on one line
 and runs the CPU column alone.
 
+A backend that raises is reported with the last lines of its error and
+dropped; the rest goes on, and the files are written after each grid, so a
+run stopped at its time limit keeps the grids it finished. The exit code is
+0 where the tests passed and no backend failed.
+
 On a fresh machine numba compiles the kernels once (about 40 s), in the
-first warm-up field; CuPy compiles its own on their first use.
+CUDA tests or the first warm-up field; CuPy compiles its own on their first use.
 """
 
 from __future__ import annotations
@@ -44,12 +49,14 @@ import platform
 import subprocess
 import sys
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_GRID, TARGET_FPS = 256, 10.0
+TESTS_TIMEOUT = 300  # s: the CUDA tests, numba's first compilation included
 
 
 def machine(device: bool) -> dict:
@@ -87,7 +94,11 @@ def cuda_tests() -> dict:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT / "src"), env.get("PYTHONPATH"))
                                         if p)
-    done = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
+    try:
+        done = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT,
+                              timeout=TESTS_TIMEOUT)
+    except subprocess.TimeoutExpired:
+        return {"returncode": 1, "summary": f"stopped after {TESTS_TIMEOUT} s", "skipped": []}
     lines = [ln for ln in done.stdout.splitlines() if ln.strip()]
     skips = [ln for ln in lines if ln.startswith("SKIPPED")]
     return {"returncode": done.returncode, "summary": lines[-1] if lines else done.stderr[-300:],
@@ -103,32 +114,49 @@ def sequence(scene: str, grid: int, frames: int):
     return sc.levelset.sample(sc.grid, times), times[2: 2 + frames]
 
 
-def compare(ls, times, backends) -> dict:
-    """Fields of ``times`` by each backend, alternated, after one warm-up field each."""
+def compare(ls, times, backends, failed) -> dict:
+    """Fields of ``times`` by each backend, alternated, after one warm-up field each.
+
+    A backend that raises is dropped (from this grid and the next: ``failed`` maps
+    it to the error's last lines) and the others go on."""
     from isotrack.core.tracker import Tracker
 
-    trackers = {b: Tracker(ls, backend=b) for b in backends}
+    trackers = {}
     for b in backends:  # numba's (and CuPy's) first calls: not timed
-        trackers[b].field(times[0])
+        try:
+            trackers[b] = Tracker(ls, backend=b)
+            trackers[b].field(times[0])
+        except Exception:
+            failed[b] = _last_lines()
+            trackers.pop(b, None)
+    backends = [b for b in backends if b in trackers]
     rec = {b: {"wall": [], "split": [], "iterations": [], "method": None} for b in backends}
-    worst = 0.0
+    worst = None
     for k, t in enumerate(times):
         order = backends if k % 2 == 0 else backends[::-1]
         got = {}
         for b in order:
+            if b in failed:
+                continue
             t0 = time.perf_counter()
-            f = trackers[b].field(t)
+            try:
+                f = trackers[b].field(t)
+            except Exception:
+                failed[b] = _last_lines()
+                continue
             rec[b]["wall"].append(time.perf_counter() - t0)
             rec[b]["split"].append(dict(f.timings))
             rec[b]["iterations"].append(int(f.info.iterations))
             rec[b]["method"] = f.info.method
             rec[b]["band_vertices"] = int(f.band.n_vertices)
             got[b] = f.vertex_values
-        if len(backends) == 2:
+        if len(got) == 2:
             V, W = got[backends[1]], got[backends[0]]
-            worst = max(worst, float(np.abs(V - W).max() / np.abs(W).max()))
+            worst = max(worst or 0.0, float(np.abs(V - W).max() / np.abs(W).max()))
     out = {}
     for b, r in rec.items():
+        if not r["wall"]:
+            continue
         w = np.array(r["wall"])
         split = {k: float(np.mean([s.get(k, 0.0) for s in r["split"]]))
                  for k in ("band", "assembly", "solve")}
@@ -136,9 +164,26 @@ def compare(ls, times, backends) -> dict:
                   "fields_per_s": float(1.0 / np.median(w)), "split": split,
                   "iterations": float(np.mean(r["iterations"])), "method": r["method"],
                   "band_vertices": r["band_vertices"]}
-    if len(backends) == 2:
+    if worst is not None:
         out["max_rel_difference"] = worst
+    if "cupy" in out and "cupy" not in failed:
+        try:  # what CuPy's pool holds after the grid's fields
+            import cupy
+
+            out["cupy"]["gpu_pool_gib"] = cupy.get_default_memory_pool().total_bytes() / 2**30
+        except Exception:
+            pass
     return out
+
+
+def _last_lines(n: int = 4) -> list:
+    """The last ``n`` lines of the exception being handled, without the carets."""
+    lines = traceback.format_exc().strip().splitlines()
+    return [ln.strip() for ln in lines if ln.strip(" ^~")][-n:]
+
+
+def _num(v) -> str:
+    return "-" if v is None else f"{v:.1e}"
 
 
 def report(info: dict) -> str:
@@ -153,12 +198,17 @@ def report(info: dict) -> str:
         lines += [f"  {s}" for s in info["tests"]["skipped"]]
     if info.get("note"):
         lines.append(info["note"])
+    for b, lines_ in info.get("failed", {}).items():
+        lines.append(f"backend {b} failed: " + " | ".join(lines_))
     lines.append("")
     lines.append("grid   band vertices   CPU s/field (min, median)   fields/s   "
                  "GPU s/field (min, median)   fields/s   speed-up   GPU band / assembly / solve"
                  "   iterations CPU, GPU   max |V_gpu - V_cpu| / max |V_cpu|")
     for g, r in info["grids"].items():
-        c, d = r["numpy"], r.get("cupy")
+        c, d = r.get("numpy"), r.get("cupy")
+        if c is None:
+            lines.append(f"{g:>4}^{info['dim']}  (the CPU column failed)")
+            continue
         row = (f"{g:>4}^{info['dim']}  {c['band_vertices']:>12}   "
                f"{c['s_per_field_min']:9.3f} {c['s_per_field_median']:9.3f}   "
                f"{c['fields_per_s']:8.2f}")
@@ -169,7 +219,7 @@ def report(info: dict) -> str:
                     f"{d['fields_per_s']:8.2f}   {gain:7.2f}x"
                     f"   {sp['band']:.3f} / {sp['assembly']:.3f} / {sp['solve']:.3f}"
                     f"   {c['iterations']:.1f}, {d['iterations']:.1f} ({d['method']})"
-                    f"   {r['max_rel_difference']:.1e}")
+                    f"   {_num(r.get('max_rel_difference'))}")
         lines.append(row)
     target = info["grids"].get(str(TARGET_GRID), {}).get("cupy")
     if target is not None and not info["dry_run"]:
@@ -213,25 +263,31 @@ def main(argv=None) -> int:
     if not args.no_tests:
         info["tests"] = cuda_tests()
         print(f"CUDA tests: {info['tests']['summary']}", flush=True)
+    failed = info["failed"] = {}  # backend -> the last lines of its error
     for g in grids:
         t0 = time.perf_counter()
         ls, times = sequence(args.scene, g, args.frames)
         t1 = time.perf_counter()
         info["dim"] = ls.grid.dim
-        r = compare(ls, times, backends)
+        r = compare(ls, times, [b for b in backends if b not in failed], failed)
         r["sampling_s"] = t1 - t0
         info["grids"][str(g)] = r
         print(f"{g}: sampled in {t1 - t0:.1f} s, fields in {time.perf_counter() - t1:.1f} s",
               flush=True)
         del ls
-    text = report(info)
-    print(text)
-    if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "gpu_check.txt").write_text(text + "\n")
-        (args.out / "gpu_check.json").write_text(json.dumps(info, indent=1) + "\n")
+        write(info, args.out)  # after each grid: a run stopped at its limit keeps these
+    print(report(info))
     tests_ok = args.no_tests or info["tests"]["returncode"] == 0
-    return 0 if tests_ok else 1
+    return 0 if tests_ok and not failed else 1
+
+
+def write(info, out):
+    """The report and its JSON into ``out`` (None: nowhere)."""
+    if out is None:
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "gpu_check.txt").write_text(report(info) + "\n")
+    (out / "gpu_check.json").write_text(json.dumps(info, indent=1) + "\n")
 
 
 if __name__ == "__main__":
