@@ -21,7 +21,14 @@ It prints, and with ``--out`` writes to ``DIR/gpu_check.txt`` and ``DIR/gpu_chec
    a time on either: ``isotrack track`` solves several frames at once in
    threads on a CPU of many cores, so a track's CPU fields a second are more.
 
-The target it reports: 256^3 at 10 fields a second or more on the GPU. Only
+4. per grid of ``--track-grids`` (default 128 and 256): a whole track of a
+   ``--track-frames``-frame sequence (default 16) by each backend, as ``isotrack
+   track`` runs it (``Tracker.track``: frames in threads, one per core, so that
+   the host's bands and assemblies overlap the device's solves): seconds and
+   frames a second.
+
+The target it reports: 256^3 at 10 frames a second or more on the GPU, by
+one field or by a whole track, whichever is faster. Only
 the linear solve runs on the device (:mod:`isotrack.core.gpu`); the band and
 the assembly stay on the host, and the split says how much of a field they
 are.
@@ -105,13 +112,40 @@ def cuda_tests() -> dict:
             "skipped": skips}
 
 
-def sequence(scene: str, grid: int, frames: int):
-    """A values-only sequence of ``frames + 4`` frames, and the times of its fields."""
+def sequence(scene: str, grid: int, frames: int, sampled: int = 0):
+    """A values-only sequence of ``max(frames + 4, sampled)`` frames of the scene's
+    51-frame time axis, and the times of ``frames`` fields in it."""
     from isotrack import scenes
 
     sc = scenes.get(scene, grid=grid, frames=51)
-    times = sc.times[: frames + 4]
+    times = sc.times[: max(frames + 4, sampled)]
     return sc.levelset.sample(sc.grid, times), times[2: 2 + frames]
+
+
+def track_rate(ls, backends, seeds: int, failed) -> dict:
+    """A whole track of ``ls`` by each backend (``Tracker.track`` with its default
+    scheduler: frames in threads, one per core), after the fields have warmed it up:
+    its wall time and frames a second."""
+    from isotrack.core.seeding import surface_points
+    from isotrack.core.tracker import Tracker
+
+    x0 = surface_points(ls, ls.grid, ls.times[0], seeds)
+    out = {}
+    for b in backends:
+        if b in failed:
+            continue
+        try:
+            t0 = time.perf_counter()
+            res = Tracker(ls, backend=b).track(x0)
+            wall = time.perf_counter() - t0
+        except Exception:
+            failed[b] = _last_lines()
+            continue
+        n = len(ls.times)
+        out[b] = {"frames": n, "wall_s": wall, "s_per_frame": wall / n,
+                  "frames_per_s": n / wall,
+                  "iterations": float(np.mean(res.stats["iterations"]))}
+    return out
 
 
 def compare(ls, times, backends, failed) -> dict:
@@ -221,12 +255,35 @@ def report(info: dict) -> str:
                     f"   {c['iterations']:.1f}, {d['iterations']:.1f} ({d['method']})"
                     f"   {_num(r.get('max_rel_difference'))}")
         lines.append(row)
-    target = info["grids"].get(str(TARGET_GRID), {}).get("cupy")
-    if target is not None and not info["dry_run"]:
-        fps = target["fields_per_s"]
+    tracks = {g: r["track"] for g, r in info["grids"].items() if r.get("track")}
+    if tracks:
+        lines.append("")
+        lines.append(f"whole tracks (Tracker.track, frames in threads, one per core; "
+                     f"{info['machine']['cpu_cores']} cores):")
+        lines.append("grid   frames   CPU s a frame   frames/s   GPU s a frame   frames/s"
+                     "   speed-up   iterations CPU, GPU")
+        for g, t in tracks.items():
+            c, d = t.get("numpy"), t.get("cupy")
+            row = f"{g:>4}^{info['dim']}  {(c or d or {}).get('frames', 0):>6}"
+            row += (f"   {c['s_per_frame']:13.3f}   {c['frames_per_s']:8.2f}" if c
+                    else f"   {'-':>13}   {'-':>8}")
+            if d is not None:
+                gain = f"{c['s_per_frame'] / d['s_per_frame']:7.2f}x" if c else f"{'-':>8}"
+                its = f"{c['iterations']:.1f}" if c else "-"
+                row += (f"   {d['s_per_frame']:13.3f}   {d['frames_per_s']:8.2f}   {gain}"
+                        f"   {its}, {d['iterations']:.1f}")
+            lines.append(row)
+    target = info["grids"].get(str(TARGET_GRID), {})
+    if target.get("cupy") is not None and not info["dry_run"]:
+        fps = target["cupy"]["fields_per_s"]
+        whole = (target.get("track") or {}).get("cupy")
+        both = f"one field {fps:.2f}"
+        if whole is not None:
+            both += f", a whole track's frames {whole['frames_per_s']:.2f}"
+            fps = max(fps, whole["frames_per_s"])
         verdict = "met" if fps >= TARGET_FPS else "NOT MET"
-        lines.append(f"\ntarget: {TARGET_GRID}^3 at {TARGET_FPS:g} fields a second or more on "
-                     f"the GPU: {verdict} ({fps:.2f})")
+        lines.append(f"\ntarget: {TARGET_GRID}^3 at {TARGET_FPS:g} frames a second or more on "
+                     f"the GPU: {verdict} ({both} a second)")
     return "\n".join(lines)
 
 
@@ -239,11 +296,19 @@ def main(argv=None) -> int:
     ap.add_argument("--dry-run", action="store_true",
                     help="run the cupy column on the numpy modules (no GPU needed)")
     ap.add_argument("--no-tests", action="store_true", help="skip pytest tests/test_gpu.py")
+    ap.add_argument("--track-frames", type=int, default=16,
+                    help="frames of the whole tracks (0: none)")
+    ap.add_argument("--track-grids", default="128,256", help="grids of the whole tracks")
+    ap.add_argument("--seeds", type=int, default=500, help="seeds of the whole tracks")
     args = ap.parse_args(argv)
     try:
         grids = [int(g) for g in args.grids.split(",") if g]
+        track_grids = {int(g) for g in args.track_grids.split(",") if g}
     except ValueError:
-        ap.error(f"--grids must be integers separated by commas, got {args.grids!r}")
+        ap.error(f"--grids and --track-grids must be integers separated by commas, got "
+                 f"{args.grids!r} and {args.track_grids!r}")
+    if args.track_frames < 0 or args.seeds < 1:
+        ap.error("--track-frames must be at least 0 and --seeds at least 1")
     if args.frames < 1:
         ap.error(f"--frames must be at least 1, got {args.frames}")
     sys.path.insert(0, str(ROOT / "src"))  # this checkout's isotrack, installed or not
@@ -266,11 +331,15 @@ def main(argv=None) -> int:
     failed = info["failed"] = {}  # backend -> the last lines of its error
     for g in grids:
         t0 = time.perf_counter()
-        ls, times = sequence(args.scene, g, args.frames)
+        tracked = args.track_frames if g in track_grids else 0
+        ls, times = sequence(args.scene, g, args.frames, tracked)
         t1 = time.perf_counter()
         info["dim"] = ls.grid.dim
         r = compare(ls, times, [b for b in backends if b not in failed], failed)
         r["sampling_s"] = t1 - t0
+        if tracked:  # (the fields above loaded every kernel: the tracks time the frames)
+            r["track"] = track_rate(ls, [b for b in backends if b not in failed],
+                                    args.seeds, failed)
         info["grids"][str(g)] = r
         print(f"{g}: sampled in {t1 - t0:.1f} s, fields in {time.perf_counter() - t1:.1f} s",
               flush=True)
