@@ -315,14 +315,25 @@ def main(argv=None) -> int:
     device = has_device()
     info = {"dry_run": bool(args.dry_run), "machine": machine(device), "grids": {}, "dim": 3}
     backends = ["numpy", "cupy"]
-    if args.dry_run:
-        import isotrack.core.gpu as gpu
-
-        real = gpu.array_modules
-        gpu.array_modules = lambda b: real("numpy") if b == "cupy" else real(b)
-    elif not device:
+    if not args.dry_run and not device:
         info["note"] = "no CUDA device (or no CuPy) here: the CPU column alone"
         backends = ["numpy"]
+    import isotrack.core.gpu as gpu
+
+    real = gpu.array_modules
+    if args.dry_run:  # the "cupy" column through the device code on the numpy modules
+        gpu.array_modules = lambda b: real("numpy") if b == "cupy" else real(b)
+    try:
+        measure(info, args, grids, track_grids, backends)
+    finally:
+        gpu.array_modules = real
+    print(report(info))
+    tests_ok = args.no_tests or info["tests"]["returncode"] == 0
+    return 0 if tests_ok and not info["failed"] else 1
+
+
+def measure(info, args, grids, track_grids, backends) -> None:
+    """The tests, then each grid's fields and tracks, into ``info`` (and ``args.out``)."""
     if info.get("note"):
         print(info["note"], flush=True)
     if not args.no_tests:
@@ -345,9 +356,6 @@ def main(argv=None) -> int:
               flush=True)
         del ls
         write(info, args.out)  # after each grid: a run stopped at its limit keeps these
-    print(report(info))
-    tests_ok = args.no_tests or info["tests"]["returncode"] == 0
-    return 0 if tests_ok and not failed else 1
 
 
 def write(info, out):

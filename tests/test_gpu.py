@@ -284,6 +284,35 @@ def test_values_only_field_sends_its_stiffness_once(monkeypatch):
     assert len(calls) == 1
 
 
+def test_the_prepared_gpu_check_runs_here(tmp_path):
+    """benchmarks/gpu_check.py, which a session lent a GPU runs in one call, kept
+    working: its dry run (the device code on the numpy modules) on a small grid
+    writes both reports, with fields and a whole track by each backend that agree
+    to the solver's tolerance, and puts the module functions back."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    import isotrack.core.gpu as gpu
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "gpu_check.py"
+    spec = importlib.util.spec_from_file_location("gpu_check", path)
+    check = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(check)
+    real = gpu.array_modules
+    code = check.main(["--dry-run", "--grids", "16", "--frames", "1", "--track-grids", "16",
+                       "--track-frames", "5", "--seeds", "20", "--no-tests",
+                       "--out", str(tmp_path)])
+    assert code == 0 and gpu.array_modules is real
+    got = json.loads((tmp_path / "gpu_check.json").read_text())
+    r = got["grids"]["16"]
+    assert got["dry_run"] and not got["failed"]
+    assert r["cupy"]["method"] == "auto-numpy" and r["numpy"]["method"] == "auto"
+    assert r["max_rel_difference"] < 1e-3
+    assert r["track"]["numpy"]["frames"] == r["track"]["cupy"]["frames"] == 5
+    assert "whole tracks" in (tmp_path / "gpu_check.txt").read_text()
+
+
 def test_tracker_backend_cupy_errors(monkeypatch):
     sc = scenes.get("ellipse-rotate", grid=40, frames=3)
     monkeypatch.setitem(sys.modules, "cupy", None)
