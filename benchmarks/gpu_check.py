@@ -86,12 +86,15 @@ def machine(device: bool) -> dict:
 
 
 def has_device() -> bool:
-    try:
-        import cupy
+    """Whether ``backend="cupy"`` can run here (:func:`isotrack.core.gpu.array_modules`)."""
+    from isotrack.core.errors import InputError
+    from isotrack.core.gpu import array_modules
 
-        return cupy.cuda.runtime.getDeviceCount() > 0
-    except Exception:
+    try:
+        array_modules("cupy")
+    except InputError:  # no CuPy, or no device it can use
         return False
+    return True
 
 
 def cuda_tests() -> dict:

@@ -115,8 +115,9 @@ class DeviceBlockMatrix:
     alone (:class:`isotrack.core.robust.Penalised` writes its penalty there):
     the pattern and every other entry are converted and sent once a frame,
     each reweighting the ``nv q^2`` entries of the diagonal blocks. Each solve
-    converted and sent the whole matrix before (3 a frame: 10 ms of conversion
-    each on the host at 64^3, and a transfer of ``12 nnz`` bytes).
+    converted and sent the whole matrix before (3 a frame: 7 ms of conversion
+    each on the host at 64^3 and 44 ms at 128^3, and a transfer of ``12 nnz``
+    bytes, 163 MB there).
 
     Parameters
     ----------

@@ -54,7 +54,7 @@ from .parallel import (
     parse_scheduler,
 )
 from .robust import HIGHER_ORDER_GAIN, RigidFit, rigid_consistency, robust_solve, speed_noise
-from .solvers import BlockOperator, SolveInfo, TwoLevel, check_solver, killing_coarse_space, solve
+from .solvers import SolveInfo, TwoLevel, check_solver, killing_coarse_space, solve
 from .solvers import aggregate_size as aggregate_size  # kept importable here
 from .solvers import slow_modes as _slow_modes
 from .solvers import visibility as _visibility
@@ -1006,55 +1006,47 @@ class Tracker:
         # built again (the same prolongation) where the penalty grows 4 times: a shorter
         # smoothing length (the solves after a halving took 27-29 iterations with the
         # first one's, 14-15 with their own, on the last of a 75^3 shear's early frames)
-        pre, stale = [], []
-        two_levels = P is not None and (modules is None or isinstance(K, BlockOperator))
-        host_two_level = two_levels and modules is None
+        pre, stale = [], []  # [(the preconditioner, the device's matrix or None)]
+        two_levels = P is not None  # (K, the shared stiffness, is in block rows)
         if two_levels:  # the preconditioner keeps what it needs of P (its aggregates):
             coarse, P = [P], None  # P's CSR is not held through the solve (37 MB at 256^3)
         reg = 1e-10 if null.shape[1] else 1e-14
 
         def two_level(A):
-            """``(preconditioner, what the solves take: its LinearOperator on the host, the
-            device's matrix there)``, built at the first solve, refreshed where stale."""
+            """``(preconditioner, the matrix the solves take)``: built at the first solve
+            (on a device, A's pattern sent once; its rewritten diagonal at each solve
+            after), built again where stale."""
             if not pre:
-                if host_two_level:
-                    from scipy.sparse.linalg import LinearOperator
-
-                    # (K is in block rows, SharedBlocks: block Gauss-Seidel smoothing)
-                    two = TwoLevel(A, coarse.pop(), block=d, reg=reg)
-                    pre.append((two, LinearOperator(A.shape, matvec=two, dtype=float)))
-                else:  # the device: A's pattern sent once, its diagonal at each solve
+                if modules is None:  # (block rows, SharedBlocks: Gauss-Seidel smoothing)
+                    pre.append((TwoLevel(A, coarse.pop(), block=d, reg=reg), None))
+                else:
                     xp, xsp, xla = modules
                     dev = gpu.DeviceBlockMatrix(A, modules)
-                    two = TwoLevel(dev.matrix, coarse.pop(), block=d, reg=reg, xp=xp, xsp=xsp,
-                                   xla=xla, device=True)
-                    pre.append((two, dev))
-                return pre[0]
-            if not host_two_level:
+                    pre.append((TwoLevel(dev.matrix, coarse.pop(), block=d, reg=reg, xp=xp,
+                                         xsp=xsp, xla=xla, device=True), dev))
+            elif pre[0][1] is not None:
                 pre[0][1].update(A)  # A: the same block rows, their diagonal rewritten
+            two, dev = pre[0]
+            M = A if dev is None else dev.matrix
             if stale:  # A (the same matrix, rewritten) has the shorter length's penalty
                 stale.clear()
-                pre[0][0].refresh(A if host_two_level else pre[0][1].matrix)
-            return pre[0]
+                two.refresh(M)
+            return two, M
 
         def solve_one(A, rhs, x0, rtol):
             rtol = self.rtol if rtol is None else max(rtol, self.rtol)
             if not two_levels:
                 return solve(A, rhs, solver=self.solver, rtol=rtol, block=d, deflation=D,
                              coarse=P, null_space=null, x0=x0, modules=modules)
-            two, op = two_level(A)
-            if not host_two_level:  # the preconditioner of the first solve, built once
-                return solve(op.matrix, rhs, solver="auto", rtol=rtol, null_space=null,
-                             x0=x0, modules=modules, preconditioner=two)
-            if x0 is None:  # the coarse solution, as solver="auto" starts
+            two, M = two_level(A)  # built once (or refreshed), not at each solve
+            if x0 is None and modules is None:  # the coarse solution, as "auto" starts
                 x0 = two.coarse(rhs)
-            x, info = solve(A, rhs, solver=op, rtol=rtol, null_space=null, x0=x0)
-            info.method = "auto"  # the two-level preconditioner, built once (or refreshed)
-            return x, info
+            return solve(M, rhs, solver="auto", rtol=rtol, null_space=null, x0=x0,
+                         modules=modules, preconditioner=two)
 
         def first(A, rhs):  # the coarse solution: no iteration (solve_one starts from it)
             two = two_level(A)[0]
-            if host_two_level:
+            if modules is None:
                 return two.coarse(rhs)
             return gpu.to_host(two.coarse(modules[0].asarray(rhs)))
 

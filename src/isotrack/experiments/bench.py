@@ -46,6 +46,7 @@ from .. import scenes
 from ..core.errors import InputError
 from ..core.field import VelocityField
 from ..core.killing import assemble_reference, normal_component, tangent_basis
+from ..core.levelset import SampledLevelSet
 from ..core.parallel import cpu_count
 from ..core.seeding import surface_points
 from ..core.solvers import solve
@@ -344,13 +345,15 @@ def user_run(scene, grid, frames, seeds, *, eps=3 / 64, paper_frames=1, backend=
         seq, out = where / f"{scene}-{grid}.npz", where / f"{scene}-{grid}-tracks.npz"
         sc = scenes.get(scene, grid=grid, frames=frames)
         ls = sc.levelset  # what make-scene writes: values only
+        sampled = hasattr(ls, "sample")
+        ls = ls.sample(sc.grid, sc.times) if sampled else ls
+        ls.save(seq)
         short = None  # the first frames alone: what a run costs whatever its length
-        if hasattr(ls, "sample") and frames > SHORT_FRAMES:
+        if sampled and frames > SHORT_FRAMES:  # (their values, not sampled again)
             short = where / f"{scene}-{grid}-short.npz"
             short_out = where / f"{scene}-{grid}-short-tracks.npz"
-            ls.sample(sc.grid, sc.times[:SHORT_FRAMES]).save(short)
-        ls = ls.sample(sc.grid, sc.times) if hasattr(ls, "sample") else ls
-        ls.save(seq)
+            first = np.stack([ls.frame(k) for k in range(SHORT_FRAMES)])
+            SampledLevelSet(first, ls.times[:SHORT_FRAMES], ls.grid).save(short)
         del ls
         env = dict(os.environ)  # the same isotrack in the child, wherever it was imported from
         pkg_root = str(Path(__file__).resolve().parents[2])
